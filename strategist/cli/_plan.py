@@ -1,0 +1,71 @@
+"""``strategist plan``: a full race plan on the embedded defaults or given files."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from ..config import load_event, load_planner_settings, load_vehicle
+from ..errors import InputError
+from ..route import load_route
+
+EXIT_FOR_STATUS = {"optimal": 0, "infeasible": 3, "iteration_limit": 4, "error": 4}
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("plan", help="plan the race: the minimum-time speed profile from start to finish",
+                       description="Solve the minimum-time NLP for the whole race and check it by forward simulation.")
+    p.add_argument("--event", type=Path, help="event TOML (default: BWSC 2025)")
+    p.add_argument("--vehicle", type=Path, help="vehicle TOML (default: the seed paper's car)")
+    p.add_argument("--route", type=Path, help="route: waypoint TOML or CSV of lat, lon, alt (default: embedded Stuart Highway)")
+    p.add_argument("--step-km", type=float, default=None, help="planning grid step in km (default 3)")
+    p.add_argument("--out", type=Path, help="write the full plan as JSON here")
+    p.add_argument("--plot", type=Path, help="draw the plan as a PNG here")
+    p.add_argument("--json", action="store_true", help="print one JSON object (the headline figures) instead of text")
+    p.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from ..planner import plan_race
+
+    overrides = {}
+    if args.step_km is not None:
+        overrides["step_km"] = args.step_km
+    settings = load_planner_settings(overrides, source="--step-km")
+    event = load_event(args.event)
+    vehicle = load_vehicle(args.vehicle)
+    route = load_route(args.route)
+    t0 = time.perf_counter()
+
+    def progress(msg: str) -> None:
+        if not args.quiet:
+            print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", file=sys.stderr, flush=True)
+
+    plan = plan_race(event, vehicle, route, settings=settings, progress=progress)
+    if args.out:
+        _writable(args.out, "--out")
+        plan.save(args.out)
+        progress(f"plan written to {args.out}")
+    if args.plot and len(plan.nodes.get("speed_kmh", ())):
+        _writable(args.plot, "--plot")
+        from ..plot import plot_plan
+
+        plot_plan(plan, args.plot)
+        progress(f"plot written to {args.plot}")
+    if args.json:
+        print(json.dumps(plan.summary_json()))
+    else:
+        print(plan.summary())
+    code = EXIT_FOR_STATUS.get(plan.status, 4)
+    if code:
+        print(f"strategist plan: {plan.status}: {plan.message}", file=sys.stderr)
+    return code
+
+
+def _writable(path: Path, flag: str) -> None:
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise InputError(f"directory {parent} does not exist", field=flag)

@@ -1,0 +1,346 @@
+"""Vehicle, event, route and planner settings: pydantic models and TOML loading.
+
+Every loader reports a bad file as an :class:`~strategist.errors.InputError` that names
+the file, the field (as a dotted path) and why it is wrong. Unknown fields are errors:
+a misspelt parameter must never fall back silently to a default.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import InputError
+
+__all__ = [
+    "VehicleConfig",
+    "EventConfig",
+    "RouteConfig",
+    "PlannerSettings",
+    "load_vehicle",
+    "load_event",
+    "load_route_config",
+    "default_config",
+    "format_validation_error",
+]
+
+Positive = Annotated[float, Field(gt=0)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------- vehicle
+class BodyConfig(_Strict):
+    mass_kg: Positive
+    drag_coefficient: Positive
+    frontal_area_m2: Positive
+    rolling_resistance: Annotated[float, Field(ge=0, lt=0.1)]
+    max_speed_kmh: Annotated[float, Field(gt=10, le=200)] = 100.0
+    gravity_m_s2: Positive = 9.81
+    air_density_kg_m3: Annotated[float, Field(gt=0.5, lt=1.6)] = 1.225
+    wind_altitude_coefficient: Annotated[float, Field(ge=0, le=1.5)] = 0.75
+    """alpha_w of eq. 5: the fraction of the 10 m wind felt at the car's height."""
+
+
+class ArrayConfig(_Strict):
+    area_m2: Positive
+    efficiency: Annotated[float, Field(gt=0, lt=0.5)]
+    tilt_deg: Annotated[float, Field(ge=0, le=90)] = 0.0
+    """Panel tilt while driving (beta of eq. 21); 0 is a flat array."""
+    albedo: Fraction = 0.2
+    sun_tracking_at_stops: bool = True
+    """Tilt the array to face the sun at stops and overnight (section 5 of the paper)."""
+
+
+class BatteryConfig(_Strict):
+    energy_j: Positive
+    """Pack energy C_b * V_oc."""
+    open_circuit_voltage_v: Positive
+    resistance_discharge_ohm: Annotated[float, Field(ge=0)]
+    resistance_charge_ohm: Annotated[float, Field(ge=0)]
+    soc_min: Fraction = 0.15
+    soc_max: Fraction = 0.95
+
+    @model_validator(mode="after")
+    def _soc_order(self):
+        if self.soc_min >= self.soc_max:
+            raise ValueError(f"soc_min ({self.soc_min}) must be below soc_max ({self.soc_max})")
+        return self
+
+
+class MotorLossConfig(_Strict):
+    """Motor copper losses (EVPCM, eq. 2 of the second seed): P_loss = r / K^2 * F^2."""
+
+    model: Literal["none", "evpcm"] = "none"
+    coil_resistance_ohm: Annotated[float, Field(ge=0)] = 0.0
+    motor_constant_n_per_a: Annotated[float, Field(gt=0)] = 1.0
+    """K = K_a * phi * N / R (force per ampere)."""
+
+
+class MotorConfig(_Strict):
+    efficiency: Annotated[float, Field(gt=0, le=1)] = 1.0
+    """mu_e of Table 1: traction power drawn = mechanical power / efficiency."""
+    regen_efficiency: Annotated[float, Field(ge=0, le=1)] = 1.0
+    """mu_r of Table 1: fraction of braking power returned to the battery."""
+    max_acceleration_m_s2: Positive = 0.8
+    max_deceleration_m_s2: Positive = 0.8
+    peak_power_w: Positive = 5000.0
+    auxiliary_power_w: Annotated[float, Field(ge=0)] = 0.0
+    losses: MotorLossConfig = MotorLossConfig()
+
+
+class VehicleConfig(_Strict):
+    name: str
+    description: str = ""
+    body: BodyConfig
+    array: ArrayConfig
+    battery: BatteryConfig
+    motor: MotorConfig = MotorConfig()
+
+    @property
+    def max_speed_ms(self) -> float:
+        return self.body.max_speed_kmh / 3.6
+
+
+# ----------------------------------------------------------------------------- event
+class DrivingWindow(_Strict):
+    open: dt.time = dt.time(8, 0)
+    close: dt.time = dt.time(17, 0)
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.open >= self.close:
+            raise ValueError(f"open ({self.open}) must be before close ({self.close})")
+        return self
+
+
+class ControlStop(_Strict):
+    name: str
+    km: Annotated[float, Field(ge=0)]
+    duration_min: Annotated[float, Field(ge=0, le=24 * 60)] = 30.0
+    closes: dt.datetime | None = None
+    """Latest arrival, event local time (naive) or with an offset."""
+    lat: Annotated[float, Field(ge=-90, le=90)] | None = None
+    lon: Annotated[float, Field(ge=-180, le=180)] | None = None
+
+
+class EventConfig(_Strict):
+    name: str
+    timezone: str = "Australia/Darwin"
+    start: dt.datetime
+    """Start of the race, event local time."""
+    last_day: dt.date
+    """Last day on which driving is allowed."""
+    driving_window: DrivingWindow = DrivingWindow()
+    start_soc: Fraction | None = None
+    """State of charge at the start; default: the vehicle's soc_max."""
+    finish_km: Annotated[float, Field(gt=0)] | None = None
+    """Finish line; default: the end of the route."""
+    control_stops: list[ControlStop] = []
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, value: str) -> str:
+        try:
+            ZoneInfo(value)
+        except (ZoneInfoNotFoundError, ValueError) as exc:
+            raise ValueError(f"unknown time zone {value!r} (use an IANA name such as 'Australia/Darwin')") from exc
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.last_day < self.start.date():
+            raise ValueError(f"last_day {self.last_day} is before the start {self.start.date()}")
+        kms = [s.km for s in self.control_stops]
+        if kms != sorted(kms):
+            raise ValueError("control_stops must be listed in route order (increasing km)")
+        if self.finish_km is not None and kms and kms[-1] >= self.finish_km:
+            raise ValueError(f"control stop at km {kms[-1]} is not before finish_km {self.finish_km}")
+        return self
+
+    @property
+    def tz(self) -> ZoneInfo:
+        return ZoneInfo(self.timezone)
+
+    def localize(self, value: dt.datetime) -> dt.datetime:
+        """Event-local aware datetime from a naive (event local) or aware one."""
+        if value.tzinfo is None:
+            return value.replace(tzinfo=self.tz)
+        return value.astimezone(self.tz)
+
+
+# ----------------------------------------------------------------------------- route
+class Waypoint(_Strict):
+    name: str
+    lat: Annotated[float, Field(ge=-90, le=90)]
+    lon: Annotated[float, Field(ge=-180, le=180)]
+    km: Annotated[float, Field(ge=0)]
+    elevation_m: Annotated[float, Field(ge=-100, le=9000)]
+    town_zone_km: Annotated[float, Field(ge=0)] = 0.0
+    """Length of the built-up zone centred on the place (0: no town zone)."""
+    town_limit_kmh: Annotated[float, Field(gt=0, le=200)] | None = None
+    """Limit inside this place's zone; default: the route's town_kmh."""
+
+
+class SpeedZone(_Strict):
+    from_km: Annotated[float, Field(ge=0)]
+    to_km: Annotated[float, Field(gt=0)]
+    limit_kmh: Annotated[float, Field(gt=0, le=200)]
+    reason: str = ""
+
+    @model_validator(mode="after")
+    def _order(self):
+        if self.to_km <= self.from_km:
+            raise ValueError(f"to_km ({self.to_km}) must exceed from_km ({self.from_km})")
+        return self
+
+
+class SpeedLimits(_Strict):
+    default_kmh: Annotated[float, Field(gt=0, le=200)] = 130.0
+    town_kmh: Annotated[float, Field(gt=0, le=200)] = 60.0
+    approach_kmh: Annotated[float, Field(gt=0, le=200)] = 80.0
+    approach_km: Annotated[float, Field(ge=0)] = 1.0
+    """Length of the reduced-limit approach on each side of a town zone."""
+    zones: list[SpeedZone] = []
+    """Explicit ranges; a later zone overrides an earlier one, town zones override all."""
+
+
+class RouteConfig(_Strict):
+    """A route built from named waypoints (the embedded default is one)."""
+
+    name: str
+    description: str = ""
+    finish_km: Annotated[float, Field(gt=0)] | None = None
+    """Where the timed section ends; default: the last waypoint."""
+    densify_km: Annotated[float, Field(gt=0, le=10)] = 0.5
+    speed_limits: SpeedLimits = SpeedLimits()
+    waypoints: list[Waypoint]
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if len(self.waypoints) < 2:
+            raise ValueError("a route needs at least two waypoints")
+        kms = [w.km for w in self.waypoints]
+        if any(b <= a for a, b in zip(kms, kms[1:])):
+            raise ValueError("waypoints must have strictly increasing km")
+        if self.finish_km is not None and self.finish_km > kms[-1]:
+            raise ValueError(f"finish_km {self.finish_km} lies beyond the last waypoint (km {kms[-1]})")
+        return self
+
+
+# --------------------------------------------------------------------------- planner
+class PlannerSettings(_Strict):
+    """How the NLP is discretised and solved (MODEL.md sections 1, 4, 7)."""
+
+    step_km: Annotated[float, Field(ge=0.5, le=20)] = 3.0
+    min_speed_kmh: Annotated[float, Field(gt=0, le=60)] = 10.0
+    table_station_km: Annotated[float, Field(gt=0, le=50)] = 10.0
+    """Spacing of the places where sun and wind are evaluated for the NLP's tables."""
+    table_time_step_s: Annotated[float, Field(ge=60, le=3600)] = 600.0
+    night_ramp_s: Annotated[float, Field(ge=300, le=7200)] = 1800.0
+    """Width t_delta of the smoothed overnight charging impulse in the dynamics (eq. 29-30)."""
+    night_step_s: Annotated[float, Field(ge=10, le=1800)] = 120.0
+    """Width of the near-step that puts the overnight charge at the camp in the SoC bounds."""
+    slack_penalty: Positive = 1000.0
+    """mu_eps of eq. 14, in hours of race clock per unit of SoC violation."""
+    slack_tolerance: Positive = 1e-4
+    """Slack (SoC units) above which a plan counts as violating the SoC bounds."""
+    max_iterations: Annotated[int, Field(ge=10)] = 1000
+    tolerance: Positive = 1e-8
+    max_grade: Annotated[float, Field(gt=0, le=0.3)] = 0.12
+    """Segment slopes beyond this are treated as elevation faults and clipped."""
+    forward_step_m: Annotated[float, Field(ge=5, le=100)] = 100.0
+
+
+# ----------------------------------------------------------------------------- loading
+_CONFIG_DIRS = (
+    Path(__file__).resolve().parent / "_configs",  # installed wheel
+    Path(__file__).resolve().parent.parent / "configs",  # source checkout / editable install
+)
+
+_DEFAULTS = {
+    "vehicle": "vehicles/montalto-2026.toml",
+    "event": "events/bwsc-2025.toml",
+    "route": "routes/stuart-highway.toml",
+}
+
+
+def default_config(kind: Literal["vehicle", "event", "route"]) -> Path:
+    """Path of the embedded default configuration of a kind."""
+    rel = _DEFAULTS[kind]
+    for base in _CONFIG_DIRS:
+        if (base / rel).is_file():
+            return base / rel
+    raise InputError(f"embedded default {kind} config {rel} not found in {', '.join(map(str, _CONFIG_DIRS))}")
+
+
+def format_validation_error(exc: ValidationError) -> list[tuple[str, str]]:
+    """(dotted field path, reason) for every problem pydantic found."""
+    out = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err.get("loc", ())) or "(top level)"
+        msg = err.get("msg", "invalid")
+        if err.get("type") == "extra_forbidden":
+            msg = "unknown field (check the spelling; see the configs/ examples)"
+        elif err.get("type") == "missing":
+            msg = "required field is missing"
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        out.append((loc, msg))
+    return out
+
+
+def _read_toml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError("file not found", source=str(path)) from None
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a TOML file", source=str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML ({exc})", source=str(path)) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text file (expected UTF-8 TOML)", source=str(path)) from None
+
+
+def _validate(model: type[BaseModel], data: dict[str, Any], source: str):
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        problems = format_validation_error(exc)
+        field, reason = problems[0]
+        extra = "" if len(problems) == 1 else "; also " + "; ".join(f"'{f}': {r}" for f, r in problems[1:])
+        raise InputError(reason + extra, source=source, field=field) from None
+
+
+def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
+    """Load a vehicle TOML file (default: the seed paper's car, Table 1)."""
+    path = Path(path) if path is not None else default_config("vehicle")
+    return _validate(VehicleConfig, _read_toml(path), str(path))
+
+
+def load_event(path: str | Path | None = None) -> EventConfig:
+    """Load an event TOML file (default: BWSC 2025)."""
+    path = Path(path) if path is not None else default_config("event")
+    return _validate(EventConfig, _read_toml(path), str(path))
+
+
+def load_route_config(path: str | Path | None = None) -> RouteConfig:
+    """Load a waypoint route TOML file (default: the embedded Stuart Highway)."""
+    path = Path(path) if path is not None else default_config("route")
+    return _validate(RouteConfig, _read_toml(path), str(path))
+
+
+def load_planner_settings(data: dict[str, Any] | None = None, source: str = "planner settings") -> PlannerSettings:
+    """Planner settings from a mapping (e.g. CLI overrides), validated like a file."""
+    return _validate(PlannerSettings, data or {}, source)

@@ -1,0 +1,119 @@
+"""Route points from CSV/TSV text, with or without a header.
+
+With a header, columns are found by name (``lat``/``latitude``, ``lon``/``lng``/
+``longitude``, ``alt_m``/``alt``/``altitude``/``elevation``/``ele``, optional
+``speed_limit_kmh``). Without one, the columns are ``lat, lon, alt`` and an optional
+fourth, the speed limit in km/h, as in the published BWSC route files.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["read_route_csv", "parse_route_table"]
+
+_ALIASES = {
+    "lat": {"lat", "latitude", "lat_deg", "latitude_deg"},
+    "lon": {"lon", "lng", "long", "longitude", "lon_deg", "longitude_deg"},
+    "alt": {"alt", "alt_m", "altitude", "altitude_m", "elevation", "elevation_m", "ele", "height_m", "z"},
+    "limit": {"speed_limit_kmh", "speed_limit", "limit_kmh", "vmax_kmh", "max_speed_kmh"},
+}
+
+
+def _split(line: str, delim: str | None) -> list[str]:
+    parts = line.split(delim) if delim else line.split()
+    return [p.strip().strip('"').strip("'") for p in parts]
+
+
+def _detect_delimiter(line: str) -> str | None:
+    for d in ("\t", ",", ";"):
+        if d in line:
+            return d
+    return None
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
+    """Columns ``lat``, ``lon``, ``alt`` (and ``limit`` if present) parsed from text."""
+    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
+        raise InputError("empty file: expected rows of lat, lon, altitude", source=source)
+    delim = _detect_delimiter(lines[0][1])
+    first = _split(lines[0][1], delim)
+    if all(_is_number(t) for t in first if t):
+        columns = {"lat": 0, "lon": 1, "alt": 2}
+        if len(first) >= 4:
+            columns["limit"] = 3
+        rows = lines
+        names = ["lat", "lon", "alt", "speed_limit_kmh"][: len(first)]
+    else:
+        header = [h.lower().replace(" ", "_") for h in first]
+        columns = {}
+        for key, aliases in _ALIASES.items():
+            for j, h in enumerate(header):
+                if h in aliases:
+                    columns[key] = j
+                    break
+        missing = [k for k in ("lat", "lon", "alt") if k not in columns]
+        if missing:
+            want = {"lat": "lat", "lon": "lon", "alt": "alt_m"}
+            raise InputError(
+                f"header {first} has no column for {', '.join(want[m] for m in missing)} "
+                "(expected lat, lon, alt_m[, speed_limit_kmh])", source=source, field="header")
+        rows = lines[1:]
+        names = first
+    if len(rows) < 2:
+        raise InputError(f"only {len(rows)} data row(s): a route needs at least 2 points", source=source)
+    ncol = max(columns.values()) + 1
+    out = {k: np.empty(len(rows)) for k in columns}
+    for r, (lineno, line) in enumerate(rows):
+        tokens = _split(line, delim)
+        if len(tokens) < ncol:
+            raise InputError(f"row {lineno}: {len(tokens)} column(s), expected at least {ncol}", source=source)
+        for key, j in columns.items():
+            tok = tokens[j]
+            try:
+                val = float(tok) if tok else math.nan
+            except ValueError:
+                raise InputError(f"row {lineno}: {tok!r} is not a number", source=source,
+                                 field=names[j] if j < len(names) else key) from None
+            if key != "alt" and key != "limit" and not math.isfinite(val):
+                raise InputError(f"row {lineno}: {tok!r} is not a finite number", source=source,
+                                 field=names[j] if j < len(names) else key)
+            out[key][r] = val
+    if "limit" in out:
+        lim = out["limit"]
+        bad = np.isfinite(lim) & ((lim <= 0) | (lim > 200))
+        if bad.any():
+            r = int(np.nonzero(bad)[0][0])
+            raise InputError(f"row {rows[r][0]}: speed limit {lim[r]} km/h outside (0, 200]", source=source,
+                             field="speed_limit_kmh")
+    return out
+
+
+def read_route_csv(path: str | Path, name: str | None = None):
+    """Read a route CSV/TSV file into a cleaned :class:`~strategist.route.Route`."""
+    from ..route import route_from_points
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InputError("file not found", source=str(path)) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text file (expected CSV of lat, lon, altitude)", source=str(path)) from None
+    cols = parse_route_table(text, str(path))
+    return route_from_points(cols["lat"], cols["lon"], cols["alt"], cols.get("limit"),
+                             name=name or path.stem, source=str(path))

@@ -1,0 +1,606 @@
+"""The minimum-time NLP: space-domain direct multiple shooting (MODEL.md sections 2-7).
+
+Built once for a planning grid and a set of environment tables; solved many times for
+different initial states and warm starts. Equation numbers refer to the seed paper.
+
+Decision variables, stage-ordered so the KKT matrix is banded:
+``[x_0, u_0, x_1, u_1, ..., x_N]`` with node states ``x_k = (t_k, E_k, SoC_k, eps_lo_k,
+eps_hi_k)`` (race clock in hours, kinetic energy per unit mass in hJ/kg, state of charge,
+SoC slacks of eq. 12-13) and segment controls ``u_k = (a+_k, a-_k, F_drag_k)`` (eq. 10b;
+drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
+
+- speed: ``v = sqrt(2 E)``, segment mean ``vbar = (v_k + v_{k+1}) / 2``; the segment
+  takes ``dt = h / vbar``, exact when the acceleration is constant over the segment;
+- clock (eq. 15a): ``t_{k+1} = t_k + D_k + dt`` with ``D_k`` the control-stop time at node
+  ``k`` (eq. 33-34d);
+- kinetic energy (eq. 15b): ``(E_{k+1} - E_k) / h = a+ + a- - F_drag / m - g sin - C_r g cos``;
+- drag (eq. 8): ``F_drag >= +-0.5 rho c_D A_f <(v - alpha_w w)^2>``, the mean over the
+  segment with ``E`` linear in ``s`` (equal to ``(vbar - alpha_w w)^2`` at constant speed);
+- charge (eq. 6, 15c): the solar energy ``Q(t_{k+1}) - Q(t_k + D_k)`` from the segment's
+  cumulative table (:mod:`strategist.tables`), the battery root on the segment's mean
+  power, and the overnight energy released by the smooth ramp (eq. 29-30) over the same
+  clock interval;
+- control stops: ``SoC`` jumps by the stored energy of the sun-facing array over the stop
+  (eq. 32-33), from the stop's own table row;
+- SoC bounds (eq. 13) on the charge the car has: the dynamics' SoC plus the overnight
+  energy already at the camp but still in the ramp (a near-step of ``night_step_s``).
+
+Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps)``.
+
+The NLP is an MX graph over one SX function per segment, mapped over all segments:
+derivatives are generated once for a segment, so building takes a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+from scipy.interpolate import BSpline
+
+from .config import PlannerSettings, VehicleConfig
+from .route import PlanningGrid
+from .tables import DEGREE, EnvironmentTables
+from .vehicle import (
+    aero_drag_coefficient,
+    battery_internal_power,
+    grade_and_rolling_accel,
+    motor_loss_power,
+    propulsion_power,
+)
+
+__all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
+
+# Scales: decision variables are O(1).
+T_SCALE = 3600.0  # race clock in hours
+E_SCALE = 100.0  # kinetic energy per unit mass in hJ/kg
+F_SCALE = 100.0  # drag in hN
+V_REF = 20.0  # m/s, scales the clock equation
+NX, NU = 5, 3  # node states, segment controls
+N_SEG_G = 8  # constraints per segment
+BATTERY_SWITCH_W = 50.0  # width of the smooth R_dis / R_chg switch
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Where the plan starts: a node of the grid, its race clock and SoC.
+
+    ``speed_ms`` None leaves the first node's speed free (a rolling start at the planned
+    speed, as the paper's segment-average speeds); ``from_rest`` charges the kinetic energy
+    of that speed to the battery (a standing start).
+    """
+
+    clock_s: float = 0.0
+    soc: float = 0.95
+    speed_ms: float | None = None
+    node: int = 0
+    from_rest: bool = True
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """States and derived quantities of a solution (or of a guess), per node/segment."""
+
+    clock_s: np.ndarray
+    speed_ms: np.ndarray
+    soc: np.ndarray
+    """State of charge the car has on arriving at each node (the overnight charge at the
+    camp included, in one step, as the car sees it)."""
+    soc_departure: np.ndarray
+    """... and on leaving each node (after a control stop's charge), shape (N,)."""
+    soc_state: np.ndarray
+    """The NLP's SoC state (the overnight charge spread over the ramp)."""
+    accel_plus: np.ndarray
+    accel_minus: np.ndarray
+    drag_n: np.ndarray
+    solar_power_w: np.ndarray
+    battery_power_w: np.ndarray
+    motor_power_w: np.ndarray
+    night_energy_j: np.ndarray
+    """Overnight energy the ramp releases in each segment, J."""
+    stop_energy_j: np.ndarray
+    """Energy stored at each control stop, J."""
+    wind_along_ms: np.ndarray
+    air_density: np.ndarray
+
+
+@dataclass
+class OCPSolution:
+    status: str
+    """'optimal', 'slack' (SoC bounds violated: no feasible plan), 'infeasible',
+    'iteration_limit' or 'error'."""
+    return_status: str
+    iterations: int
+    solve_time_s: float
+    objective: float
+    rollout: Rollout
+    slack_lo: np.ndarray
+    slack_hi: np.ndarray
+    x: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def max_slack(self) -> float:
+        return float(max(self.slack_lo.max(initial=0.0), self.slack_hi.max(initial=0.0)))
+
+
+def _battery(p_net, vehicle: VehicleConfig, lib):
+    """Battery root of eq. 6 with a smooth R_dis/R_chg switch (and a guarded square root
+    in the NLP, which only matters at absurd powers during iterations)."""
+    if lib is ca:
+        bat = vehicle.battery
+        r = bat.resistance_charge_ohm + (bat.resistance_discharge_ohm - bat.resistance_charge_ohm) / (
+            1.0 + ca.exp(-p_net / BATTERY_SWITCH_W))
+        disc = ca.fmax(1.0 - 4.0 * r * p_net / bat.open_circuit_voltage_v**2, 1e-3)
+        return 2.0 * p_net / (1.0 + ca.sqrt(disc))
+    return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W)
+
+
+# Three-point rule (exact to the fourth moment of a normal law) for the slope spread
+# inside a segment: offsets in standard deviations and their weights.
+GRADE_NODES = (-np.sqrt(3.0), 0.0, np.sqrt(3.0))
+GRADE_WEIGHTS = (1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0)
+
+
+def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, xk1, h, slope, grade_std, dur, jump,
+                      y0, y1, camp_step, lib):
+    """The equations of one segment (SX scalars) or of all segments (NumPy arrays).
+
+    ``xk``, ``xk1``: node states (t, E, soc, eps_lo, eps_hi) at both ends (scaled);
+    ``uk``: controls (a+, a-, F_drag scaled); ``grade_std``: slope spread inside the
+    segment (the battery sees the hills' power swings, and its losses are convex in
+    power, so it is charged at three powers, not at the mean); ``dur``: stop time at node k, s; ``jump``:
+    SoC added at node k (stop charge, standing start); ``y0``, ``y1``: table outputs at the
+    segment's departure and arrival clocks. Returns residuals (N_SEG_G, bounds in
+    :data:`SEGMENT_BOUNDS`) and the physical quantities.
+    """
+    veh = vehicle
+    sqrt = ca.sqrt if lib is ca else np.sqrt
+    io = {name: i for i, name in enumerate(outputs)}
+    t0, e0, q0, _, eps_hi0 = (xk[i] for i in range(NX))
+    t1, e1, q1, eps_lo1, _ = (xk1[i] for i in range(NX))
+    ap, am, fd = (uk[i] for i in range(NU))
+    v0, v1 = sqrt(2.0 * E_SCALE * e0), sqrt(2.0 * E_SCALE * e1)
+    vbar = 0.5 * (v0 + v1)
+    dt = h / vbar
+    t_dep = T_SCALE * t0 + dur
+    d = lambda name: y1[io[name]] - y0[io[name]]  # noqa: E731
+    wind = d("wind") / dt if "wind" in io else 0.0 * dt
+    rho = d("density") / dt if "density" in io else veh.body.air_density_kg_m3 + 0.0 * dt
+    p_solar = d("solar") / dt
+    p_motor = propulsion_power(vbar, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w
+    swing = veh.body.mass_kg * veh.body.gravity_m_s2 * vbar * grade_std
+    p_batt = 0.0
+    for z, w in zip(GRADE_NODES, GRADE_WEIGHTS):
+        # Uphill power comes through the motor's efficiency, downhill through regen.
+        scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
+        p_batt = p_batt + w * _battery(p_motor - p_solar + z * scale * swing, veh, lib)
+    e_pack = veh.battery.energy_j
+    q_dep = q0 + jump
+    d_soc = (-p_batt * dt + d("night")) / e_pack
+    # Overnight energy the car has but the ramp has not released (near-step minus ramp).
+    lag_dep = (y0[io["night_step"]] - y0[io["night"]]) / e_pack
+    lag_arr = (y1[io["night_step"]] - y1[io["night"]]) / e_pack
+    soc_arr = q1 + camp_step * lag_arr
+    # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
+    # speed that changes inside a segment costs more drag than its mean speed says,
+    # which also leaves the NLP no free zig-zag between node speeds.
+    aw = veh.body.wind_altitude_coefficient * wind
+    mean_v2 = 0.5 * (v0 * v0 + v1 * v1)
+    mean_v = (2.0 / 3.0) * (v0 * v0 + v0 * v1 + v1 * v1) / (v0 + v1)
+    drag_sq = aero_drag_coefficient(veh, rho) * (mean_v2 - 2.0 * aw * mean_v + aw * aw) / F_SCALE
+    m = veh.body.mass_kg
+    residuals = [
+        (T_SCALE * t1 - t_dep) * V_REF / h - V_REF / vbar,  # eq. 15a, O(1)
+        10.0 * ((e1 - e0) * E_SCALE / h - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh))),  # 15b
+        (q1 - q_dep - d_soc) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
+        fd - drag_sq,  # eq. 8a
+        fd + drag_sq,  # eq. 8b
+        m * ap * vbar / veh.motor.peak_power_w,  # motor peak power
+        soc_arr + eps_lo1,  # eq. 13, minimum, on arrival at node k+1
+        q_dep + camp_step * lag_dep - eps_hi0,  # eq. 13, maximum, on leaving node k
+    ]
+    return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
+                           p_batt=p_batt, d_soc=d_soc, d_night=d("night"), q_dep=q_dep, soc_arr=soc_arr,
+                           drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
+                           night1=y1[io["night"]])
+
+
+def segment_bounds(vehicle: VehicleConfig) -> tuple[list[float], list[float]]:
+    bat = vehicle.battery
+    lo = [0.0, 0.0, 0.0, 0.0, 0.0, -np.inf, bat.soc_min, -np.inf]
+    hi = [0.0, 0.0, 0.0, np.inf, np.inf, 1.0, np.inf, bat.soc_max]
+    return lo, hi
+
+
+def _table_function(tables: EnvironmentTables) -> ca.Function:
+    u = ca.MX.sym("u")
+    m = len(tables.outputs)
+    spline = ca.bspline(u, ca.DM(tables.spline_coeffs.ravel(order="C")), [list(tables.spline_knots)], [DEGREE], m, {})
+    return ca.Function("env_table", [u], [spline], {"never_inline": True})
+
+
+class RaceOCP:
+    """The race NLP for one grid and one set of tables (rebuild when either changes).
+
+    Parameters
+    ----------
+    grid : PlanningGrid
+    tables : EnvironmentTables
+    vehicle : VehicleConfig
+    settings : PlannerSettings
+    end_clock_s : float
+        Race clock at which the event's last driving window closes.
+    stop_close_clock_s : array, optional
+        Latest race clock of arrival at each control stop (inf: no closing time).
+    """
+
+    def __init__(self, grid: PlanningGrid, tables: EnvironmentTables, vehicle: VehicleConfig,
+                 settings: PlannerSettings, *, end_clock_s: float, stop_close_clock_s=None):
+        t_build = time.perf_counter()
+        self.grid, self.tables, self.vehicle, self.settings = grid, tables, vehicle, settings
+        self.end_clock_s = float(end_clock_s)
+        self.n = n = grid.n_segments
+        self.stop_close_clock_s = (np.full(len(grid.stop_nodes), np.inf) if stop_close_clock_s is None
+                                   else np.asarray(stop_close_clock_s, dtype=float))
+        self.n_x = (NX + NU) * n + NX
+        stage = np.arange(n + 1) * (NX + NU)
+        self._ix = {name: stage + i for i, name in enumerate(("t", "E", "soc", "eps_lo", "eps_hi"))}
+        for i, name in enumerate(("ap", "am", "fd")):
+            self._ix[name] = stage[:n] + NX + i
+        self._spline_np = BSpline(tables.spline_knots, tables.spline_coeffs, DEGREE, extrapolate=False)
+        self._stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k < n]
+        self._build()
+        self.build_time_s = time.perf_counter() - t_build
+
+    # ------------------------------------------------------------------ pieces shared by NLP and NumPy
+    def _table_args(self, t_dep_s, t_arr_next_s, lib):
+        tab = self.tables
+        rows = np.arange(self.n, dtype=float) * tab.span_s
+        lo, hi = tab.clock_knots_s[0], tab.clock_knots_s[-1]
+        if lib is ca:
+            clamp = lambda x: ca.fmin(ca.fmax(x, lo), hi)  # noqa: E731
+            return ca.DM(rows).T + clamp(t_dep_s), ca.DM(rows).T + clamp(t_arr_next_s)
+        return rows + np.clip(t_dep_s, lo, hi), rows + np.clip(t_arr_next_s, lo, hi)
+
+    def _stop_jumps(self, t_arr_s, e_scaled, from_rest, lib):
+        """SoC added at each node: control-stop charge (eq. 32-33) less the stop-and-go
+        kinetic loss, and the standing start's kinetic energy. Returns (jump per node
+        0..N-1, stored energy per stop)."""
+        veh, tab, g = self.vehicle, self.tables, self.grid
+        e_pack, m = veh.battery.energy_j, veh.body.mass_kg
+        kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
+        io = {name: i for i, name in enumerate(tab.outputs)}
+        lo, hi = tab.clock_knots_s[0], tab.clock_knots_s[-1]
+        if self._stops:
+            j_idx = [j for j, _ in self._stops]
+            k_idx = [k for _, k in self._stops]
+            rows = np.array([tab.stop_row(j) for j in j_idx], dtype=float) * tab.span_s
+            dur = np.array([g.stop_duration_s[j] for j in j_idx])
+            if lib is ca:
+                ta = ca.horzcat(*[t_arr_s[k] for k in k_idx])
+                clamp = lambda x: ca.fmin(ca.fmax(x, lo), hi)  # noqa: E731
+                z = self._table.map(2 * len(k_idx))(ca.horzcat(ca.DM(rows).T + clamp(ta), ca.DM(rows + dur).T + clamp(ta)))
+                z0, z1 = z[:, : len(k_idx)], z[:, len(k_idx):]
+                ek = ca.horzcat(*[e_scaled[k] for k in k_idx])
+                solar = (z1[io["solar"], :] - z0[io["solar"], :]) / ca.DM(np.maximum(dur, 1.0)).T
+                stored = -_battery(-solar, veh, ca) * ca.DM(dur).T + z1[io["night"], :] - z0[io["night"], :]
+                gain = stored - m * E_SCALE * ek * kin_loss
+                select = np.zeros((len(k_idx), self.n))
+                select[np.arange(len(k_idx)), k_idx] = 1.0
+                jump = ca.mtimes(gain / e_pack, ca.DM(select))
+            else:
+                ta = np.asarray(t_arr_s)[k_idx]
+                z0 = self._spline_np(rows + np.clip(ta, lo, hi))
+                z1 = self._spline_np(rows + dur + np.clip(ta, lo, hi))
+                solar = (z1[:, io["solar"]] - z0[:, io["solar"]]) / np.maximum(dur, 1.0)
+                stored = -_battery(-solar, veh, np) * dur + z1[:, io["night"]] - z0[:, io["night"]]
+                gain = stored - m * E_SCALE * np.asarray(e_scaled)[k_idx] * kin_loss
+                jump = np.zeros(self.n)
+                jump[k_idx] = gain / e_pack
+        else:
+            stored = np.zeros(0)
+            jump = ca.MX(1, self.n) if lib is ca else np.zeros(self.n)
+        start = from_rest * m * E_SCALE * e_scaled[0] / veh.motor.efficiency / e_pack
+        if lib is ca:
+            first = np.zeros((1, self.n))
+            first[0, 0] = 1.0
+            jump = jump - start * ca.DM(first)
+        else:
+            jump = jump.copy()
+            jump[0] -= start
+        return jump, stored
+
+    # ------------------------------------------------------------------ NLP
+    def _build(self):
+        n, veh, grid, s, tab = self.n, self.vehicle, self.grid, self.settings, self.tables
+        m_out = len(tab.outputs)
+        # The per-segment function, in SX: its derivatives are generated once.
+        xk, xk1 = ca.SX.sym("xk", NX), ca.SX.sym("xk1", NX)
+        uk = ca.SX.sym("uk", NU)
+        pk = ca.SX.sym("pk", 5)  # h, slope, slope spread, stop duration at node k, SoC jump at node k
+        y0, y1 = ca.SX.sym("y0", m_out), ca.SX.sym("y1", m_out)
+        camp = ca.SX.sym("camp_step")
+        res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, pk[0], pk[1], pk[2], pk[3], pk[4], y0, y1, camp, ca)
+        seg = ca.Function("segment", [xk, uk, xk1, pk, y0, y1, camp], [ca.vertcat(*res), aux["soc_arr"]])
+        self._table = _table_function(tab)
+
+        X = ca.MX.sym("x", self.n_x)
+        P = ca.MX.sym("p", 2 * n + 2)  # segment lengths, slopes, standing-start flag, camp-step weight
+        h, slope = P[:n].T, P[n:2 * n].T
+        from_rest, camp_step = P[2 * n], P[2 * n + 1]
+        stages = ca.reshape(X[: (NX + NU) * n], NX + NU, n)
+        x_k = stages[:NX, :]
+        u_k = stages[NX:, :]
+        x_last = X[(NX + NU) * n:]
+        x_k1 = ca.horzcat(x_k[:, 1:], x_last)
+        t_arr = T_SCALE * ca.horzcat(x_k[0, :], x_last[0])  # 1 x (n+1), s
+        dur = ca.DM(grid.stop_duration_at_node_s[:-1]).T
+        jump, _ = self._stop_jumps(t_arr, ca.horzcat(x_k[1, :], x_last[1]), from_rest, ca)
+        u0, u1 = self._table_args(t_arr[:, :n] + dur, t_arr[:, 1:], ca)
+        y = self._table.map(2 * n)(ca.horzcat(u0, u1))
+        pk_all = ca.vertcat(h, slope, ca.DM(grid.seg_grade_std).T, dur, jump)
+        G, soc_arr = seg.map(n)(x_k, u_k, x_k1, pk_all, y[:, :n], y[:, n:], camp_step)
+        g_all = ca.vertcat(ca.vec(G), soc_arr[0, n - 1] - x_last[4])  # final node: maximum on arrival
+        lo, hi = segment_bounds(veh)
+        self._lbg = np.concatenate([np.tile(lo, n), [-np.inf]])
+        self._ubg = np.concatenate([np.tile(hi, n), [veh.battery.soc_max]])
+        self.n_g = g_all.shape[0]
+        eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
+        objective = X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
+        nlp = {"x": X, "p": P, "f": objective, "g": g_all}
+        ipopt = {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": s.max_iterations,
+            "tol": s.tolerance,
+            "acceptable_tol": 1e-6,
+            "mu_strategy": "adaptive",
+            "bound_push": 1e-6,
+            "bound_frac": 1e-6,
+            "linear_solver": "mumps",
+        }
+        opts = {"print_time": False, "ipopt": ipopt}
+        self._solver = ca.nlpsol("race", "ipopt", nlp, opts)
+        self._opts_warm = {**opts, "ipopt": {**ipopt, "warm_start_init_point": "yes", "mu_init": 1e-4,
+                                              "warm_start_bound_push": 1e-6, "warm_start_bound_frac": 1e-6,
+                                              "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6}}
+        self._nlp = nlp
+        self._solver_warm = None
+
+    def _warm_solver(self):
+        if self._solver_warm is None:
+            self._solver_warm = ca.nlpsol("race_warm", "ipopt", self._nlp, self._opts_warm)
+        return self._solver_warm
+
+    def parameters(self, initial: InitialState, camp_step: float = 1.0) -> np.ndarray:
+        return np.concatenate([self.grid.seg_length_m, self.grid.seg_slope,
+                               [1.0 if initial.from_rest else 0.0, camp_step]])
+
+    def bounds(self, initial: InitialState) -> tuple[np.ndarray, np.ndarray]:
+        grid, veh = self.grid, self.vehicle
+        lb, ub = np.full(self.n_x, -np.inf), np.full(self.n_x, np.inf)
+        ix = self._ix
+        v_min = self.settings.min_speed_kmh / 3.6
+        v_lim = grid.node_limit_ms
+        lb[ix["t"]], ub[ix["t"]] = initial.clock_s / T_SCALE, self.end_clock_s / T_SCALE
+        for j, node in enumerate(grid.stop_nodes):
+            ub[ix["t"][node]] = min(ub[ix["t"][node]], self.stop_close_clock_s[j] / T_SCALE)
+        lb[ix["E"]] = np.minimum(v_min, v_lim) ** 2 / 2 / E_SCALE
+        ub[ix["E"]] = v_lim**2 / 2 / E_SCALE
+        lb[ix["soc"]], ub[ix["soc"]] = -1.0, 2.0
+        lb[ix["eps_lo"]], lb[ix["eps_hi"]] = 0.0, 0.0
+        lb[ix["ap"]], ub[ix["ap"]] = 0.0, veh.motor.max_acceleration_m_s2
+        lb[ix["am"]], ub[ix["am"]] = -veh.motor.max_deceleration_m_s2, 0.0
+        f_max = aero_drag_coefficient(veh, 1.4) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
+        lb[ix["fd"]], ub[ix["fd"]] = -f_max, f_max
+        k0 = initial.node
+        lb[ix["t"][k0]] = ub[ix["t"][k0]] = initial.clock_s / T_SCALE
+        lb[ix["soc"][k0]] = ub[ix["soc"][k0]] = initial.soc
+        lb[ix["eps_lo"][k0]] = ub[ix["eps_lo"][k0]] = 0.0
+        if initial.speed_ms is not None:
+            e0 = float(np.clip(initial.speed_ms, np.sqrt(2 * E_SCALE * lb[ix["E"][k0]]), v_lim[k0])) ** 2 / 2 / E_SCALE
+            lb[ix["E"][k0]] = ub[ix["E"][k0]] = e0
+        return lb, ub
+
+    # ------------------------------------------------------------------ numpy side
+    def evaluate(self, x: np.ndarray, initial: InitialState, camp_step: float = 1.0):
+        """The NLP's equations at a point, in NumPy: (residuals (N_SEG_G, N), aux, stored)."""
+        ix, n = self._ix, self.n
+        X = np.stack([x[ix[k][:n]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
+        X1 = np.stack([x[ix[k][1:]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
+        U = np.stack([x[ix[k]] for k in ("ap", "am", "fd")])
+        t_arr = T_SCALE * x[ix["t"]]
+        dur = self.grid.stop_duration_at_node_s[:-1]
+        jump, stored = self._stop_jumps(t_arr, x[ix["E"]], 1.0 if initial.from_rest else 0.0, np)
+        u0, u1 = self._table_args(t_arr[:-1] + dur, t_arr[1:], np)
+        y0, y1 = self._spline_np(u0).T, self._spline_np(u1).T
+        res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, self.grid.seg_length_m,
+                                     self.grid.seg_slope, self.grid.seg_grade_std, dur, jump, y0, y1, camp_step, np)
+        return np.array(res), aux, stored
+
+    def rollout_speeds(self, speed_ms, initial: InitialState) -> Rollout:
+        """Run node speeds through the NLP's equations (the initial guess of a cold solve):
+        the clock and controls that give these speeds, and the SoC they lead to."""
+        v = np.asarray(speed_ms, dtype=float)
+        n, veh, ix = self.n, self.vehicle, self._ix
+        h, dur = self.grid.seg_length_m, self.grid.stop_duration_at_node_s
+        t = initial.clock_s + np.concatenate([[0.0], np.cumsum(dur[:-1] + h / (0.5 * (v[:-1] + v[1:])))])
+        x = np.zeros(self.n_x)
+        x[ix["t"]], x[ix["E"]] = t / T_SCALE, v**2 / 2 / E_SCALE
+        _, aux, _ = self.evaluate(x, initial)
+        # Controls: the force that gives these speeds against drag, grade and rolling.
+        drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
+        need = (x[ix["E"]][1:] - x[ix["E"]][:-1]) * E_SCALE / h + drag / veh.body.mass_kg \
+            + grade_and_rolling_accel(self.grid.seg_slope, veh)
+        x[ix["ap"]], x[ix["am"]], x[ix["fd"]] = np.maximum(need, 0.0), np.minimum(need, 0.0), drag / F_SCALE
+        # SoC: the NLP's recursion, node by node (d_soc does not depend on the SoC).
+        _, aux, _ = self.evaluate(x, initial)
+        jump = aux["q_dep"] - x[ix["soc"]][:-1]
+        soc = initial.soc + np.concatenate([[0.0], np.cumsum(jump + aux["d_soc"])])
+        x[ix["soc"]] = soc
+        return self.rollout(x, initial)
+
+    def feedback_guess(self, initial: InitialState, cruise_ms: float, finish_clock_s: float,
+                       gain_ms_per_soc: float = 25.0) -> np.ndarray:
+        """Node speeds of a cruise that steers the SoC along a straight line from the
+        start to just above the minimum at ``finish_clock_s``: the car speeds up when
+        the pack is fuller than the line says and slows when it is emptier.
+
+        A constant speed, run through the NLP's equations (which have no curtailment),
+        would overfill the pack on sunny days and push the guess far outside the SoC
+        bounds; this one stays close to them, so IPOPT starts near a feasible point.
+        """
+        veh, g, n, ix = self.vehicle, self.grid, self.n, self._ix
+        bat = veh.battery
+        k0 = initial.node
+        v_lim = g.node_limit_ms
+        v_min = self.settings.min_speed_kmh / 3.6
+        v = np.minimum(v_lim, cruise_ms).copy()
+        if initial.speed_ms is not None:
+            v[k0] = initial.speed_ms
+        target_end = bat.soc_min + 0.03
+        span = max(finish_clock_s - initial.clock_s, 1.0)
+        x = self.pack(self.rollout_speeds(v, initial))
+        soc_k, t_k = initial.soc, initial.clock_s
+        for k in range(k0, n):
+            target = initial.soc + (target_end - initial.soc) * min((t_k - initial.clock_s) / span, 1.0)
+            target = min(target, bat.soc_max - 0.05)
+            v[k + 1] = np.clip(cruise_ms + gain_ms_per_soc * (soc_k - target), v_min, v_lim[k + 1])
+            # One segment of the NLP's equations (vectorised code on length-1 slices).
+            sl = slice(k, k + 2)
+            h = g.seg_length_m[k]
+            dt = h / (0.5 * (v[k] + v[k + 1]))
+            x[ix["t"][k]] = t_k / T_SCALE
+            x[ix["t"][k + 1]] = (t_k + g.stop_duration_at_node_s[k] + dt) / T_SCALE
+            x[ix["E"][sl]] = v[sl] ** 2 / 2 / E_SCALE
+            x[ix["soc"][k]] = soc_k
+            res, aux = self._segment_residuals(x, k, initial)
+            drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
+            need = (v[k + 1] ** 2 - v[k] ** 2) / (2 * h) + drag / veh.body.mass_kg \
+                + grade_and_rolling_accel(g.seg_slope[k], veh)
+            x[ix["ap"][k]], x[ix["am"][k]], x[ix["fd"][k]] = max(need, 0.0), min(need, 0.0), drag / F_SCALE
+            _, aux = self._segment_residuals(x, k, initial)
+            soc_k = float(aux["q_dep"] + aux["d_soc"])
+            t_k = T_SCALE * x[ix["t"][k + 1]]
+        return v
+
+    def _segment_residuals(self, x: np.ndarray, k: int, initial: InitialState):
+        """Segment k's equations at ``x`` (NumPy), for sequential guesses."""
+        ix, g = self._ix, self.grid
+        names = ("t", "E", "soc", "eps_lo", "eps_hi")
+        xk = np.array([[x[ix[nm][k]]] for nm in names])
+        xk1 = np.array([[x[ix[nm][k + 1]]] for nm in names])
+        uk = np.array([[x[ix[nm][k]]] for nm in ("ap", "am", "fd")])
+        t_arr = T_SCALE * x[ix["t"]]
+        jump, _ = self._stop_jumps(t_arr, x[ix["E"]], 1.0 if initial.from_rest else 0.0, np)
+        dur = g.stop_duration_at_node_s[k]
+        u0, u1 = self._table_args(t_arr[:-1] + g.stop_duration_at_node_s[:-1], t_arr[1:], np)
+        y0, y1 = self._spline_np(u0[k:k + 1]).T, self._spline_np(u1[k:k + 1]).T
+        res, aux = segment_equations(self.vehicle, self.tables.outputs, xk, uk, xk1, g.seg_length_m[k],
+                                     g.seg_slope[k], g.seg_grade_std[k], dur, jump[k], y0, y1, 1.0, np)
+        return res, {key: (val[0] if np.ndim(val) else val) for key, val in aux.items()}
+
+    def rollout(self, x: np.ndarray, initial: InitialState) -> Rollout:
+        """Physical quantities of a point ``x`` (a solution or a guess)."""
+        ix, n = self._ix, self.n
+        res, aux, stored = self.evaluate(x, initial)
+        e_pack = self.vehicle.battery.energy_j
+        t = T_SCALE * x[ix["t"]]
+        soc = x[ix["soc"]]
+        rows = np.arange(n)
+        lag_arr = self._exact_lag(rows, t[1:], aux["night1"]) / e_pack
+        lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"]) / e_pack
+        v = np.concatenate([aux["v0"], aux["v1"][-1:]])
+        bc = lambda a: np.broadcast_to(a, (n,)).copy()  # noqa: E731
+        return Rollout(clock_s=t, speed_ms=v, soc=np.concatenate([[soc[0]], soc[1:] + lag_arr]),
+                       soc_departure=aux["q_dep"] + lag_dep, soc_state=soc, accel_plus=x[ix["ap"]],
+                       accel_minus=x[ix["am"]], drag_n=x[ix["fd"]] * F_SCALE, solar_power_w=aux["p_solar"],
+                       battery_power_w=aux["p_batt"], motor_power_w=aux["p_motor"], night_energy_j=aux["d_night"],
+                       stop_energy_j=np.asarray(stored, dtype=float), wind_along_ms=bc(aux["wind"]),
+                       air_density=bc(aux["rho"]))
+
+    def _exact_lag(self, rows, clock_s, night_ramp_j) -> np.ndarray:
+        """Overnight energy the car has at ``clock_s`` but the ramped dynamics have not
+        released yet, with the charge arriving in one step at the camp (for reports; the
+        NLP's bounds use the near-step of width ``night_step_s``), J."""
+        tab = self.tables
+        step = (np.asarray(clock_s)[:, None] >= tab.night_clock_s[None, :]).astype(float)
+        return np.sum(tab.night_energy_j[rows] * step, axis=1) - night_ramp_j
+
+    def pack(self, r: Rollout) -> np.ndarray:
+        x = np.zeros(self.n_x)
+        ix = self._ix
+        x[ix["t"]] = r.clock_s / T_SCALE
+        x[ix["E"]] = r.speed_ms**2 / 2 / E_SCALE
+        x[ix["soc"]] = r.soc_state
+        x[ix["ap"]], x[ix["am"]], x[ix["fd"]] = r.accel_plus, r.accel_minus, r.drag_n / F_SCALE
+        bat = self.vehicle.battery
+        # Slack that makes the point satisfy the SoC bounds.
+        x[ix["eps_lo"]] = np.maximum(bat.soc_min - r.soc, 0.0)
+        x[ix["eps_hi"]] = np.maximum(np.concatenate([r.soc_departure, r.soc[-1:]]) - bat.soc_max, 0.0)
+        return x
+
+    # ------------------------------------------------------------------ solve
+    def solve_race(self, initial: InitialState, guess_speed_ms=None) -> OCPSolution:
+        """A cold solve in two stages: first with the overnight charge smoothed in the
+        SoC bounds too (a smooth problem IPOPT solves from afar), then, warm-started from
+        it, with the charge at the camp (a steep but local correction). Iterations and
+        solve times are the sums of both."""
+        first = self.solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True)
+        if first.status != "optimal":
+            # No plan within the SoC bounds from here: find where they break (eq. 12-14).
+            first = self.solve(initial, guess_speed_ms, camp_step=0.0)
+            if first.status not in ("optimal", "slack"):
+                return first
+        second = self.solve(initial, warm=first, camp_step=1.0)
+        second.iterations += first.iterations
+        second.solve_time_s += first.solve_time_s
+        second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
+        return second
+
+    def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
+              camp_step: float = 1.0, hard_soc: bool = False) -> OCPSolution:
+        """Solve from ``initial``; start from ``warm`` (primal and multipliers) or from
+        the rollout of ``guess_speed_ms`` (node speeds). ``hard_soc`` fixes the slacks at
+        zero (the SoC bounds are then constraints IPOPT may report infeasible)."""
+        lbx, ubx = self.bounds(initial)
+        if hard_soc:
+            ubx[self._ix["eps_lo"]] = ubx[self._ix["eps_hi"]] = 0.0
+        args = dict(lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg, p=self.parameters(initial, camp_step))
+        if warm is not None:
+            solver = self._warm_solver()
+            args.update(x0=np.clip(warm.x, lbx, ubx), lam_x0=warm.lam_x, lam_g0=warm.lam_g)
+        else:
+            solver = self._solver
+            if guess_speed_ms is None:
+                guess_speed_ms = np.minimum(self.grid.node_limit_ms, 60 / 3.6)
+            args.update(x0=np.clip(self.pack(self.rollout_speeds(guess_speed_ms, initial)), lbx, ubx))
+        t0 = time.perf_counter()
+        res = solver(**args)
+        wall = time.perf_counter() - t0
+        stats = solver.stats()
+        x = np.asarray(res["x"]).ravel()
+        ret = stats.get("return_status", "unknown")
+        sol = OCPSolution(
+            status="", return_status=ret, iterations=int(stats.get("iter_count", -1)), solve_time_s=wall,
+            objective=float(res["f"]), rollout=self.rollout(x, initial), slack_lo=x[self._ix["eps_lo"]],
+            slack_hi=x[self._ix["eps_hi"]], x=x, lam_x=np.asarray(res["lam_x"]).ravel(),
+            lam_g=np.asarray(res["lam_g"]).ravel(),
+            stats={k: stats[k] for k in stats if k.startswith("t_wall") or k in ("iter_count", "return_status")},
+        )
+        sol.status = self._classify(ret, sol)
+        return sol
+
+    def _classify(self, ret: str, sol: OCPSolution) -> str:
+        if ret in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            return "slack" if sol.max_slack > self.settings.slack_tolerance else "optimal"
+        if ret in ("Infeasible_Problem_Detected", "Restoration_Failed", "Not_Enough_Degrees_Of_Freedom"):
+            return "infeasible"
+        if ret in ("Maximum_Iterations_Exceeded", "Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded"):
+            return "iteration_limit"
+        return "error"

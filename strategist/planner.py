@@ -1,0 +1,294 @@
+"""From configs, route and weather to a checked Plan: the planning pipeline.
+
+``prepare`` assembles the grid and calendar; ``plan_race`` builds the tables and the
+NLP, solves it, checks the result by forward simulation and compares it with the best
+constant speed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .config import EventConfig, PlannerSettings, VehicleConfig
+from .errors import InputError
+from .ocp import InitialState, OCPSolution, RaceOCP
+from .plan import CampPlan, ControlStopPlan, Plan
+from .racetime import RaceCalendar
+from .route import PlanningGrid, Route, build_grid
+from .simulate import BaselineResult, ForwardResult, constant_speed_baseline, simulate_profile
+from .tables import EnvironmentTables, build_tables
+from .weather import ClearSkyWeather, Weather
+
+__all__ = ["PlanningProblem", "prepare", "plan_race", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL"]
+
+FORWARD_CLOCK_TOL_PCT = 0.5
+FORWARD_SOC_TOL = 0.02
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class PlanningProblem:
+    """Everything a solve needs, assembled and validated."""
+
+    event: EventConfig
+    vehicle: VehicleConfig
+    route: Route
+    weather: Weather
+    settings: PlannerSettings
+    calendar: RaceCalendar
+    grid: PlanningGrid
+    stop_close_clock_s: np.ndarray
+
+    @property
+    def start_soc(self) -> float:
+        return self.event.start_soc if self.event.start_soc is not None else self.vehicle.battery.soc_max
+
+
+def prepare(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
+            settings: PlannerSettings | None = None) -> PlanningProblem:
+    """Validate the inputs against each other and cut the planning grid."""
+    settings = settings or PlannerSettings()
+    weather = weather or ClearSkyWeather()
+    calendar = RaceCalendar.from_event(event)
+    finish_m = route.length_m if event.finish_km is None else event.finish_km * 1000.0
+    if finish_m > route.length_m + 1.0:
+        raise InputError(f"finish_km {event.finish_km} lies beyond the end of route {route.name!r} "
+                         f"(km {route.length_m / 1000:.1f})", field="finish_km")
+    for st in event.control_stops:
+        if st.km * 1000.0 >= finish_m:
+            raise InputError(f"control stop {st.name!r} at km {st.km} is not before the finish "
+                             f"(km {finish_m / 1000:.1f} on route {route.name!r})", field="control_stops")
+    grid = build_grid(route, step_m=settings.step_km * 1000.0, stops_m=[s.km * 1000.0 for s in event.control_stops],
+                      stop_names=[s.name for s in event.control_stops],
+                      stop_duration_s=[s.duration_min * 60.0 for s in event.control_stops], finish_m=finish_m,
+                      car_max_speed_ms=vehicle.max_speed_ms, max_grade=settings.max_grade)
+    close = np.array([calendar.clock_at(event.localize(s.closes)) if s.closes is not None else np.inf
+                      for s in event.control_stops])
+    return PlanningProblem(event, vehicle, route, weather, settings, calendar, grid, close)
+
+
+def _time_feasibility(problem: PlanningProblem, initial: InitialState) -> str | None:
+    """Why even the fastest drive (at every limit, stops included) breaks a time
+    constraint; None if it does not."""
+    g = problem.grid
+    k0 = initial.node
+    v = g.seg_limit_ms[k0:]
+    fastest = initial.clock_s + np.concatenate([[0.0], np.cumsum(g.seg_length_m[k0:] / v + g.stop_duration_at_node_s[k0:-1])])
+    cal = problem.calendar
+    for j, node in enumerate(g.stop_nodes):
+        if node >= k0 and fastest[node - k0] > problem.stop_close_clock_s[j]:
+            return (f"control stop {g.stop_names[j]!r} (km {g.node_m[node] / 1000:.0f}) closes at "
+                    f"{cal.wall_time(problem.stop_close_clock_s[j], arrival=True)[0]:%a %d %b %H:%M}, but even at the "
+                    f"speed limits the car arrives at {cal.wall_time(fastest[node - k0], arrival=True)[0]:%a %d %b %H:%M}")
+    if fastest[-1] > cal.total_s:
+        return (f"the finish needs {(fastest[-1] - initial.clock_s) / 3600:.1f} h of race clock even at the speed "
+                f"limits, but only {(cal.total_s - initial.clock_s) / 3600:.1f} h of driving windows remain")
+    return None
+
+
+def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:
+    """Where the SoC slack is used: 'SoC below minimum from km A to B (lowest x at km C)'."""
+    g, bat = problem.grid, problem.vehicle.battery
+    km = g.node_m / 1000.0
+    parts = []
+    for name, slack, bound, word in (("min", sol.slack_lo, bat.soc_min, "below minimum"),
+                                     ("max", sol.slack_hi, bat.soc_max, "above maximum")):
+        used = np.nonzero(slack > tol)[0]
+        if used.size == 0:
+            continue
+        runs = np.split(used, np.nonzero(np.diff(used) > 1)[0] + 1)
+        for r in runs[:4]:
+            worst = r[np.argmax(slack[r])]
+            parts.append(f"SoC {word} {bound:.2f} from km {km[r[0]]:.0f} to {km[r[-1]]:.0f} "
+                         f"(by {slack[worst]:.3f} at km {km[worst]:.0f})")
+    return "; ".join(parts)
+
+
+def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
+              settings: PlannerSettings | None = None, *, baseline: bool = True, check: bool = True,
+              progress: Progress | None = None) -> Plan:
+    """Plan the whole race from the start, on the given inputs."""
+    say = progress or (lambda msg: None)
+    t_all = time.perf_counter()
+    problem = prepare(event, vehicle, route, weather, settings)
+    initial = InitialState(clock_s=0.0, soc=problem.start_soc, speed_ms=None, node=0, from_rest=True)
+    say(f"grid: {problem.grid.n_segments} segments of about {problem.settings.step_km:g} km")
+    reason = _time_feasibility(problem, initial)
+    say(f"tables: sun and weather along the route ({problem.weather.name})")
+    tables = build_tables(problem.grid, problem.calendar, problem.weather, problem.vehicle, problem.settings)
+    base = None
+    if baseline:
+        say("baseline: searching the best constant speed")
+        base = constant_speed_baseline(problem.route, problem.grid, problem.calendar, problem.weather, problem.vehicle,
+                                       start_soc=initial.soc, start_clock_s=initial.clock_s,
+                                       final_step_m=problem.settings.forward_step_m)
+    if reason is not None:
+        return _plan_without_solution(problem, tables, base, "infeasible", reason, time.perf_counter() - t_all)
+    say("nlp: building")
+    ocp = RaceOCP(problem.grid, tables, problem.vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
+                  stop_close_clock_s=problem.stop_close_clock_s)
+    say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
+    guess = None
+    if base is not None and base.result is not None:
+        guess = np.minimum(problem.grid.node_limit_ms, base.cruise_speed_ms)
+    sol = ocp.solve_race(initial, guess)
+    fwd = None
+    if check and sol.status in ("optimal", "slack"):
+        say("check: forward simulation of the plan")
+        fwd = simulate_profile(problem.route, problem.grid, problem.calendar, problem.weather, problem.vehicle,
+                               sol.rollout.speed_ms, start_clock_s=initial.clock_s, start_soc=initial.soc,
+                               from_rest=initial.from_rest, step_m=problem.settings.forward_step_m)
+    return build_plan(problem, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t_all)
+
+
+def _status_message(problem: PlanningProblem, sol: OCPSolution) -> tuple[str, str]:
+    if sol.status == "optimal":
+        return "optimal", ""
+    if sol.status == "slack":
+        return "infeasible", "no plan keeps the SoC bounds: " + _violations(problem, sol, problem.settings.slack_tolerance)
+    if sol.status == "infeasible":
+        return "infeasible", f"IPOPT found no feasible plan ({sol.return_status})"
+    if sol.status == "iteration_limit":
+        return "iteration_limit", f"IPOPT stopped after {sol.iterations} iterations ({sol.return_status})"
+    return "error", f"IPOPT failed: {sol.return_status}"
+
+
+def _iso(ts) -> str:
+    """ISO 8601 with the event's offset, to the second."""
+    return ts.round("s").isoformat()
+
+
+def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP, sol: OCPSolution,
+               initial: InitialState, fwd: ForwardResult | None, base: BaselineResult | None,
+               wall_s: float) -> Plan:
+    """Assemble the Plan value object from a solution and its checks."""
+    g, cal, veh = problem.grid, problem.calendar, problem.vehicle
+    r = sol.rollout
+    k0 = initial.node
+    sl = slice(k0, None)
+    km = g.node_m / 1000.0
+    status, message = _status_message(problem, sol)
+    wall = cal.wall_time(r.clock_s, arrival=True)
+    seg_p = lambda a: np.concatenate([a, a[-1:]])  # noqa: E731 (segment value at its start node)
+    nodes = {
+        "distance_km": km[sl], "lat": g.node_lat[sl], "lon": g.node_lon[sl], "speed_kmh": r.speed_ms[sl] * 3.6,
+        "speed_limit_kmh": g.node_limit_ms[sl] * 3.6, "soc": r.soc[sl], "race_clock_h": r.clock_s[sl] / 3600.0,
+        "wall_time": [_iso(w) for w in wall[sl]], "solar_power_w": seg_p(r.solar_power_w)[sl],
+        "battery_power_w": seg_p(r.battery_power_w)[sl],
+    }
+    vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])
+    ss = slice(k0, None)
+    segments = {
+        "start_km": km[:-1][ss], "end_km": km[1:][ss], "mean_speed_kmh": vbar[ss] * 3.6,
+        "speed_limit_kmh": g.seg_limit_ms[ss] * 3.6, "slope_pct": g.seg_slope[ss] * 100.0,
+        "solar_power_w": r.solar_power_w[ss], "battery_power_w": r.battery_power_w[ss],
+        "motor_power_w": r.motor_power_w[ss], "wind_along_ms": r.wind_along_ms[ss],
+    }
+    stops = []
+    for j, node in enumerate(g.stop_nodes):
+        if node < k0:
+            continue
+        close = problem.stop_close_clock_s[j]
+        stops.append(ControlStopPlan(
+            name=g.stop_names[j], km=float(km[node]), arrival=_iso(cal.wall_time(r.clock_s[node], arrival=True)[0]),
+            departure=_iso(cal.wall_time(r.clock_s[node] + g.stop_duration_s[j])[0]), soc_arrival=float(r.soc[node]),
+            soc_departure=float(r.soc_departure[node]) if node < g.n_segments else float(r.soc[node]),
+            energy_kwh=float(r.stop_energy_j[j]) / 3.6e6,
+            closes=_iso(cal.wall_time(close, arrival=True)[0]) if np.isfinite(close) else None))
+    camps = _camps(problem, tables, r, k0)
+    dt = g.seg_length_m / np.maximum(vbar, 1e-9)
+    stop_time = float(g.stop_duration_at_node_s[k0:-1].sum())
+    race_clock = float(r.clock_s[-1])
+    driving = race_clock - r.clock_s[k0] - stop_time
+    dist = (g.node_m[-1] - g.node_m[k0]) / 1000.0
+    i_min = k0 + int(np.argmin(r.soc[sl]))
+    totals = {
+        "distance_km": dist, "driving_time_h": driving / 3600.0, "race_clock_h": race_clock / 3600.0,
+        "finish_time": _iso(cal.wall_time(race_clock, arrival=True)[0]),
+        "average_speed_kmh": dist / (driving / 3600.0) if driving > 0 else None,
+        "min_soc": float(r.soc[i_min]), "min_soc_km": float(km[i_min]), "final_soc": float(r.soc[-1]),
+        "max_soc": float(max(r.soc[sl].max(), r.soc_departure[k0:].max(initial=0.0))),
+        "soc_min_bound": veh.battery.soc_min, "soc_max_bound": veh.battery.soc_max,
+        "energy_solar_driving_j": float(np.sum(r.solar_power_w[ss] * dt[ss])),
+        "energy_solar_stops_j": float(sum(r.stop_energy_j[j] for j, n in enumerate(g.stop_nodes) if n >= k0)),
+        "energy_solar_nights_j": float(sum(c.energy_kwh for c in camps) * 3.6e6),
+        "energy_motor_j": float(np.sum(r.motor_power_w[ss] * dt[ss])),
+        "energy_battery_out_j": float(np.sum(np.maximum(r.battery_power_w[ss], 0.0) * dt[ss])),
+        "energy_battery_in_j": float(np.sum(np.maximum(-r.battery_power_w[ss], 0.0) * dt[ss])),
+    }
+    solver = {"iterations": sol.iterations, "solve_time_s": sol.solve_time_s, "build_time_s": ocp.build_time_s,
+              "return_status": sol.return_status, "max_slack": sol.max_slack, "objective": sol.objective,
+              "planning_time_s": wall_s, "variables": ocp.n_x, "constraints": ocp.n_g}
+    check = {}
+    if fwd is not None:
+        elapsed = race_clock - r.clock_s[k0]
+        soc_err = np.abs(fwd.node_soc - r.soc[sl])
+        worst = int(np.argmax(soc_err))
+        check = {
+            "step_m": problem.settings.forward_step_m,
+            "finish_clock_h": fwd.finish_clock_s / 3600.0,
+            "clock_error_pct": 100.0 * abs(fwd.finish_clock_s - race_clock) / elapsed,
+            "max_soc_error": float(soc_err[worst]), "max_soc_error_km": float(km[sl][worst]),
+            "min_soc": fwd.min_soc, "final_soc": float(fwd.soc[-1]), "curtailed_j": fwd.curtailed_j,
+        }
+        check["passed"] = bool(check["clock_error_pct"] <= FORWARD_CLOCK_TOL_PCT and check["max_soc_error"] <= FORWARD_SOC_TOL)
+    bl = {}
+    if base is not None:
+        bl = {"cruise_speed_kmh": base.cruise_speed_ms * 3.6 if base.result is not None else None,
+              "driving_time_h": base.driving_time_s / 3600.0 if base.result is not None else None,
+              "min_soc": base.result.min_soc if base.result is not None else None}
+    start = {"race_clock_h": r.clock_s[k0] / 3600.0, "soc": float(r.soc[k0]), "km": float(km[k0]),
+             "speed_kmh": None if initial.speed_ms is None else initial.speed_ms * 3.6,
+             "time": _iso(cal.wall_time(r.clock_s[k0])[0])}
+    return Plan(status=status, message=message, event=problem.event.name, vehicle=veh.name, route=problem.route.name,
+                weather=problem.weather.name, timezone=cal.timezone, step_km=problem.settings.step_km, start=start,
+                nodes=nodes, segments=segments, control_stops=stops, camps=camps, totals=totals, solver=solver,
+                forward_check=check, baseline=bl)
+
+
+def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> list[CampPlan]:
+    """Where each driving day ends in the plan, and the SoC there and next morning."""
+    g, cal = problem.grid, problem.calendar
+    t = r.clock_s
+    out = []
+    for j, night in enumerate(cal.nights()):
+        T = night.clock_s
+        if not t[k0] < T < t[-1]:
+            continue
+        # The segment (or control stop) during which the clock reaches T.
+        k = int(np.searchsorted(t, T, side="right")) - 1
+        dep = t[k] + g.stop_duration_at_node_s[k]
+        if T < dep:  # the night falls inside a control stop at node k
+            s_camp, soc_eve = g.node_m[k], r.soc[k]
+            e = tables.night_energy_j[tables.stop_row(g.stop_nodes.index(k)), j]
+        else:
+            frac = (T - dep) / (t[k + 1] - dep)
+            s_camp = g.node_m[k] + frac * (g.node_m[k + 1] - g.node_m[k])
+            # Linear in time over the segment, leaving out the night's own ramped charge.
+            driving_change = r.soc_state[k + 1] - r.soc_departure[k] - r.night_energy_j[k] / problem.vehicle.battery.energy_j
+            soc_eve = r.soc_departure[k] + frac * driving_change
+            e = tables.night_energy_j[k, j]
+        lat, lon = problem.route.position_at(s_camp)
+        out.append(CampPlan(day=night.day + 1, date=night.start.date().isoformat(), km=float(s_camp / 1000.0),
+                            lat=float(lat), lon=float(lon), soc=float(soc_eve),
+                            soc_morning=float(soc_eve + e / problem.vehicle.battery.energy_j), energy_kwh=float(e) / 3.6e6))
+    return out
+
+
+def _plan_without_solution(problem, tables, base, status, message, wall_s) -> Plan:
+    cal = problem.calendar
+    bl = {}
+    if base is not None:
+        bl = {"cruise_speed_kmh": base.cruise_speed_ms * 3.6 if base.result is not None else None,
+              "driving_time_h": base.driving_time_s / 3600.0 if base.result is not None else None}
+    empty = {c: [] for c in ("distance_km",)}
+    return Plan(status=status, message=message, event=problem.event.name, vehicle=problem.vehicle.name,
+                route=problem.route.name, weather=problem.weather.name, timezone=cal.timezone,
+                step_km=problem.settings.step_km, start={"race_clock_h": 0.0, "soc": problem.start_soc, "km": 0.0},
+                nodes=empty, segments={"start_km": []}, control_stops=[], camps=[], totals={},
+                solver={"planning_time_s": wall_s}, forward_check={}, baseline=bl)

@@ -1,0 +1,284 @@
+"""Forward simulation of a speed profile, and the constant-speed baseline.
+
+The independent check of a plan (issue: "a plan must agree with it"): drive the planned
+speed profile in steps of ``step_m`` (100 m by default) through the same physics
+(:mod:`strategist.vehicle`, :mod:`strategist.solar`) but none of the NLP's devices: the
+route's own elevation at every step, the sun from pvlib at every step's place and time
+(no tables), the car parked at the exact place where each driving day ends with the
+night's charge computed there, control-stop charge integrated minute by minute, the
+battery's resistance switched exactly, and charge curtailed when the pack is full.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .config import VehicleConfig
+from .racetime import RaceCalendar
+from .route import PlanningGrid, Route
+from .solar import array_power_driving, parked_stored_energy, sky_at
+from .vehicle import (
+    air_density,
+    battery_internal_power,
+    drag_force,
+    grade_and_rolling_accel,
+    motor_loss_power,
+    propulsion_power,
+)
+from .weather import Weather
+
+__all__ = ["ForwardResult", "simulate_profile", "constant_speed_baseline", "BaselineResult"]
+
+
+@dataclass(frozen=True)
+class Camp:
+    day: int
+    distance_m: float
+    lat: float
+    lon: float
+    soc_evening: float
+    soc_morning: float
+    energy_j: float
+
+
+@dataclass(frozen=True)
+class StopVisit:
+    name: str
+    distance_m: float
+    arrival_clock_s: float
+    departure_clock_s: float
+    soc_arrival: float
+    soc_departure: float
+    energy_j: float
+
+
+@dataclass(frozen=True)
+class ForwardResult:
+    """A simulated drive: fine-step arrays and what happened at nodes, stops and camps."""
+
+    distance_m: np.ndarray
+    clock_s: np.ndarray
+    """Race clock on reaching each fine point (a stop's time is added after its point)."""
+    soc: np.ndarray
+    speed_ms: np.ndarray
+    solar_power_w: np.ndarray
+    """Per fine step (length n - 1)."""
+    battery_power_w: np.ndarray
+    node_clock_s: np.ndarray
+    node_soc: np.ndarray
+    finished: bool
+    finish_clock_s: float
+    driving_time_s: float
+    stops: tuple[StopVisit, ...]
+    camps: tuple[Camp, ...]
+    curtailed_j: float
+    power_limit_exceeded_m: float
+    """Distance over which the profile needed more than the motor's peak power, m."""
+
+    @property
+    def min_soc(self) -> float:
+        return float(np.min(self.soc))
+
+
+def _fine_points(start_m: float, end_m: float, step_m: float, must: np.ndarray) -> np.ndarray:
+    n = max(1, int(np.ceil((end_m - start_m) / step_m)))
+    pts = np.linspace(start_m, end_m, n + 1)
+    must = must[(must >= start_m) & (must <= end_m)]
+    return np.unique(np.concatenate([pts, must]))
+
+
+def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather,
+                     vehicle: VehicleConfig, node_speed_ms, *, start_node: int = 0, start_clock_s: float = 0.0,
+                     start_soc: float = 0.95, from_rest: bool = True, step_m: float = 100.0) -> ForwardResult:
+    """Drive the speed profile given at the grid's nodes (kinetic energy linear in
+    distance between nodes, as the NLP assumes) from ``start_node`` to the finish."""
+    veh, bat = vehicle, vehicle.battery
+    nodes = grid.node_m[start_node:]
+    e_nodes = 0.5 * np.asarray(node_speed_ms, dtype=float)[start_node:] ** 2
+    stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k > start_node or (k == start_node and start_node == 0)]
+    stop_m = np.array([grid.node_m[k] for _, k in stops])
+    s = _fine_points(nodes[0], nodes[-1], step_m, np.concatenate([nodes, stop_m]))
+    v = np.sqrt(2.0 * np.interp(s, nodes, e_nodes))
+    ds = np.diff(s)
+    vbar = 0.5 * (v[:-1] + v[1:])
+    dt = ds / vbar
+    mid = 0.5 * (s[:-1] + s[1:])
+    stop_idx = np.searchsorted(s, stop_m)
+    pause = np.zeros(len(s))
+    for (j, _), i in zip(stops, stop_idx):
+        pause[i] += grid.stop_duration_s[j]
+    # Race clock at each point: driving time plus the stops already made (a stop's time
+    # runs after its point).
+    clock = start_clock_s + np.concatenate([[0.0], np.cumsum(dt + pause[:-1])])
+    # Weather along the drive, at each step's midpoint and mid-time.
+    lat, lon = route.position_at(mid)
+    t_mid = clock[:-1] + pause[:-1] + 0.5 * dt
+    times = calendar.wall_time(t_mid)
+    heading = route.heading_between(s[:-1], s[1:])
+    sky = sky_at(weather, lat, lon, times)
+    p_sun = array_power_driving(sky, veh, heading)
+    w = weather.wind(lat, lon, times)
+    if w is None:
+        wind_along = np.zeros(len(mid))
+    else:
+        speed, frm = (np.asarray(a, dtype=float) for a in w)
+        hr, fr = np.radians(heading), np.radians(frm)
+        wind_along = -speed * (np.sin(fr) * np.sin(hr) + np.cos(fr) * np.cos(hr))
+    temp = weather.air_temperature(lat, lon, times)
+    rho = None if temp is None else air_density(np.asarray(temp, dtype=float), route.altitude_at(mid))
+    slope = np.diff(route.altitude_at(s)) / ds
+    accel = (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * ds)
+    need = accel + drag_force(vbar, wind_along, veh, rho) / veh.body.mass_kg + grade_and_rolling_accel(slope, veh)
+    ap, am = np.maximum(need, 0.0), np.minimum(need, 0.0)
+    p_motor = propulsion_power(vbar, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w
+    over = veh.body.mass_kg * ap * vbar > veh.motor.peak_power_w * (1 + 1e-6)
+    p_batt = battery_internal_power(p_motor - p_sun, veh)
+
+    # Discrete events: standing start, control stops, nights (the car parks where the
+    # race clock reaches each night's T_d).
+    events: dict[int, list] = {}
+    if from_rest:
+        events.setdefault(0, []).append(("start", -veh.body.mass_kg * e_nodes[0] / veh.motor.efficiency))
+    kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
+    visits = []
+    stop_of_point = {}
+    for (j, k), i in zip(stops, stop_idx):
+        stop_of_point[int(i)] = j
+    nights = calendar.nights()
+    camps = []
+    finish_clock = clock[-1]
+    finished = finish_clock <= calendar.total_s + 1e-6
+    for n in nights:
+        if not clock[0] < n.clock_s < clock[-1]:
+            continue
+        # Point i is reached at clock[i]; the car pauses there (a control stop), then
+        # drives step i. The night falls in the pause or in the step.
+        i = int(np.searchsorted(clock, n.clock_s, side="right")) - 1
+        in_pause = n.clock_s < clock[i] + pause[i]
+        if in_pause:
+            at, s_camp = i, s[i]
+        else:
+            at = i + 1
+            s_camp = s[i] + (n.clock_s - clock[i] - pause[i]) / dt[i] * ds[i]
+        la, lo = route.position_at(s_camp)
+        e = float(parked_stored_energy(weather, veh, la, lo, n.start, n.end, step_s=60.0)[0])
+        events.setdefault(at, []).append(("camp", e, n.day, float(s_camp), float(la), float(lo), bool(in_pause)))
+
+    for i, j in stop_of_point.items():
+        t0 = clock[i]
+        dur = grid.stop_duration_s[j]
+        # Sun-facing charge over the stop, minute by minute in race clock (a stop that
+        # runs into the evening continues next morning; the night itself is a camp).
+        sub = t0 + np.arange(30.0, dur, 60.0)
+        e = 0.0
+        if len(sub):
+            la, lo = grid.node_lat[grid.stop_nodes[j]], grid.node_lon[grid.stop_nodes[j]]
+            for day in np.unique(calendar.day_index(sub)):
+                sel = calendar.day_index(sub) == day
+                tt = calendar.wall_time(sub[sel])
+                e += float(parked_stored_energy(weather, veh, la, lo, tt[0] - pd.Timedelta(seconds=30),
+                                                tt[-1] + pd.Timedelta(seconds=30), step_s=60.0)[0])
+        events.setdefault(i, []).append(("stop", e - veh.body.mass_kg * 0.5 * v[i] ** 2 * kin_loss, j))
+
+    # Integrate the state of charge; charge beyond soc_max is curtailed (a full pack).
+    soc = np.empty(len(s))
+    soc_now, curtailed = start_soc, 0.0
+
+    def charge(energy_j: float) -> float:
+        nonlocal soc_now, curtailed
+        cap = max(bat.soc_max, soc_now)
+        new = min(soc_now + energy_j / bat.energy_j, cap) if energy_j > 0 else soc_now + energy_j / bat.energy_j
+        curtailed += max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
+        soc_now = new
+        return new
+
+    for i in range(len(s)):
+        evs = events.get(i, [])
+        for ev in evs:
+            if ev[0] == "camp" and not ev[6]:
+                evening = soc_now
+                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1]))
+        soc[i] = soc_now  # on arrival at point i
+        for ev in evs:
+            if ev[0] == "start":  # a standing start draws the first speed's kinetic energy
+                charge(ev[1])
+        for ev in evs:
+            if ev[0] == "stop":
+                j = ev[2]
+                arrival = soc_now
+                visits.append(StopVisit(grid.stop_names[j], float(s[i]), float(clock[i]), float(clock[i] + pause[i]),
+                                        float(arrival), float(charge(ev[1])), float(ev[1])))
+        for ev in evs:
+            if ev[0] == "camp" and ev[6]:  # the night falls inside a control stop
+                evening = soc_now
+                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1]))
+        if i < len(dt):
+            charge(-p_batt[i] * dt[i])
+    node_idx = np.searchsorted(s, nodes)
+    total_pause = float(pause[:-1].sum())
+    return ForwardResult(
+        distance_m=s, clock_s=clock, soc=soc, speed_ms=v, solar_power_w=p_sun, battery_power_w=p_batt,
+        node_clock_s=clock[node_idx], node_soc=soc[node_idx], finished=bool(finished),
+        finish_clock_s=float(finish_clock), driving_time_s=float(finish_clock - start_clock_s - total_pause),
+        stops=tuple(visits), camps=tuple(sorted(camps, key=lambda c: c.day)), curtailed_j=float(curtailed),
+        power_limit_exceeded_m=float(ds[over].sum()),
+    )
+
+
+@dataclass(frozen=True)
+class BaselineResult:
+    """The best constant cruise speed (capped by each segment's limit)."""
+
+    cruise_speed_ms: float
+    result: ForwardResult | None
+    """None when no constant speed finishes within the SoC bounds."""
+
+    @property
+    def driving_time_s(self) -> float:
+        return self.result.driving_time_s if self.result is not None else float("nan")
+
+
+def constant_speed_baseline(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather,
+                            vehicle: VehicleConfig, *, start_soc: float, start_clock_s: float = 0.0,
+                            start_node: int = 0, from_rest: bool = True, search_step_m: float = 500.0,
+                            final_step_m: float = 100.0, tol_kmh: float = 0.1) -> BaselineResult:
+    """Highest constant cruise speed (capped by the limits) that finishes in the event's
+    days without the simulated SoC dropping below ``soc_min``: the strategy of a team
+    that picks one speed. Found by a scan and bisection on :func:`simulate_profile`."""
+    limit = grid.node_limit_ms
+    soc_min = vehicle.battery.soc_min
+
+    def run(v_kmh: float, step: float) -> ForwardResult:
+        return simulate_profile(route, grid, calendar, weather, vehicle, np.minimum(limit, v_kmh / 3.6),
+                                start_node=start_node, start_clock_s=start_clock_s, start_soc=start_soc,
+                                from_rest=from_rest, step_m=step)
+
+    def ok(r: ForwardResult) -> bool:
+        return r.finished and r.min_soc >= soc_min - 1e-9
+
+    v_max = vehicle.body.max_speed_kmh
+    lo, hi = None, None
+    for v in np.arange(20.0, v_max + 1e-9, 10.0)[::-1]:
+        if ok(run(float(v), search_step_m)):
+            lo, hi = float(v), min(float(v) + 10.0, v_max)
+            break
+    if lo is None:
+        return BaselineResult(float("nan"), None)
+    if lo == v_max:
+        return BaselineResult(v_max / 3.6, run(v_max, final_step_m))
+    while hi - lo > tol_kmh:
+        midv = 0.5 * (lo + hi)
+        if ok(run(midv, search_step_m)):
+            lo = midv
+        else:
+            hi = midv
+    # Confirm at the fine step; step down if the coarse search was optimistic.
+    for _ in range(20):
+        r = run(lo, final_step_m)
+        if ok(r):
+            return BaselineResult(lo / 3.6, r)
+        lo -= tol_kmh
+    return BaselineResult(float("nan"), None)

@@ -1,0 +1,138 @@
+"""Array power from the sky (MODEL.md section 4, eq. 17-27 of the seed paper).
+
+``P_sun = I_sun A_p eta_p`` (eq. 18) with ``I_sun`` the direct, sky-diffuse and
+ground-reflected parts (eq. 19-26), which is pvlib's isotropic transposition
+(:func:`pvlib.irradiance.get_total_irradiance` with ``model='isotropic'``). While driving
+the array lies at the car's tilt and heading; at stops it is tilted to face the sun.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import pvlib
+
+from .config import VehicleConfig
+from .vehicle import battery_internal_power
+from .weather import Weather
+
+__all__ = ["Sky", "sky_at", "array_power_driving", "array_power_sun_facing", "stored_charge_energy",
+           "parked_stored_energy"]
+
+
+@dataclass(frozen=True)
+class Sky:
+    """Sun position and irradiance at a set of places and times (one value each)."""
+
+    apparent_zenith_deg: np.ndarray
+    azimuth_deg: np.ndarray
+    ghi: np.ndarray
+    dni: np.ndarray
+    dhi: np.ndarray
+
+
+def sky_at(weather: Weather, latitude, longitude, times: pd.DatetimeIndex) -> Sky:
+    """Solar position (pvlib SPA) and the weather's irradiance, pointwise.
+
+    Parameters
+    ----------
+    latitude, longitude : array
+        Degrees, same length as ``times``.
+    times : pandas.DatetimeIndex
+        Timezone-aware instants.
+    """
+    lat = np.broadcast_to(np.asarray(latitude, dtype=float), (len(times),))
+    lon = np.broadcast_to(np.asarray(longitude, dtype=float), (len(times),))
+    pos = pvlib.solarposition.get_solarposition(times, lat, lon)
+    irr = weather.irradiance(lat, lon, times, pos)
+    return Sky(
+        apparent_zenith_deg=pos["apparent_zenith"].to_numpy(),
+        azimuth_deg=pos["azimuth"].to_numpy(),
+        ghi=np.clip(irr["ghi"], 0.0, None),
+        dni=np.clip(irr["dni"], 0.0, None),
+        dhi=np.clip(irr["dhi"], 0.0, None),
+    )
+
+
+def _array_power(sky: Sky, vehicle: VehicleConfig, surface_tilt, surface_azimuth) -> np.ndarray:
+    arr = vehicle.array
+    poa = pvlib.irradiance.get_total_irradiance(
+        surface_tilt=surface_tilt,
+        surface_azimuth=surface_azimuth,
+        solar_zenith=sky.apparent_zenith_deg,
+        solar_azimuth=sky.azimuth_deg,
+        dni=sky.dni,
+        ghi=sky.ghi,
+        dhi=sky.dhi,
+        albedo=arr.albedo,
+        model="isotropic",
+    )["poa_global"]
+    poa = np.nan_to_num(np.asarray(poa, dtype=float), nan=0.0)
+    return np.clip(poa, 0.0, None) * arr.area_m2 * arr.efficiency
+
+
+def array_power_driving(sky: Sky, vehicle: VehicleConfig, heading_deg) -> np.ndarray:
+    """Array power while driving, W: tilt ``array.tilt_deg`` facing the heading."""
+    return _array_power(sky, vehicle, vehicle.array.tilt_deg, np.asarray(heading_deg, dtype=float))
+
+
+def array_power_sun_facing(sky: Sky, vehicle: VehicleConfig) -> np.ndarray:
+    """Array power when parked, W: tilted to face the sun (``Delta psi = 0``, tilt =
+    zenith) if the car may do so, else as while driving facing north."""
+    if not vehicle.array.sun_tracking_at_stops:
+        return _array_power(sky, vehicle, vehicle.array.tilt_deg, 0.0)
+    tilt = np.clip(sky.apparent_zenith_deg, 0.0, 90.0)
+    return _array_power(sky, vehicle, tilt, sky.azimuth_deg)
+
+
+def stored_charge_energy(power_w, dt_s, vehicle: VehicleConfig, axis=-1) -> np.ndarray:
+    """Energy stored in the pack when the array charges it with ``power_w``, J.
+
+    Each sample charges for ``dt_s`` through the charging resistance (eq. 6 with
+    ``R_chg``); the sum runs over ``axis``.
+    """
+    p = np.asarray(power_w, dtype=float)
+    stored = -battery_internal_power(-p, vehicle)
+    return np.sum(stored * dt_s, axis=axis)
+
+
+def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: float) -> pd.DatetimeIndex:
+    """Midpoints of ``step_s`` samples in [start, end] at which the sun may be up at any
+    of the places (a cheap analytic pre-pass with a margin), so that SPA runs only there."""
+    offs = np.arange(step_s / 2, (end - start).total_seconds(), step_s)
+    times = pd.DatetimeIndex(start + pd.to_timedelta(offs, unit="s"))
+    if len(times) == 0:
+        return times
+    doy = np.asarray(times.tz_convert("UTC").dayofyear)
+    decl = pvlib.solarposition.declination_spencer71(doy)
+    eot = pvlib.solarposition.equation_of_time_spencer71(doy)
+    lat, lon = np.atleast_1d(lat), np.atleast_1d(lon)
+    pick = np.unique(np.linspace(0, len(lat) - 1, min(len(lat), 24)).astype(int))
+    up = np.zeros(len(times), dtype=bool)
+    for la, lo in zip(lat[pick], lon[pick]):
+        ha = pvlib.solarposition.hour_angle(times, lo, eot)
+        zen = np.degrees(pvlib.solarposition.solar_zenith_analytical(np.radians(la), np.radians(ha), decl))
+        up |= zen < 96.0
+    up = up | np.roll(up, 1) | np.roll(up, -1)  # one sample of margin either side
+    return times[up]
+
+
+def parked_stored_energy(weather: Weather, vehicle: VehicleConfig, latitude, longitude, start: pd.Timestamp,
+                         end: pd.Timestamp, step_s: float = 300.0) -> np.ndarray:
+    """Energy stored by the parked car's sun-facing array between two wall-clock
+    instants, J, one value per place (midpoint rule on ``step_s`` samples).
+
+    Used for the overnight charge (eq. 27) and, with the stop's interval, for a
+    control stop's charge (eq. 32).
+    """
+    lat = np.atleast_1d(np.asarray(latitude, dtype=float))
+    lon = np.atleast_1d(np.asarray(longitude, dtype=float))
+    times = _sun_up_times(lat, lon, start, end, step_s)
+    if len(times) == 0:
+        return np.zeros(len(lat))
+    tt = times[np.tile(np.arange(len(times)), len(lat))]
+    sky = sky_at(weather, np.repeat(lat, len(times)), np.repeat(lon, len(times)), tt)
+    p = array_power_sun_facing(sky, vehicle).reshape(len(lat), len(times))
+    return stored_charge_energy(p, step_s, vehicle, axis=1)

@@ -1,0 +1,256 @@
+"""Environment tables for the NLP: sun, night charge, wind and air on (place, race clock).
+
+MODEL.md section 4 asks for ``P_drive(s, t)`` through a smooth interpolant. We tabulate
+*cumulative* quantities instead, one row per planning segment (and one per control stop),
+as functions of the race clock ``t``:
+
+- ``solar``: ``int_0^t P(s, wall(t')) dt'``, J; array flat while driving (segment rows)
+  or facing the sun (stop rows);
+- ``night``: overnight energy stored at the row's place, released by a smooth ramp of
+  width ``night_ramp_s`` just after each night's clock ``T_d`` (eq. 29-30), J; this is
+  what the NLP's charge dynamics see (a wide ramp keeps IPOPT's Newton steps good);
+- ``night_step``: the same energy released over only ``night_step_s``: the state of
+  charge the car really has is the dynamics' SoC plus ``night_step - night``, and the
+  NLP's SoC bounds hold on that (else the car could plan to use, during the ramp, energy
+  it cannot store at the camp);
+- ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
+  has wind);
+- ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
+
+A segment's mean of any of them is the difference of its row at the two node times over
+the segment's duration: energy is conserved exactly whatever the table resolution, and
+the night ramp telescopes, so each night delivers its full energy.
+
+Each row is a cubic B-spline in ``t`` whose coefficients are the function's values at the
+Greville abscissae (Schoenberg's variation-diminishing spline): shape-preserving, so flat
+stretches stay flat and cumulative energy never decreases. All rows are laid end to end
+on one axis (row ``r`` at ``r * span + t``) so the NLP needs one spline function.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.interpolate import BSpline, CubicHermiteSpline
+
+from .config import PlannerSettings, VehicleConfig
+from .racetime import RaceCalendar
+from .route import PlanningGrid
+from .solar import array_power_driving, array_power_sun_facing, parked_stored_energy, sky_at
+from .vehicle import air_density
+from .weather import Weather
+
+__all__ = ["EnvironmentTables", "build_tables", "night_ramp"]
+
+DEGREE = 3
+
+
+def night_ramp(x):
+    """Smooth step from 0 (x <= 0) to 1 (x >= 1), C2 (quintic smootherstep)."""
+    x = np.clip(x, 0.0, 1.0)
+    return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+
+
+@dataclass(frozen=True)
+class EnvironmentTables:
+    """Cumulative environment tables; see the module docstring."""
+
+    outputs: tuple[str, ...]
+    clock_knots_s: np.ndarray
+    """Race-clock sample points of every row."""
+    values: np.ndarray
+    """Cumulative values at the knots, shape (n_rows, n_knots, n_outputs)."""
+    n_segment_rows: int
+    night_clock_s: np.ndarray
+    """Race clock T_d of each night."""
+    night_energy_j: np.ndarray
+    """Stored overnight energy at each row's place, shape (n_rows, n_nights), J."""
+    night_ramp_s: float
+    weather_name: str
+    span_s: float
+    spline_knots: np.ndarray
+    spline_coeffs: np.ndarray
+    """Concatenated B-spline: knots and coefficients, shape (n_coeffs, n_outputs)."""
+
+    @property
+    def n_rows(self) -> int:
+        return self.values.shape[0]
+
+    def stop_row(self, k: int) -> int:
+        """Row index of the k-th control stop."""
+        return self.n_segment_rows + k
+
+    def output_index(self, name: str) -> int:
+        return self.outputs.index(name)
+
+    def clamp_clock(self, clock_s):
+        return np.clip(clock_s, self.clock_knots_s[0], self.clock_knots_s[-1])
+
+    def evaluate(self, rows, clock_s) -> np.ndarray:
+        """The splines (exactly what the NLP sees) at rows and clocks, shape (..., n_outputs)."""
+        rows = np.asarray(rows)
+        u = rows * self.span_s + self.clamp_clock(np.asarray(clock_s, dtype=float))
+        return BSpline(self.spline_knots, self.spline_coeffs, DEGREE, extrapolate=False)(u)
+
+    def night_ramp_fraction(self, clock_s) -> np.ndarray:
+        """Fraction of each night's energy the ramp has released by ``clock_s``, (..., n_nights)."""
+        c = np.asarray(clock_s, dtype=float)[..., None]
+        return night_ramp((c - self.night_clock_s) / self.night_ramp_s)
+
+
+def _day_knots(calendar: RaceCalendar, step_s: float, ramp_s: float, step_ramp_s: float):
+    """Per day: the coarse knots (every ``step_s``, both ends included) where the weather
+    is sampled, and all knots: ten times denser over the morning's night ramp and denser
+    still over its short step."""
+    coarse, full = [], []
+    fine = step_s / 10.0
+    finest = step_ramp_s / 12.0
+    for d, (t0, L) in enumerate(zip(calendar.day_starts_s, calendar.day_lengths_s)):
+        k = np.linspace(t0, t0 + L, max(2, int(np.ceil(L / step_s)) + 1))
+        coarse.append(k)
+        if d > 0:
+            k = np.union1d(k, t0 + np.arange(0.0, min(L, ramp_s + 2 * step_s) + fine / 2, fine))
+            k = np.union1d(k, t0 + np.arange(0.0, min(L, step_ramp_s + 2 * fine) + finest / 2, finest))
+        full.append(k)
+    return coarse, full
+
+
+def _cumulative(coarse, values, full) -> np.ndarray:
+    """Integrate per-day power samples into one cumulative series on the full knots.
+
+    ``values[d]`` (n_places, len(coarse[d])) are rates at the coarse knots of day ``d``
+    (its last sample is the rate at the day's close). The integral runs by trapezoid
+    between coarse knots and is evaluated on the finer knots by cubic Hermite
+    interpolation with the rate as slope.
+    """
+    knots = np.unique(np.concatenate(full))
+    out = np.zeros((values[0].shape[0], len(knots)))
+    base = np.zeros(values[0].shape[0])
+    for kc, v, kf in zip(coarse, values, full):
+        cum = np.concatenate([np.zeros((v.shape[0], 1)),
+                              np.cumsum(0.5 * (v[:, 1:] + v[:, :-1]) * np.diff(kc), axis=1)], axis=1)
+        cum += base[:, None]
+        sel = np.searchsorted(knots, kf)
+        out[:, sel] = CubicHermiteSpline(kc, cum, v, axis=1)(kf)
+        base = cum[:, -1]
+    return out
+
+
+def _station_indices(n_segments: int, every: int) -> np.ndarray:
+    idx = np.arange(0, n_segments, max(1, every))
+    if idx[-1] != n_segments - 1:
+        idx = np.append(idx, n_segments - 1)
+    return idx
+
+
+def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, vehicle: VehicleConfig,
+                 settings: PlannerSettings) -> EnvironmentTables:
+    """Evaluate the weather along the grid and build the NLP's cumulative tables."""
+    coarse, full = _day_knots(calendar, settings.table_time_step_s, settings.night_ramp_s, settings.night_step_s)
+    knots = np.unique(np.concatenate(full))
+    n_seg = grid.n_segments
+    every = max(1, int(round(settings.table_station_km * 1000.0 / max(grid.step_m, 1.0))))
+    st = _station_indices(n_seg, every)  # stations: a subset of segment midpoints
+    stops = list(grid.stop_nodes)
+    n_st, n_stop = len(st), len(stops)
+    lat_all = np.concatenate([grid.seg_mid_lat[st], grid.node_lat[stops]])
+    lon_all = np.concatenate([grid.seg_mid_lon[st], grid.node_lon[stops]])
+    heading_all = np.concatenate([grid.seg_heading_deg[st], np.zeros(n_stop)])
+    alt_all = np.concatenate([grid.seg_alt_m[st], grid.seg_alt_m[np.minimum(stops, n_seg - 1)]])
+    n_places = len(lat_all)
+
+    def grid_of(times: pd.DatetimeIndex):
+        # Every place at every time, place-major: results reshape to (n_places, n_times).
+        tt = times[np.tile(np.arange(len(times)), n_places)]
+        return np.repeat(lat_all, len(times)), np.repeat(lon_all, len(times)), tt
+
+    solar_days, u_days, v_days, rho_days = [], [], [], []
+    has_wind = has_temp = None
+    for d, k in enumerate(coarse):
+        la, lo, tt = grid_of(calendar.wall_time_in_day(d, k))
+        n_t = len(k)
+        sky = sky_at(weather, la, lo, tt)
+        p_drive = array_power_driving(sky, vehicle, np.repeat(heading_all, n_t)).reshape(n_places, n_t)
+        p_stop = array_power_sun_facing(sky, vehicle).reshape(n_places, n_t)
+        solar_days.append(np.concatenate([p_drive[:n_st], p_stop[n_st:]], axis=0))
+        w = weather.wind(la, lo, tt)
+        temp = weather.air_temperature(la, lo, tt)
+        if has_wind is None:
+            has_wind, has_temp = w is not None, temp is not None
+        if (w is not None) != has_wind or (temp is not None) != has_temp:
+            raise ValueError(f"weather {weather.name!r} gave wind or temperature for some days only")
+        if has_wind:
+            speed, frm = (np.asarray(a, dtype=float) for a in w)
+            # East and north components of the air's velocity (it blows *from* frm).
+            u_days.append((-speed * np.sin(np.radians(frm))).reshape(n_places, n_t))
+            v_days.append((-speed * np.cos(np.radians(frm))).reshape(n_places, n_t))
+        if has_temp:
+            rho_days.append(air_density(np.asarray(temp, dtype=float), np.repeat(alt_all, n_t)).reshape(n_places, n_t))
+
+    s_st, s_seg = grid.seg_mid_m[st], grid.seg_mid_m
+
+    def to_rows(per_place: np.ndarray) -> np.ndarray:
+        # Stations to every segment row (linear in distance); stop rows stay as they are.
+        seg = np.stack([np.interp(s_seg, s_st, per_place[:n_st, j]) for j in range(per_place.shape[1])], axis=1)
+        return np.concatenate([seg, per_place[n_st:]], axis=0)
+
+    outputs, columns = ["solar"], [to_rows(_cumulative(coarse, solar_days, full))]
+
+    # Night energy: stored charge of the sun-facing array from close to the next open.
+    nights = calendar.nights()
+    night_clock = np.array([n.clock_s for n in nights])
+    e_places = np.zeros((n_places, len(nights)))
+    for j, n in enumerate(nights):
+        e_places[:, j] = parked_stored_energy(weather, vehicle, lat_all, lon_all, n.start, n.end, step_s=300.0)
+    e_rows = to_rows(e_places)
+    for name, width in (("night", settings.night_ramp_s), ("night_step", settings.night_step_s)):
+        outputs.append(name)
+        columns.append(e_rows @ night_ramp((knots[:, None] - night_clock[None, :]) / width).T)
+
+    if has_wind:
+        cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))
+        h = np.radians(np.concatenate([grid.seg_heading_deg, np.zeros(n_stop)]))
+        # Tailwind component: the air's velocity projected on the heading.
+        columns.append(cu * np.sin(h)[:, None] + cv * np.cos(h)[:, None])
+        outputs.append("wind")
+    if has_temp:
+        columns.append(to_rows(_cumulative(coarse, rho_days, full)))
+        outputs.append("density")
+
+    values = np.stack(columns, axis=2)
+    spline_knots, coeffs, span = _concatenated_spline(knots, values, settings.table_time_step_s)
+    return EnvironmentTables(
+        outputs=tuple(outputs), clock_knots_s=knots, values=values, n_segment_rows=n_seg,
+        night_clock_s=night_clock, night_energy_j=e_rows, night_ramp_s=settings.night_ramp_s,
+        weather_name=getattr(weather, "name", type(weather).__name__), span_s=span,
+        spline_knots=spline_knots, spline_coeffs=coeffs,
+    )
+
+
+def _concatenated_spline(knots: np.ndarray, values: np.ndarray, pad_s: float):
+    """One cubic B-spline holding every row: row ``r`` lives on ``[r span, r span + T]``.
+
+    Each row's knots are extended by three knots ``pad_s`` apart on both sides, so the
+    knot vector is strictly increasing (no repeated knots) and rows never mix.
+    """
+    n_rows, n_k, m = values.shape
+    lo, hi = knots[0], knots[-1]
+    ext = np.concatenate([lo - pad_s * np.arange(3, 0, -1), knots, hi + pad_s * np.arange(1, 4)])
+    span = (hi - lo) + 8 * pad_s
+    T = np.concatenate([r * span + ext for r in range(n_rows)])
+    greville = (T[1:-3] + T[2:-2] + T[3:-1]) / 3.0  # len(T) - 4 coefficients
+    row = np.clip(np.floor((greville - lo + 4 * pad_s) / span).astype(int), 0, n_rows - 1)
+    local = greville - row * span
+    # Values at the Greville points: linear between knots, and continued linearly with
+    # the end slopes beyond the row's ends (holding them constant would bend the ends).
+    pos = np.interp(np.clip(local, lo, hi), knots, np.arange(n_k, dtype=float))
+    i0 = np.clip(np.floor(pos).astype(int), 0, n_k - 2)
+    w = pos - i0
+    coeffs = (1 - w)[:, None] * values[row, i0] + w[:, None] * values[row, i0 + 1]
+    slope_lo = (values[:, 1] - values[:, 0]) / (knots[1] - knots[0])
+    slope_hi = (values[:, -1] - values[:, -2]) / (knots[-1] - knots[-2])
+    coeffs += np.where((local < lo)[:, None], (local - lo)[:, None] * slope_lo[row], 0.0)
+    coeffs += np.where((local > hi)[:, None], (local - hi)[:, None] * slope_hi[row], 0.0)
+    return T, coeffs, span
