@@ -12,11 +12,11 @@ import sys
 import warnings
 
 from ..errors import StrategistError
-from . import _plan
+from . import _evpcm, _plan
 
 __all__ = ["main"]
 
-_COMMANDS = (_plan,)
+_COMMANDS = (_plan, _evpcm)
 
 
 def build_parser() -> argparse.ArgumentParser:
