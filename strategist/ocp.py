@@ -122,6 +122,9 @@ class OCPSolution:
     lam_x: np.ndarray
     lam_g: np.ndarray
     stats: dict = field(default_factory=dict)
+    violation_lo: np.ndarray | None = None
+    """SoC below soc_min at each node (slacks left out); see RaceOCP.soc_violations."""
+    violation_hi: np.ndarray | None = None
 
     @property
     def max_slack(self) -> float:
@@ -547,21 +550,39 @@ class RaceOCP:
 
     # ------------------------------------------------------------------ solve
     def solve_race(self, initial: InitialState, guess_speed_ms=None) -> OCPSolution:
-        """A cold solve in two stages: first with the overnight charge smoothed in the
-        SoC bounds too (a smooth problem IPOPT solves from afar), then, warm-started from
-        it, with the charge at the camp (a steep but local correction). Iterations and
-        solve times are the sums of both."""
+        """A cold solve in two stages.
+
+        First with hard SoC bounds (no slack) and the overnight charge smoothed in the
+        bounds too: a smooth problem IPOPT solves from afar, and one it can declare
+        infeasible. Then, warm-started from it, the full problem: slacks allowed (eq.
+        12-14) and the overnight charge at the camp in the bounds (a steep but local
+        correction). Iterations and solve times are the sums of both. If no plan keeps
+        the SoC bounds, the answer is 'infeasible' with the violations where IPOPT
+        found the problem least infeasible.
+        """
         first = self.solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True)
-        if first.status != "optimal":
-            # No plan within the SoC bounds from here: find where they break (eq. 12-14).
+        if first.status == "iteration_limit" or first.status == "error":
+            # Hard to solve, not proven infeasible: the slack version decides.
             first = self.solve(initial, guess_speed_ms, camp_step=0.0)
-            if first.status not in ("optimal", "slack"):
-                return first
+        if first.status not in ("optimal", "slack"):
+            return first
         second = self.solve(initial, warm=first, camp_step=1.0)
         second.iterations += first.iterations
         second.solve_time_s += first.solve_time_s
         second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
         return second
+
+    def soc_violations(self, x: np.ndarray, initial: InitialState) -> tuple[np.ndarray, np.ndarray]:
+        """How far below soc_min (on arrival) and above soc_max (on leaving) the car's
+        SoC is at each node of a point ``x``, slacks left out; shapes (N+1,)."""
+        res, aux, _ = self.evaluate(x, initial)
+        bat, ix = self.vehicle.battery, self._ix
+        lo = np.zeros(self.n + 1)
+        hi = np.zeros(self.n + 1)
+        lo[1:] = np.maximum(bat.soc_min - (res[6] - x[ix["eps_lo"]][1:]), 0.0)
+        hi[:-1] = np.maximum((res[7] + x[ix["eps_hi"]][:-1]) - bat.soc_max, 0.0)
+        hi[-1] = max(aux["soc_arr"][-1] - bat.soc_max, 0.0)
+        return lo, hi
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
               camp_step: float = 1.0, hard_soc: bool = False) -> OCPSolution:
@@ -594,6 +615,7 @@ class RaceOCP:
             stats={k: stats[k] for k in stats if k.startswith("t_wall") or k in ("iter_count", "return_status")},
         )
         sol.status = self._classify(ret, sol)
+        sol.violation_lo, sol.violation_hi = self.soc_violations(x, initial)
         return sol
 
     def _classify(self, ret: str, sol: OCPSolution) -> str:

@@ -92,21 +92,24 @@ def _time_feasibility(problem: PlanningProblem, initial: InitialState) -> str | 
 
 
 def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:
-    """Where the SoC slack is used: 'SoC below minimum from km A to B (lowest x at km C)'."""
+    """Where the plan breaks the SoC bounds: 'SoC below minimum 0.15 from km A to B
+    (by x at km C)'."""
     g, bat = problem.grid, problem.vehicle.battery
     km = g.node_m / 1000.0
     parts = []
-    for name, slack, bound, word in (("min", sol.slack_lo, bat.soc_min, "below minimum"),
-                                     ("max", sol.slack_hi, bat.soc_max, "above maximum")):
-        used = np.nonzero(slack > tol)[0]
+    for amount, bound, word in ((sol.violation_lo, bat.soc_min, "below minimum"),
+                                (sol.violation_hi, bat.soc_max, "above maximum")):
+        used = np.nonzero(amount > tol)[0]
         if used.size == 0:
             continue
         runs = np.split(used, np.nonzero(np.diff(used) > 1)[0] + 1)
         for r in runs[:4]:
-            worst = r[np.argmax(slack[r])]
+            worst = r[np.argmax(amount[r])]
             parts.append(f"SoC {word} {bound:.2f} from km {km[r[0]]:.0f} to {km[r[-1]]:.0f} "
-                         f"(by {slack[worst]:.3f} at km {km[worst]:.0f})")
-    return "; ".join(parts)
+                         f"(by {amount[worst]:.3f} at km {km[worst]:.0f})")
+        if len(runs) > 4:
+            parts.append(f"and {len(runs) - 4} more stretches")
+    return "; ".join(parts) or "the SoC bounds (no single stretch stands out)"
 
 
 def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
@@ -152,7 +155,8 @@ def _status_message(problem: PlanningProblem, sol: OCPSolution) -> tuple[str, st
     if sol.status == "slack":
         return "infeasible", "no plan keeps the SoC bounds: " + _violations(problem, sol, problem.settings.slack_tolerance)
     if sol.status == "infeasible":
-        return "infeasible", f"IPOPT found no feasible plan ({sol.return_status})"
+        return "infeasible", ("no plan keeps the SoC bounds; closest IPOPT got: "
+                              + _violations(problem, sol, problem.settings.slack_tolerance))
     if sol.status == "iteration_limit":
         return "iteration_limit", f"IPOPT stopped after {sol.iterations} iterations ({sol.return_status})"
     return "error", f"IPOPT failed: {sol.return_status}"

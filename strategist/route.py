@@ -323,19 +323,26 @@ def _route_from_toml(path: str, mtime_ns: int) -> Route:
 
 
 def load_route(path: str | Path | None = None) -> Route:
-    """Load a route file: a waypoint TOML (the default) or a CSV/TSV of points.
+    """Load a route file: a waypoint TOML (the default), a GPX track or route, or a
+    CSV/TSV of points (any other suffix: ``.csv``, ``.tsv``, ``.txt``, ...).
 
     CSV files may have a header (``lat, lon, alt_m[, speed_limit_kmh]``, other common
-    spellings accepted) or none (``lat,lon,alt`` columns, as in published BWSC files).
+    spellings accepted) or none (``lat,lon,alt`` columns, as in published BWSC files);
+    fields separated by commas, tabs, semicolons or whitespace.
     """
     from .config import default_config
 
     if path is None:
         path = default_config("route")
     path = Path(path)
-    if path.suffix.lower() == ".toml":
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
         return _route_from_toml(str(path.resolve()), path.stat().st_mtime_ns if path.exists() else 0)
-    from .iotools.route_csv import read_route_csv
+    if suffix == ".gpx":
+        from .iotools.gpx import read_route_gpx
+
+        return read_route_gpx(path)
+    from .iotools.route_csv import read_route_csv  # .csv, .tsv, .txt, ...
 
     return read_route_csv(path)
 

@@ -105,7 +105,7 @@ def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: floa
     times = pd.DatetimeIndex(start + pd.to_timedelta(offs, unit="s"))
     if len(times) == 0:
         return times
-    doy = np.asarray(times.tz_convert("UTC").dayofyear)
+    doy = np.asarray(times.tz_convert("UTC").day_of_year)
     decl = pvlib.solarposition.declination_spencer71(doy)
     eot = pvlib.solarposition.equation_of_time_spencer71(doy)
     lat, lon = np.atleast_1d(lat), np.atleast_1d(lon)

@@ -153,7 +153,7 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     n_seg = grid.n_segments
     every = max(1, int(round(settings.table_station_km * 1000.0 / max(grid.step_m, 1.0))))
     st = _station_indices(n_seg, every)  # stations: a subset of segment midpoints
-    stops = list(grid.stop_nodes)
+    stops = np.asarray(grid.stop_nodes, dtype=int)
     n_st, n_stop = len(st), len(stops)
     lat_all = np.concatenate([grid.seg_mid_lat[st], grid.node_lat[stops]])
     lon_all = np.concatenate([grid.seg_mid_lon[st], grid.node_lon[stops]])

@@ -68,7 +68,7 @@ def linke_turbidity(latitude, longitude, times: pd.DatetimeIndex) -> np.ndarray:
     step = TURBIDITY_GRID_DEG
     lat = np.broadcast_to(np.asarray(latitude, dtype=float), (len(times),))
     lon = np.broadcast_to(np.asarray(longitude, dtype=float), (len(times),))
-    doy = np.asarray(times.tz_convert("UTC").dayofyear) - 1
+    doy = np.asarray(times.tz_convert("UTC").day_of_year) - 1
     i0, j0 = np.floor(lat / step).astype(np.int64), np.floor(lon / step).astype(np.int64)
     fy, fx = lat / step - i0, lon / step - j0
     out = np.zeros(len(doy))

@@ -2,8 +2,15 @@
 
 With a header, columns are found by name (``lat``/``latitude``, ``lon``/``lng``/
 ``longitude``, ``alt_m``/``alt``/``altitude``/``elevation``/``ele``, optional
-``speed_limit_kmh``). Without one, the columns are ``lat, lon, alt`` and an optional
-fourth, the speed limit in km/h, as in the published BWSC route files.
+``speed_limit_kmh``; a limit column named ``..._ms`` or ``..._mph`` is converted to km/h).
+Without one, the columns are ``lat, lon, alt`` and an optional fourth, the speed limit in
+km/h, as in the published BWSC route files.
+
+Fields are separated by tabs (TSV), semicolons, commas or whitespace, found from the first
+row (tab, then semicolon, then comma); with semicolons, decimal commas (``-12,46``) are
+read as decimal points. Blank lines and ``#`` comments are skipped. An empty altitude is
+a missing value (filled by the elevation cleaning); an empty speed limit means no posted
+limit there.
 """
 
 from __future__ import annotations
@@ -21,20 +28,33 @@ _ALIASES = {
     "lat": {"lat", "latitude", "lat_deg", "latitude_deg"},
     "lon": {"lon", "lng", "long", "longitude", "lon_deg", "longitude_deg"},
     "alt": {"alt", "alt_m", "altitude", "altitude_m", "elevation", "elevation_m", "ele", "height_m", "z"},
-    "limit": {"speed_limit_kmh", "speed_limit", "limit_kmh", "vmax_kmh", "max_speed_kmh"},
+    "limit": {"speed_limit_kmh", "speed_limit", "limit_kmh", "vmax_kmh", "max_speed_kmh", "limit",
+              "speed_limit_ms", "limit_ms", "speed_limit_mph", "limit_mph"},
 }
+_LIMIT_SCALE = {"speed_limit_ms": 3.6, "limit_ms": 3.6, "speed_limit_mph": 1.609344, "limit_mph": 1.609344}
 
 
-def _split(line: str, delim: str | None) -> list[str]:
+def _split(line: str, delim: str | None, decimal_comma: bool = False) -> list[str]:
     parts = line.split(delim) if delim else line.split()
-    return [p.strip().strip('"').strip("'") for p in parts]
+    parts = [p.strip().strip('"').strip("'") for p in parts]
+    if decimal_comma:
+        parts = [p.replace(",", ".") for p in parts]
+    return parts
 
 
 def _detect_delimiter(line: str) -> str | None:
-    for d in ("\t", ",", ";"):
+    for d in ("\t", ";", ","):
         if d in line:
             return d
     return None
+
+
+def _is_header(tokens: list[str]) -> bool:
+    """A header names at least one known column or holds no number at all; a row with
+    numbers and no known name is data (so a typo is reported as a bad field of row 1)."""
+    names = {h.lower().replace(" ", "_") for h in tokens}
+    known = any(names & aliases for aliases in _ALIASES.values())
+    return known or not any(_is_number(t) for t in tokens if t)
 
 
 def _is_number(token: str) -> bool:
@@ -50,9 +70,14 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise InputError("empty file: expected rows of lat, lon, altitude", source=source)
+    if lines[0][1].lstrip().startswith("<"):
+        raise InputError("looks like XML (GPX?), not a CSV of lat, lon, altitude: name GPX files *.gpx",
+                         source=source)
     delim = _detect_delimiter(lines[0][1])
-    first = _split(lines[0][1], delim)
-    if all(_is_number(t) for t in first if t):
+    decimal_comma = delim == ";" and any("," in ln for _, ln in lines[:50])
+    first = _split(lines[0][1], delim, decimal_comma)
+    has_header = _is_header(first)
+    if not has_header:
         columns = {"lat": 0, "lon": 1, "alt": 2}
         if len(first) >= 4:
             columns["limit"] = 3
@@ -60,6 +85,9 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
         names = ["lat", "lon", "alt", "speed_limit_kmh"][: len(first)]
     else:
         header = [h.lower().replace(" ", "_") for h in first]
+        duplicate = sorted({h for h in header if h and header.count(h) > 1})
+        if duplicate:
+            raise InputError(f"header {first} repeats column(s) {', '.join(duplicate)}", source=source, field="header")
         columns = {}
         for key, aliases in _ALIASES.items():
             for j, h in enumerate(header):
@@ -79,7 +107,7 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     ncol = max(columns.values()) + 1
     out = {k: np.empty(len(rows)) for k in columns}
     for r, (lineno, line) in enumerate(rows):
-        tokens = _split(line, delim)
+        tokens = _split(line, delim, decimal_comma)
         if len(tokens) < ncol:
             raise InputError(f"row {lineno}: {len(tokens)} column(s), expected at least {ncol}", source=source)
         for key, j in columns.items():
@@ -93,13 +121,22 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
                 raise InputError(f"row {lineno}: {tok!r} is not a finite number", source=source,
                                  field=names[j] if j < len(names) else key)
             out[key][r] = val
+    for key, bound, label in (("lat", 90.0, "latitude"), ("lon", 180.0, "longitude")):
+        bad = np.abs(out[key]) > bound
+        if bad.any():
+            r = int(np.nonzero(bad)[0][0])
+            hint = " (columns swapped? expected lat, lon, altitude)" if key == "lat" else ""
+            raise InputError(f"row {rows[r][0]}: {label} {out[key][r]:g} out of range [-{bound:g}, {bound:g}]{hint}",
+                             source=source, field=names[columns[key]] if columns[key] < len(names) else key)
     if "limit" in out:
+        if has_header:
+            out["limit"] *= _LIMIT_SCALE.get(header[columns["limit"]], 1.0)
         lim = out["limit"]
         bad = np.isfinite(lim) & ((lim <= 0) | (lim > 200))
         if bad.any():
             r = int(np.nonzero(bad)[0][0])
-            raise InputError(f"row {rows[r][0]}: speed limit {lim[r]} km/h outside (0, 200]", source=source,
-                             field="speed_limit_kmh")
+            raise InputError(f"row {rows[r][0]}: speed limit {lim[r]:g} km/h outside (0, 200]", source=source,
+                             field=names[columns["limit"]] if columns["limit"] < len(names) else "speed_limit_kmh")
     return out
 
 
@@ -112,6 +149,8 @@ def read_route_csv(path: str | Path, name: str | None = None):
         text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise InputError("file not found", source=str(path)) from None
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a CSV/TSV of lat, lon, altitude", source=str(path)) from None
     except UnicodeDecodeError:
         raise InputError("not a text file (expected CSV of lat, lon, altitude)", source=str(path)) from None
     cols = parse_route_table(text, str(path))

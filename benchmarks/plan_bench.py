@@ -1,0 +1,91 @@
+"""Cold-solve benchmark of the race NLP: prints one JSON object.
+
+For each grid step (3 km and 1 km by default): build the tables and the NLP once, then
+solve it cold (from the constant-speed-baseline guess, no warm start) ``--repeats``
+times. Reports the median and spread of the NLP solve alone (IPOPT, both stages) and of
+the iterations, and the one-off times (tables, baseline search, NLP build).
+
+    python benchmarks/plan_bench.py [--steps 3 1] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+
+import numpy as np
+
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+
+
+def bench_step(step_km: float, repeats: int) -> dict:
+    from strategist.config import PlannerSettings, load_event, load_vehicle
+    from strategist.ocp import InitialState, RaceOCP
+    from strategist.planner import prepare
+    from strategist.route import load_route
+    from strategist.simulate import constant_speed_baseline
+    from strategist.tables import build_tables
+
+    event, vehicle, route = load_event(), load_vehicle(), load_route()
+    problem = prepare(event, vehicle, route, settings=PlannerSettings(step_km=step_km))
+    t0 = time.perf_counter()
+    tables = build_tables(problem.grid, problem.calendar, problem.weather, vehicle, problem.settings)
+    t_tables = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    base = constant_speed_baseline(route, problem.grid, problem.calendar, problem.weather, vehicle,
+                                   start_soc=problem.start_soc)
+    t_base = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ocp = RaceOCP(problem.grid, tables, vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
+                  stop_close_clock_s=problem.stop_close_clock_s)
+    t_build = time.perf_counter() - t0
+    init = InitialState(0.0, problem.start_soc)
+    guess = np.minimum(problem.grid.node_limit_ms, base.cruise_speed_ms)
+    solve_s, iters, driving = [], [], []
+    for _ in range(repeats):
+        sol = ocp.solve_race(init, guess)
+        assert sol.status == "optimal", sol.return_status
+        solve_s.append(sol.solve_time_s)
+        iters.append(sol.iterations)
+        driving.append((sol.rollout.clock_s[-1] - sum(problem.grid.stop_duration_s)) / 3600.0)
+    return {
+        "step_km": step_km,
+        "segments": problem.grid.n_segments,
+        "variables": ocp.n_x,
+        "constraints": ocp.n_g,
+        "repeats": repeats,
+        "solve_time_s_median": statistics.median(solve_s),
+        "solve_time_s_min": min(solve_s),
+        "solve_time_s_max": max(solve_s),
+        "iterations_median": statistics.median(iters),
+        "driving_time_h": statistics.median(driving),
+        "tables_s": t_tables,
+        "baseline_search_s": t_base,
+        "nlp_build_s": t_build,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=float, nargs="+", default=[3.0, 1.0])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    out = {
+        "benchmark": "plan_bench",
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "goals_s": {"3.0": 3.0, "1.0": 15.0},
+        "results": [bench_step(s, args.repeats) for s in args.steps],
+    }
+    json.dump(out, sys.stdout, indent=1)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,700 @@
+"""Forecasts as weather: Solcast and Open-Meteo files made into a :class:`~strategist.weather.Weather`.
+
+Every reader (:mod:`strategist.iotools.solcast`, :mod:`strategist.iotools.openmeteo`)
+turns its format into one neutral representation, :class:`ForecastData`: sites with a
+latitude and longitude, each with a time series of *period means* (irradiance over
+``[period_start, period_end]``, W/m2) and of wind and air temperature at given instants
+(``met_time``). :class:`ForecastWeather` evaluates that pointwise, as the planner asks:
+
+- **Time.** Both Solcast and Open-Meteo report irradiance as means over the period that
+  *ends* at the timestamp: a 30-min record ending 10:30 describes 10:00-10:30. Each
+  period's mean is turned into a clear-sky index ``K = GHI / GHI_clear`` (and a beam
+  index ``K_b = DNI / DNI_clear``, both against the fallback's clear sky averaged over the
+  same period at the site), placed at the period's midpoint (pvlib's convention) and
+  interpolated linearly between midpoints. The irradiance at an instant is the index
+  times the clear sky *there and then*, so the sun's daily shape comes from the clear-sky
+  model, not from straight lines between half-hourly means, and a day's energy is kept
+  (the linear interpolant through the midpoints has the same integral as the step
+  function of the means).
+- **Space.** Between sites the indices (and the wind's east/north components, and the
+  temperature) are mixed with Franke-Little inverse-distance weights over the two nearest
+  sites, which go continuously to zero as a site stops being one of the two nearest: no
+  jumps along the route. Farther than ``max_distance_km`` from every site the forecast
+  fades out to the fallback over ``distance_blend_km``.
+- **Edges.** Beyond the forecast's horizon and in gaps between records the indices relax
+  to 1 (the fallback's clear sky) over ``blend_hours`` with a smooth step; the wind
+  relaxes to the fallback's (calm for clear sky), the temperature to the site's mean
+  daily cycle in the forecast (or the fallback's, if it has one).
+- **Consistency.** ``GHI = K GHI_clear``, ``DNI = K_b DNI_clear`` (capped so the beam
+  never exceeds the global) and ``DHI = GHI - DNI cos(z)``: with ``K = K_b = 1`` this is
+  exactly the clear sky.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+import pvlib
+
+from .errors import InputError
+from .weather import ClearSkyWeather, Weather
+
+__all__ = ["ForecastSite", "ForecastData", "ForecastWeather", "read_forecast", "load_forecast_data",
+           "detect_format", "haversine_km"]
+
+EARTH_RADIUS_KM = 6371.0
+CLEAR_MIN_W_M2 = 25.0
+"""Periods whose clear-sky mean GHI is below this carry no clear-sky index (night, the
+sun at the horizon): the index there is interpolated from the neighbouring periods."""
+INDEX_MAX = 1.6
+"""Cap on the clear-sky and beam indices (cloud enhancement over a period stays well below)."""
+NIGHT_ENERGY_MAX_FRACTION = 0.1
+"""A forecast putting more than this fraction of its energy where the sun is down has its
+times wrong (local time labelled UTC, period start taken for period end...)."""
+SUBSTEP_S = 300.0
+
+
+# ----------------------------------------------------------------------------- data
+def _utc_index(times) -> pd.DatetimeIndex:
+    idx = pd.DatetimeIndex(times)
+    return idx.tz_localize("UTC") if idx.tz is None else idx.tz_convert("UTC")
+
+
+def _epoch_s(times) -> np.ndarray:
+    """Unix seconds (float) of datetimes; naive ones are taken as UTC."""
+    return _utc_index(times).as_unit("ns").asi8.astype(float) / 1e9
+
+
+def _opt(a) -> np.ndarray | None:
+    return None if a is None else np.asarray(a, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class ForecastSite:
+    """One forecast location: period-mean irradiance and instantaneous wind/temperature.
+
+    Irradiance values are means over ``[period_start[i], period_end[i]]``, W/m2. At least
+    one of ``dni`` and ``dhi`` must be given (the beam is ``ghi - dhi`` without ``dni``).
+    Wind (10 m, m/s, direction it blows *from*, degrees from north) and air temperature
+    (2 m, degC) describe the instants ``met_time`` (default: the period midpoints).
+    """
+
+    latitude: float
+    longitude: float
+    period_start: pd.DatetimeIndex
+    period_end: pd.DatetimeIndex
+    ghi: np.ndarray
+    dni: np.ndarray | None = None
+    dhi: np.ndarray | None = None
+    ghi10: np.ndarray | None = None
+    ghi90: np.ndarray | None = None
+    dni10: np.ndarray | None = None
+    dni90: np.ndarray | None = None
+    wind_speed: np.ndarray | None = None
+    wind_direction: np.ndarray | None = None
+    temp_air: np.ndarray | None = None
+    met_time: pd.DatetimeIndex | None = None
+    name: str = ""
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "latitude", float(self.latitude))
+        set_(self, "longitude", float(self.longitude))
+        set_(self, "period_start", _utc_index(self.period_start))
+        set_(self, "period_end", _utc_index(self.period_end))
+        for k in ("ghi", "dni", "dhi", "ghi10", "ghi90", "dni10", "dni90", "wind_speed", "wind_direction", "temp_air"):
+            set_(self, k, _opt(getattr(self, k)))
+        if self.met_time is None:
+            mid = self.period_start + (self.period_end - self.period_start) / 2
+            set_(self, "met_time", mid)
+        else:
+            set_(self, "met_time", _utc_index(self.met_time))
+
+    @property
+    def label(self) -> str:
+        where = f"({self.latitude:.4f}, {self.longitude:.4f})"
+        return f"site {self.name!r} {where}" if self.name else f"site {where}"
+
+    @property
+    def has_wind(self) -> bool:
+        return self.wind_speed is not None and self.wind_direction is not None
+
+    @property
+    def has_temperature(self) -> bool:
+        return self.temp_air is not None
+
+
+@dataclass(frozen=True, eq=False)
+class ForecastData:
+    """Forecast sites from one source, validated on construction.
+
+    Parameters
+    ----------
+    sites : sequence of ForecastSite
+    source : str
+        Where the data came from (a file name), for error messages.
+    provider : str
+        'solcast', 'open-meteo', ... (for the weather's name).
+    """
+
+    sites: tuple[ForecastSite, ...]
+    source: str = "forecast"
+    provider: str = "forecast"
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "sites", tuple(self.sites))
+        if not self.sites:
+            raise InputError("the forecast has no sites", source=self.source)
+        for s in self.sites:
+            _check_site(s, self.source)
+        for attr, what in (("has_wind", "wind"), ("has_temperature", "air temperature")):
+            flags = [getattr(s, attr) for s in self.sites]
+            if any(flags) and not all(flags):
+                lacking = next(s for s, f in zip(self.sites, flags) if not f)
+                raise InputError(f"{lacking.label} has no {what} while other sites do; give it for every site "
+                                 "or for none", source=self.source, field="wind_speed" if attr == "has_wind" else "temp_air")
+
+    @property
+    def start(self) -> pd.Timestamp:
+        return min(s.period_start[0] for s in self.sites)
+
+    @property
+    def end(self) -> pd.Timestamp:
+        return max(s.period_end[-1] for s in self.sites)
+
+    @property
+    def has_wind(self) -> bool:
+        return all(s.has_wind for s in self.sites)
+
+    @property
+    def has_temperature(self) -> bool:
+        return all(s.has_temperature for s in self.sites)
+
+
+def check_values(values, field_name: str, source: str, where, *, lo=None, hi=None, unit: str = "",
+                 hint: str = "") -> np.ndarray:
+    """Finite values within ``[lo, hi]``, else an InputError naming the first bad one.
+
+    ``where(i)`` describes record ``i`` (e.g. "record 12 (period_end 2025-08-24T03:00Z)").
+    """
+    v = np.asarray(values, dtype=float)
+    bad = np.nonzero(~np.isfinite(v))[0]
+    if bad.size:
+        raise InputError(f"{where(bad[0])}: {field_name} is NaN or missing; expected a number{' in ' + unit if unit else ''}",
+                         source=source, field=field_name)
+    if lo is not None:
+        bad = np.nonzero(v < lo)[0]
+        if bad.size:
+            raise InputError(f"{where(bad[0])}: {field_name} = {v[bad[0]]:g} is below {lo:g}{' ' + unit if unit else ''}"
+                             f"{'; ' + hint if hint else ''}", source=source, field=field_name)
+    if hi is not None:
+        bad = np.nonzero(v > hi)[0]
+        if bad.size:
+            raise InputError(f"{where(bad[0])}: {field_name} = {v[bad[0]]:g} exceeds {hi:g}{' ' + unit if unit else ''}"
+                             f"{'; ' + hint if hint else ''}", source=source, field=field_name)
+    return v
+
+
+def _fmt_time(t: pd.Timestamp) -> str:
+    return t.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _check_site(s: ForecastSite, source: str) -> None:
+    label = s.label
+    if not (-90.0 <= s.latitude <= 90.0) or not np.isfinite(s.latitude):
+        raise InputError(f"{label}: latitude {s.latitude} is not within -90..90 degrees", source=source, field="latitude")
+    if not (-180.0 <= s.longitude <= 180.0) or not np.isfinite(s.longitude):
+        raise InputError(f"{label}: longitude {s.longitude} is not within -180..180 degrees", source=source,
+                         field="longitude")
+    n = len(s.period_end)
+    if n == 0:
+        raise InputError(f"{label} has no records", source=source)
+    if len(s.period_start) != n or len(s.ghi) != n:
+        raise InputError(f"{label}: period_start, period_end and ghi differ in length", source=source)
+    end, start = _epoch_s(s.period_end), _epoch_s(s.period_start)
+
+    def where(i):
+        return f"{label}, period ending {_fmt_time(s.period_end[i])}"
+
+    if np.any(end <= start):
+        i = int(np.argmax(end <= start))
+        raise InputError(f"{where(i)}: the period must have a positive length", source=source, field="period")
+    d = np.diff(end)
+    if np.any(d == 0):
+        i = int(np.argmax(d == 0)) + 1
+        raise InputError(f"{where(i)}: duplicate time (two records end at the same instant)", source=source,
+                         field="period_end")
+    if np.any(d < 0):
+        i = int(np.argmax(d < 0)) + 1
+        raise InputError(f"{where(i)}: times are not sorted (it ends before the record before it); expected "
+                         "records in time order", source=source, field="period_end")
+    overlap = start[1:] < end[:-1] - 1e-3
+    if np.any(overlap):
+        i = int(np.argmax(overlap)) + 1
+        raise InputError(f"{where(i)}: the period overlaps the previous one (it starts "
+                         f"{(end[i - 1] - start[i]) / 60:g} min before that one ends)", source=source, field="period")
+    hint = "irradiance must be a W/m2 mean over the period (not Wh/m2 per period or kW/m2)"
+    for k in ("ghi", "dni", "dhi", "ghi10", "ghi90", "dni10", "dni90"):
+        v = getattr(s, k)
+        if v is None:
+            continue
+        if len(v) != n:
+            raise InputError(f"{label}: {k} has {len(v)} values for {n} periods", source=source, field=k)
+        check_values(v, k, source, where, lo=0.0, hi=1500.0, unit="W/m2", hint=hint)
+    if s.dni is None and s.dhi is None:
+        raise InputError(f"{label}: neither dni nor dhi given; the direct/diffuse split needs one of them",
+                         source=source, field="dni")
+    if 0.0 < np.max(s.ghi) <= 1.5:
+        raise InputError(f"{label}: ghi never exceeds {np.max(s.ghi):g}; that looks like kW/m2, expected W/m2",
+                         source=source, field="ghi")
+    m = len(s.met_time)
+    met_end = _epoch_s(s.met_time)
+    if (s.has_wind or s.has_temperature) and m > 1 and np.any(np.diff(met_end) <= 0):
+        raise InputError(f"{label}: wind/temperature times are not strictly increasing", source=source,
+                         field="met_time")
+
+    def met_where(i):
+        return f"{label}, at {_fmt_time(s.met_time[i])}"
+
+    if (s.wind_speed is None) != (s.wind_direction is None):
+        raise InputError(f"{label}: wind needs both speed and direction", source=source,
+                         field="wind_direction" if s.wind_direction is None else "wind_speed")
+    for k, lo, hi, unit, hint in (("wind_speed", 0.0, 80.0, "m/s", "wind speed must be in m/s"),
+                                  ("wind_direction", 0.0, 360.0, "degrees", "direction in degrees from north"),
+                                  ("temp_air", -60.0, 60.0, "degC", "air temperature must be in degC")):
+        v = getattr(s, k)
+        if v is None:
+            continue
+        if len(v) != m:
+            raise InputError(f"{label}: {k} has {len(v)} values for {m} times", source=source, field=k)
+        check_values(v, k, source, met_where, lo=lo, hi=hi, unit=unit, hint=hint)
+
+
+# ----------------------------------------------------------------------------- geometry
+def haversine_km(lat1, lon1, lat2, lon2) -> np.ndarray:
+    """Great-circle distance, km (broadcasting)."""
+    p1, p2 = np.radians(lat1), np.radians(lat2)
+    dphi = p2 - p1
+    dlmb = np.radians(np.asarray(lon2) - np.asarray(lon1))
+    a = np.sin(dphi / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dlmb / 2) ** 2
+    return 2.0 * EARTH_RADIUS_KM * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _site_weights(d_km: np.ndarray) -> np.ndarray:
+    """Spatial weights (n_points, n_sites), rows summing to 1: Franke-Little inverse
+    distance over the two nearest sites, ``((R - d) / (R d))`` with ``R`` the distance to
+    the third nearest, so a site's weight reaches zero continuously as it drops out."""
+    n_pts, n_sites = d_km.shape
+    if n_sites == 1:
+        return np.ones((n_pts, 1))
+    d = np.maximum(d_km, 1e-6)
+    if n_sites == 2:
+        w = 1.0 / d
+    else:
+        R = np.partition(d, 2, axis=1)[:, 2:3]
+        w = np.clip(R - d, 0.0, None) / (R * d)
+    exact = d_km <= 1e-6
+    if exact.any():
+        rows = exact.any(axis=1)
+        w[rows] = exact[rows].astype(float)
+    s = w.sum(axis=1, keepdims=True)
+    # Equidistant second and third sites and nothing else (w = 0 everywhere) cannot
+    # happen for the nearest site (R > d_nearest unless all three tie): fall back to plain IDW.
+    tie = s[:, 0] <= 0
+    if tie.any():
+        w[tie] = 1.0 / d[tie]
+        s = w.sum(axis=1, keepdims=True)
+    return w / s
+
+
+def _merge_intervals(lo: np.ndarray, hi: np.ndarray, tol: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    out_lo, out_hi = [lo[0]], [hi[0]]
+    for a, b in zip(lo[1:], hi[1:]):
+        if a <= out_hi[-1] + tol:
+            out_hi[-1] = max(out_hi[-1], b)
+        else:
+            out_lo.append(a)
+            out_hi.append(b)
+    return np.array(out_lo), np.array(out_hi)
+
+
+def _distance_to_intervals(t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Seconds from each t to the nearest covered interval (0 inside one)."""
+    i = np.searchsorted(lo, t, side="right") - 1
+    ic = np.clip(i, 0, len(lo) - 1)
+    after_prev = np.where(i >= 0, t - hi[ic], np.inf)
+    inn = np.clip(i + 1, 0, len(lo) - 1)
+    before_next = np.where(i + 1 < len(lo), lo[inn] - t, np.inf)
+    return np.clip(np.minimum(after_prev, before_next), 0.0, None)
+
+
+# ----------------------------------------------------------------------------- weather
+@dataclass(frozen=True)
+class _SiteSeries:
+    lat: float
+    lon: float
+    k_t: np.ndarray
+    k: np.ndarray
+    kb_t: np.ndarray
+    kb: np.ndarray
+    cov_lo: np.ndarray
+    cov_hi: np.ndarray
+    met_t: np.ndarray
+    u: np.ndarray | None
+    v: np.ndarray | None
+    temp: np.ndarray | None
+    temp_profile: np.ndarray | None
+    """Mean air temperature by UTC hour of day (24 values), for beyond the horizon."""
+
+
+def _index_series(mid, value, clear, ok):
+    """Index ``value / clear`` at the period midpoints where ``ok`` (night: none)."""
+    ok = ok & (clear > 1e-6)
+    if not ok.any():
+        return np.array([mid[0]]), np.array([1.0])
+    return mid[ok], np.clip(value[ok] / clear[ok], 0.0, INDEX_MAX)
+
+
+def _diurnal_profile(t_s: np.ndarray, temp: np.ndarray) -> np.ndarray:
+    hour = (t_s % 86400.0) / 3600.0
+    bins = np.floor(hour).astype(int) % 24
+    prof = np.full(24, np.nan)
+    for h in range(24):
+        sel = bins == h
+        if sel.any():
+            prof[h] = float(np.mean(temp[sel]))
+    have = np.nonzero(np.isfinite(prof))[0]
+    if have.size == 0:
+        return np.full(24, float(np.mean(temp)))
+    x = np.concatenate([have - 24, have, have + 24]).astype(float)
+    y = np.tile(prof[have], 3)
+    return np.interp(np.arange(24, dtype=float), x, y)
+
+
+def _profile_at(profile: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    hour = (t_s % 86400.0) / 3600.0 - 0.5  # bin h is the mean over [h, h+1): centred at h + 0.5
+    x = np.arange(-1, 26, dtype=float)
+    return np.interp(hour, x, profile[np.arange(-1, 26) % 24])
+
+
+class ForecastWeather:
+    """A :class:`~strategist.weather.Weather` from a forecast (see the module docstring).
+
+    Parameters
+    ----------
+    data : ForecastData
+    fallback : Weather, optional
+        The clear-sky reference for the indices and the weather beyond the forecast;
+        default :class:`~strategist.weather.ClearSkyWeather`.
+    blend_hours : float
+        Width of the smooth relaxation to the fallback beyond the horizon and in gaps.
+    max_distance_km, distance_blend_km : float
+        The forecast holds fully within ``max_distance_km`` of its nearest site and fades
+        to the fallback over the next ``distance_blend_km``; None: everywhere.
+    scenario : {'p50', 'p10', 'p90'}
+        Which GHI to plan on: the median or Solcast's 10th/90th percentile (``ghi10``/
+        ``ghi90``; ``dni10``/``dni90`` if given, else DNI scaled like GHI).
+    name : str, optional
+    """
+
+    def __init__(self, data: ForecastData, fallback: Weather | None = None, *, blend_hours: float = 2.0,
+                 max_distance_km: float | None = 250.0, distance_blend_km: float = 100.0, scenario: str = "p50",
+                 name: str | None = None):
+        if not isinstance(data, ForecastData):
+            raise TypeError("ForecastWeather needs ForecastData (use read_forecast for files and JSON objects)")
+        if scenario not in ("p50", "p10", "p90"):
+            raise InputError(f"unknown scenario {scenario!r}; expected 'p50', 'p10' or 'p90'", field="scenario")
+        if blend_hours <= 0:
+            raise InputError("blend_hours must be positive", field="blend_hours")
+        self.data = data
+        self.fallback = fallback if fallback is not None else ClearSkyWeather()
+        self.blend_s = float(blend_hours) * 3600.0
+        self.max_distance_km = None if max_distance_km is None else float(max_distance_km)
+        self.distance_blend_km = max(float(distance_blend_km), 1e-3)
+        self.scenario = scenario
+        self._sites = [self._prepare(s) for s in data.sites]
+        self._lat = np.array([s.lat for s in self._sites])
+        self._lon = np.array([s.lon for s in self._sites])
+        self.has_wind = data.has_wind
+        self.has_temperature = data.has_temperature
+        fb = getattr(self.fallback, "name", type(self.fallback).__name__)
+        self.name = name or (f"{data.provider} forecast ({len(data.sites)} site{'s' if len(data.sites) > 1 else ''}, "
+                             f"{_fmt_time(data.start)} to {_fmt_time(data.end)}; {fb} beyond)")
+
+    @property
+    def start(self) -> pd.Timestamp:
+        return self.data.start
+
+    @property
+    def end(self) -> pd.Timestamp:
+        return self.data.end
+
+    # ------------------------------------------------------------ preparation
+    def _scenario_series(self, s: ForecastSite):
+        ghi, dni, dhi = s.ghi, s.dni, s.dhi
+        if self.scenario == "p50":
+            return ghi, dni, dhi
+        alt = s.ghi10 if self.scenario == "p10" else s.ghi90
+        if alt is None:
+            raise InputError(f"{s.label}: scenario {self.scenario} needs {'ghi10' if self.scenario == 'p10' else 'ghi90'}",
+                             source=self.data.source, field="ghi10" if self.scenario == "p10" else "ghi90")
+        ratio = np.where(ghi > 0, alt / np.where(ghi > 0, ghi, 1.0), 1.0)
+        alt_dni = s.dni10 if self.scenario == "p10" else s.dni90
+        if dni is not None:
+            dni = alt_dni if alt_dni is not None else dni * ratio
+        if dhi is not None:
+            dhi = dhi * ratio
+        return alt, dni, dhi
+
+    def _prepare(self, s: ForecastSite) -> _SiteSeries:
+        t0, t1 = _epoch_s(s.period_start), _epoch_s(s.period_end)
+        length = t1 - t0
+        n_sub = np.maximum(6, np.ceil(length / SUBSTEP_S)).astype(int)
+        rep = np.repeat(np.arange(len(t0)), n_sub)
+        first = np.concatenate([[0], np.cumsum(n_sub)[:-1]])
+        j = np.arange(rep.size) - first[rep]
+        ts = t0[rep] + (j + 0.5) / n_sub[rep] * length[rep]
+        times = pd.to_datetime(ts, unit="s", utc=True)
+        lat = np.full(ts.size, s.latitude)
+        lon = np.full(ts.size, s.longitude)
+        pos = pvlib.solarposition.get_solarposition(times, lat, lon)
+        cs = self.fallback.irradiance(lat, lon, times, pos)
+        cosz = np.clip(np.cos(np.radians(pos["apparent_zenith"].to_numpy())), 0.0, None)
+
+        def mean(x):
+            return np.bincount(rep, weights=np.nan_to_num(np.asarray(x, dtype=float)), minlength=len(t0)) / n_sub
+
+        c_ghi, c_dni, c_beam = mean(cs["ghi"]), mean(cs["dni"]), mean(np.asarray(cs["dni"]) * cosz)
+        ghi, dni, dhi = self._scenario_series(s)
+        total = float(np.sum(ghi * length))
+        night = float(np.sum((ghi * length)[c_ghi < 1.0]))
+        if total > 0 and night > NIGHT_ENERGY_MAX_FRACTION * total:
+            raise InputError(f"{s.label}: {100 * night / total:.0f} % of the forecast's irradiance falls while the sun "
+                             "is down; the times are probably not what they claim (local time marked as UTC, or "
+                             "period start taken for period end)", source=self.data.source, field="period_end")
+        mid = 0.5 * (t0 + t1)
+        day = c_ghi >= CLEAR_MIN_W_M2
+        k_t, k = _index_series(mid, ghi, c_ghi, day)
+        if dni is not None:
+            kb_t, kb = _index_series(mid, dni, c_dni, day)
+        else:  # the beam on the horizontal, against the clear sky's
+            kb_t, kb = _index_series(mid, np.clip(ghi - dhi, 0.0, None), c_beam, day)
+        lo, hi = _merge_intervals(t0, t1)
+        met_t = _epoch_s(s.met_time)
+        u = v = temp = prof = None
+        if s.has_wind:
+            frm = np.radians(s.wind_direction)
+            u, v = -s.wind_speed * np.sin(frm), -s.wind_speed * np.cos(frm)  # the air's velocity, east and north
+        if s.has_temperature:
+            temp = s.temp_air
+            prof = _diurnal_profile(met_t, temp)
+        return _SiteSeries(s.latitude, s.longitude, k_t, k, kb_t, kb, lo, hi, met_t, u, v, temp, prof)
+
+    # ------------------------------------------------------------ evaluation helpers
+    def _space(self, lat, lon):
+        """Unique places, the inverse map, site weights and the forecast's spatial weight."""
+        pts = np.stack([lat, lon], axis=1)
+        uniq, inv = np.unique(pts, axis=0, return_inverse=True)
+        inv = inv.ravel()
+        d = haversine_km(uniq[:, :1], uniq[:, 1:2], self._lat[None, :], self._lon[None, :])
+        lam = _site_weights(d)
+        if self.max_distance_km is None:
+            ws = np.ones(len(uniq))
+        else:
+            ws = _smoothstep(1.0 - (d.min(axis=1) - self.max_distance_km) / self.distance_blend_km)
+        return inv, lam, ws
+
+    def _time_weight(self, site: _SiteSeries, t: np.ndarray) -> np.ndarray:
+        return _smoothstep(1.0 - _distance_to_intervals(t, site.cov_lo, site.cov_hi) / self.blend_s)
+
+    def _mix(self, lat, lon, times, per_site, outside):
+        """``ws * sum_i lam_i (w_i f_i + (1 - w_i) outside_i) + (1 - ws) outside`` pointwise,
+        with ``per_site(site, t) -> f`` and ``outside`` an array or ``outside(i, lam) -> array``."""
+        lat = np.broadcast_to(np.asarray(lat, dtype=float), (len(times),))
+        lon = np.broadcast_to(np.asarray(lon, dtype=float), (len(times),))
+        t = _epoch_s(times)
+        inv, lam_u, ws_u = self._space(lat, lon)
+        lam, ws = lam_u[inv], ws_u[inv]
+        base = outside if not callable(outside) else None
+        acc = np.zeros(len(t))
+        far = np.zeros(len(t)) if base is None else None
+        for i, site in enumerate(self._sites):
+            sel = np.nonzero(lam[:, i] > 0)[0]
+            if sel.size == 0:
+                continue
+            tt = t[sel]
+            w = self._time_weight(site, tt)
+            o = base[sel] if base is not None else outside(i, tt)
+            acc[sel] += lam[sel, i] * (w * per_site(site, tt) + (1.0 - w) * o)
+            if far is not None:
+                far[sel] += lam[sel, i] * o
+        fb = base if base is not None else far
+        return ws * acc + (1.0 - ws) * fb
+
+    # ------------------------------------------------------------ the Weather protocol
+    def clear_sky_index(self, latitude, longitude, times) -> tuple[np.ndarray, np.ndarray]:
+        """The global and beam clear-sky indices (K, K_b) the forecast gives, pointwise."""
+        n = len(times)
+        one = np.ones(n)
+        k = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.k_t, s.k), one)
+        kb = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.kb_t, s.kb), one)
+        return k, kb
+
+    def irradiance(self, latitude, longitude, times, solar_position):
+        n = len(times)
+        lat = np.broadcast_to(np.asarray(latitude, dtype=float), (n,))
+        lon = np.broadcast_to(np.asarray(longitude, dtype=float), (n,))
+        cs = self.fallback.irradiance(lat, lon, times, solar_position)
+        ghi_c = np.nan_to_num(np.asarray(cs["ghi"], dtype=float))
+        dni_c = np.nan_to_num(np.asarray(cs["dni"], dtype=float))
+        k, kb = self.clear_sky_index(lat, lon, times)
+        cosz = np.clip(np.cos(np.radians(solar_position["apparent_zenith"].to_numpy())), 0.0, None)
+        ghi = k * ghi_c
+        dni = kb * dni_c
+        beam = dni * cosz
+        over = beam > ghi
+        dni = np.where(over, np.where(cosz > 0, ghi / np.where(cosz > 0, cosz, 1.0), 0.0), dni)
+        dhi = np.clip(ghi - dni * cosz, 0.0, None)
+        return {"ghi": ghi, "dni": dni, "dhi": dhi}
+
+    def wind(self, latitude, longitude, times):
+        if not self.has_wind:
+            return self.fallback.wind(latitude, longitude, times)
+        n = len(times)
+        fw = self.fallback.wind(latitude, longitude, times)
+        if fw is None:
+            fu = fv = np.zeros(n)
+        else:
+            sp, fr = (np.asarray(a, dtype=float) for a in fw)
+            fu, fv = -sp * np.sin(np.radians(fr)), -sp * np.cos(np.radians(fr))
+        u = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.met_t, s.u), fu)
+        v = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.met_t, s.v), fv)
+        speed = np.hypot(u, v)
+        frm = np.degrees(np.arctan2(-u, -v)) % 360.0
+        return speed, frm
+
+    def air_temperature(self, latitude, longitude, times):
+        if not self.has_temperature:
+            return self.fallback.air_temperature(latitude, longitude, times)
+        ft = self.fallback.air_temperature(latitude, longitude, times)
+        if ft is not None:
+            outside = np.asarray(ft, dtype=float)
+        else:
+            def outside(i, t):
+                return _profile_at(self._sites[i].temp_profile, t)
+        return self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.met_t, s.temp), outside)
+
+    def __repr__(self) -> str:
+        return f"ForecastWeather({self.name!r})"
+
+
+# ----------------------------------------------------------------------------- reading
+def _source_name(obj) -> str:
+    return str(obj) if isinstance(obj, (str, Path)) else "forecast"
+
+
+def detect_format(obj) -> str:
+    """'solcast', 'solcast-csv', 'open-meteo' or 'unknown', from a parsed JSON object or CSV text."""
+    if isinstance(obj, str):
+        head = next((ln for ln in obj.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
+        from .iotools.solcast import looks_like_solcast_csv
+
+        return "solcast-csv" if looks_like_solcast_csv(head) else "unknown"
+    if isinstance(obj, dict):
+        if "sites" in obj or "forecasts" in obj or "estimated_actuals" in obj:
+            return "solcast"
+        if "hourly" in obj or "minutely_15" in obj or ("error" in obj and "reason" in obj):
+            return "open-meteo"
+        return "unknown"
+    if isinstance(obj, list) and obj and all(isinstance(x, dict) for x in obj):
+        if all("hourly" in x or "minutely_15" in x or ("error" in x and "reason" in x) for x in obj):
+            return "open-meteo"
+        if all("period_end" in x for x in obj):
+            return "solcast"
+    return "unknown"
+
+
+def _load(source) -> tuple[Any, str]:
+    """The parsed content (JSON object or CSV text) and a name for messages."""
+    if isinstance(source, bytes):
+        source = source.decode("utf-8", errors="replace")
+    if isinstance(source, str) and (source.lstrip()[:1] in ("{", "[") or "\n" in source):
+        text, name = source, "forecast"
+    elif isinstance(source, (str, Path)):
+        path = Path(source)
+        name = str(path)
+        try:
+            text = path.read_text(encoding="utf-8-sig")
+        except FileNotFoundError:
+            raise InputError("no such file", source=name) from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"cannot read the file: {exc}", source=name) from None
+    else:
+        return source, "forecast"
+    stripped = text.lstrip()
+    if stripped[:1] in ("{", "["):
+        try:
+            return json.loads(stripped), name
+        except json.JSONDecodeError as exc:
+            raise InputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}", source=name) from None
+    return text, name
+
+
+def load_forecast_data(source, *, latitude: float | None = None, longitude: float | None = None,
+                       source_name: str | None = None) -> ForecastData:
+    """Parse a forecast into :class:`ForecastData`, detecting the format from the content.
+
+    ``source`` is a file path, JSON or CSV text, an already-parsed JSON object (dict or
+    list, as an HTTP request body), or ForecastData. ``latitude``/``longitude`` place a
+    single-site Solcast response, which carries no location of its own.
+    """
+    if isinstance(source, ForecastData):
+        return source
+    obj, name = _load(source)
+    name = source_name or name
+    fmt = detect_format(obj)
+    if fmt == "solcast":
+        from .iotools.solcast import parse_solcast
+
+        return parse_solcast(obj, source=name, latitude=latitude, longitude=longitude)
+    if fmt == "solcast-csv":
+        from .iotools.solcast import parse_solcast_csv
+
+        return parse_solcast_csv(obj, source=name, latitude=latitude, longitude=longitude)
+    if fmt == "open-meteo":
+        from .iotools.openmeteo import parse_openmeteo
+
+        return parse_openmeteo(obj, source=name)
+    what = type(obj).__name__
+    if isinstance(obj, dict):
+        what = "a JSON object with keys " + ", ".join(repr(k) for k in list(obj)[:8])
+    elif isinstance(obj, str):
+        what = "text that is neither JSON nor a CSV with a period_end column"
+    raise InputError(f"unknown forecast format ({what}); expected Solcast JSON ('forecasts', 'estimated_actuals' "
+                     "or 'sites'), Solcast CSV (period_end, period, ghi, ...) or Open-Meteo JSON ('hourly' or "
+                     "'minutely_15', or a list of such responses)", source=name)
+
+
+def read_forecast(source, *, latitude: float | None = None, longitude: float | None = None,
+                  fallback: Weather | None = None, source_name: str | None = None, **options) -> ForecastWeather:
+    """A forecast file or object as weather: :func:`load_forecast_data` then
+    :class:`ForecastWeather` (``options``: its keyword arguments)."""
+    if isinstance(source, ForecastWeather):
+        return source
+    data = load_forecast_data(source, latitude=latitude, longitude=longitude, source_name=source_name)
+    return ForecastWeather(data, fallback=fallback, **options)
+
+
+def _sites_from(seq: Sequence[ForecastSite], source: str, provider: str, **meta) -> ForecastData:
+    return ForecastData(tuple(seq), source=source, provider=provider, metadata=dict(meta))

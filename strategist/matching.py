@@ -1,0 +1,586 @@
+"""Coordinates to distance along the route: named places and streams of GPS fixes.
+
+Geometry
+--------
+Route vertices and query points are placed on the WGS84 ellipsoid in Earth-centred,
+Earth-fixed (ECEF) coordinates. The nearest point of the route to a query is its
+orthogonal projection onto the nearest *segment* (the chord between two vertices), not the
+nearest vertex; the offset is the horizontal part of the query-to-projection vector (the
+component along the local vertical, the chord's sag below the ellipsoid, is removed). For
+the short segments of a surveyed route (the 2017 BWSC file has up to 0.4 km) this is the
+geodesic distance to within millimetres; the along-route distance is the vertex's
+``distance_m`` plus the projection's fraction of the segment's length.
+
+The global search uses a KD-tree of the vertices: all segments that can hold the nearest
+point have a vertex within ``d_vertex + L_max / 2`` of the query. The tracker searches only
+a window of the route around its last position (a slice, vectorised), and goes global only
+to (re)acquire or to explain a rejection.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+import weakref
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "RouteIndex",
+    "RouteMatch",
+    "MatchedPlace",
+    "route_index",
+    "place_on_route",
+    "match_places",
+    "stops_from_places",
+    "TrackResult",
+    "RouteTracker",
+]
+
+# WGS84
+_A = 6378137.0
+_F = 1.0 / 298.257223563
+_E2 = _F * (2.0 - _F)
+
+
+def _ecef(lat_deg, lon_deg) -> np.ndarray:
+    """ECEF coordinates (m) of points on the ellipsoid surface, shape (..., 3)."""
+    la = np.radians(np.asarray(lat_deg, dtype=float))
+    lo = np.radians(np.asarray(lon_deg, dtype=float))
+    sl, cl = np.sin(la), np.cos(la)
+    n = _A / np.sqrt(1.0 - _E2 * sl * sl)
+    return np.stack([n * cl * np.cos(lo), n * cl * np.sin(lo), n * (1.0 - _E2) * sl], axis=-1)
+
+
+def _ecef_up(lat_deg: float, lon_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """ECEF position and local vertical (unit normal) of one surface point."""
+    la, lo = math.radians(lat_deg), math.radians(lon_deg)
+    sl, cl, so, co = math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
+    n = _A / math.sqrt(1.0 - _E2 * sl * sl)
+    return (np.array([n * cl * co, n * cl * so, n * (1.0 - _E2) * sl]),
+            np.array([cl * co, cl * so, sl]))
+
+
+@dataclass(frozen=True)
+class RouteMatch:
+    """Where a point lies relative to the route."""
+
+    distance_m: float
+    """Distance along the route of the nearest route point, m."""
+    offset_m: float
+    """Horizontal distance from the point to the route, m."""
+    segment: int
+    """Index ``i`` of the nearest segment (from vertex ``i`` to ``i + 1``)."""
+
+
+class RouteIndex:
+    """Precomputed geometry of a route for nearest-segment queries (see module doc)."""
+
+    def __init__(self, route):
+        from scipy.spatial import cKDTree
+
+        self.route = route
+        self.distance_m = np.asarray(route.distance_m, dtype=float)
+        p = _ecef(route.lat, route.lon)
+        self._p = p[:-1]
+        self._d = np.diff(p, axis=0)
+        l2 = np.einsum("ij,ij->i", self._d, self._d)
+        self._l2 = np.where(l2 > 0, l2, 1.0)
+        self._seg_len = np.diff(self.distance_m)
+        self.max_segment_m = float(np.sqrt(l2.max())) if len(l2) else 0.0
+        self._tree = cKDTree(p)
+        self.n_segments = len(self._seg_len)
+
+    @property
+    def length_m(self) -> float:
+        return float(self.distance_m[-1])
+
+    # -- core: project one query onto a contiguous range of segments
+    def _project(self, q: np.ndarray, up: np.ndarray, i0: int, i1: int):
+        """Offsets (m), along-route distances (m) for segments ``i0 .. i1 - 1``."""
+        w = q - self._p[i0:i1]
+        d = self._d[i0:i1]
+        t = np.einsum("ij,ij->i", w, d) / self._l2[i0:i1]
+        np.clip(t, 0.0, 1.0, out=t)
+        r = w - t[:, None] * d
+        rv = r @ up
+        h2 = np.einsum("ij,ij->i", r, r) - rv * rv
+        off = np.sqrt(np.maximum(h2, 0.0))
+        s = self.distance_m[i0:i1] + t * self._seg_len[i0:i1]
+        return off, s
+
+    def _project_idx(self, q: np.ndarray, up: np.ndarray, seg: np.ndarray):
+        w = q - self._p[seg]
+        d = self._d[seg]
+        t = np.clip(np.einsum("ij,ij->i", w, d) / self._l2[seg], 0.0, 1.0)
+        r = w - t[:, None] * d
+        rv = r @ up
+        off = np.sqrt(np.maximum(np.einsum("ij,ij->i", r, r) - rv * rv, 0.0))
+        return off, self.distance_m[seg] + t * self._seg_len[seg]
+
+    def _near_segments(self, q: np.ndarray, radius_m: float | None) -> np.ndarray:
+        """Indices of every segment that can hold a route point within ``radius_m`` of q
+        (``None``: every segment that can hold the nearest point), sorted."""
+        dv, _ = self._tree.query(q)
+        r = (dv if radius_m is None else max(radius_m, dv)) + 0.5 * self.max_segment_m + 1.0
+        verts = np.asarray(self._tree.query_ball_point(q, r), dtype=int)
+        seg = np.concatenate([verts - 1, verts])
+        return np.unique(seg[(seg >= 0) & (seg < self.n_segments)])
+
+    def nearest(self, lat: float, lon: float) -> RouteMatch:
+        """The nearest route point to one position (global search)."""
+        q, up = _ecef_up(float(lat), float(lon))
+        seg = self._near_segments(q, None)
+        off, s = self._project_idx(q, up, seg)
+        k = int(np.argmin(off))
+        return RouteMatch(float(s[k]), float(off[k]), int(seg[k]))
+
+    def passes(self, lat: float, lon: float, radius_m: float) -> list[RouteMatch]:
+        """The nearest point of every separate pass of the route within ``radius_m``.
+
+        A route that comes back near itself (a loop, an out-and-back spur) gives one
+        match per pass, sorted by offset; a plain route gives at most one.
+        """
+        q, up = _ecef_up(float(lat), float(lon))
+        return self._passes(q, up, radius_m)
+
+    def _passes(self, q, up, radius_m) -> list[RouteMatch]:
+        seg = self._near_segments(q, radius_m)
+        if seg.size == 0:
+            return []
+        off, s = self._project_idx(q, up, seg)
+        inside = off <= radius_m
+        seg, off, s = seg[inside], off[inside], s[inside]
+        if seg.size == 0:
+            return []
+        # Runs of consecutive segment indices are one pass.
+        breaks = np.nonzero(np.diff(seg) > 1)[0] + 1
+        out = []
+        for a, b in zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [len(seg)]])):
+            k = a + int(np.argmin(off[a:b]))
+            out.append(RouteMatch(float(s[k]), float(off[k]), int(seg[k])))
+        return sorted(out, key=lambda m: m.offset_m)
+
+    def window(self, lo_m: float, hi_m: float) -> tuple[int, int]:
+        """Segment index range covering distances ``lo_m .. hi_m``."""
+        i0 = max(0, int(np.searchsorted(self.distance_m, lo_m, side="right")) - 1)
+        i1 = min(self.n_segments, int(np.searchsorted(self.distance_m, hi_m, side="left")) + 1)
+        return i0, max(i1, i0 + 1)
+
+    def match_many(self, lat, lon) -> tuple[np.ndarray, np.ndarray]:
+        """Global nearest (distance_m, offset_m) of many positions (one query each)."""
+        lat = np.atleast_1d(np.asarray(lat, dtype=float))
+        lon = np.atleast_1d(np.asarray(lon, dtype=float))
+        s = np.empty(len(lat))
+        o = np.empty(len(lat))
+        for k, (a, b) in enumerate(zip(lat, lon)):
+            m = self.nearest(a, b)
+            s[k], o[k] = m.distance_m, m.offset_m
+        return s, o
+
+
+_INDEX_CACHE: dict[int, tuple[weakref.ref, RouteIndex]] = {}
+
+
+def route_index(route) -> RouteIndex:
+    """The (cached) :class:`RouteIndex` of a route; a RouteIndex is returned as is."""
+    if isinstance(route, RouteIndex):
+        return route
+    key = id(route)
+    hit = _INDEX_CACHE.get(key)
+    if hit is not None and hit[0]() is route:
+        return hit[1]
+    idx = RouteIndex(route)
+    try:
+        ref = weakref.ref(route, lambda _r, k=key: _INDEX_CACHE.pop(k, None))
+    except TypeError:  # not weak-referenceable: do not cache
+        return idx
+    _INDEX_CACHE[key] = (ref, idx)
+    return idx
+
+
+# ----------------------------------------------------------------------- named places
+def place_on_route(route, lat: float, lon: float, max_offset_m: float = 1000.0, *,
+                   name: str | None = None, after_m: float | None = None) -> tuple[float, float]:
+    """Distance along the route of a place, and how far the place is from the route.
+
+    Parameters
+    ----------
+    route : Route or RouteIndex
+    lat, lon : float
+        The place, degrees WGS84.
+    max_offset_m : float
+        Farther than this from the route is an error.
+    name : str, optional
+        The place's name, for the error message.
+    after_m : float, optional
+        Where the route passes the place more than once, prefer the nearest pass at or
+        beyond this distance (e.g. the previous place's).
+
+    Returns
+    -------
+    (distance_m, offset_m)
+
+    Raises
+    ------
+    InputError
+        The place is farther than ``max_offset_m`` from every part of the route.
+    """
+    idx = route_index(route)
+    if not (math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90 or abs(lon) > 180:
+        who = f"place {name!r}" if name else "place"
+        raise InputError(f"{who} has invalid coordinates ({lat}, {lon}): expected degrees, "
+                         "latitude in [-90, 90], longitude in [-180, 180]", field=name)
+    passes = idx.passes(lat, lon, max_offset_m)
+    if not passes:
+        m = idx.nearest(lat, lon)
+        who = f"place {name!r}" if name else f"position ({lat:.5f}, {lon:.5f})"
+        raise InputError(
+            f"{who} is {m.offset_m / 1000:.2f} km from the route (tolerance {max_offset_m / 1000:.2f} km); "
+            f"the nearest route point is at km {m.distance_m / 1000:.1f}. "
+            "Check the coordinates (lat, lon order, sign) or raise the tolerance.", field=name)
+    best = passes[0]
+    if after_m is not None and len(passes) > 1:
+        later = [p for p in passes if p.distance_m >= after_m]
+        if later:
+            best = min(later, key=lambda p: p.offset_m)
+    return best.distance_m, best.offset_m
+
+
+@dataclass(frozen=True)
+class MatchedPlace:
+    name: str
+    lat: float
+    lon: float
+    distance_m: float
+    offset_m: float
+    role: str
+    """"start", "stop" or "finish"."""
+
+
+def _place_fields(p) -> tuple[str, float, float, int | None, str | None]:
+    if isinstance(p, dict):
+        return str(p["name"]), float(p["lat"]), float(p["lon"]), p.get("row"), p.get("source")
+    if isinstance(p, (tuple, list)):
+        name, lat, lon = p[:3]
+        return str(name), float(lat), float(lon), None, None
+    return str(p.name), float(p.lat), float(p.lon), getattr(p, "row", None), getattr(p, "source", None)
+
+
+def match_places(route, places: Iterable, *, max_offset_m: float = 1000.0,
+                 end_tolerance_m: float = 2000.0) -> list[MatchedPlace]:
+    """Put named places on the route, in route order.
+
+    ``places`` are :class:`~strategist.iotools.places.Place` records, mappings with
+    ``name, lat, lon`` or ``(name, lat, lon)`` tuples. A first place within
+    ``end_tolerance_m`` of the route's start is its ``"start"``; a last one within
+    ``end_tolerance_m`` of its end is the ``"finish"``; the others are ``"stop"``.
+    """
+    idx = route_index(route)
+    out: list[MatchedPlace] = []
+    prev = None
+    for p in places:
+        name, lat, lon, row, source = _place_fields(p)
+        try:
+            s, off = place_on_route(idx, lat, lon, max_offset_m, name=name, after_m=prev)
+        except InputError as exc:
+            raise InputError(exc.reason, source=source,
+                             field=f"row {row} ({name})" if row is not None else name) from None
+        out.append(MatchedPlace(name, lat, lon, s, off, "stop"))
+        prev = s
+    out.sort(key=lambda m: m.distance_m)
+    if out and out[0].distance_m <= end_tolerance_m:
+        out[0] = MatchedPlace(*[getattr(out[0], f) for f in ("name", "lat", "lon", "distance_m", "offset_m")], "start")
+    if out and idx.length_m - out[-1].distance_m <= end_tolerance_m and out[-1].role == "stop":
+        out[-1] = MatchedPlace(*[getattr(out[-1], f) for f in ("name", "lat", "lon", "distance_m", "offset_m")], "finish")
+    return out
+
+
+def stops_from_places(route, places: Iterable, *, max_offset_m: float = 1000.0, duration_min: float = 30.0,
+                      end_tolerance_m: float = 2000.0) -> list:
+    """Control stops (:class:`~strategist.config.ControlStop`, km along the route) from places.
+
+    A place at the route's end (within ``end_tolerance_m``, e.g. Adelaide) is the finish,
+    and one at its start the start: neither is a stop. Stops are returned in route order.
+
+    Raises
+    ------
+    InputError
+        A place lies farther than ``max_offset_m`` from the route (the message names it).
+    """
+    from .config import ControlStop
+
+    matched = match_places(route, places, max_offset_m=max_offset_m, end_tolerance_m=end_tolerance_m)
+    return [ControlStop(name=m.name, km=m.distance_m / 1000.0, duration_min=duration_min, lat=m.lat, lon=m.lon)
+            for m in matched if m.role == "stop"]
+
+
+# ------------------------------------------------------------------------ GPS tracking
+@dataclass(frozen=True)
+class TrackResult:
+    """What the tracker made of one GPS fix."""
+
+    time_s: float
+    distance_m: float
+    """The car's estimated distance along the route after this fix (NaN before the
+    first accepted fix). For a rejected fix: the estimate from earlier fixes."""
+    offset_m: float
+    """Horizontal distance of the fix from the route, m (NaN if unknown)."""
+    raw_distance_m: float
+    """Distance along the route of the fix's own nearest route point (NaN if none)."""
+    speed_ms: float
+    """Estimated speed along the route, m/s."""
+    accepted: bool
+    code: str
+    """"ok", "acquired", "off_route", "jump", "time", "invalid"."""
+    reason: str
+    """Why a fix was rejected ("" when accepted)."""
+
+
+def _as_seconds(t) -> float:
+    if isinstance(t, dt.datetime):
+        if t.tzinfo is None:
+            t = t.replace(tzinfo=dt.timezone.utc)
+        return t.timestamp()
+    if isinstance(t, np.datetime64):
+        return float((t - np.datetime64(0, "s")) / np.timedelta64(1, "s"))
+    return float(t)
+
+
+class RouteTracker:
+    """Map a stream of GPS fixes to distance along the route.
+
+    A constant-velocity Kalman filter on (distance, speed) along the route, fed with each
+    accepted fix's nearest route point (and the GPS speed when given). Per fix:
+
+    1. Search a window of the route around the predicted position: from
+       ``window_back_m`` behind the last estimate to ``max_speed_ms * dt`` plus the same
+       margin ahead. Where the window holds several passes of the route near the fix, the
+       one nearest the prediction wins over ones at most ``noise_m`` farther from the fix.
+    2. Reject the fix if it is farther than ``max_offset_m`` from the route (``off_route``),
+       or if its route position implies more than ``max_speed_ms`` forwards, or going back
+       beyond the noise, since the last accepted fix (``jump``). The route is then searched
+       globally to say which it is.
+    3. ``reacquire_after`` consecutive ``jump`` fixes that agree with each other (the car
+       really is elsewhere: a tow, a wrong first fix) restart the filter there.
+
+    The reported distance never goes backwards by more than ``noise_m``: it is the filtered
+    distance, floored at the highest distance reported so far minus ``noise_m``. Parked, the
+    fixes jitter around one spot; the filter averages them (speed near 0, from the GPS speed
+    or from the fixes themselves) so the estimate neither creeps forwards nor backwards.
+
+    Parameters
+    ----------
+    route : Route or RouteIndex
+    noise_m : float
+        Typical GPS position error (one standard deviation), m.
+    max_offset_m : float
+        Fixes farther than this from the route are rejected.
+    max_speed_ms : float
+        Fastest plausible progress along the route, m/s.
+    accel_sigma : float
+        Standard deviation of the car's acceleration, m/s^2 (the filter's process noise).
+    speed_sigma : float
+        Standard deviation of the GPS speed, m/s.
+    initial_distance_m : float, optional
+        A hint for the first acquisition where the route passes the first fix twice.
+    """
+
+    def __init__(self, route, *, noise_m: float = 10.0, max_offset_m: float = 100.0, max_speed_ms: float = 45.0,
+                 accel_sigma: float = 0.5, speed_sigma: float = 0.5, window_back_m: float | None = None,
+                 reacquire_after: int = 5, initial_distance_m: float | None = None):
+        if noise_m <= 0 or max_offset_m <= 0 or max_speed_ms <= 0:
+            raise InputError("noise_m, max_offset_m and max_speed_ms must be positive", field="RouteTracker")
+        self.index = route_index(route)
+        self.noise_m = float(noise_m)
+        self.max_offset_m = float(max_offset_m)
+        self.max_speed_ms = float(max_speed_ms)
+        self.accel_sigma = float(accel_sigma)
+        self.speed_sigma = float(speed_sigma)
+        self.window_back_m = float(window_back_m if window_back_m is not None
+                                   else max(200.0, 2.0 * max_offset_m + 3.0 * noise_m))
+        self.slack_m = 3.0 * self.noise_m + 30.0
+        self.reacquire_after = int(reacquire_after)
+        self._hint = initial_distance_m
+        self.reset()
+
+    # ---------------------------------------------------------------- state
+    def reset(self, distance_m: float | None = None) -> None:
+        """Forget the track (the next fix acquires globally, near ``distance_m`` if given)."""
+        self._acquired = False
+        self._t = math.nan
+        self._s = math.nan
+        self._v = 0.0
+        self._p = (0.0, 0.0, 0.0)  # P11, P12, P22
+        self._out = math.nan
+        self._high = -math.inf
+        self._pending: list[tuple[float, float]] = []
+        if distance_m is not None:
+            self._hint = float(distance_m)
+
+    @property
+    def acquired(self) -> bool:
+        return self._acquired
+
+    @property
+    def distance_m(self) -> float:
+        return self._out
+
+    @property
+    def speed_ms(self) -> float:
+        return self._v if self._acquired else math.nan
+
+    # ---------------------------------------------------------------- filter
+    def _start(self, t: float, s: float, speed: float | None) -> None:
+        self._acquired = True
+        self._t, self._s = t, s
+        self._v = min(max(speed, 0.0), self.max_speed_ms) if speed is not None else 0.0
+        sv2 = self.speed_sigma ** 2 if speed is not None else 10.0 ** 2
+        self._p = (self.noise_m ** 2, 0.0, sv2)
+        self._pending = []
+        self._high = -math.inf
+        self._emit(s)
+
+    def _emit(self, s: float) -> None:
+        out = max(s, self._high - self.noise_m)
+        out = min(max(out, 0.0), self.index.length_m)
+        self._out = out
+        self._high = max(self._high, out)
+
+    def _predict(self, dtime: float) -> tuple[float, float, tuple[float, float, float]]:
+        p11, p12, p22 = self._p
+        q = self.accel_sigma ** 2
+        s = self._s + self._v * dtime
+        p11 = p11 + 2 * dtime * p12 + dtime * dtime * p22 + q * dtime ** 3 / 3.0
+        p12 = p12 + dtime * p22 + q * dtime ** 2 / 2.0
+        p22 = p22 + q * dtime
+        return s, self._v, (p11, p12, p22)
+
+    def _update(self, t: float, s_meas: float, speed: float | None) -> None:
+        dtime = t - self._t
+        s, v, (p11, p12, p22) = self._predict(dtime)
+        # position measurement
+        r = self.noise_m ** 2
+        k1, k2 = p11 / (p11 + r), p12 / (p11 + r)
+        y = s_meas - s
+        s, v = s + k1 * y, v + k2 * y
+        p11, p12, p22 = (1 - k1) * p11, (1 - k1) * p12, p22 - k2 * p12
+        if speed is not None:
+            rv = self.speed_sigma ** 2
+            k1, k2 = p12 / (p22 + rv), p22 / (p22 + rv)
+            y = speed - v
+            s, v = s + k1 * y, v + k2 * y
+            p11, p12, p22 = p11 - k1 * p12, p12 - k1 * p22, (1 - k2) * p22
+        self._t, self._s = t, s
+        self._v = min(max(v, -self.noise_m), self.max_speed_ms)
+        self._p = (p11, p12, p22)
+        self._emit(s)
+
+    # ---------------------------------------------------------------- per fix
+    def _result(self, t, off, raw, accepted, code, reason) -> TrackResult:
+        return TrackResult(t, self._out, off, raw, self.speed_ms, accepted, code, reason)
+
+    def update(self, time, lat: float, lon: float, speed_ms: float | None = None) -> TrackResult:
+        """Feed one GPS fix (time: seconds, datetime or datetime64; degrees; m/s or None)."""
+        t = _as_seconds(time)
+        lat, lon = float(lat), float(lon)
+        if speed_ms is not None:
+            speed_ms = float(speed_ms)
+            if not math.isfinite(speed_ms) or speed_ms < 0:
+                speed_ms = None
+        if not (math.isfinite(t) and math.isfinite(lat) and math.isfinite(lon)) or abs(lat) > 90 or abs(lon) > 180:
+            return self._result(t, math.nan, math.nan, False, "invalid",
+                                f"invalid fix (time {t}, lat {lat}, lon {lon})")
+        q, up = _ecef_up(lat, lon)
+        if not self._acquired:
+            return self._acquire(t, q, up, speed_ms)
+        dtime = t - self._t
+        if dtime <= 0:
+            return self._result(t, math.nan, math.nan, False, "time",
+                                f"time {t:.3f} s is not after the last accepted fix ({self._t:.3f} s)")
+        s_pred = self._s + self._v * dtime
+        reach = self.max_speed_ms * dtime
+        lo = self._s - self.window_back_m
+        hi = self._s + reach + self.window_back_m
+        i0, i1 = self.index.window(lo, hi)
+        off, s = self.index._project(q, up, i0, i1)
+        best = self._choose(off, s, s_pred)
+        if best is not None:
+            o, sm = best
+            back = self.slack_m
+            if -back <= sm - self._s <= reach + self.slack_m:
+                self._pending = []
+                self._update(t, sm, speed_ms)
+                return self._result(t, o, sm, True, "ok", "")
+        # Not in the window, or an implausible jump: look at the whole route to say which.
+        passes = self.index._passes(q, up, self.max_offset_m)
+        if not passes:
+            m = self.index._project_idx(q, up, self.index._near_segments(q, None))
+            k = int(np.argmin(m[0]))
+            o, sm = float(m[0][k]), float(m[1][k])
+            return self._result(t, o, sm, False, "off_route",
+                                f"off route: {o:.0f} m from the route (tolerance {self.max_offset_m:.0f} m)")
+        cand = min(passes, key=lambda p: abs(p.distance_m - s_pred))
+        jump = cand.distance_m - self._s
+        if self._pending and self._consistent(self._pending[-1], (t, cand.distance_m)):
+            self._pending.append((t, cand.distance_m))
+        else:
+            self._pending = [(t, cand.distance_m)]
+        if len(self._pending) >= self.reacquire_after:
+            (t0, s0), (t1, s1) = self._pending[0], self._pending[-1]
+            v = (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+            self._start(t, cand.distance_m, speed_ms if speed_ms is not None else max(v, 0.0))
+            return self._result(t, cand.offset_m, cand.distance_m, True, "acquired",
+                                f"re-acquired at km {cand.distance_m / 1000:.3f} after {self.reacquire_after} "
+                                "consistent fixes away from the track")
+        what = "forwards" if jump > 0 else "backwards"
+        return self._result(t, cand.offset_m, cand.distance_m, False, "jump",
+                            f"implausible jump: {abs(jump):.0f} m {what} along the route in {dtime:.1f} s "
+                            f"(allowed: {reach + self.slack_m:.0f} m forwards, {self.slack_m:.0f} m back)")
+
+    def _choose(self, off: np.ndarray, s: np.ndarray, s_pred: float):
+        inside = off <= self.max_offset_m
+        if not inside.any():
+            return None
+        idx = np.nonzero(inside)[0]
+        breaks = np.nonzero(np.diff(idx) > 1)[0]
+        if breaks.size == 0:  # one pass (the usual case)
+            k = idx[int(np.argmin(off[idx]))]
+            return float(off[k]), float(s[k])
+        runs = np.split(idx, breaks + 1)
+        mins = [r[int(np.argmin(off[r]))] for r in runs]
+        best = min(float(off[k]) for k in mins)
+        near = [k for k in mins if off[k] <= best + self.noise_m]
+        k = min(near, key=lambda k: abs(float(s[k]) - s_pred))
+        return float(off[k]), float(s[k])
+
+    def _consistent(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        (ta, sa), (tb, sb) = a, b
+        return tb > ta and -self.slack_m <= sb - sa <= self.max_speed_ms * (tb - ta) + self.slack_m
+
+    def _acquire(self, t, q, up, speed) -> TrackResult:
+        passes = self.index._passes(q, up, self.max_offset_m)
+        if not passes:
+            m = self.index._project_idx(q, up, self.index._near_segments(q, None))
+            k = int(np.argmin(m[0]))
+            o, sm = float(m[0][k]), float(m[1][k])
+            return self._result(t, o, sm, False, "off_route",
+                                f"off route: {o:.0f} m from the route (tolerance {self.max_offset_m:.0f} m); "
+                                "not acquired yet")
+        best = passes[0]
+        if self._hint is not None and len(passes) > 1:
+            best = min(passes, key=lambda p: abs(p.distance_m - self._hint))
+        self._start(t, best.distance_m, speed)
+        return self._result(t, best.offset_m, best.distance_m, True, "acquired",
+                            f"acquired at km {best.distance_m / 1000:.3f}")
+
+    def track(self, times: Sequence, lats: Sequence[float], lons: Sequence[float],
+              speeds: Sequence[float] | None = None) -> list[TrackResult]:
+        """Feed many fixes in order; one result each."""
+        if speeds is None:
+            return [self.update(t, a, b) for t, a, b in zip(times, lats, lons)]
+        return [self.update(t, a, b, v) for t, a, b, v in zip(times, lats, lons, speeds)]
