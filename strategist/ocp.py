@@ -65,11 +65,15 @@ BATTERY_SWITCH_W = 50.0  # width of the smooth R_dis / R_chg switch
 
 @dataclass(frozen=True)
 class InitialState:
-    """Where the plan starts: a node of the grid, its race clock and SoC.
+    """Where a plan starts: the car's race clock and SoC at a place on the grid.
 
-    ``speed_ms`` None leaves the first node's speed free (a rolling start at the planned
-    speed, as the paper's segment-average speeds); ``from_rest`` charges the kinetic energy
-    of that speed to the battery (a standing start).
+    ``node`` is the grid node at or behind the car; ``distance_m`` (None: at the node)
+    puts the car part way along segment ``node``, which then starts there. ``speed_ms``
+    None leaves the first speed free (a rolling start at the planned speed, as the
+    paper's segment-average speeds); ``from_rest`` charges the kinetic energy of that
+    speed to the battery (a standing start: the race start, or leaving a stop or camp).
+    ``stop_done`` says the control stop at ``node`` (if any) is already accounted for:
+    the clock and SoC given are those at its departure.
     """
 
     clock_s: float = 0.0
@@ -77,6 +81,24 @@ class InitialState:
     speed_ms: float | None = None
     node: int = 0
     from_rest: bool = True
+    distance_m: float | None = None
+    stop_done: bool = False
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The numbers a solve feeds the NLP besides the initial state (its parameters)."""
+
+    k0: int
+    h: np.ndarray
+    slope: np.ndarray
+    dur: np.ndarray
+    """Control-stop time at nodes 0..N-1, s (0 where served or absent)."""
+    start_mask: np.ndarray
+    """1 at the node where a standing start draws the kinetic energy."""
+    stop_active: np.ndarray
+    """Per control stop: 1 if its charge and time are still ahead."""
+    camp_step: float
 
 
 @dataclass(frozen=True)
@@ -230,6 +252,10 @@ def _table_function(tables: EnvironmentTables) -> ca.Function:
 class RaceOCP:
     """The race NLP for one grid and one set of tables (rebuild when either changes).
 
+    The grid always spans the whole race; a re-plan from the car's current state fixes
+    the nodes behind it and frees their constraints (IPOPT removes fixed variables), so
+    one NLP serves every re-plan of the shrinking horizon, warm-started from the last.
+
     Parameters
     ----------
     grid : PlanningGrid
@@ -256,9 +282,34 @@ class RaceOCP:
         for i, name in enumerate(("ap", "am", "fd")):
             self._ix[name] = stage[:n] + NX + i
         self._spline_np = BSpline(tables.spline_knots, tables.spline_coeffs, DEGREE, extrapolate=False)
+        # Control stops the NLP charges at (a stop at the finish node has no segment).
         self._stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k < n]
         self._build()
         self.build_time_s = time.perf_counter() - t_build
+
+    # ------------------------------------------------------------------ per-solve numbers
+    def setup(self, initial: InitialState, camp_step: float = 1.0) -> Setup:
+        g, n, k0 = self.grid, self.n, initial.node
+        if not 0 <= k0 < n:
+            raise ValueError(f"start node {k0} outside the grid (0..{n - 1})")
+        h = g.seg_length_m.copy()
+        if initial.distance_m is not None:
+            ahead = g.node_m[k0 + 1] - initial.distance_m
+            if not 0.0 < ahead <= h[k0] + 1e-6:
+                raise ValueError(f"distance {initial.distance_m:.0f} m is not inside segment {k0}")
+            h[k0] = ahead
+        dur = g.stop_duration_at_node_s[:-1].copy()
+        dur[:k0] = 0.0
+        if initial.stop_done:
+            dur[k0] = 0.0
+        start = np.zeros(n)
+        start[k0] = 1.0 if initial.from_rest else 0.0
+        active = np.array([1.0 if (k > k0 or (k == k0 and not initial.stop_done)) else 0.0 for _, k in self._stops])
+        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step))
+
+    def parameters(self, setup: Setup) -> np.ndarray:
+        return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
+                               [setup.camp_step]])
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
     def _table_args(self, t_dep_s, t_arr_next_s, lib):
@@ -270,62 +321,58 @@ class RaceOCP:
             return ca.DM(rows).T + clamp(t_dep_s), ca.DM(rows).T + clamp(t_arr_next_s)
         return rows + np.clip(t_dep_s, lo, hi), rows + np.clip(t_arr_next_s, lo, hi)
 
-    def _stop_jumps(self, t_arr_s, e_scaled, from_rest, lib):
-        """SoC added at each node: control-stop charge (eq. 32-33) less the stop-and-go
-        kinetic loss, and the standing start's kinetic energy. Returns (jump per node
-        0..N-1, stored energy per stop)."""
-        veh, tab, g = self.vehicle, self.tables, self.grid
+    def _stop_jumps(self, t_arr_s, e_scaled, dur, start_mask, stop_active, lib):
+        """SoC added at each node 0..N-1: the control-stop charge (eq. 32-33) less the
+        stop-and-go kinetic loss, minus a standing start's kinetic energy. Returns
+        (jump per node, stored energy per stop, J)."""
+        veh, tab = self.vehicle, self.tables
         e_pack, m = veh.battery.energy_j, veh.body.mass_kg
         kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
         io = {name: i for i, name in enumerate(tab.outputs)}
         lo, hi = tab.clock_knots_s[0], tab.clock_knots_s[-1]
-        if self._stops:
-            j_idx = [j for j, _ in self._stops]
-            k_idx = [k for _, k in self._stops]
-            rows = np.array([tab.stop_row(j) for j in j_idx], dtype=float) * tab.span_s
-            dur = np.array([g.stop_duration_s[j] for j in j_idx])
-            if lib is ca:
-                ta = ca.horzcat(*[t_arr_s[k] for k in k_idx])
-                clamp = lambda x: ca.fmin(ca.fmax(x, lo), hi)  # noqa: E731
-                z = self._table.map(2 * len(k_idx))(ca.horzcat(ca.DM(rows).T + clamp(ta), ca.DM(rows + dur).T + clamp(ta)))
-                z0, z1 = z[:, : len(k_idx)], z[:, len(k_idx):]
-                ek = ca.horzcat(*[e_scaled[k] for k in k_idx])
-                solar = (z1[io["solar"], :] - z0[io["solar"], :]) / ca.DM(np.maximum(dur, 1.0)).T
-                stored = -_battery(-solar, veh, ca) * ca.DM(dur).T + z1[io["night"], :] - z0[io["night"], :]
-                gain = stored - m * E_SCALE * ek * kin_loss
-                select = np.zeros((len(k_idx), self.n))
-                select[np.arange(len(k_idx)), k_idx] = 1.0
-                jump = ca.mtimes(gain / e_pack, ca.DM(select))
-            else:
-                ta = np.asarray(t_arr_s)[k_idx]
-                z0 = self._spline_np(rows + np.clip(ta, lo, hi))
-                z1 = self._spline_np(rows + dur + np.clip(ta, lo, hi))
-                solar = (z1[:, io["solar"]] - z0[:, io["solar"]]) / np.maximum(dur, 1.0)
-                stored = -_battery(-solar, veh, np) * dur + z1[:, io["night"]] - z0[:, io["night"]]
-                gain = stored - m * E_SCALE * np.asarray(e_scaled)[k_idx] * kin_loss
-                jump = np.zeros(self.n)
-                jump[k_idx] = gain / e_pack
-        else:
-            stored = np.zeros(0)
-            jump = ca.MX(1, self.n) if lib is ca else np.zeros(self.n)
-        start = from_rest * m * E_SCALE * e_scaled[0] / veh.motor.efficiency / e_pack
+        start = m * E_SCALE * e_scaled[: self.n] / veh.motor.efficiency / e_pack
         if lib is ca:
-            first = np.zeros((1, self.n))
-            first[0, 0] = 1.0
-            jump = jump - start * ca.DM(first)
+            clamp = lambda x: ca.fmin(ca.fmax(x, lo), hi)  # noqa: E731
+            jump = -start_mask * start
+            stored = ca.MX(1, 0)
         else:
-            jump = jump.copy()
-            jump[0] -= start
+            clamp = lambda x: np.clip(x, lo, hi)  # noqa: E731
+            jump = -np.asarray(start_mask) * np.asarray(start)
+            stored = np.zeros(0)
+        if not self._stops:
+            return jump, stored
+        j_idx = [j for j, _ in self._stops]
+        k_idx = [k for _, k in self._stops]
+        rows = np.array([tab.stop_row(j) for j in j_idx], dtype=float) * tab.span_s
+        if lib is ca:
+            cat = lambda items: ca.horzcat(*items)  # noqa: E731
+            ta, d, ek = cat([t_arr_s[k] for k in k_idx]), cat([dur[k] for k in k_idx]), cat([e_scaled[k] for k in k_idx])
+            z = self._table.map(2 * len(k_idx))(ca.horzcat(ca.DM(rows).T + clamp(ta), ca.DM(rows).T + clamp(ta + d)))
+            z0, z1 = z[:, : len(k_idx)], z[:, len(k_idx):]
+            solar = (z1[io["solar"], :] - z0[io["solar"], :]) / ca.fmax(d, 1.0)
+            stored = -_battery(-solar, veh, ca) * d + z1[io["night"], :] - z0[io["night"], :]
+            gain = stop_active.T * (stored - m * E_SCALE * ek * kin_loss)
+            select = np.zeros((len(k_idx), self.n))
+            select[np.arange(len(k_idx)), k_idx] = 1.0
+            return jump + ca.mtimes(gain / e_pack, ca.DM(select)), stored
+        ta, d, ek = (np.asarray(a)[k_idx] for a in (t_arr_s, dur, e_scaled))
+        z0, z1 = self._spline_np(rows + clamp(ta)), self._spline_np(rows + clamp(ta + d))
+        solar = (z1[:, io["solar"]] - z0[:, io["solar"]]) / np.maximum(d, 1.0)
+        stored = -_battery(-solar, veh, np) * d + z1[:, io["night"]] - z0[:, io["night"]]
+        gain = np.asarray(stop_active) * (stored - m * E_SCALE * ek * kin_loss)
+        jump = jump.copy()
+        jump[k_idx] += gain / e_pack
         return jump, stored
 
     # ------------------------------------------------------------------ NLP
     def _build(self):
         n, veh, grid, s, tab = self.n, self.vehicle, self.grid, self.settings, self.tables
+        n_stop = len(self._stops)
         m_out = len(tab.outputs)
         # The per-segment function, in SX: its derivatives are generated once.
         xk, xk1 = ca.SX.sym("xk", NX), ca.SX.sym("xk1", NX)
         uk = ca.SX.sym("uk", NU)
-        pk = ca.SX.sym("pk", 5)  # h, slope, slope spread, stop duration at node k, SoC jump at node k
+        pk = ca.SX.sym("pk", 5)  # h, slope, slope spread, stop time at node k, SoC jump at node k
         y0, y1 = ca.SX.sym("y0", m_out), ca.SX.sym("y1", m_out)
         camp = ca.SX.sym("camp_step")
         res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, pk[0], pk[1], pk[2], pk[3], pk[4], y0, y1, camp, ca)
@@ -333,17 +380,19 @@ class RaceOCP:
         self._table = _table_function(tab)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 2 * n + 2)  # segment lengths, slopes, standing-start flag, camp-step weight
-        h, slope = P[:n].T, P[n:2 * n].T
-        from_rest, camp_step = P[2 * n], P[2 * n + 1]
+        P = ca.MX.sym("p", 4 * n + n_stop + 1)
+        h, slope, dur = P[:n].T, P[n:2 * n].T, P[2 * n:3 * n].T
+        start_mask = P[3 * n:4 * n].T
+        stop_active = P[4 * n:4 * n + n_stop]
+        camp_step = P[4 * n + n_stop]
         stages = ca.reshape(X[: (NX + NU) * n], NX + NU, n)
         x_k = stages[:NX, :]
         u_k = stages[NX:, :]
         x_last = X[(NX + NU) * n:]
         x_k1 = ca.horzcat(x_k[:, 1:], x_last)
         t_arr = T_SCALE * ca.horzcat(x_k[0, :], x_last[0])  # 1 x (n+1), s
-        dur = ca.DM(grid.stop_duration_at_node_s[:-1]).T
-        jump, _ = self._stop_jumps(t_arr, ca.horzcat(x_k[1, :], x_last[1]), from_rest, ca)
+        e_all = ca.horzcat(x_k[1, :], x_last[1])
+        jump, _ = self._stop_jumps(t_arr, e_all, dur, start_mask, stop_active, ca)
         u0, u1 = self._table_args(t_arr[:, :n] + dur, t_arr[:, 1:], ca)
         y = self._table.map(2 * n)(ca.horzcat(u0, u1))
         pk_all = ca.vertcat(h, slope, ca.DM(grid.seg_grade_std).T, dur, jump)
@@ -368,6 +417,7 @@ class RaceOCP:
             "linear_solver": "mumps",
         }
         opts = {"print_time": False, "ipopt": ipopt}
+        self._opts_cold = opts
         self._solver = ca.nlpsol("race", "ipopt", nlp, opts)
         self._opts_warm = {**opts, "ipopt": {**ipopt, "warm_start_init_point": "yes", "mu_init": 1e-4,
                                               "warm_start_bound_push": 1e-6, "warm_start_bound_frac": 1e-6,
@@ -380,19 +430,26 @@ class RaceOCP:
             self._solver_warm = ca.nlpsol("race_warm", "ipopt", self._nlp, self._opts_warm)
         return self._solver_warm
 
-    def parameters(self, initial: InitialState, camp_step: float = 1.0) -> np.ndarray:
-        return np.concatenate([self.grid.seg_length_m, self.grid.seg_slope,
-                               [1.0 if initial.from_rest else 0.0, camp_step]])
+    def start_soc_state(self, initial: InitialState) -> float:
+        """The NLP's SoC state at the start for the SoC the car has (``initial.soc``):
+        less the overnight charge the ramp will still release after the start clock
+        (a plan that starts at 08:00 has the night's charge in the pack already)."""
+        k0 = initial.node
+        t_dep = np.array([initial.clock_s + self.setup(initial).dur[k0]])
+        row = np.array([k0])
+        ramp = self._spline_np(self._table_args(t_dep, t_dep, np)[0][k0:k0 + 1])[:, self.tables.output_index("night")]
+        return initial.soc - float(self._exact_lag(row, t_dep, ramp)[0]) / self.vehicle.battery.energy_j
 
-    def bounds(self, initial: InitialState) -> tuple[np.ndarray, np.ndarray]:
-        grid, veh = self.grid, self.vehicle
+    def bounds(self, initial: InitialState, x_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds; nodes and controls behind the start are fixed at ``x_ref``."""
+        grid, veh, ix, k0 = self.grid, self.vehicle, self._ix, initial.node
         lb, ub = np.full(self.n_x, -np.inf), np.full(self.n_x, np.inf)
-        ix = self._ix
         v_min = self.settings.min_speed_kmh / 3.6
         v_lim = grid.node_limit_ms
         lb[ix["t"]], ub[ix["t"]] = initial.clock_s / T_SCALE, self.end_clock_s / T_SCALE
         for j, node in enumerate(grid.stop_nodes):
-            ub[ix["t"][node]] = min(ub[ix["t"][node]], self.stop_close_clock_s[j] / T_SCALE)
+            if node > k0 or (node == k0 and not initial.stop_done):
+                ub[ix["t"][node]] = min(ub[ix["t"][node]], self.stop_close_clock_s[j] / T_SCALE)
         lb[ix["E"]] = np.minimum(v_min, v_lim) ** 2 / 2 / E_SCALE
         ub[ix["E"]] = v_lim**2 / 2 / E_SCALE
         lb[ix["soc"]], ub[ix["soc"]] = -1.0, 2.0
@@ -401,117 +458,85 @@ class RaceOCP:
         lb[ix["am"]], ub[ix["am"]] = -veh.motor.max_deceleration_m_s2, 0.0
         f_max = aero_drag_coefficient(veh, 1.4) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
         lb[ix["fd"]], ub[ix["fd"]] = -f_max, f_max
-        k0 = initial.node
         lb[ix["t"][k0]] = ub[ix["t"][k0]] = initial.clock_s / T_SCALE
-        lb[ix["soc"][k0]] = ub[ix["soc"][k0]] = initial.soc
+        lb[ix["soc"][k0]] = ub[ix["soc"][k0]] = self.start_soc_state(initial)
         lb[ix["eps_lo"][k0]] = ub[ix["eps_lo"][k0]] = 0.0
         if initial.speed_ms is not None:
             e0 = float(np.clip(initial.speed_ms, np.sqrt(2 * E_SCALE * lb[ix["E"][k0]]), v_lim[k0])) ** 2 / 2 / E_SCALE
             lb[ix["E"][k0]] = ub[ix["E"][k0]] = e0
+        if k0 > 0:
+            behind = np.arange((NX + NU) * k0)  # nodes 0..k0-1 and their segments
+            ref = self._behind_reference(initial) if x_ref is None else x_ref
+            lb[behind] = ub[behind] = ref[behind]
         return lb, ub
 
+    def _behind_reference(self, initial: InitialState) -> np.ndarray:
+        """Harmless values for the fixed part behind the start (its constraints are off)."""
+        x = np.zeros(self.n_x)
+        ix = self._ix
+        x[ix["t"]] = initial.clock_s / T_SCALE
+        x[ix["E"]] = (15.0**2) / 2 / E_SCALE
+        x[ix["soc"]] = self.start_soc_state(initial)
+        return x
+
+    def constraint_bounds(self, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
+        """Constraint bounds; the segments behind the start are switched off."""
+        lbg, ubg = self._lbg.copy(), self._ubg.copy()
+        off = np.arange(N_SEG_G * setup.k0)
+        lbg[off], ubg[off] = -np.inf, np.inf
+        return lbg, ubg
+
     # ------------------------------------------------------------------ numpy side
-    def evaluate(self, x: np.ndarray, initial: InitialState, camp_step: float = 1.0):
+    def evaluate(self, x: np.ndarray, setup: Setup):
         """The NLP's equations at a point, in NumPy: (residuals (N_SEG_G, N), aux, stored)."""
         ix, n = self._ix, self.n
         X = np.stack([x[ix[k][:n]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
         X1 = np.stack([x[ix[k][1:]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
         U = np.stack([x[ix[k]] for k in ("ap", "am", "fd")])
         t_arr = T_SCALE * x[ix["t"]]
-        dur = self.grid.stop_duration_at_node_s[:-1]
-        jump, stored = self._stop_jumps(t_arr, x[ix["E"]], 1.0 if initial.from_rest else 0.0, np)
-        u0, u1 = self._table_args(t_arr[:-1] + dur, t_arr[1:], np)
+        jump, stored = self._stop_jumps(t_arr, x[ix["E"]], setup.dur, setup.start_mask, setup.stop_active, np)
+        u0, u1 = self._table_args(t_arr[:-1] + setup.dur, t_arr[1:], np)
         y0, y1 = self._spline_np(u0).T, self._spline_np(u1).T
-        res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, self.grid.seg_length_m,
-                                     self.grid.seg_slope, self.grid.seg_grade_std, dur, jump, y0, y1, camp_step, np)
+        res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
+                                     self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, np)
         return np.array(res), aux, stored
 
     def rollout_speeds(self, speed_ms, initial: InitialState) -> Rollout:
-        """Run node speeds through the NLP's equations (the initial guess of a cold solve):
-        the clock and controls that give these speeds, and the SoC they lead to."""
-        v = np.asarray(speed_ms, dtype=float)
+        """Run node speeds through the NLP's equations from the start node (the initial
+        guess of a cold solve): the clock and controls that give these speeds and the
+        SoC they lead to. Nodes behind the start hold the initial clock and SoC."""
+        v = np.asarray(speed_ms, dtype=float).copy()
         n, veh, ix = self.n, self.vehicle, self._ix
-        h, dur = self.grid.seg_length_m, self.grid.stop_duration_at_node_s
-        t = initial.clock_s + np.concatenate([[0.0], np.cumsum(dur[:-1] + h / (0.5 * (v[:-1] + v[1:])))])
-        x = np.zeros(self.n_x)
-        x[ix["t"]], x[ix["E"]] = t / T_SCALE, v**2 / 2 / E_SCALE
-        _, aux, _ = self.evaluate(x, initial)
-        # Controls: the force that gives these speeds against drag, grade and rolling.
-        drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
-        need = (x[ix["E"]][1:] - x[ix["E"]][:-1]) * E_SCALE / h + drag / veh.body.mass_kg \
-            + grade_and_rolling_accel(self.grid.seg_slope, veh)
-        x[ix["ap"]], x[ix["am"]], x[ix["fd"]] = np.maximum(need, 0.0), np.minimum(need, 0.0), drag / F_SCALE
-        # SoC: the NLP's recursion, node by node (d_soc does not depend on the SoC).
-        _, aux, _ = self.evaluate(x, initial)
-        jump = aux["q_dep"] - x[ix["soc"]][:-1]
-        soc = initial.soc + np.concatenate([[0.0], np.cumsum(jump + aux["d_soc"])])
-        x[ix["soc"]] = soc
-        return self.rollout(x, initial)
-
-    def feedback_guess(self, initial: InitialState, cruise_ms: float, finish_clock_s: float,
-                       gain_ms_per_soc: float = 25.0) -> np.ndarray:
-        """Node speeds of a cruise that steers the SoC along a straight line from the
-        start to just above the minimum at ``finish_clock_s``: the car speeds up when
-        the pack is fuller than the line says and slows when it is emptier.
-
-        A constant speed, run through the NLP's equations (which have no curtailment),
-        would overfill the pack on sunny days and push the guess far outside the SoC
-        bounds; this one stays close to them, so IPOPT starts near a feasible point.
-        """
-        veh, g, n, ix = self.vehicle, self.grid, self.n, self._ix
-        bat = veh.battery
-        k0 = initial.node
-        v_lim = g.node_limit_ms
-        v_min = self.settings.min_speed_kmh / 3.6
-        v = np.minimum(v_lim, cruise_ms).copy()
+        setup = self.setup(initial)
+        k0 = setup.k0
         if initial.speed_ms is not None:
             v[k0] = initial.speed_ms
-        target_end = bat.soc_min + 0.03
-        span = max(finish_clock_s - initial.clock_s, 1.0)
-        x = self.pack(self.rollout_speeds(v, initial))
-        soc_k, t_k = initial.soc, initial.clock_s
-        for k in range(k0, n):
-            target = initial.soc + (target_end - initial.soc) * min((t_k - initial.clock_s) / span, 1.0)
-            target = min(target, bat.soc_max - 0.05)
-            v[k + 1] = np.clip(cruise_ms + gain_ms_per_soc * (soc_k - target), v_min, v_lim[k + 1])
-            # One segment of the NLP's equations (vectorised code on length-1 slices).
-            sl = slice(k, k + 2)
-            h = g.seg_length_m[k]
-            dt = h / (0.5 * (v[k] + v[k + 1]))
-            x[ix["t"][k]] = t_k / T_SCALE
-            x[ix["t"][k + 1]] = (t_k + g.stop_duration_at_node_s[k] + dt) / T_SCALE
-            x[ix["E"][sl]] = v[sl] ** 2 / 2 / E_SCALE
-            x[ix["soc"][k]] = soc_k
-            res, aux = self._segment_residuals(x, k, initial)
-            drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
-            need = (v[k + 1] ** 2 - v[k] ** 2) / (2 * h) + drag / veh.body.mass_kg \
-                + grade_and_rolling_accel(g.seg_slope[k], veh)
-            x[ix["ap"][k]], x[ix["am"][k]], x[ix["fd"][k]] = max(need, 0.0), min(need, 0.0), drag / F_SCALE
-            _, aux = self._segment_residuals(x, k, initial)
-            soc_k = float(aux["q_dep"] + aux["d_soc"])
-            t_k = T_SCALE * x[ix["t"][k + 1]]
-        return v
+        t = np.full(n + 1, initial.clock_s)
+        t[k0 + 1:] = initial.clock_s + np.cumsum(setup.dur[k0:] + setup.h[k0:] / (0.5 * (v[k0:-1] + v[k0 + 1:])))
+        x = self._behind_reference(initial)
+        x[ix["t"]] = t / T_SCALE
+        x[ix["E"][k0:]] = v[k0:] ** 2 / 2 / E_SCALE
+        _, aux, _ = self.evaluate(x, setup)
+        # Controls: the force that gives these speeds against drag, grade and rolling.
+        drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
+        e = x[ix["E"]]
+        need = (e[1:] - e[:-1]) * E_SCALE / setup.h + drag / veh.body.mass_kg + grade_and_rolling_accel(setup.slope, veh)
+        sel = slice(k0, None)
+        x[ix["ap"][sel]], x[ix["am"][sel]] = np.maximum(need, 0.0)[sel], np.minimum(need, 0.0)[sel]
+        x[ix["fd"][sel]] = (drag / F_SCALE)[sel]
+        # SoC: the NLP's recursion, node by node (d_soc does not depend on the SoC).
+        _, aux, _ = self.evaluate(x, setup)
+        jump = aux["q_dep"] - x[ix["soc"]][:-1]
+        soc0 = self.start_soc_state(initial)
+        soc = np.full(n + 1, soc0)
+        soc[k0 + 1:] = soc0 + np.cumsum((jump + aux["d_soc"])[k0:])
+        x[ix["soc"]] = soc
+        return self.rollout(x, setup)
 
-    def _segment_residuals(self, x: np.ndarray, k: int, initial: InitialState):
-        """Segment k's equations at ``x`` (NumPy), for sequential guesses."""
-        ix, g = self._ix, self.grid
-        names = ("t", "E", "soc", "eps_lo", "eps_hi")
-        xk = np.array([[x[ix[nm][k]]] for nm in names])
-        xk1 = np.array([[x[ix[nm][k + 1]]] for nm in names])
-        uk = np.array([[x[ix[nm][k]]] for nm in ("ap", "am", "fd")])
-        t_arr = T_SCALE * x[ix["t"]]
-        jump, _ = self._stop_jumps(t_arr, x[ix["E"]], 1.0 if initial.from_rest else 0.0, np)
-        dur = g.stop_duration_at_node_s[k]
-        u0, u1 = self._table_args(t_arr[:-1] + g.stop_duration_at_node_s[:-1], t_arr[1:], np)
-        y0, y1 = self._spline_np(u0[k:k + 1]).T, self._spline_np(u1[k:k + 1]).T
-        res, aux = segment_equations(self.vehicle, self.tables.outputs, xk, uk, xk1, g.seg_length_m[k],
-                                     g.seg_slope[k], g.seg_grade_std[k], dur, jump[k], y0, y1, 1.0, np)
-        return res, {key: (val[0] if np.ndim(val) else val) for key, val in aux.items()}
-
-    def rollout(self, x: np.ndarray, initial: InitialState) -> Rollout:
+    def rollout(self, x: np.ndarray, setup: Setup) -> Rollout:
         """Physical quantities of a point ``x`` (a solution or a guess)."""
         ix, n = self._ix, self.n
-        res, aux, stored = self.evaluate(x, initial)
+        res, aux, stored = self.evaluate(x, setup)
         e_pack = self.vehicle.battery.energy_j
         t = T_SCALE * x[ix["t"]]
         soc = x[ix["soc"]]
@@ -572,35 +597,48 @@ class RaceOCP:
         second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
         return second
 
-    def soc_violations(self, x: np.ndarray, initial: InitialState) -> tuple[np.ndarray, np.ndarray]:
+    def soc_violations(self, x: np.ndarray, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
         """How far below soc_min (on arrival) and above soc_max (on leaving) the car's
-        SoC is at each node of a point ``x``, slacks left out; shapes (N+1,)."""
-        res, aux, _ = self.evaluate(x, initial)
-        bat, ix = self.vehicle.battery, self._ix
+        SoC is at each node of a point ``x``, slacks left out; shapes (N+1,). Nodes
+        behind the start count as zero."""
+        res, aux, _ = self.evaluate(x, setup)
+        bat, ix, k0 = self.vehicle.battery, self._ix, setup.k0
         lo = np.zeros(self.n + 1)
         hi = np.zeros(self.n + 1)
         lo[1:] = np.maximum(bat.soc_min - (res[6] - x[ix["eps_lo"]][1:]), 0.0)
         hi[:-1] = np.maximum((res[7] + x[ix["eps_hi"]][:-1]) - bat.soc_max, 0.0)
         hi[-1] = max(aux["soc_arr"][-1] - bat.soc_max, 0.0)
+        lo[: k0 + 1] = 0.0
+        hi[:k0] = 0.0
         return lo, hi
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
-              camp_step: float = 1.0, hard_soc: bool = False) -> OCPSolution:
-        """Solve from ``initial``; start from ``warm`` (primal and multipliers) or from
-        the rollout of ``guess_speed_ms`` (node speeds). ``hard_soc`` fixes the slacks at
-        zero (the SoC bounds are then constraints IPOPT may report infeasible)."""
-        lbx, ubx = self.bounds(initial)
-        if hard_soc:
-            ubx[self._ix["eps_lo"]] = ubx[self._ix["eps_hi"]] = 0.0
-        args = dict(lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg, p=self.parameters(initial, camp_step))
+              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None) -> OCPSolution:
+        """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
+        earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
+        speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
+        constraints IPOPT may report infeasible)."""
+        setup = self.setup(initial, camp_step)
         if warm is not None:
-            solver = self._warm_solver()
-            args.update(x0=np.clip(warm.x, lbx, ubx), lam_x0=warm.lam_x, lam_g0=warm.lam_g)
+            x_ref = self.shift_warm_start(warm.x, initial, setup)
         else:
-            solver = self._solver
             if guess_speed_ms is None:
                 guess_speed_ms = np.minimum(self.grid.node_limit_ms, 60 / 3.6)
-            args.update(x0=np.clip(self.pack(self.rollout_speeds(guess_speed_ms, initial)), lbx, ubx))
+            x_ref = self.pack(self.rollout_speeds(guess_speed_ms, initial))
+        behind = np.arange((NX + NU) * setup.k0)
+        x_ref[np.intersect1d(behind, np.concatenate([self._ix["eps_lo"], self._ix["eps_hi"]]))] = 0.0
+        lbx, ubx = self.bounds(initial, x_ref)
+        if hard_soc:
+            ubx[self._ix["eps_lo"]] = ubx[self._ix["eps_hi"]] = 0.0
+        lbg, ubg = self.constraint_bounds(setup)
+        args = dict(x0=np.clip(x_ref, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=self.parameters(setup))
+        if warm is not None:
+            solver = self._warm_solver()
+            args.update(lam_x0=warm.lam_x, lam_g0=warm.lam_g)
+        else:
+            solver = self._solver
+        if max_wall_time_s is not None:
+            solver = self._timed_solver(warm is not None, max_wall_time_s)
         t0 = time.perf_counter()
         res = solver(**args)
         wall = time.perf_counter() - t0
@@ -609,14 +647,48 @@ class RaceOCP:
         ret = stats.get("return_status", "unknown")
         sol = OCPSolution(
             status="", return_status=ret, iterations=int(stats.get("iter_count", -1)), solve_time_s=wall,
-            objective=float(res["f"]), rollout=self.rollout(x, initial), slack_lo=x[self._ix["eps_lo"]],
+            objective=float(res["f"]), rollout=self.rollout(x, setup), slack_lo=x[self._ix["eps_lo"]],
             slack_hi=x[self._ix["eps_hi"]], x=x, lam_x=np.asarray(res["lam_x"]).ravel(),
             lam_g=np.asarray(res["lam_g"]).ravel(),
             stats={k: stats[k] for k in stats if k.startswith("t_wall") or k in ("iter_count", "return_status")},
         )
         sol.status = self._classify(ret, sol)
-        sol.violation_lo, sol.violation_hi = self.soc_violations(x, initial)
+        sol.violation_lo, sol.violation_hi = self.soc_violations(x, setup)
         return sol
+
+    def shift_warm_start(self, x_old: np.ndarray, initial: InitialState, setup: Setup) -> np.ndarray:
+        """The previous solution moved onto the measured start: its clock and SoC from
+        the start node on shifted by the difference between the plan and the measured
+        state, so the old trajectory satisfies the new dynamics again (the charge
+        equation is additive in SoC; the sun shifts only a little with the clock)."""
+        ix, k0 = self._ix, setup.k0
+        x = x_old.copy()
+        t_old = T_SCALE * x_old[ix["t"]]
+        # Where the old plan left the start node, and where the car really leaves it.
+        old_dep = t_old[k0] + self.grid.stop_duration_at_node_s[k0]
+        new_dep = initial.clock_s + setup.dur[k0]
+        x[ix["t"][k0 + 1:]] += (new_dep - old_dep) / T_SCALE
+        x[ix["t"][k0]] = initial.clock_s / T_SCALE
+        # SoC: compare departures, the old plan's stop charge included.
+        old_setup = self.setup(InitialState(clock_s=t_old[k0], soc=float(x_old[ix["soc"][k0]]), node=k0))
+        _, aux_old, _ = self.evaluate(x_old, old_setup)
+        new_soc0 = self.start_soc_state(initial)
+        x[ix["soc"][k0]] = new_soc0
+        _, aux_new, _ = self.evaluate(x, setup)
+        x[ix["soc"][k0 + 1:]] += aux_new["q_dep"][k0] - aux_old["q_dep"][k0]
+        if initial.speed_ms is not None:
+            x[ix["E"][k0]] = initial.speed_ms**2 / 2 / E_SCALE
+        return x
+
+    def _timed_solver(self, warm: bool, max_wall_time_s: float):
+        """A solver with IPOPT's wall-time limit (cached per limit)."""
+        cache = self.__dict__.setdefault("_timed", {})
+        key = (warm, round(float(max_wall_time_s), 3))
+        if key not in cache:
+            base = self._opts_warm if warm else self._opts_cold
+            opts = {**base, "ipopt": {**base["ipopt"], "max_wall_time": float(max_wall_time_s)}}
+            cache[key] = ca.nlpsol("race_timed", "ipopt", self._nlp, opts)
+        return cache[key]
 
     def _classify(self, ret: str, sol: OCPSolution) -> str:
         if ret in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):

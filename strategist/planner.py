@@ -176,11 +176,16 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
     k0 = initial.node
     sl = slice(k0, None)
     km = g.node_m / 1000.0
+    node_lat, node_lon = g.node_lat.copy(), g.node_lon.copy()
+    if initial.distance_m is not None:  # the plan starts where the car is, inside segment k0
+        km = km.copy()
+        km[k0] = initial.distance_m / 1000.0
+        node_lat[k0], node_lon[k0] = problem.route.position_at(initial.distance_m)
     status, message = _status_message(problem, sol)
     wall = cal.wall_time(r.clock_s, arrival=True)
     seg_p = lambda a: np.concatenate([a, a[-1:]])  # noqa: E731 (segment value at its start node)
     nodes = {
-        "distance_km": km[sl], "lat": g.node_lat[sl], "lon": g.node_lon[sl], "speed_kmh": r.speed_ms[sl] * 3.6,
+        "distance_km": km[sl], "lat": node_lat[sl], "lon": node_lon[sl], "speed_kmh": r.speed_ms[sl] * 3.6,
         "speed_limit_kmh": g.node_limit_ms[sl] * 3.6, "soc": r.soc[sl], "race_clock_h": r.clock_s[sl] / 3600.0,
         "wall_time": [_iso(w) for w in wall[sl]], "solar_power_w": seg_p(r.solar_power_w)[sl],
         "battery_power_w": seg_p(r.battery_power_w)[sl],
@@ -195,7 +200,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
     }
     stops = []
     for j, node in enumerate(g.stop_nodes):
-        if node < k0:
+        if node < k0 or (node == k0 and initial.stop_done):
             continue
         close = problem.stop_close_clock_s[j]
         stops.append(ControlStopPlan(
@@ -205,11 +210,11 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             energy_kwh=float(r.stop_energy_j[j]) / 3.6e6,
             closes=_iso(cal.wall_time(close, arrival=True)[0]) if np.isfinite(close) else None))
     camps = _camps(problem, tables, r, k0)
-    dt = g.seg_length_m / np.maximum(vbar, 1e-9)
-    stop_time = float(g.stop_duration_at_node_s[k0:-1].sum())
+    dt = np.diff(km) * 1000.0 / np.maximum(vbar, 1e-9)
+    stop_time = float(ocp.setup(initial).dur[k0:].sum())  # control-stop time still ahead
     race_clock = float(r.clock_s[-1])
     driving = race_clock - r.clock_s[k0] - stop_time
-    dist = (g.node_m[-1] - g.node_m[k0]) / 1000.0
+    dist = km[-1] - km[k0]
     i_min = k0 + int(np.argmin(r.soc[sl]))
     totals = {
         "distance_km": dist, "driving_time_h": driving / 3600.0, "race_clock_h": race_clock / 3600.0,

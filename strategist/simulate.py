@@ -92,13 +92,21 @@ def _fine_points(start_m: float, end_m: float, step_m: float, must: np.ndarray) 
 
 def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather,
                      vehicle: VehicleConfig, node_speed_ms, *, start_node: int = 0, start_clock_s: float = 0.0,
-                     start_soc: float = 0.95, from_rest: bool = True, step_m: float = 100.0) -> ForwardResult:
+                     start_soc: float = 0.95, from_rest: bool = True, step_m: float = 100.0,
+                     start_distance_m: float | None = None, stop_done: bool = False) -> ForwardResult:
     """Drive the speed profile given at the grid's nodes (kinetic energy linear in
-    distance between nodes, as the NLP assumes) from ``start_node`` to the finish."""
+    distance between nodes, as the NLP assumes) from ``start_node`` to the finish.
+
+    ``start_distance_m`` starts part way along segment ``start_node`` (the speed given at
+    the node is the speed there); ``stop_done`` skips a control stop at the start node.
+    """
     veh, bat = vehicle, vehicle.battery
-    nodes = grid.node_m[start_node:]
+    nodes = grid.node_m[start_node:].copy()
+    if start_distance_m is not None:
+        nodes[0] = start_distance_m
     e_nodes = 0.5 * np.asarray(node_speed_ms, dtype=float)[start_node:] ** 2
-    stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k > start_node or (k == start_node and start_node == 0)]
+    stops = [(j, k) for j, k in enumerate(grid.stop_nodes)
+             if k > start_node or (k == start_node and not stop_done and start_distance_m is None)]
     stop_m = np.array([grid.node_m[k] for _, k in stops])
     s = _fine_points(nodes[0], nodes[-1], step_m, np.concatenate([nodes, stop_m]))
     v = np.sqrt(2.0 * np.interp(s, nodes, e_nodes))

@@ -1,0 +1,200 @@
+"""Shrinking-horizon MPC (MODEL.md section 10): the car's state in, a warm-started plan
+from there to the finish out.
+
+:class:`Strategist` holds the planning problem, the NLP (built once per forecast) and
+the last solution. Each re-plan maps the measured :class:`RaceState` to the NLP's start
+(the node at or behind the car, the race clock from wall time, the next departure if the
+car is parked at a control stop or for the night) and warm-starts IPOPT from the previous
+solution on the same full-race grid (primal values and multipliers, IPOPT's warm-start
+options), so a re-plan after a day costs a fraction of a cold solve.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .config import EventConfig, PlannerSettings, VehicleConfig
+from .ocp import InitialState, OCPSolution, RaceOCP
+from .plan import Plan
+from .planner import PlanningProblem, build_plan, prepare
+from .route import Route
+from .simulate import constant_speed_baseline, simulate_profile
+from .solar import parked_stored_energy
+from .tables import EnvironmentTables, build_tables
+from .weather import Weather
+
+__all__ = ["RaceState", "ReplanResult", "Strategist", "SNAP_M"]
+
+SNAP_M = 50.0
+"""A car this close to a grid node plans from the node (no sliver of a segment)."""
+
+
+@dataclass(frozen=True)
+class RaceState:
+    """The estimated state of the race at an instant."""
+
+    time: pd.Timestamp
+    """Wall-clock instant (timezone-aware)."""
+    distance_m: float
+    soc: float
+    speed_ms: float = 0.0
+    parked: bool = False
+    at_stop: int | None = None
+    """Index (event order) of the control stop the car is parked at, if any."""
+    stop_arrival: pd.Timestamp | None = None
+    stops_served: int = 0
+    """How many control stops, in route order, are behind the car."""
+
+
+@dataclass
+class ReplanResult:
+    plan: Plan
+    solution: OCPSolution
+    initial: InitialState
+    warm: bool
+    rebuilt: bool
+    """True when this re-plan had to build the tables and the NLP (a new forecast)."""
+
+
+class Strategist:
+    """The MPC controller: one race, re-planned as often as asked.
+
+    Thread safety: :meth:`replan` and :meth:`set_weather` may be called from different
+    threads; one solve runs at a time.
+    """
+
+    def __init__(self, event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
+                 settings: PlannerSettings | None = None, *, check: bool = True):
+        self.problem: PlanningProblem = prepare(event, vehicle, route, weather, settings)
+        self.check = check
+        self._tables: EnvironmentTables | None = None
+        self._ocp: RaceOCP | None = None
+        self._last: OCPSolution | None = None
+        self._lock = threading.RLock()
+        self.baseline = None
+
+    # ---------------------------------------------------------------- inputs
+    @property
+    def weather(self) -> Weather:
+        return self.problem.weather
+
+    def set_weather(self, weather: Weather) -> None:
+        """Use a new forecast from the next re-plan on (the NLP is rebuilt then; the
+        last solution, on the same grid, still warm-starts it)."""
+        with self._lock:
+            self.problem.weather = weather
+            self._tables = None
+            self._ocp = None
+
+    def _ensure_ocp(self) -> bool:
+        if self._ocp is not None:
+            return False
+        p = self.problem
+        self._tables = build_tables(p.grid, p.calendar, p.weather, p.vehicle, p.settings)
+        self._ocp = RaceOCP(p.grid, self._tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
+                            stop_close_clock_s=p.stop_close_clock_s)
+        return True
+
+    # ---------------------------------------------------------------- state -> NLP start
+    def initial_state(self, state: RaceState | None) -> InitialState:
+        """Where the NLP starts for a measured race state (MODEL.md section 10)."""
+        p = self.problem
+        g, cal, veh = p.grid, p.calendar, p.vehicle
+        if state is None or state.time <= cal.start:
+            soc = p.start_soc if state is None else state.soc
+            return InitialState(clock_s=0.0, soc=soc, node=0, from_rest=True)
+        t = pd.Timestamp(state.time)
+        if t.tzinfo is None:
+            raise ValueError("race state time must be timezone-aware")
+        s = float(np.clip(state.distance_m, 0.0, g.node_m[-1]))
+        if g.node_m[-1] - s < SNAP_M:
+            raise ValueError("the car has finished: nothing to plan")
+        lat, lon = p.route.position_at(s)
+        if state.at_stop is not None:
+            # Parked at a control stop: the plan starts at its departure, with the charge
+            # the sun-facing array will still collect until then.
+            j = state.at_stop
+            node = g.stop_nodes[j]
+            arrival = pd.Timestamp(state.stop_arrival or t)
+            depart_clock = cal.clock_at(arrival) + g.stop_duration_s[j]
+            depart_clock = max(depart_clock, cal.clock_at(t))
+            depart_wall = cal.wall_time(depart_clock)[0]
+            gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, depart_wall, step_s=120.0)[0]) if depart_wall > t else 0.0
+            return InitialState(clock_s=depart_clock, soc=state.soc + gain / veh.battery.energy_j, node=node,
+                                from_rest=True, stop_done=True)
+        clock = cal.clock_at(t)
+        k0 = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
+        distance = s
+        if s - g.node_m[k0] < SNAP_M:
+            distance = None
+        elif g.node_m[k0 + 1] - s < SNAP_M:
+            k0, distance = k0 + 1, None
+        served = {k for k in g.stop_nodes[: state.stops_served]}
+        stop_done = k0 in served and distance is None
+        day = cal.day_index(clock)
+        in_window = cal.opens[day] <= t < cal.closes[day]
+        if not in_window:
+            # Parked overnight (or before the day's start): plan from the next departure,
+            # adding what the array collects until then.
+            start_wall = cal.wall_time(clock)[0]
+            gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, start_wall, step_s=120.0)[0]) if start_wall > t else 0.0
+            return InitialState(clock_s=clock, soc=state.soc + gain / veh.battery.energy_j, node=k0,
+                                distance_m=distance, from_rest=True, stop_done=stop_done)
+        moving = state.speed_ms > 0.5 and not state.parked
+        return InitialState(clock_s=clock, soc=state.soc, node=k0, distance_m=distance,
+                            speed_ms=state.speed_ms if moving else None, from_rest=not moving, stop_done=stop_done)
+
+    # ---------------------------------------------------------------- re-plan
+    def replan(self, state: RaceState | None = None, *, max_wall_time_s: float | None = None,
+               warm: bool = True, baseline: bool = False) -> ReplanResult:
+        """Plan from ``state`` (None: the race start) to the finish."""
+        with self._lock:
+            t0 = time.perf_counter()
+            rebuilt = self._ensure_ocp()
+            ocp, p = self._ocp, self.problem
+            initial = self.initial_state(state)
+            sol = None
+            used_warm = False
+            if warm and self._last is not None:
+                sol = ocp.solve(initial, warm=self._last, camp_step=1.0, max_wall_time_s=max_wall_time_s)
+                used_warm = True
+                if sol.status not in ("optimal", "slack"):
+                    sol = None
+            if sol is None:
+                guess = self._last.rollout.speed_ms if self._last is not None else None
+                if guess is None:
+                    base = self._baseline(initial)
+                    if base is not None and base.result is not None:
+                        guess = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+                sol = ocp.solve_race(initial, guess)
+                used_warm = False
+            if sol.status in ("optimal", "slack"):
+                self._last = sol
+            fwd = None
+            if self.check and sol.status in ("optimal", "slack"):
+                fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, sol.rollout.speed_ms,
+                                       start_node=initial.node, start_clock_s=initial.clock_s, start_soc=initial.soc,
+                                       from_rest=initial.from_rest, step_m=p.settings.forward_step_m,
+                                       start_distance_m=initial.distance_m, stop_done=initial.stop_done)
+            base = self._baseline(initial) if baseline else None
+            plan = build_plan(p, self._tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0)
+            plan.solver["warm_start"] = used_warm
+            return ReplanResult(plan, sol, initial, used_warm, rebuilt)
+
+    def _baseline(self, initial: InitialState):
+        if initial.node != 0:
+            return None
+        if self.baseline is None:
+            p = self.problem
+            self.baseline = constant_speed_baseline(p.route, p.grid, p.calendar, p.weather, p.vehicle,
+                                                    start_soc=initial.soc, final_step_m=p.settings.forward_step_m)
+        return self.baseline
+
+    @property
+    def last_solution(self) -> OCPSolution | None:
+        return self._last
