@@ -170,6 +170,17 @@ class EventConfig(_Strict):
     def tz(self) -> ZoneInfo:
         return ZoneInfo(self.timezone)
 
+    def with_control_stops(self, stops: list["ControlStop"], source: str = "control stops") -> "EventConfig":
+        """The same event with other control stops (validated like a file); a stop whose
+        name matches one of this event's keeps that stop's duration and closing time."""
+        old = {s.name.casefold(): s for s in self.control_stops}
+        merged = []
+        for st in stops:
+            prev = old.get(st.name.casefold())
+            merged.append(st.model_copy(update={"duration_min": prev.duration_min, "closes": prev.closes}) if prev else st)
+        data = {**self.model_dump(), "control_stops": [m.model_dump() for m in merged]}
+        return _validate(EventConfig, data, source)
+
     def localize(self, value: dt.datetime) -> dt.datetime:
         """Event-local aware datetime from a naive (event local) or aware one."""
         if value.tzinfo is None:

@@ -139,30 +139,25 @@ class RouteIndex:
         k = int(np.argmin(off))
         return RouteMatch(float(s[k]), float(off[k]), int(seg[k]))
 
-    def passes(self, lat: float, lon: float, radius_m: float) -> list[RouteMatch]:
+    def passes(self, lat: float, lon: float, radius_m: float, separation_m: float = 50.0) -> list[RouteMatch]:
         """The nearest point of every separate pass of the route within ``radius_m``.
 
-        A route that comes back near itself (a loop, an out-and-back spur) gives one
-        match per pass, sorted by offset; a plain route gives at most one.
+        A pass is a local minimum of the distance from the point to the route, taken
+        along the route; two minima are separate passes when the distance rises by at
+        least ``separation_m`` between them (a loop, an out-and-back spur), else the
+        nearer one stands for both (a wiggly road). Sorted by offset; a plain route gives
+        at most one.
         """
         q, up = _ecef_up(float(lat), float(lon))
-        return self._passes(q, up, radius_m)
+        return self._passes(q, up, radius_m, separation_m)
 
-    def _passes(self, q, up, radius_m) -> list[RouteMatch]:
+    def _passes(self, q, up, radius_m, separation_m: float = 50.0) -> list[RouteMatch]:
         seg = self._near_segments(q, radius_m)
         if seg.size == 0:
             return []
         off, s = self._project_idx(q, up, seg)
-        inside = off <= radius_m
-        seg, off, s = seg[inside], off[inside], s[inside]
-        if seg.size == 0:
-            return []
-        # Runs of consecutive segment indices are one pass.
-        breaks = np.nonzero(np.diff(seg) > 1)[0] + 1
-        out = []
-        for a, b in zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [len(seg)]])):
-            k = a + int(np.argmin(off[a:b]))
-            out.append(RouteMatch(float(s[k]), float(off[k]), int(seg[k])))
+        keep = _local_passes(off, radius_m, separation_m, seg)
+        out = [RouteMatch(float(s[k]), float(off[k]), int(seg[k])) for k in keep]
         return sorted(out, key=lambda m: m.offset_m)
 
     def window(self, lo_m: float, hi_m: float) -> tuple[int, int]:
@@ -181,6 +176,37 @@ class RouteIndex:
             m = self.nearest(a, b)
             s[k], o[k] = m.distance_m, m.offset_m
         return s, o
+
+
+def _local_passes(off: np.ndarray, radius_m: float, separation_m: float, seg: np.ndarray | None = None) -> list[int]:
+    """Indices of the separate local minima of ``off`` (offsets of consecutive segments;
+    ``seg``: their segment indices when not all consecutive) that lie within ``radius_m``."""
+    n = off.size
+    left = np.empty(n)
+    right = np.empty(n)
+    left[0] = right[-1] = np.inf
+    left[1:] = off[:-1]
+    right[:-1] = off[1:]
+    gap = None
+    if seg is not None:
+        gap = np.diff(seg) > 1
+        left[1:][gap] = np.inf
+        right[:-1][gap] = np.inf
+    mins = np.nonzero((off <= left) & (off < right) & (off <= radius_m))[0]
+    if mins.size <= 1:
+        return [int(k) for k in mins]
+    out = [int(mins[0])]
+    for b in mins[1:]:
+        a = out[-1]
+        if gap is not None and gap[a:b].any():
+            ridge = np.inf
+        else:
+            ridge = float(off[a:b + 1].max())
+        if ridge - max(off[a], off[b]) >= separation_m:
+            out.append(int(b))
+        elif off[b] < off[a]:
+            out[-1] = int(b)
+    return out
 
 
 _INDEX_CACHE: dict[int, tuple[weakref.ref, RouteIndex]] = {}
@@ -204,7 +230,7 @@ def route_index(route) -> RouteIndex:
 
 
 # ----------------------------------------------------------------------- named places
-def place_on_route(route, lat: float, lon: float, max_offset_m: float = 1000.0, *,
+def place_on_route(route, lat: float, lon: float, max_offset_m: float = 3000.0, *,
                    name: str | None = None, after_m: float | None = None) -> tuple[float, float]:
     """Distance along the route of a place, and how far the place is from the route.
 
@@ -271,7 +297,7 @@ def _place_fields(p) -> tuple[str, float, float, int | None, str | None]:
     return str(p.name), float(p.lat), float(p.lon), getattr(p, "row", None), getattr(p, "source", None)
 
 
-def match_places(route, places: Iterable, *, max_offset_m: float = 1000.0,
+def match_places(route, places: Iterable, *, max_offset_m: float = 3000.0,
                  end_tolerance_m: float = 2000.0) -> list[MatchedPlace]:
     """Put named places on the route, in route order.
 
@@ -300,7 +326,7 @@ def match_places(route, places: Iterable, *, max_offset_m: float = 1000.0,
     return out
 
 
-def stops_from_places(route, places: Iterable, *, max_offset_m: float = 1000.0, duration_min: float = 30.0,
+def stops_from_places(route, places: Iterable, *, max_offset_m: float = 3000.0, duration_min: float = 30.0,
                       end_tolerance_m: float = 2000.0) -> list:
     """Control stops (:class:`~strategist.config.ControlStop`, km along the route) from places.
 
@@ -404,6 +430,7 @@ class RouteTracker:
         self.window_back_m = float(window_back_m if window_back_m is not None
                                    else max(200.0, 2.0 * max_offset_m + 3.0 * noise_m))
         self.slack_m = 3.0 * self.noise_m + 30.0
+        self.separation_m = max(50.0, 3.0 * self.noise_m)
         self.reacquire_after = int(reacquire_after)
         self._hint = initial_distance_m
         self.reset()
@@ -508,16 +535,14 @@ class RouteTracker:
         hi = self._s + reach + self.window_back_m
         i0, i1 = self.index.window(lo, hi)
         off, s = self.index._project(q, up, i0, i1)
-        best = self._choose(off, s, s_pred)
+        best = self._choose(off, s, s_pred, self._s - self.slack_m, self._s + reach + self.slack_m)
         if best is not None:
             o, sm = best
-            back = self.slack_m
-            if -back <= sm - self._s <= reach + self.slack_m:
-                self._pending = []
-                self._update(t, sm, speed_ms)
-                return self._result(t, o, sm, True, "ok", "")
+            self._pending = []
+            self._update(t, sm, speed_ms)
+            return self._result(t, o, sm, True, "ok", "")
         # Not in the window, or an implausible jump: look at the whole route to say which.
-        passes = self.index._passes(q, up, self.max_offset_m)
+        passes = self.index._passes(q, up, self.max_offset_m, self.separation_m)
         if not passes:
             m = self.index._project_idx(q, up, self.index._near_segments(q, None))
             k = int(np.argmin(m[0]))
@@ -542,17 +567,18 @@ class RouteTracker:
                             f"implausible jump: {abs(jump):.0f} m {what} along the route in {dtime:.1f} s "
                             f"(allowed: {reach + self.slack_m:.0f} m forwards, {self.slack_m:.0f} m back)")
 
-    def _choose(self, off: np.ndarray, s: np.ndarray, s_pred: float):
-        inside = off <= self.max_offset_m
-        if not inside.any():
+    def _choose(self, off: np.ndarray, s: np.ndarray, s_pred: float, lo_m: float, hi_m: float):
+        """Among the window's passes near the fix and within the plausible range
+        ``lo_m .. hi_m``, the nearest to the fix; near-ties go to the one nearest the
+        prediction. None if there is none."""
+        if off.min() > self.max_offset_m:
             return None
-        idx = np.nonzero(inside)[0]
-        breaks = np.nonzero(np.diff(idx) > 1)[0]
-        if breaks.size == 0:  # one pass (the usual case)
-            k = idx[int(np.argmin(off[idx]))]
+        mins = [k for k in _local_passes(off, self.max_offset_m, self.separation_m) if lo_m <= s[k] <= hi_m]
+        if not mins:
+            return None
+        if len(mins) == 1:  # one pass (the usual case)
+            k = mins[0]
             return float(off[k]), float(s[k])
-        runs = np.split(idx, breaks + 1)
-        mins = [r[int(np.argmin(off[r]))] for r in runs]
         best = min(float(off[k]) for k in mins)
         near = [k for k in mins if off[k] <= best + self.noise_m]
         k = min(near, key=lambda k: abs(float(s[k]) - s_pred))
@@ -563,7 +589,7 @@ class RouteTracker:
         return tb > ta and -self.slack_m <= sb - sa <= self.max_speed_ms * (tb - ta) + self.slack_m
 
     def _acquire(self, t, q, up, speed) -> TrackResult:
-        passes = self.index._passes(q, up, self.max_offset_m)
+        passes = self.index._passes(q, up, self.max_offset_m, self.separation_m)
         if not passes:
             m = self.index._project_idx(q, up, self.index._near_segments(q, None))
             k = int(np.argmin(m[0]))

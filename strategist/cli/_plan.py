@@ -7,9 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import load_event, load_planner_settings, load_vehicle
 from ..errors import InputError
-from ..route import load_route
+from ._inputs import add_input_arguments, load_inputs
 
 EXIT_FOR_STATUS = {"optimal": 0, "infeasible": 3, "iteration_limit": 4, "error": 4}
 
@@ -17,10 +16,7 @@ EXIT_FOR_STATUS = {"optimal": 0, "infeasible": 3, "iteration_limit": 4, "error":
 def add_parser(sub) -> None:
     p = sub.add_parser("plan", help="plan the race: the minimum-time speed profile from start to finish",
                        description="Solve the minimum-time NLP for the whole race and check it by forward simulation.")
-    p.add_argument("--event", type=Path, help="event TOML (default: BWSC 2025)")
-    p.add_argument("--vehicle", type=Path, help="vehicle TOML (default: the seed paper's car)")
-    p.add_argument("--route", type=Path, help="route: waypoint TOML or CSV of lat, lon, alt (default: embedded Stuart Highway)")
-    p.add_argument("--step-km", type=float, default=None, help="planning grid step in km (default 3)")
+    add_input_arguments(p)
     p.add_argument("--out", type=Path, help="write the full plan as JSON here")
     p.add_argument("--plot", type=Path, help="draw the plan as a PNG here")
     p.add_argument("--json", action="store_true", help="print one JSON object (the headline figures) instead of text")
@@ -31,20 +27,14 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     from ..planner import plan_race
 
-    overrides = {}
-    if args.step_km is not None:
-        overrides["step_km"] = args.step_km
-    settings = load_planner_settings(overrides, source="--step-km")
-    event = load_event(args.event)
-    vehicle = load_vehicle(args.vehicle)
-    route = load_route(args.route)
+    inputs = load_inputs(args)
     t0 = time.perf_counter()
 
     def progress(msg: str) -> None:
         if not args.quiet:
             print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    plan = plan_race(event, vehicle, route, settings=settings, progress=progress)
+    plan = plan_race(inputs.event, inputs.vehicle, inputs.route, inputs.weather, inputs.settings, progress=progress)
     if args.out:
         _writable(args.out, "--out")
         plan.save(args.out)

@@ -126,7 +126,7 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
         if bad.any():
             r = int(np.nonzero(bad)[0][0])
             hint = " (columns swapped? expected lat, lon, altitude)" if key == "lat" else ""
-            raise InputError(f"row {rows[r][0]}: {label} {out[key][r]:g} out of range [-{bound:g}, {bound:g}]{hint}",
+            raise InputError(f"row {rows[r][0]}: {label} {out[key][r]} out of range [-{bound:g}, {bound:g}]{hint}",
                              source=source, field=names[columns[key]] if columns[key] < len(names) else key)
     if "limit" in out:
         if has_header:
