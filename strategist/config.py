@@ -132,6 +132,15 @@ class ControlStop(_Strict):
     lon: Annotated[float, Field(ge=-180, le=180)] | None = None
 
 
+class ReplanSchedule(_Strict):
+    """When the service re-plans by itself (besides POST /v1/replan)."""
+
+    daily_times: list[dt.time] = [dt.time(7, 30)]
+    """Local times of day (event time zone)."""
+    on_control_stop_arrival: bool = True
+    on_forecast: bool = True
+
+
 class EventConfig(_Strict):
     name: str
     timezone: str = "Australia/Darwin"
@@ -145,6 +154,7 @@ class EventConfig(_Strict):
     finish_km: Annotated[float, Field(gt=0)] | None = None
     """Finish line; default: the end of the route."""
     control_stops: list[ControlStop] = []
+    replan: ReplanSchedule = ReplanSchedule()
 
     @field_validator("timezone")
     @classmethod

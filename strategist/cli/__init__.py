@@ -12,11 +12,11 @@ import sys
 import warnings
 
 from ..errors import StrategistError
-from . import _evpcm, _plan
+from . import _evpcm, _plan, _serve
 
 __all__ = ["main"]
 
-_COMMANDS = (_plan, _evpcm)
+_COMMANDS = (_plan, _evpcm, _serve)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,47 @@
+"""The FastAPI application factory."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from .limits import BodySizeLimit
+from .routes import forecast, plan, state, telemetry
+from .runtime import BadRecord, ServiceRuntime
+from .settings import ServiceSettings
+
+__all__ = ["create_app"]
+
+
+def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRuntime | None = None) -> FastAPI:
+    runtime = runtime or ServiceRuntime(settings or ServiceSettings())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        runtime.start()
+        yield
+        runtime.close()
+
+    app = FastAPI(title="solar-strategist", version="1", lifespan=lifespan,
+                  description="Race strategist service: telemetry in, forecasts in, re-planned speed plan out.")
+    app.state.runtime = runtime
+    for r in (telemetry.router, forecast.router, plan.router, state.router):
+        app.include_router(r)
+
+    @app.exception_handler(BadRecord)
+    async def bad_record(request: Request, exc: BadRecord):
+        runtime.metrics.requests_rejected.labels(endpoint=request.url.path).inc()
+        detail = [{"loc": ["body", *loc], "msg": msg, "type": "value_error"} for loc, msg in exc.errors]
+        return JSONResponse({"detail": detail}, status_code=422)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(request: Request, exc: RequestValidationError):
+        runtime.metrics.requests_rejected.labels(endpoint=request.url.path).inc()
+        errors = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in exc.errors()]
+        return JSONResponse({"detail": errors}, status_code=422)
+
+    app.add_middleware(BodySizeLimit, max_bytes=runtime.settings.max_body_bytes)
+    return app

@@ -1,0 +1,289 @@
+"""The service's engine room: inputs, recorder, estimator, MPC and the re-plan worker.
+
+Everything the HTTP layer does goes through :class:`ServiceRuntime`. Ingestion holds a
+short lock (validate, update the estimator, append to the flight log, fsync); the solver
+runs on its own thread and never holds that lock, so telemetry keeps flowing while a
+re-plan runs. On start the runtime replays its log directory, so a restart loses nothing
+that was acknowledged and comes back with the same state.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import threading
+import uuid
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from strategist.config import PlannerSettings, load_event, load_vehicle
+from strategist.errors import StrategistError
+from strategist.estimator import RaceEstimator
+from strategist.mpc import Strategist
+from strategist.route import load_route
+from strategist.weather import ClearSkyWeather
+from telemetry import FlightRecorder, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
+from telemetry.reader import LogReport
+
+from .metrics import Metrics
+from .settings import ServiceSettings
+
+__all__ = ["ServiceRuntime", "BadRecord"]
+
+log = logging.getLogger("strategist.service")
+
+
+class BadRecord(Exception):
+    """A request the service refuses: carries (location, message) pairs for a 422."""
+
+    def __init__(self, errors: list[tuple[list, str]]):
+        super().__init__("; ".join(m for _, m in errors))
+        self.errors = errors
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+@dataclass
+class _Job:
+    request_ids: list[str]
+    reasons: list[str]
+    done: threading.Event
+    result: PlanRecord | None = None
+
+
+class ServiceRuntime:
+    def __init__(self, settings: ServiceSettings, *, clock: Callable[[], dt.datetime] = utcnow):
+        settings.configured_tokens()
+        self.settings = settings
+        self.clock = clock
+        self.metrics = Metrics()
+        event = load_event(settings.event)
+        vehicle = load_vehicle(settings.vehicle)
+        route = load_route(settings.route)
+        if settings.speed_limits:
+            from strategist.iotools.speed_limits import apply_speed_limits, read_speed_limits
+
+            route = apply_speed_limits(route, read_speed_limits(settings.speed_limits))
+        if settings.stops:
+            from strategist.iotools.places import read_places
+            from strategist.matching import stops_from_places
+
+            event = event.with_control_stops(stops_from_places(route, read_places(settings.stops)), str(settings.stops))
+        weather = ClearSkyWeather()
+        self.forecast_id: str | None = None
+        if settings.forecast:
+            from strategist.forecast import read_forecast
+
+            weather = read_forecast(settings.forecast)
+            self.forecast_id = f"file:{settings.forecast.name}"
+        self.event = event
+        self.strategist = Strategist(event, vehicle, route, weather, PlannerSettings(step_km=settings.step_km),
+                                     check=settings.check_plans)
+        self.estimator = RaceEstimator(self.strategist.problem, replan_times=event.replan.daily_times)
+        self._lock = threading.Lock()
+        self.plan: PlanRecord | None = None
+        self.last_failure: str | None = None
+        self.log_report = LogReport()
+        self._restore()
+        self.recorder = FlightRecorder(settings.log_dir, max_bytes=settings.rotate_bytes)
+        # The re-plan worker: one solve at a time, newer requests coalesce.
+        self._cond = threading.Condition()
+        self._pending: _Job | None = None
+        self._running: _Job | None = None
+        self._stop = False
+        self._thread = threading.Thread(target=self._work, name="replan-worker", daemon=True)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        self._thread.start()
+        if self.settings.replan_on_start and self.plan is None:
+            self.request_replan("startup")
+
+    def close(self) -> None:
+        with self._cond:
+            self._stop = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout=self.settings.solve_time_limit_s + 30)
+        self.recorder.close()
+
+    def _restore(self) -> None:
+        """Rebuild the state from the flight log: telemetry through the estimator, the
+        newest forecast, the newest good plan."""
+        n = 0
+        for m in read_log(self.settings.log_dir, report=self.log_report):
+            n += 1
+            if m.topic == "/telemetry":
+                self.estimator.ingest(m.message)
+            elif m.topic == "/forecast":
+                self._apply_forecast(m.message.body, m.message.forecast_id)
+            elif m.topic == "/plan" and m.message.status == "optimal":
+                self.plan = m.message
+        if n:
+            log.info("restored %d messages from %s (%s)", n, self.settings.log_dir, self.log_report.counts)
+
+    # ------------------------------------------------------------------ telemetry
+    def ingest(self, records: list) -> dict[str, Any]:
+        """Validate a batch (all or nothing), then record it durably and update the state."""
+        now = self.clock()
+        limit = now + dt.timedelta(seconds=self.settings.max_future_s)
+        errors = []
+        for i, rec in enumerate(records):
+            if rec.time > limit:
+                errors.append(([i, "time"], f"{rec.time.isoformat()} is in the future (server time {now.isoformat()})"))
+                continue
+            bad = self.estimator.check(rec)
+            if bad:
+                errors.append(([i, bad[0]], bad[1]))
+        if errors:
+            raise BadRecord(errors)
+        triggers = []
+        with self._lock:
+            fresh = []
+            for rec in records:
+                res = self.estimator.ingest(rec)
+                if res.duplicate:
+                    continue
+                fresh.append(rec)
+                triggers.extend(res.events)
+            items = [("/telemetry", r, now) for r in fresh]
+            items += [("/gps", LocationFix.from_record(r), now) for r in fresh if r.lat is not None]
+            self.recorder.append_many(items)
+        self.metrics.telemetry_accepted.inc(len(fresh))
+        self.metrics.telemetry_duplicates.inc(len(records) - len(fresh))
+        for kind, detail in triggers:
+            if kind == "control-stop" and self.event.replan.on_control_stop_arrival:
+                self.request_replan(f"control-stop:{detail}")
+            elif kind == "schedule":
+                self.request_replan(f"schedule:{detail}")
+        return {"accepted": len(fresh), "duplicates": len(records) - len(fresh),
+                "telemetry_count": self.estimator.count}
+
+    def state(self) -> StateRecord:
+        with self._lock:
+            return StateRecord(**self.estimator.snapshot())
+
+    # ------------------------------------------------------------------ forecasts
+    def _apply_forecast(self, body: Any, forecast_id: str):
+        from strategist.forecast import read_forecast
+
+        weather = read_forecast(body)
+        self.strategist.set_weather(weather)
+        self.forecast_id = forecast_id
+        return weather
+
+    def upload_forecast(self, body: Any) -> dict[str, Any]:
+        from strategist.forecast import read_forecast
+
+        try:
+            weather = read_forecast(body)
+        except StrategistError as exc:
+            raise BadRecord([(["body"] + ([exc.field] if getattr(exc, "field", None) else []), str(exc))]) from None
+        fid = uuid.uuid4().hex[:12]
+        msg = ForecastMessage(forecast_id=fid, received_at=self.clock(), format=getattr(weather, "format", "forecast"),
+                              body=body, sites=len(getattr(getattr(weather, "data", None), "sites", []) or []))
+        with self._lock:
+            self.recorder.append("/forecast", msg, self.clock())
+        self.strategist.set_weather(weather)
+        self.forecast_id = fid
+        if self.event.replan.on_forecast:
+            self.request_replan("forecast")
+        return {"forecast_id": fid, "format": msg.format, "sites": msg.sites}
+
+    # ------------------------------------------------------------------ re-plans
+    def request_replan(self, reason: str = "api") -> tuple[str, _Job]:
+        """Queue a re-plan; a request arriving while another waits joins it."""
+        rid = uuid.uuid4().hex[:12]
+        req = ReplanRequest(request_id=rid, requested_at=self.clock(), reason=reason)
+        with self._lock:
+            self.recorder.append("/replan", req, self.clock())
+        with self._cond:
+            if self._pending is None:
+                self._pending = _Job([], [], threading.Event())
+            self._pending.request_ids.append(rid)
+            self._pending.reasons.append(reason)
+            job = self._pending
+            self.metrics.replan_pending.set(len(job.request_ids))
+            self._cond.notify_all()
+        return rid, job
+
+    def _work(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._stop:
+                    self._cond.wait()
+                if self._stop:
+                    return
+                job, self._pending = self._pending, None
+                self._running = job
+                self.metrics.replan_pending.set(0)
+            try:
+                job.result = self._replan(job)
+            except Exception as exc:  # noqa: BLE001 - a failed solve must not kill the worker
+                log.exception("re-plan failed")
+                self.last_failure = f"{type(exc).__name__}: {exc}"
+            finally:
+                with self._cond:
+                    self._running = None
+                job.done.set()
+
+    def _replan(self, job: _Job) -> PlanRecord:
+        with self._lock:
+            state = self.estimator.race_state()
+            started = StateRecord(**self.estimator.snapshot())
+        try:
+            res = self.strategist.replan(state, max_wall_time_s=self.settings.solve_time_limit_s)
+        except ValueError as exc:  # e.g. the car has finished
+            self.last_failure = str(exc)
+            rec = PlanRecord(plan_id=uuid.uuid4().hex[:12], created_at=self.clock(), request_id=job.request_ids[-1],
+                             status="error", message=str(exc), started_from=started, forecast_id=self.forecast_id)
+            with self._lock:
+                self.recorder.append("/plan", rec, self.clock())
+            return rec
+        plan = res.plan
+        rec = PlanRecord(plan_id=uuid.uuid4().hex[:12], created_at=self.clock(), request_id=job.request_ids[-1],
+                         status=plan.status, message=plan.message, warm_start=res.warm,
+                         solve_time_s=plan.solver.get("solve_time_s"), iterations=plan.solver.get("iterations"),
+                         started_from=started, forecast_id=self.forecast_id, plan=plan.to_dict())
+        with self._lock:
+            self.recorder.append("/plan", rec, self.clock())
+        self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
+        if plan.solver.get("solve_time_s") is not None:
+            self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])
+        if plan.status == "optimal":
+            self.plan = rec
+            self.last_failure = None
+            self.metrics.plan_driving_h.set(plan.totals["driving_time_h"])
+        else:
+            self.last_failure = f"{plan.status}: {plan.message}"
+        return rec
+
+    # ------------------------------------------------------------------ advice
+    def advice(self) -> dict[str, Any]:
+        """What the car should do now, from the current plan and state."""
+        from strategist.plan import Plan
+
+        if self.plan is None or self.plan.plan is None:
+            raise LookupError("no plan yet")
+        plan = Plan.from_dict(self.plan.plan)
+        st = self.state()
+        km = st.distance_km if st.distance_km is not None else plan.start["km"]
+        out: dict[str, Any] = {"plan_id": self.plan.plan_id, "time": st.time, "distance_km": km,
+                               "target_speed_kmh": plan.speed_at_km(km), "parked": st.parked,
+                               "parked_reason": st.parked_reason}
+        seg = plan.segments
+        i = max(0, min(len(seg["start_km"]) - 1, sum(1 for s in seg["start_km"] if s <= km) - 1))
+        out["speed_limit_kmh"] = seg["speed_limit_kmh"][i]
+        nxt = next((s for s in plan.control_stops if s.km >= km - 0.5), None)
+        out["next_stop"] = None if nxt is None else {"name": nxt.name, "km": nxt.km, "eta": nxt.arrival,
+                                                      "soc_arrival": nxt.soc_arrival}
+        today = (st.time or self.clock()).astimezone(self.strategist.problem.calendar.opens[0].tzinfo).date().isoformat()
+        camp = next((c for c in plan.camps if c.date == today), None)
+        out["camp_today"] = None if camp is None else {"km": camp.km, "lat": camp.lat, "lon": camp.lon,
+                                                        "soc": camp.soc, "soc_morning": camp.soc_morning}
+        created = self.plan.created_at
+        out["plan_age_s"] = (self.clock() - created).total_seconds()
+        return out
+

@@ -1,0 +1,75 @@
+"""Service settings: a TOML file and ``STRATEGIST_*`` environment variables.
+
+Environment variables win over the file (so tokens can stay out of files). Unknown keys
+in the file are errors naming the key.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import Field, SecretStr, ValidationError
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+
+from strategist.config import _read_toml, format_validation_error
+from strategist.errors import InputError
+
+__all__ = ["ServiceSettings", "load_settings"]
+
+
+class ServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="STRATEGIST_", extra="forbid")
+
+    write_token: SecretStr | None = None
+    """Bearer token for POST /v1/telemetry, /v1/forecast, /v1/replan."""
+    read_token: SecretStr | None = None
+    """Bearer token for GET /v1/plan, /v1/advice, /v1/state, /metrics."""
+    log_dir: Path = Path("strategist-logs")
+    event: Path | None = None
+    vehicle: Path | None = None
+    route: Path | None = None
+    stops: Path | None = None
+    speed_limits: Path | None = None
+    forecast: Path | None = None
+    step_km: Annotated[float, Field(ge=0.5, le=20)] = 3.0
+    solve_time_limit_s: Annotated[float, Field(gt=0)] = 120.0
+    max_body_bytes: Annotated[int, Field(gt=1024)] = 8 * 1024 * 1024
+    max_future_s: Annotated[float, Field(ge=0)] = 300.0
+    """Records timed further in the future than this (server clock) are refused."""
+    rotate_bytes: Annotated[int, Field(gt=1024)] = 256 * 1024 * 1024
+    replan_on_start: bool = True
+    check_plans: bool = True
+    """Forward-simulate every plan (adds about half a second per re-plan)."""
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource, dotenv_settings, file_secret_settings):
+        # Environment first: it overrides the config file (passed as init values).
+        return env_settings, init_settings
+
+    def configured_tokens(self) -> None:
+        missing = [n for n in ("write_token", "read_token") if getattr(self, n) is None]
+        if missing:
+            raise InputError("set " + " and ".join(f"STRATEGIST_{m.upper()}" for m in missing)
+                             + " (or write_token/read_token in the config file): the service refuses to run open",
+                             field=missing[0])
+
+
+def load_settings(path: str | Path | None = None, **overrides: Any) -> ServiceSettings:
+    """Settings from an optional TOML file (a ``[service]`` table or top-level keys),
+    the environment, and explicit overrides (e.g. from the command line)."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        raw = _read_toml(path)
+        data = dict(raw.get("service", raw))
+        base = Path(path).resolve().parent
+        for key in ("event", "vehicle", "route", "stops", "speed_limits", "forecast", "log_dir"):
+            if key in data and not Path(data[key]).is_absolute():
+                data[key] = str(base / data[key])  # relative to the config file
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return ServiceSettings(**data)
+    except ValidationError as exc:
+        field, reason = format_validation_error(exc)[0]
+        raise InputError(reason, source=str(path) if path else "service settings", field=field) from None

@@ -1,0 +1,28 @@
+"""``strategist serve``: the HTTP service (FastAPI on uvicorn)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("serve", help="run the strategist service (telemetry in, plans out) over HTTP",
+                       description="Serve the /v1 API. Tokens come from STRATEGIST_WRITE_TOKEN and "
+                                   "STRATEGIST_READ_TOKEN (or the config file).")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--config", type=Path, help="service TOML (settings; inputs: event, vehicle, route, forecast...)")
+    p.add_argument("--log-dir", type=Path, help="flight-recorder directory (default: STRATEGIST_LOG_DIR or ./strategist-logs)")
+    p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    import uvicorn
+
+    from service import create_app, load_settings
+
+    settings = load_settings(args.config, log_dir=args.log_dir)
+    app = create_app(settings)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
+    return 0

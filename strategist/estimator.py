@@ -1,0 +1,216 @@
+"""Race-state estimation from telemetry (do-mpc's "estimator" role).
+
+Telemetry records arrive in bursts, retried, out of order and duplicated. The estimator
+keeps the newest state: distance along the route (GPS through the route matcher, or
+the car's own distance), SoC and speed, whether the car is parked and why (the night, a
+control stop, or just stopped), and which control stops are behind it. It is
+deterministic: the same records in the same order give the same state, which is what
+lets the service rebuild it from its flight log after a restart.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from .matching import RouteTracker, place_on_route
+from .mpc import RaceState
+from .planner import PlanningProblem
+
+__all__ = ["RaceEstimator", "IngestResult"]
+
+
+@dataclass
+class IngestResult:
+    duplicate: bool = False
+    late: bool = False
+    """Older than the newest record: kept in the log, not used for the state."""
+    position_rejected: str | None = None
+    events: list[tuple[str, str]] = field(default_factory=list)
+    """(kind, detail) of what this record set off: ('control-stop', name), ('schedule', '07:30')."""
+
+
+class RaceEstimator:
+    """The newest race state from a stream of telemetry records.
+
+    Parameters
+    ----------
+    problem : PlanningProblem
+        Route, event, calendar and grid of the race.
+    stop_radius_m : float
+        A car stopped within this distance of a control stop's km is at that stop.
+    parked_speed_kmh, parked_after_s : float
+        Slower than this for that long is parked.
+    off_route_m : float
+        A position farther than this from the route is bad input (the service answers
+        422); nearer than this but implausible, the tracker rejects it quietly.
+    replan_times : list of datetime.time
+        Local times of day at which a scheduled re-plan is due.
+    """
+
+    def __init__(self, problem: PlanningProblem, *, stop_radius_m: float = 1500.0, parked_speed_kmh: float = 1.0,
+                 parked_after_s: float = 60.0, off_route_m: float = 5000.0, replan_times=()):
+        self.problem = problem
+        self.stop_radius_m = stop_radius_m
+        self.parked_speed_kmh = parked_speed_kmh
+        self.parked_after_s = parked_after_s
+        self.off_route_m = off_route_m
+        self.replan_times = sorted(replan_times)
+        self.tracker = RouteTracker(problem.route, noise_m=15.0, max_offset_m=300.0)
+        self._stop_km = np.array([problem.grid.node_m[k] for k in problem.grid.stop_nodes]) / 1000.0
+        self._seen: set = set()
+        self.count = 0
+        self.rejected = 0
+        self.last_rejection: str | None = None
+        self.time: pd.Timestamp | None = None
+        self.distance_m: float | None = None
+        self.soc: float | None = None
+        self.speed_kmh: float | None = None
+        self._stopped_since: pd.Timestamp | None = None
+        self.at_stop: int | None = None
+        self.stop_arrival: pd.Timestamp | None = None
+        self.stops_served = 0
+
+    # ------------------------------------------------------------ validation
+    def check(self, rec) -> tuple[str, str] | None:
+        """(field, reason) if a record is bad input the service must refuse; None if fine."""
+        if rec.lat is not None:
+            try:
+                _, offset = place_on_route(self.tracker.index, rec.lat, rec.lon, max_offset_m=float("inf"))
+            except Exception as exc:  # noqa: BLE001 - the matcher's own message
+                return "lat", str(exc)
+            if offset > self.off_route_m:
+                return "lat", (f"position ({rec.lat:.5f}, {rec.lon:.5f}) is {offset / 1000:.1f} km from the route "
+                               f"(more than {self.off_route_m / 1000:.1f} km): wrong coordinates, or swapped lat/lon?")
+        if rec.distance_km is not None and rec.distance_km * 1000.0 > self.problem.route.length_m + self.off_route_m:
+            return "distance_km", (f"{rec.distance_km} km is beyond the end of the route "
+                                   f"({self.problem.route.length_m / 1000:.1f} km)")
+        return None
+
+    # ------------------------------------------------------------ ingestion
+    def ingest(self, rec) -> IngestResult:
+        """Take one (already validated) record."""
+        out = IngestResult()
+        key = rec.key()
+        if key in self._seen:
+            out.duplicate = True
+            return out
+        self._seen.add(key)
+        self.count += 1
+        t = pd.Timestamp(rec.time)
+        if self.time is not None and t <= self.time:
+            out.late = True
+            return out
+        previous = self.time
+        distance = self.distance_m
+        if rec.distance_km is not None:
+            distance = rec.distance_km * 1000.0
+        elif rec.lat is not None:
+            tr = self.tracker.update(t.timestamp(), rec.lat, rec.lon, rec.speed_kmh / 3.6)
+            if tr.accepted:
+                distance = tr.distance_m
+            else:
+                self.rejected += 1
+                self.last_rejection = f"{t.isoformat()}: {tr.reason}"
+                out.position_rejected = tr.reason
+        self.time, self.soc, self.speed_kmh = t, rec.soc, rec.speed_kmh
+        if distance is not None:
+            self.distance_m = float(distance)
+        self._update_stops(t, out)
+        if previous is not None:
+            self._schedule(previous, t, out)
+        return out
+
+    def _update_stops(self, t: pd.Timestamp, out: IngestResult) -> None:
+        if self.distance_m is None:
+            return
+        if self.speed_kmh is not None and self.speed_kmh < self.parked_speed_kmh:
+            self._stopped_since = self._stopped_since or t
+        else:
+            self._stopped_since = None
+        km = self.distance_m / 1000.0
+        g = self.problem.grid
+        # Stops the car has left behind count as served (whether it stopped or not).
+        while self.stops_served < len(self._stop_km) and km > self._stop_km[self.stops_served] + self.stop_radius_m / 1000:
+            if self.at_stop == self.stops_served:
+                self.at_stop, self.stop_arrival = None, None
+            self.stops_served += 1
+        j = self.stops_served
+        near = j < len(self._stop_km) and abs(km - self._stop_km[j]) * 1000 <= self.stop_radius_m
+        if near and self.parked:
+            if self.at_stop != j:
+                self.at_stop, self.stop_arrival = j, self._stopped_since
+                out.events.append(("control-stop", g.stop_names[j]))
+        elif self.at_stop is not None and not self.parked:
+            # It drove off: the stop is served (the MPC plans from its departure until then).
+            self.stops_served = max(self.stops_served, self.at_stop + 1)
+            self.at_stop, self.stop_arrival = None, None
+
+    def _schedule(self, previous: pd.Timestamp, now: pd.Timestamp, out: IngestResult) -> None:
+        tz = self.problem.calendar.timezone
+        a, b = previous.tz_convert(tz), now.tz_convert(tz)
+        day = a.normalize()
+        while day <= b.normalize():
+            for tod in self.replan_times:
+                at = pd.Timestamp(dt.datetime.combine(day.date(), tod), tz=tz)
+                if a < at <= b:
+                    out.events.append(("schedule", tod.strftime("%H:%M")))
+            day += pd.Timedelta(days=1)
+
+    # ------------------------------------------------------------ state
+    @property
+    def parked(self) -> bool:
+        if self._stopped_since is None or self.time is None:
+            return False
+        return (self.time - self._stopped_since).total_seconds() >= self.parked_after_s or self.parked_for_night
+
+    @property
+    def parked_for_night(self) -> bool:
+        if self.time is None:
+            return False
+        cal = self.problem.calendar
+        d = cal.day_index(cal.clock_at(self.time))
+        return not (cal.opens[d] <= self.time < cal.closes[d]) and self.time >= cal.start
+
+    def parked_reason(self) -> str | None:
+        if self.time is None:
+            return None
+        if self.distance_m is not None and self.problem.grid.node_m[-1] - self.distance_m < 50.0:
+            return "finished"
+        if self.time < self.problem.calendar.start:
+            return "before-start"
+        if self.parked_for_night:
+            return "night"
+        if self.at_stop is not None:
+            return "control-stop"
+        if self.parked:
+            return "stopped"
+        return None
+
+    def race_state(self) -> RaceState | None:
+        if self.time is None or self.distance_m is None or self.soc is None:
+            return None
+        return RaceState(time=self.time, distance_m=self.distance_m, soc=self.soc,
+                         speed_ms=(self.speed_kmh or 0.0) / 3.6, parked=self.parked or self.parked_for_night,
+                         at_stop=self.at_stop, stop_arrival=self.stop_arrival, stops_served=self.stops_served)
+
+    def snapshot(self) -> dict:
+        """The state as the service reports it (fields of telemetry.StateRecord)."""
+        cal = self.problem.calendar
+        return {
+            "time": None if self.time is None else self.time.to_pydatetime(),
+            "distance_km": None if self.distance_m is None else self.distance_m / 1000.0,
+            "soc": self.soc,
+            "speed_kmh": self.speed_kmh,
+            "parked": bool(self.parked or self.parked_for_night),
+            "parked_reason": self.parked_reason(),
+            "at_stop": None if self.at_stop is None else self.problem.grid.stop_names[self.at_stop],
+            "stops_served": self.stops_served,
+            "race_clock_h": None if self.time is None else cal.clock_at(self.time) / 3600.0,
+            "telemetry_count": self.count,
+            "rejected_count": self.rejected,
+            "last_rejection": self.last_rejection,
+        }

@@ -1,0 +1,19 @@
+"""Telemetry: message schemas, the MCAP flight recorder, log readers and replay."""
+
+from .reader import LogMessage, read_log, to_dataframe
+from .recorder import FlightRecorder
+from .schemas import TOPICS, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, TelemetryRecord
+
+__all__ = [
+    "FlightRecorder",
+    "LogMessage",
+    "read_log",
+    "to_dataframe",
+    "TOPICS",
+    "TelemetryRecord",
+    "ForecastMessage",
+    "ReplanRequest",
+    "PlanRecord",
+    "StateRecord",
+    "LocationFix",
+]

@@ -1,0 +1,131 @@
+"""The flight recorder: every accepted message appended to MCAP files, durably.
+
+Durability: messages are written unchunked and each append ends with ``flush`` and
+``os.fsync``, so when :meth:`FlightRecorder.append` returns, the records are on disk and
+a crash (kill -9, power loss) costs nothing that was acknowledged. A file cut short is
+read back up to its last complete record (:mod:`telemetry.reader`). Files rotate at the
+UTC day of the records' log time or when they grow beyond ``max_bytes``.
+
+Channels carry JSON with JSON-Schema schemas generated from the pydantic models of
+:mod:`telemetry.schemas`; GPS also goes to ``/gps`` as ``foxglove.LocationFix`` so the
+log opens on a map in Foxglove.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import threading
+from pathlib import Path
+from typing import Iterable
+
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel
+
+from .schemas import TOPICS
+
+__all__ = ["FlightRecorder", "LOG_PATTERN"]
+
+LOG_PATTERN = "strategist-*.mcap"
+
+
+def _ns(t: dt.datetime) -> int:
+    return int(round(t.timestamp() * 1e9))
+
+
+class FlightRecorder:
+    """Append-only MCAP log in a directory.
+
+    Parameters
+    ----------
+    log_dir : path
+        Where the files go (created if missing).
+    max_bytes : int
+        Rotate when the current file grows beyond this size.
+    fsync : bool
+        Force each append to disk before returning (turn off only for benchmarks of
+        what durability costs).
+    """
+
+    def __init__(self, log_dir: str | Path, *, max_bytes: int = 256 * 1024 * 1024, fsync: bool = True):
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = int(max_bytes)
+        self.fsync = fsync
+        self._lock = threading.Lock()
+        self._fh = None
+        self._writer: Writer | None = None
+        self._day: dt.date | None = None
+        self._channels: dict[str, int] = {}
+        self.path: Path | None = None
+        self.appended = 0
+
+    # -------------------------------------------------------------- files
+    def _open(self, day: dt.date) -> None:
+        self._close_file()
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%H%M%S%f")
+        self.path = self.log_dir / f"strategist-{day:%Y%m%d}-{stamp}.mcap"
+        self._fh = open(self.path, "wb")
+        self._writer = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
+        self._writer.start(profile="", library="solar-strategist")
+        self._channels = {}
+        self._day = day
+        self._sync()
+
+    def _channel(self, topic: str) -> int:
+        if topic not in self._channels:
+            schema_name, model = TOPICS[topic]
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode())
+            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                                  schema_id=schema_id)
+        return self._channels[topic]
+
+    def _sync(self) -> None:
+        self._fh.flush()
+        if self.fsync:
+            os.fsync(self._fh.fileno())
+
+    def _close_file(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._sync()
+            self._fh.close()
+        self._writer = self._fh = None
+
+    # -------------------------------------------------------------- appends
+    def append(self, topic: str, message: BaseModel, log_time: dt.datetime) -> None:
+        """Append one message and make it durable."""
+        self.append_many([(topic, message, log_time)])
+
+    def append_many(self, items: Iterable[tuple[str, BaseModel, dt.datetime]]) -> int:
+        """Append messages (one fsync for all of them); returns how many."""
+        items = list(items)
+        if not items:
+            return 0
+        with self._lock:
+            for topic, message, log_time in items:
+                day = log_time.astimezone(dt.timezone.utc).date()
+                if self._writer is None or day != self._day or self._fh.tell() > self.max_bytes:
+                    self._open(day)
+                data = message.model_dump_json().encode()
+                t = _ns(log_time)
+                self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
+            self._sync()
+            self.appended += len(items)
+        return len(items)
+
+    def close(self) -> None:
+        """Finish the current file (writes its summary and footer)."""
+        with self._lock:
+            self._close_file()
+
+    def files(self) -> list[Path]:
+        return sorted(self.log_dir.glob(LOG_PATTERN))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,146 @@
+"""Message schemas: the service's request bodies and the flight recorder's channels.
+
+Each model exports its JSON Schema (``model_json_schema``), which the MCAP recorder
+registers for its channel, so a log is self-describing. Times are UTC; unknown fields,
+NaN and infinities are refused with an error naming the field.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = [
+    "TelemetryRecord",
+    "ForecastMessage",
+    "ReplanRequest",
+    "PlanRecord",
+    "StateRecord",
+    "LocationFix",
+    "TOPICS",
+]
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class TelemetryRecord(_Message):
+    """One measurement from the car (posted by the chase vehicle)."""
+
+    time: AwareDatetime
+    """When the car measured it (ISO 8601 with offset; stored in UTC)."""
+    lat: Annotated[float, Field(ge=-90, le=90)] | None = None
+    lon: Annotated[float, Field(ge=-180, le=180)] | None = None
+    distance_km: Annotated[float, Field(ge=0, le=10000)] | None = None
+    """Distance along the route, if the car knows it (else matched from lat/lon)."""
+    speed_kmh: Annotated[float, Field(ge=0, le=250)]
+    soc: Annotated[float, Field(ge=0, le=1)]
+    """State of charge, 0..1 (not percent)."""
+    battery_power_w: Annotated[float, Field(ge=-50000, le=50000)] | None = None
+    array_power_w: Annotated[float, Field(ge=0, le=10000)] | None = None
+
+    @field_validator("time")
+    @classmethod
+    def _utc(cls, v: dt.datetime) -> dt.datetime:
+        return v.astimezone(dt.timezone.utc)
+
+    @model_validator(mode="after")
+    def _position(self):
+        if (self.lat is None) != (self.lon is None):
+            raise ValueError("give both lat and lon, or neither")
+        if self.lat is None and self.distance_km is None:
+            raise ValueError("a record needs a position: lat and lon, or distance_km")
+        return self
+
+    def key(self) -> tuple:
+        """Identity for de-duplication: a retried record is the same record."""
+        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc)
+
+
+class ForecastMessage(_Message):
+    """A forecast as uploaded (the raw Solcast or Open-Meteo JSON) and what it became."""
+
+    forecast_id: str
+    received_at: AwareDatetime
+    format: str
+    """Detected format, e.g. 'solcast' or 'open-meteo'."""
+    body: Any
+    sites: int = 0
+
+
+class ReplanRequest(_Message):
+    request_id: str
+    requested_at: AwareDatetime
+    reason: str = "api"
+    """'api', 'schedule', 'control-stop', 'forecast', 'startup'."""
+
+
+class StateRecord(_Message):
+    """The estimated race state (GET /v1/state)."""
+
+    time: AwareDatetime | None = None
+    distance_km: float | None = None
+    soc: float | None = None
+    speed_kmh: float | None = None
+    parked: bool = False
+    parked_reason: str | None = None
+    """'night', 'control-stop', 'stopped', 'before-start', 'finished' or None (driving)."""
+    at_stop: str | None = None
+    stops_served: int = 0
+    race_clock_h: float | None = None
+    telemetry_count: int = 0
+    rejected_count: int = 0
+    last_rejection: str | None = None
+
+
+class PlanRecord(_Message):
+    """A plan as made by the MPC loop (GET /v1/plan and the /plan channel)."""
+
+    plan_id: str
+    created_at: AwareDatetime
+    request_id: str | None = None
+    status: str
+    message: str = ""
+    warm_start: bool = False
+    solve_time_s: float | None = None
+    iterations: int | None = None
+    started_from: StateRecord | None = None
+    forecast_id: str | None = None
+    plan: dict[str, Any] | None = None
+
+
+class _FoxgloveTime(_Message):
+    sec: int
+    nsec: int
+
+
+class LocationFix(_Message):
+    """foxglove.LocationFix: lets the log open on a map in Foxglove."""
+
+    timestamp: _FoxgloveTime
+    frame_id: str = "car"
+    latitude: float
+    longitude: float
+    altitude: float = 0.0
+    position_covariance: list[float] = Field(default_factory=lambda: [0.0] * 9)
+    position_covariance_type: Literal[0, 1, 2, 3] = 0
+
+    @classmethod
+    def from_record(cls, rec: TelemetryRecord) -> "LocationFix":
+        ns = int(rec.time.timestamp() * 1e9)
+        return cls(timestamp=_FoxgloveTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000),
+                   latitude=rec.lat, longitude=rec.lon)
+
+
+TOPICS: dict[str, tuple[str, type[BaseModel]]] = {
+    "/telemetry": ("strategist.TelemetryRecord", TelemetryRecord),
+    "/gps": ("foxglove.LocationFix", LocationFix),
+    "/forecast": ("strategist.ForecastMessage", ForecastMessage),
+    "/replan": ("strategist.ReplanRequest", ReplanRequest),
+    "/plan": ("strategist.PlanRecord", PlanRecord),
+}
+"""Topic -> (schema name, model). Foxglove's map recognises the schema name
+``foxglove.LocationFix``."""

@@ -1,0 +1,259 @@
+"""The strategist service against a real uvicorn server in a subprocess: a scripted race
+morning, auth, bad input, and a kill -9 followed by a restart that loses nothing."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from strategist.route import load_route
+from telemetry import read_log
+from telemetry.reader import LogReport
+
+WRITE, READ = "w-" + "x" * 30, "r-" + "y" * 30
+START_UTC = dt.datetime(2025, 8, 23, 23, 0, tzinfo=dt.timezone.utc)  # 08:30 ACST, the race start
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, tmp: Path, log_dir: Path):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cfg = tmp / "service.toml"
+        cfg.write_text("[service]\nstep_km = 6.0\nsolve_time_limit_s = 120\nmax_body_bytes = 200000\n")
+        env = {**os.environ, "STRATEGIST_WRITE_TOKEN": WRITE, "STRATEGIST_READ_TOKEN": READ}
+        self.stderr = open(tmp / f"server-{self.port}.log", "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "strategist.cli", "serve", "--port", str(self.port),
+                                      "--config", str(cfg), "--log-dir", str(log_dir)],
+                                     stdout=self.stderr, stderr=subprocess.STDOUT, env=env)
+        deadline = time.time() + 90
+        while time.time() < deadline:
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        raise RuntimeError("server did not start: " + (tmp / f"server-{self.port}.log").read_text()[-2000:])
+
+    def client(self, token: str | None = WRITE) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=300)
+
+    def wait_plan(self, timeout=240):
+        with self.client(READ) as c:
+            deadline = time.time() + timeout
+            while time.time() < deadline:
+                r = c.get("/v1/plan")
+                if r.status_code == 200:
+                    return r.json()
+                time.sleep(0.5)
+        raise AssertionError("no plan")
+
+    def kill9(self):
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        self.stderr.close()
+
+
+@pytest.fixture(scope="module")
+def route():
+    return load_route()
+
+
+def drive(route, start_s: float, seconds: int, speed_kmh: float = 60.0, t0=START_UTC, soc0=0.95, every_s=5):
+    """Telemetry of the car driving at constant speed from start_s (route metres)."""
+    out = []
+    v = speed_kmh / 3.6
+    for k in range(0, seconds, every_s):
+        s = start_s + v * k
+        lat, lon = route.position_at(s)
+        out.append({"time": (t0 + dt.timedelta(seconds=k)).isoformat(), "lat": round(float(lat), 6),
+                    "lon": round(float(lon), 6), "speed_kmh": speed_kmh, "soc": round(soc0 - 2e-5 * k, 5),
+                    "battery_power_w": 900.0, "array_power_w": 700.0})
+    return out
+
+
+def open_meteo_forecast(route):
+    """An Open-Meteo-shaped multi-location forecast along the route: hourly, local time,
+    a clear morning sky dimmed by half (what a cloudy day would send)."""
+    sites = []
+    for km in (0, 500, 1000, 1500, 2000, 2500, 3000):
+        lat, lon = route.position_at(km * 1000.0)
+        times = [f"2025-08-{d:02d}T{h:02d}:00" for d in range(23, 32) for h in range(24)]
+        sw = [0.5 * max(0.0, 900 * math.sin(math.pi * (h - 6.5) / 12)) for d in range(23, 32) for h in range(24)]
+        sites.append({
+            "latitude": float(lat), "longitude": float(lon), "utc_offset_seconds": 34200,
+            "timezone": "Australia/Darwin", "timezone_abbreviation": "ACST",
+            "hourly_units": {"time": "iso8601", "shortwave_radiation": "W/m²", "direct_normal_irradiance": "W/m²",
+                             "diffuse_radiation": "W/m²", "temperature_2m": "°C", "wind_speed_10m": "km/h",
+                             "wind_direction_10m": "°"},
+            "hourly": {"time": times, "shortwave_radiation": sw, "direct_normal_irradiance": [1.1 * x for x in sw],
+                       "diffuse_radiation": [0.2 * x for x in sw], "temperature_2m": [25.0] * len(times),
+                       "wind_speed_10m": [10.0] * len(times), "wind_direction_10m": [135.0] * len(times)},
+        })
+    return sites
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("svc")
+    srv = Server(tmp, tmp / "logs")
+    yield srv
+    srv.stop()
+
+
+def test_auth(server):
+    with server.client(None) as c:
+        assert c.get("/v1/state").status_code == 401
+        assert c.post("/v1/telemetry", json={}).status_code == 401
+        assert c.get("/healthz").status_code == 200
+    with server.client("wrong-token") as c:
+        assert c.get("/v1/state").status_code == 403
+        assert c.post("/v1/replan").status_code == 403
+    with server.client(READ) as c:
+        assert c.get("/v1/state").status_code == 200
+        assert c.post("/v1/replan").status_code == 403  # the read token cannot write
+    assert "Bearer" in httpx.get(server.url + "/v1/state").headers.get("www-authenticate", "")
+    # No token ever reaches the log.
+    assert WRITE not in Path(server.stderr.name).read_text() and READ not in Path(server.stderr.name).read_text()
+
+
+@pytest.mark.parametrize("record, field", [
+    ({"speed_kmh": float("nan")}, "speed_kmh"),
+    ({"soc": 1.5}, "soc"),
+    ({"soc": float("inf")}, "soc"),
+    ({"lat": 30.5}, "lat"),  # far off the route
+    ({"time": "2099-01-01T00:00:00Z"}, "time"),
+    ({"colour": "red"}, "colour"),
+    ({"lat": None, "lon": None}, "position"),
+])
+def test_bad_input_is_422_naming_the_field(server, route, record, field):
+    good = drive(route, 0.0, 5)[0]
+    with server.client() as c:
+        before = c.get("/v1/state").json()["telemetry_count"]
+        body = json.dumps({**good, **record}, allow_nan=True)
+        r = c.post("/v1/telemetry", content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 422, r.text
+        assert field in json.dumps(r.json()["detail"])
+        # A batch with one bad record is refused whole: nothing of it is kept.
+        batch = json.dumps([good, {**good, **record}], allow_nan=True)
+        assert c.post("/v1/telemetry", content=batch, headers={"content-type": "application/json"}).status_code == 422
+        assert c.get("/v1/state").json()["telemetry_count"] == before
+
+
+def test_body_size_limit(server):
+    with server.client() as c:
+        r = c.post("/v1/telemetry", content=b"[" + b" " * 300_000 + b"]", headers={"content-type": "application/json"})
+        assert r.status_code == 413
+
+
+def test_scripted_race_morning(server, route):
+    first = server.wait_plan()  # the plan made at start-up, from the race start
+    assert first["status"] == "optimal" and first["started_from"]["telemetry_count"] == 0
+    records = drive(route, 0.0, 3600)  # the first hour of driving, a fix every 5 s
+    with server.client() as c:
+        # Bursts, a retried burst (duplicates) and one burst out of order.
+        bursts = [records[i:i + 60] for i in range(0, len(records), 60)]
+        bursts[3], bursts[4] = bursts[4], bursts[3]
+        n_dup = 0
+        for k, b in enumerate(bursts):
+            r = c.post("/v1/telemetry", json=b)
+            assert r.status_code == 200, r.text
+            if k % 5 == 0:
+                again = c.post("/v1/telemetry", json=b)
+                assert again.status_code == 200 and again.json()["accepted"] == 0
+                n_dup += len(b)
+        state = c.get("/v1/state").json()
+        assert state["telemetry_count"] == len(records)
+        assert state["distance_km"] == pytest.approx(60.0, abs=1.0)  # an hour at 60 km/h
+        assert state["soc"] == records[-1]["soc"] and not state["parked"]
+        assert state["race_clock_h"] == pytest.approx(3595 / 3600, abs=1e-3)
+        # A forecast with half the sun: accepted, recorded, and it triggers a re-plan.
+        r = c.post("/v1/forecast", json=open_meteo_forecast(route))
+        assert r.status_code == 200, r.text
+        fid = r.json()["forecast_id"]
+        assert c.post("/v1/forecast", json={"hello": "world"}).status_code == 422
+        r = c.post("/v1/replan", params={"wait": "true"})
+        assert r.status_code == 200, r.text
+        assert r.json()["status"] == "optimal"
+        plan = c.get("/v1/plan").json()
+        assert plan["plan_id"] == r.json()["plan_id"] and plan["forecast_id"] == fid
+        assert plan["started_from"]["distance_km"] == pytest.approx(state["distance_km"], abs=0.01)
+        assert plan["plan"]["nodes"]["distance_km"][0] == pytest.approx(state["distance_km"], abs=0.01)
+        assert plan["plan"]["forward_check"]["passed"]
+        # Half the sun makes the rest of the race slower than the clear-sky plan said.
+        remaining_first = first["plan"]["totals"]["driving_time_h"] - 1.0
+        assert plan["plan"]["totals"]["driving_time_h"] > remaining_first
+        advice = c.get("/v1/advice").json()
+        assert advice["plan_id"] == plan["plan_id"]
+        assert 10.0 < advice["target_speed_kmh"] <= advice["speed_limit_kmh"] + 1e-6
+        assert advice["next_stop"]["name"] == "Katherine" and advice["camp_today"] is not None
+        # Queued re-plans answer at once.
+        r = c.post("/v1/replan")
+        assert r.status_code == 202 and r.json()["status"] == "queued"
+        metrics = c.get("/metrics").text
+        assert "strategist_telemetry_accepted_total" in metrics and "strategist_replans_total" in metrics
+    assert n_dup > 0
+
+
+def test_openapi_is_the_contract(server):
+    spec = httpx.get(server.url + "/openapi.json").json()
+    for path in ("/v1/telemetry", "/v1/forecast", "/v1/replan", "/v1/plan", "/v1/advice", "/v1/state", "/healthz"):
+        assert path in spec["paths"]
+    body = spec["paths"]["/v1/telemetry"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    assert "TelemetryRecord" in json.dumps(body)
+
+
+def test_kill_9_and_restart_lose_nothing(tmp_path, route):
+    logs = tmp_path / "logs"
+    srv = Server(tmp_path, logs)
+    acked = []
+    try:
+        with srv.client() as c:
+            records = drive(route, 100e3, 1800, t0=START_UTC + dt.timedelta(hours=2), every_s=2)
+            for i in range(0, len(records), 25):
+                r = c.post("/v1/telemetry", json=records[i:i + 25])
+                assert r.status_code == 200
+                acked.extend(records[i:i + 25])
+            before = c.get("/v1/state").json()
+        srv.kill9()  # no clean shutdown: the MCAP file is never finished
+    finally:
+        srv.stop()
+    report = LogReport()
+    logged = [m.message for m in read_log(logs, topics=["/telemetry"], report=report)]
+    assert len(logged) == len(acked)
+    assert {m.time.isoformat() for m in logged} == {dt.datetime.fromisoformat(r["time"]).isoformat() for r in acked}
+    srv2 = Server(tmp_path, logs)
+    try:
+        with srv2.client(READ) as c:
+            after = c.get("/v1/state").json()
+        assert after == before
+        with srv2.client() as c:  # and it takes more
+            assert c.post("/v1/telemetry", json=drive(route, 140e3, 10, t0=START_UTC + dt.timedelta(hours=3))).status_code == 200
+    finally:
+        srv2.stop()
