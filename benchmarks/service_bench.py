@@ -1,0 +1,157 @@
+"""Service benchmarks: prints one JSON object.
+
+1. Warm re-plan: plan the race, then re-plan from the car's state one race day later
+   with the SoC 5 % below the plan (MPC warm start from the previous solution), against a
+   cold solve from that same state. Goals: under 1 s median, under 40 % of the cold
+   iterations.
+2. Ingestion: a real uvicorn server takes 200 telemetry records/s for ``--seconds`` while
+   re-plans run back to back. Goals: p99 latency under 25 ms, zero records lost (all in
+   the state and in the flight log).
+
+    python benchmarks/service_bench.py [--repeats 5] [--seconds 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+
+
+def warm_replan(repeats: int) -> dict:
+    from strategist.config import load_event, load_vehicle
+    from strategist.mpc import RaceState, Strategist
+    from strategist.route import load_route
+
+    s = Strategist(load_event(), load_vehicle(), load_route(), check=False)
+    first = s.replan()
+    cal = s.problem.calendar
+    plan = first.plan
+    clock = plan.node_array("race_clock_h") * 3600
+    i = int(np.searchsorted(clock, cal.day_starts_s[1] + 900))  # day 2, a quarter of an hour in
+    km = plan.node_array("distance_km")[i]
+    state = RaceState(time=cal.wall_time(clock[i])[0], distance_m=km * 1000, soc=plan.node_array("soc")[i] - 0.05,
+                      speed_ms=plan.node_array("speed_kmh")[i] / 3.6,
+                      stops_served=sum(1 for st in plan.control_stops if st.km < km - 0.01))
+    times, iters = [], []
+    for _ in range(repeats):
+        s._last = first.solution  # warm from the day-1 plan every time
+        t0 = time.perf_counter()
+        res = s.replan(state)
+        wall = time.perf_counter() - t0
+        assert res.warm and res.plan.status == "optimal", res.plan.message
+        times.append(res.solution.solve_time_s)
+        iters.append(res.solution.iterations)
+    initial = s.initial_state(state)
+    base = s.baseline.cruise_speed_ms
+    cold = s._ocp.solve_race(initial, np.minimum(s.problem.grid.node_limit_ms, base))
+    return {"state": {"time": state.time.isoformat(), "km": km, "soc": state.soc},
+            "warm_solve_s_median": statistics.median(times), "warm_solve_s_max": max(times),
+            "warm_replan_wall_s_last": wall, "warm_iterations_median": statistics.median(iters),
+            "cold_iterations": cold.iterations, "cold_solve_s": cold.solve_time_s,
+            "iteration_ratio": statistics.median(iters) / cold.iterations, "goal_s": 1.0, "goal_ratio": 0.4}
+
+
+def ingestion(seconds: float, rate: float) -> dict:
+    import httpx
+
+    from strategist.route import load_route
+    from telemetry import read_log
+
+    tmp = Path(tempfile.mkdtemp())
+    port = 8797
+    env = {**os.environ, "STRATEGIST_WRITE_TOKEN": "w" * 32, "STRATEGIST_READ_TOKEN": "r" * 32}
+    (tmp / "svc.toml").write_text("[service]\nstep_km = 3.0\n")
+    proc = subprocess.Popen([sys.executable, "-m", "strategist.cli", "serve", "--port", str(port), "--config",
+                             str(tmp / "svc.toml"), "--log-dir", str(tmp / "logs"), "--log-level", "warning"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        route = load_route()
+        stop = threading.Event()
+        solves = []
+
+        def keep_solving():  # a solve is always running or queued
+            c = httpx.Client(base_url=url, headers={"Authorization": "Bearer " + "w" * 32}, timeout=600)
+            while not stop.is_set():
+                t0 = time.perf_counter()
+                c.post("/v1/replan", params={"wait": "true"})
+                solves.append(time.perf_counter() - t0)
+
+        solver = threading.Thread(target=keep_solving, daemon=True)
+        solver.start()
+        t_start = dt.datetime(2025, 8, 23, 23, 0, tzinfo=dt.timezone.utc)
+        n = int(seconds * rate)
+        lat_ms, codes = [0.0] * n, [0] * n
+        clients = [httpx.Client(base_url=url, headers={"Authorization": "Bearer " + "w" * 32}, timeout=30)
+                   for _ in range(4)]
+        t0 = time.perf_counter()
+
+        def send(k: int):  # open loop: record k is due at t0 + k / rate whatever the latency
+            pause = t0 + k / rate - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
+            s = 16.7 * k / rate * 5  # the car's time runs 5x faster than the wall
+            lat, lon = route.position_at(s)
+            rec = {"time": (t_start + dt.timedelta(seconds=5 * k / rate)).isoformat(), "lat": float(lat),
+                   "lon": float(lon), "speed_kmh": 60.0, "soc": 0.9}
+            a = time.perf_counter()
+            r = clients[k % len(clients)].post("/v1/telemetry", json=rec)
+            lat_ms[k] = (time.perf_counter() - a) * 1e3
+            codes[k] = r.status_code
+
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            list(pool.map(send, range(n)))
+        elapsed = time.perf_counter() - t0
+        stop.set()
+        state = httpx.get(url + "/v1/state", headers={"Authorization": "Bearer " + "r" * 32}).json()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
+    logged = sum(1 for _ in read_log(tmp / "logs", topics=["/telemetry"]))
+    lat = np.array(lat_ms)
+    return {"records_sent": n, "rate_per_s": n / elapsed, "ok_responses": int(sum(c == 200 for c in codes)),
+            "in_state": state["telemetry_count"], "in_log": logged, "lost": n - logged,
+            "latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99)),
+            "latency_ms_max": float(lat.max()), "replans_during": len(solves),
+            "replan_wall_s_median": statistics.median(solves) if solves else None, "goal_p99_ms": 25.0}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate", type=float, default=200.0)
+    ap.add_argument("--skip-ingestion", action="store_true")
+    args = ap.parse_args(argv)
+    out = {"benchmark": "service_bench", "cpus": os.cpu_count(), "warm_replan": warm_replan(args.repeats)}
+    if not args.skip_ingestion:
+        out["ingestion"] = ingestion(args.seconds, args.rate)
+    json.dump(out, sys.stdout, indent=1)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
