@@ -17,9 +17,9 @@ latitude and longitude, each with a time series of *period means* (irradiance ov
   (the linear interpolant through the midpoints has the same integral as the step
   function of the means).
 - **Space.** Between sites the indices (and the wind's east/north components, and the
-  temperature) are mixed with Franke-Little inverse-distance weights over the two nearest
-  sites, which go continuously to zero as a site stops being one of the two nearest: no
-  jumps along the route. Farther than ``max_distance_km`` from every site the forecast
+  temperature) are mixed with modified-Shepard (Franke-Nielson) inverse-distance weights
+  over the two nearest sites, which go continuously to zero as a site stops being one of
+  the two nearest: no jumps along the route. Farther than ``max_distance_km`` from every site the forecast
   fades out to the fallback over ``distance_blend_km``.
 - **Edges.** Beyond the forecast's horizon and in gaps between records the indices relax
   to 1 (the fallback's clear sky) over ``blend_hours`` with a smooth step; the wind
@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -292,18 +292,19 @@ def _smoothstep(x):
 
 
 def _site_weights(d_km: np.ndarray) -> np.ndarray:
-    """Spatial weights (n_points, n_sites), rows summing to 1: Franke-Little inverse
-    distance over the two nearest sites, ``((R - d) / (R d))`` with ``R`` the distance to
-    the third nearest, so a site's weight reaches zero continuously as it drops out."""
+    """Spatial weights (n_points, n_sites), rows summing to 1: modified Shepard (Franke &
+    Nielson) inverse distance over the two nearest sites, ``((R - d) / (R d))**2`` with
+    ``R`` the distance to the third nearest, so a site's weight reaches zero continuously
+    as it drops out of the two nearest (plain ``1/d**2`` with only two sites)."""
     n_pts, n_sites = d_km.shape
     if n_sites == 1:
         return np.ones((n_pts, 1))
     d = np.maximum(d_km, 1e-6)
     if n_sites == 2:
-        w = 1.0 / d
+        w = 1.0 / d**2
     else:
         R = np.partition(d, 2, axis=1)[:, 2:3]
-        w = np.clip(R - d, 0.0, None) / (R * d)
+        w = (np.clip(R - d, 0.0, None) / (R * d)) ** 2
     exact = d_km <= 1e-6
     if exact.any():
         rows = exact.any(axis=1)
@@ -313,7 +314,7 @@ def _site_weights(d_km: np.ndarray) -> np.ndarray:
     # happen for the nearest site (R > d_nearest unless all three tie): fall back to plain IDW.
     tie = s[:, 0] <= 0
     if tie.any():
-        w[tie] = 1.0 / d[tie]
+        w[tie] = 1.0 / d[tie] ** 2
         s = w.sum(axis=1, keepdims=True)
     return w / s
 
@@ -520,7 +521,7 @@ class ForecastWeather:
 
     def _mix(self, lat, lon, times, per_site, outside):
         """``ws * sum_i lam_i (w_i f_i + (1 - w_i) outside_i) + (1 - ws) outside`` pointwise,
-        with ``per_site(site, t) -> f`` and ``outside`` an array or ``outside(i, lam) -> array``."""
+        with ``per_site(site, t) -> f`` and ``outside`` an array or ``outside(i, t) -> array``."""
         lat = np.broadcast_to(np.asarray(lat, dtype=float), (len(times),))
         lon = np.broadcast_to(np.asarray(lon, dtype=float), (len(times),))
         t = _epoch_s(times)
@@ -600,10 +601,6 @@ class ForecastWeather:
 
 
 # ----------------------------------------------------------------------------- reading
-def _source_name(obj) -> str:
-    return str(obj) if isinstance(obj, (str, Path)) else "forecast"
-
-
 def detect_format(obj) -> str:
     """'solcast', 'solcast-csv', 'open-meteo' or 'unknown', from a parsed JSON object or CSV text."""
     if isinstance(obj, str):
@@ -694,7 +691,3 @@ def read_forecast(source, *, latitude: float | None = None, longitude: float | N
         return source
     data = load_forecast_data(source, latitude=latitude, longitude=longitude, source_name=source_name)
     return ForecastWeather(data, fallback=fallback, **options)
-
-
-def _sites_from(seq: Sequence[ForecastSite], source: str, provider: str, **meta) -> ForecastData:
-    return ForecastData(tuple(seq), source=source, provider=provider, metadata=dict(meta))

@@ -23,7 +23,8 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
 - control stops: ``SoC`` jumps by the stored energy of the sun-facing array over the stop
   (eq. 32-33), from the stop's own table row;
 - SoC bounds (eq. 13) on the charge the car has: the dynamics' SoC plus the overnight
-  energy already at the camp but still in the ramp (a near-step of ``night_step_s``).
+  energy already at the camp but still in the ramp (near-steps of ``night_step_s`` just
+  after the camp for the minimum and just before it for the maximum).
 
 Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps)``.
 
@@ -207,10 +208,12 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     e_pack = veh.battery.energy_j
     q_dep = q0 + jump
     d_soc = (-p_batt * dt + d("night")) / e_pack
-    # Overnight energy the car has but the ramp has not released (near-step minus ramp).
-    lag_dep = (y0[io["night_step"]] - y0[io["night"]]) / e_pack
-    lag_arr = (y1[io["night_step"]] - y1[io["night"]]) / e_pack
+    # Overnight energy the car has but the ramp has not released (near-step minus ramp):
+    # counted late for the minimum and early for the maximum, so both bounds are safe.
+    lag_dep = (y0[io["night_early"]] - y0[io["night"]]) / e_pack
+    lag_arr = (y1[io["night_late"]] - y1[io["night"]]) / e_pack
     soc_arr = q1 + camp_step * lag_arr
+    soc_arr_hi = q1 + camp_step * (y1[io["night_early"]] - y1[io["night"]]) / e_pack
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
     # which also leaves the NLP no free zig-zag between node speeds.
@@ -231,6 +234,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     ]
     return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
                            p_batt=p_batt, d_soc=d_soc, d_night=d("night"), q_dep=q_dep, soc_arr=soc_arr,
+                           soc_arr_hi=soc_arr_hi,
                            drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
                            night1=y1[io["night"]])
 
@@ -376,7 +380,7 @@ class RaceOCP:
         y0, y1 = ca.SX.sym("y0", m_out), ca.SX.sym("y1", m_out)
         camp = ca.SX.sym("camp_step")
         res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, pk[0], pk[1], pk[2], pk[3], pk[4], y0, y1, camp, ca)
-        seg = ca.Function("segment", [xk, uk, xk1, pk, y0, y1, camp], [ca.vertcat(*res), aux["soc_arr"]])
+        seg = ca.Function("segment", [xk, uk, xk1, pk, y0, y1, camp], [ca.vertcat(*res), aux["soc_arr_hi"]])
         self._table = _table_function(tab)
 
         X = ca.MX.sym("x", self.n_x)
@@ -555,7 +559,7 @@ class RaceOCP:
     def _exact_lag(self, rows, clock_s, night_ramp_j) -> np.ndarray:
         """Overnight energy the car has at ``clock_s`` but the ramped dynamics have not
         released yet, with the charge arriving in one step at the camp (for reports; the
-        NLP's bounds use the near-step of width ``night_step_s``), J."""
+        NLP's bounds use near-steps of width ``night_step_s``), J."""
         tab = self.tables
         step = (np.asarray(clock_s)[:, None] >= tab.night_clock_s[None, :]).astype(float)
         return np.sum(tab.night_energy_j[rows] * step, axis=1) - night_ramp_j
@@ -607,7 +611,7 @@ class RaceOCP:
         hi = np.zeros(self.n + 1)
         lo[1:] = np.maximum(bat.soc_min - (res[6] - x[ix["eps_lo"]][1:]), 0.0)
         hi[:-1] = np.maximum((res[7] + x[ix["eps_hi"]][:-1]) - bat.soc_max, 0.0)
-        hi[-1] = max(aux["soc_arr"][-1] - bat.soc_max, 0.0)
+        hi[-1] = max(aux["soc_arr_hi"][-1] - bat.soc_max, 0.0)
         lo[: k0 + 1] = 0.0
         hi[:k0] = 0.0
         return lo, hi

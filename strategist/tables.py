@@ -9,10 +9,12 @@ as functions of the race clock ``t``:
 - ``night``: overnight energy stored at the row's place, released by a smooth ramp of
   width ``night_ramp_s`` just after each night's clock ``T_d`` (eq. 29-30), J; this is
   what the NLP's charge dynamics see (a wide ramp keeps IPOPT's Newton steps good);
-- ``night_step``: the same energy released over only ``night_step_s``: the state of
-  charge the car really has is the dynamics' SoC plus ``night_step - night``, and the
-  NLP's SoC bounds hold on that (else the car could plan to use, during the ramp, energy
-  it cannot store at the camp);
+- ``night_late`` and ``night_early``: the same energy released over only
+  ``night_step_s``, just after and just before ``T_d``. The state of charge the car
+  really has is the dynamics' SoC plus the charge still in the ramp; the NLP bounds the
+  SoC from below with the late step and from above with the early one, so both bounds
+  hold for the car whatever the grid (else it could plan to use, during the ramp,
+  energy it cannot store at the camp);
 - ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
   has wind);
 - ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
@@ -113,6 +115,9 @@ def _day_knots(calendar: RaceCalendar, step_s: float, ramp_s: float, step_ramp_s
         if d > 0:
             k = np.union1d(k, t0 + np.arange(0.0, min(L, ramp_s + 2 * step_s) + fine / 2, fine))
             k = np.union1d(k, t0 + np.arange(0.0, min(L, step_ramp_s + 2 * fine) + finest / 2, finest))
+        if d < calendar.n_days - 1:  # the early step ends at the next day's start
+            end = t0 + L
+            k = np.union1d(k, end - np.arange(0.0, min(L, step_ramp_s + 2 * fine) + finest / 2, finest))
         full.append(k)
     return coarse, full
 
@@ -193,7 +198,9 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
 
     def to_rows(per_place: np.ndarray) -> np.ndarray:
         # Stations to every segment row (linear in distance); stop rows stay as they are.
-        seg = np.stack([np.interp(s_seg, s_st, per_place[:n_st, j]) for j in range(per_place.shape[1])], axis=1)
+        seg = np.zeros((n_seg, per_place.shape[1]))
+        for j in range(per_place.shape[1]):
+            seg[:, j] = np.interp(s_seg, s_st, per_place[:n_st, j])
         return np.concatenate([seg, per_place[n_st:]], axis=0)
 
     outputs, columns = ["solar"], [to_rows(_cumulative(coarse, solar_days, full))]
@@ -205,9 +212,10 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     for j, n in enumerate(nights):
         e_places[:, j] = parked_stored_energy(weather, vehicle, lat_all, lon_all, n.start, n.end, step_s=300.0)
     e_rows = to_rows(e_places)
-    for name, width in (("night", settings.night_ramp_s), ("night_step", settings.night_step_s)):
+    for name, width, lead in (("night", settings.night_ramp_s, 0.0), ("night_late", settings.night_step_s, 0.0),
+                              ("night_early", settings.night_step_s, settings.night_step_s)):
         outputs.append(name)
-        columns.append(e_rows @ night_ramp((knots[:, None] - night_clock[None, :]) / width).T)
+        columns.append(e_rows @ night_ramp((knots[:, None] - night_clock[None, :] + lead) / width).T)
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))
