@@ -10,20 +10,25 @@ that was acknowledged and comes back with the same state.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import logging
 import threading
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
-from strategist.config import PlannerSettings, load_event, load_vehicle
+import numpy as np
+
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig, load_event, load_vehicle
 from strategist.errors import StrategistError
 from strategist.estimator import RaceEstimator
 from strategist.mpc import Strategist
-from strategist.route import load_route
+from strategist.route import Route, load_route
 from strategist.weather import ClearSkyWeather
 from telemetry import FlightRecorder, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
 from telemetry.reader import LogReport
+from telemetry.session import session_info
 
 from .metrics import Metrics
 from .settings import ServiceSettings
@@ -53,14 +58,19 @@ class _Job:
     result: PlanRecord | None = None
 
 
-class ServiceRuntime:
-    def __init__(self, settings: ServiceSettings, *, clock: Callable[[], dt.datetime] = utcnow):
-        settings.configured_tokens()
-        self.settings = settings
-        self.clock = clock
-        self.metrics = Metrics()
+@dataclass
+class RaceInputs:
+    """What the service plans with (loaded from the settings' files, or given)."""
+
+    event: EventConfig
+    vehicle: VehicleConfig
+    route: Route
+    forecast_body: Any = None
+    """A forecast to start with (raw Solcast/Open-Meteo content), or None: clear sky."""
+
+    @classmethod
+    def from_settings(cls, settings: ServiceSettings) -> "RaceInputs":
         event = load_event(settings.event)
-        vehicle = load_vehicle(settings.vehicle)
         route = load_route(settings.route)
         if settings.speed_limits:
             from strategist.iotools.speed_limits import apply_speed_limits, read_speed_limits
@@ -71,23 +81,68 @@ class ServiceRuntime:
             from strategist.matching import stops_from_places
 
             event = event.with_control_stops(stops_from_places(route, read_places(settings.stops)), str(settings.stops))
-        weather = ClearSkyWeather()
-        self.forecast_id: str | None = None
+        body = None
         if settings.forecast:
-            from strategist.forecast import read_forecast
+            text = Path(settings.forecast).read_text()
+            try:
+                body = json.loads(text)
+            except json.JSONDecodeError:
+                body = text  # CSV: the readers take text too
+        return cls(event, load_vehicle(settings.vehicle), route, body)
 
-            weather = read_forecast(settings.forecast)
-            self.forecast_id = f"file:{settings.forecast.name}"
-        self.event = event
-        self.strategist = Strategist(event, vehicle, route, weather, PlannerSettings(step_km=settings.step_km),
-                                     check=settings.check_plans)
-        self.estimator = RaceEstimator(self.strategist.problem, replan_times=event.replan.daily_times)
+
+@dataclass
+class IngestOutcome:
+    accepted: int
+    duplicates: int
+    telemetry_count: int
+    jobs: list = field(default_factory=list)
+    """Re-plans this batch set off (control-stop arrival, schedule)."""
+
+    def to_json(self) -> dict[str, int]:
+        return {"accepted": self.accepted, "duplicates": self.duplicates, "telemetry_count": self.telemetry_count,
+                "replans_triggered": len(self.jobs)}
+
+
+class ServiceRuntime:
+    """The MPC service without HTTP.
+
+    Parameters
+    ----------
+    settings : ServiceSettings
+    clock : callable
+        Current time (UTC); the closed-loop simulator passes the simulated time.
+    inputs : RaceInputs, optional
+        Default: loaded from the files the settings name.
+    log_file : str, optional
+        Write the flight log to this one file name in ``settings.log_dir`` (no rotation).
+    """
+
+    def __init__(self, settings: ServiceSettings, *, clock: Callable[[], dt.datetime] = utcnow,
+                 inputs: RaceInputs | None = None, log_file: str | None = None, require_tokens: bool = True):
+        if require_tokens:
+            settings.configured_tokens()
+        self.settings = settings
+        self.clock = clock
+        self.metrics = Metrics()
+        inputs = inputs or RaceInputs.from_settings(settings)
+        self.event = inputs.event
+        self.strategist = Strategist(inputs.event, inputs.vehicle, inputs.route, ClearSkyWeather(),
+                                     PlannerSettings(step_km=settings.step_km), check=settings.check_plans)
+        self.estimator = RaceEstimator(self.strategist.problem, replan_times=inputs.event.replan.daily_times)
         self._lock = threading.Lock()
         self.plan: PlanRecord | None = None
+        self.forecast_id: str | None = None
         self.last_failure: str | None = None
         self.log_report = LogReport()
         self._restore()
-        self.recorder = FlightRecorder(settings.log_dir, max_bytes=settings.rotate_bytes)
+        self.recorder = FlightRecorder(settings.log_dir, max_bytes=settings.rotate_bytes, file_name=log_file)
+        p = self.strategist.problem
+        self.recorder.append("/session", session_info(self.clock(), p.event, p.vehicle, p.route, p.settings,
+                                                      telemetry_count=self.estimator.count), self.clock())
+        if inputs.forecast_body is not None and self.forecast_id is None:
+            # A forecast given at start counts as uploaded then (so replay sees it).
+            self._record_forecast(inputs.forecast_body)
         # The re-plan worker: one solve at a time, newer requests coalesce.
         self._cond = threading.Condition()
         self._pending: _Job | None = None
@@ -96,10 +151,12 @@ class ServiceRuntime:
         self._thread = threading.Thread(target=self._work, name="replan-worker", daemon=True)
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
+    def start(self):
+        """Start the worker; returns the start-up re-plan job (or None if a plan was restored)."""
         self._thread.start()
         if self.settings.replan_on_start and self.plan is None:
-            self.request_replan("startup")
+            return self.request_replan("startup")[1]
+        return None
 
     def close(self) -> None:
         with self._cond:
@@ -119,13 +176,15 @@ class ServiceRuntime:
                 self.estimator.ingest(m.message)
             elif m.topic == "/forecast":
                 self._apply_forecast(m.message.body, m.message.forecast_id)
-            elif m.topic == "/plan" and m.message.status == "optimal":
+            elif m.topic == "/plan" and m.message.plan is not None and m.message.plan.get("totals"):
                 self.plan = m.message
+            elif m.topic == "/plan":
+                self.last_failure = f"{m.message.status}: {m.message.message}"
         if n:
             log.info("restored %d messages from %s (%s)", n, self.settings.log_dir, self.log_report.counts)
 
     # ------------------------------------------------------------------ telemetry
-    def ingest(self, records: list) -> dict[str, Any]:
+    def ingest(self, records: list) -> IngestOutcome:
         """Validate a batch (all or nothing), then record it durably and update the state."""
         now = self.clock()
         limit = now + dt.timedelta(seconds=self.settings.max_future_s)
@@ -153,13 +212,38 @@ class ServiceRuntime:
             self.recorder.append_many(items)
         self.metrics.telemetry_accepted.inc(len(fresh))
         self.metrics.telemetry_duplicates.inc(len(records) - len(fresh))
+        deviation = self._soc_deviation()
+        if deviation is not None:
+            triggers.append(("deviation", f"{deviation:+.3f}"))
+        jobs = []
         for kind, detail in triggers:
             if kind == "control-stop" and self.event.replan.on_control_stop_arrival:
-                self.request_replan(f"control-stop:{detail}")
+                jobs.append(self.request_replan(f"control-stop:{detail}")[1])
             elif kind == "schedule":
-                self.request_replan(f"schedule:{detail}")
-        return {"accepted": len(fresh), "duplicates": len(records) - len(fresh),
-                "telemetry_count": self.estimator.count}
+                jobs.append(self.request_replan(f"schedule:{detail}")[1])
+            elif kind == "deviation":
+                self._last_deviation_replan = self.clock()
+                jobs.append(self.request_replan(f"soc-deviation:{detail}")[1])
+        return IngestOutcome(len(fresh), len(records) - len(fresh), self.estimator.count, jobs)
+
+    def _soc_deviation(self) -> float | None:
+        """Measured minus planned SoC at the car's place, if it is beyond the schedule's
+        threshold and no deviation re-plan came lately (driving only)."""
+        sched = self.event.replan
+        if sched.soc_deviation is None or self.plan is None or self.plan.plan is None or self._running is not None:
+            return None
+        est = self.estimator
+        if est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
+            return None
+        last = getattr(self, "_last_deviation_replan", None)
+        if last is not None and (self.clock() - last).total_seconds() < 60.0 * sched.min_interval_min:
+            return None
+        nodes = self.plan.plan["nodes"]
+        km = est.distance_m / 1000.0
+        if not nodes["distance_km"] or not nodes["distance_km"][0] <= km <= nodes["distance_km"][-1]:
+            return None
+        dev = est.soc - float(np.interp(km, nodes["distance_km"], nodes["soc"]))
+        return dev if abs(dev) > sched.soc_deviation else None
 
     def state(self) -> StateRecord:
         with self._lock:
@@ -174,23 +258,29 @@ class ServiceRuntime:
         self.forecast_id = forecast_id
         return weather
 
-    def upload_forecast(self, body: Any) -> dict[str, Any]:
+    def _record_forecast(self, body: Any) -> ForecastMessage:
+        """Parse, record and use a forecast (raises StrategistError on a bad one)."""
         from strategist.forecast import read_forecast
 
-        try:
-            weather = read_forecast(body)
-        except StrategistError as exc:
-            raise BadRecord([(["body"] + ([exc.field] if getattr(exc, "field", None) else []), str(exc))]) from None
+        weather = read_forecast(body)
         fid = uuid.uuid4().hex[:12]
-        msg = ForecastMessage(forecast_id=fid, received_at=self.clock(), format=getattr(weather, "format", "forecast"),
-                              body=body, sites=len(getattr(getattr(weather, "data", None), "sites", []) or []))
+        data = getattr(weather, "data", None)
+        msg = ForecastMessage(forecast_id=fid, received_at=self.clock(), format=getattr(data, "provider", "forecast"),
+                              body=body, sites=len(getattr(data, "sites", []) or []))
         with self._lock:
             self.recorder.append("/forecast", msg, self.clock())
         self.strategist.set_weather(weather)
         self.forecast_id = fid
+        return msg
+
+    def upload_forecast(self, body: Any) -> dict[str, Any]:
+        try:
+            msg = self._record_forecast(body)
+        except StrategistError as exc:
+            raise BadRecord([(["body"] + ([exc.field] if getattr(exc, "field", None) else []), str(exc))]) from None
         if self.event.replan.on_forecast:
             self.request_replan("forecast")
-        return {"forecast_id": fid, "format": msg.format, "sites": msg.sites}
+        return {"forecast_id": msg.forecast_id, "format": msg.format, "sites": msg.sites}
 
     # ------------------------------------------------------------------ re-plans
     def request_replan(self, reason: str = "api") -> tuple[str, _Job]:
@@ -252,9 +342,11 @@ class ServiceRuntime:
         self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
         if plan.solver.get("solve_time_s") is not None:
             self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])
-        if plan.status == "optimal":
+        if plan.status == "optimal" or res.solution.status == "slack":
+            # A plan that must break the SoC bounds (the car is already below its minimum,
+            # the sun failed) is still the least bad one to follow; its status says so.
             self.plan = rec
-            self.last_failure = None
+            self.last_failure = None if plan.status == "optimal" else f"{plan.status}: {plan.message}"
             self.metrics.plan_driving_h.set(plan.totals["driving_time_h"])
         else:
             self.last_failure = f"{plan.status}: {plan.message}"

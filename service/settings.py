@@ -12,7 +12,7 @@ from typing import Annotated, Any
 from pydantic import Field, SecretStr, ValidationError
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
-from strategist.config import _read_toml, format_validation_error
+from strategist.config import read_toml, format_validation_error
 from strategist.errors import InputError
 
 __all__ = ["ServiceSettings", "load_settings"]
@@ -61,7 +61,7 @@ def load_settings(path: str | Path | None = None, **overrides: Any) -> ServiceSe
     the environment, and explicit overrides (e.g. from the command line)."""
     data: dict[str, Any] = {}
     if path is not None:
-        raw = _read_toml(path)
+        raw = read_toml(path)
         data = dict(raw.get("service", raw))
         base = Path(path).resolve().parent
         for key in ("event", "vehicle", "route", "stops", "speed_limits", "forecast", "log_dir"):

@@ -27,18 +27,23 @@ __all__ = [
     "load_route_config",
     "default_config",
     "format_validation_error",
+    "read_toml",
+    "validate_model",
+    "StrictModel",
 ]
 
 Positive = Annotated[float, Field(gt=0)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
 
 
-class _Strict(BaseModel):
+class StrictModel(BaseModel):
+    """A config model: unknown fields are errors, values are immutable."""
+
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 # --------------------------------------------------------------------------- vehicle
-class BodyConfig(_Strict):
+class BodyConfig(StrictModel):
     mass_kg: Positive
     drag_coefficient: Positive
     frontal_area_m2: Positive
@@ -50,7 +55,7 @@ class BodyConfig(_Strict):
     """alpha_w of eq. 5: the fraction of the 10 m wind felt at the car's height."""
 
 
-class ArrayConfig(_Strict):
+class ArrayConfig(StrictModel):
     area_m2: Positive
     efficiency: Annotated[float, Field(gt=0, lt=0.5)]
     tilt_deg: Annotated[float, Field(ge=0, le=90)] = 0.0
@@ -60,7 +65,7 @@ class ArrayConfig(_Strict):
     """Tilt the array to face the sun at stops and overnight (section 5 of the paper)."""
 
 
-class BatteryConfig(_Strict):
+class BatteryConfig(StrictModel):
     energy_j: Positive
     """Pack energy C_b * V_oc."""
     open_circuit_voltage_v: Positive
@@ -76,7 +81,7 @@ class BatteryConfig(_Strict):
         return self
 
 
-class MotorLossConfig(_Strict):
+class MotorLossConfig(StrictModel):
     """Motor copper losses (EVPCM, eq. 2 of the second seed): P_loss = r / K^2 * F^2."""
 
     model: Literal["none", "evpcm"] = "none"
@@ -85,7 +90,7 @@ class MotorLossConfig(_Strict):
     """K = K_a * phi * N / R (force per ampere)."""
 
 
-class MotorConfig(_Strict):
+class MotorConfig(StrictModel):
     efficiency: Annotated[float, Field(gt=0, le=1)] = 1.0
     """mu_e of Table 1: traction power drawn = mechanical power / efficiency."""
     regen_efficiency: Annotated[float, Field(ge=0, le=1)] = 1.0
@@ -97,7 +102,7 @@ class MotorConfig(_Strict):
     losses: MotorLossConfig = MotorLossConfig()
 
 
-class VehicleConfig(_Strict):
+class VehicleConfig(StrictModel):
     name: str
     description: str = ""
     body: BodyConfig
@@ -111,7 +116,7 @@ class VehicleConfig(_Strict):
 
 
 # ----------------------------------------------------------------------------- event
-class DrivingWindow(_Strict):
+class DrivingWindow(StrictModel):
     open: dt.time = dt.time(8, 0)
     close: dt.time = dt.time(17, 0)
 
@@ -122,7 +127,7 @@ class DrivingWindow(_Strict):
         return self
 
 
-class ControlStop(_Strict):
+class ControlStop(StrictModel):
     name: str
     km: Annotated[float, Field(ge=0)]
     duration_min: Annotated[float, Field(ge=0, le=24 * 60)] = 30.0
@@ -132,16 +137,20 @@ class ControlStop(_Strict):
     lon: Annotated[float, Field(ge=-180, le=180)] | None = None
 
 
-class ReplanSchedule(_Strict):
+class ReplanSchedule(StrictModel):
     """When the service re-plans by itself (besides POST /v1/replan)."""
 
     daily_times: list[dt.time] = [dt.time(7, 30)]
     """Local times of day (event time zone)."""
     on_control_stop_arrival: bool = True
     on_forecast: bool = True
+    soc_deviation: Annotated[float, Field(gt=0, lt=1)] | None = None
+    """Re-plan when the measured SoC strays this far from the plan (None: never)."""
+    min_interval_min: Annotated[float, Field(ge=0)] = 15.0
+    """Deviation re-plans come at most this often."""
 
 
-class EventConfig(_Strict):
+class EventConfig(StrictModel):
     name: str
     timezone: str = "Australia/Darwin"
     start: dt.datetime
@@ -189,7 +198,7 @@ class EventConfig(_Strict):
             prev = old.get(st.name.casefold())
             merged.append(st.model_copy(update={"duration_min": prev.duration_min, "closes": prev.closes}) if prev else st)
         data = {**self.model_dump(), "control_stops": [m.model_dump() for m in merged]}
-        return _validate(EventConfig, data, source)
+        return validate_model(EventConfig, data, source)
 
     def localize(self, value: dt.datetime) -> dt.datetime:
         """Event-local aware datetime from a naive (event local) or aware one."""
@@ -199,7 +208,7 @@ class EventConfig(_Strict):
 
 
 # ----------------------------------------------------------------------------- route
-class Waypoint(_Strict):
+class Waypoint(StrictModel):
     name: str
     lat: Annotated[float, Field(ge=-90, le=90)]
     lon: Annotated[float, Field(ge=-180, le=180)]
@@ -211,7 +220,7 @@ class Waypoint(_Strict):
     """Limit inside this place's zone; default: the route's town_kmh."""
 
 
-class SpeedZone(_Strict):
+class SpeedZone(StrictModel):
     from_km: Annotated[float, Field(ge=0)]
     to_km: Annotated[float, Field(gt=0)]
     limit_kmh: Annotated[float, Field(gt=0, le=200)]
@@ -224,7 +233,7 @@ class SpeedZone(_Strict):
         return self
 
 
-class SpeedLimits(_Strict):
+class SpeedLimits(StrictModel):
     default_kmh: Annotated[float, Field(gt=0, le=200)] = 130.0
     town_kmh: Annotated[float, Field(gt=0, le=200)] = 60.0
     approach_kmh: Annotated[float, Field(gt=0, le=200)] = 80.0
@@ -234,7 +243,7 @@ class SpeedLimits(_Strict):
     """Explicit ranges; a later zone overrides an earlier one, town zones override all."""
 
 
-class RouteConfig(_Strict):
+class RouteConfig(StrictModel):
     """A route built from named waypoints (the embedded default is one)."""
 
     name: str
@@ -258,7 +267,7 @@ class RouteConfig(_Strict):
 
 
 # --------------------------------------------------------------------------- planner
-class PlannerSettings(_Strict):
+class PlannerSettings(StrictModel):
     """How the NLP is discretised and solved (MODEL.md sections 1, 4, 7)."""
 
     step_km: Annotated[float, Field(ge=0.5, le=20)] = 3.0
@@ -291,10 +300,11 @@ _DEFAULTS = {
     "vehicle": "vehicles/montalto-2026.toml",
     "event": "events/bwsc-2025.toml",
     "route": "routes/stuart-highway.toml",
+    "evpcm_vehicle": "vehicles/evpcm-toyota-coms.toml",
 }
 
 
-def default_config(kind: Literal["vehicle", "event", "route"]) -> Path:
+def default_config(kind: Literal["vehicle", "event", "route", "evpcm_vehicle"]) -> Path:
     """Path of the embedded default configuration of a kind."""
     rel = _DEFAULTS[kind]
     for base in _CONFIG_DIRS:
@@ -319,7 +329,7 @@ def format_validation_error(exc: ValidationError) -> list[tuple[str, str]]:
     return out
 
 
-def _read_toml(path: str | Path) -> dict[str, Any]:
+def read_toml(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         with path.open("rb") as fh:
@@ -334,7 +344,7 @@ def _read_toml(path: str | Path) -> dict[str, Any]:
         raise InputError("not a text file (expected UTF-8 TOML)", source=str(path)) from None
 
 
-def _validate(model: type[BaseModel], data: dict[str, Any], source: str):
+def validate_model(model: type[BaseModel], data: dict[str, Any], source: str):
     try:
         return model.model_validate(data)
     except ValidationError as exc:
@@ -347,21 +357,21 @@ def _validate(model: type[BaseModel], data: dict[str, Any], source: str):
 def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
     """Load a vehicle TOML file (default: the seed paper's car, Table 1)."""
     path = Path(path) if path is not None else default_config("vehicle")
-    return _validate(VehicleConfig, _read_toml(path), str(path))
+    return validate_model(VehicleConfig, read_toml(path), str(path))
 
 
 def load_event(path: str | Path | None = None) -> EventConfig:
     """Load an event TOML file (default: BWSC 2025)."""
     path = Path(path) if path is not None else default_config("event")
-    return _validate(EventConfig, _read_toml(path), str(path))
+    return validate_model(EventConfig, read_toml(path), str(path))
 
 
 def load_route_config(path: str | Path | None = None) -> RouteConfig:
     """Load a waypoint route TOML file (default: the embedded Stuart Highway)."""
     path = Path(path) if path is not None else default_config("route")
-    return _validate(RouteConfig, _read_toml(path), str(path))
+    return validate_model(RouteConfig, read_toml(path), str(path))
 
 
 def load_planner_settings(data: dict[str, Any] | None = None, source: str = "planner settings") -> PlannerSettings:
     """Planner settings from a mapping (e.g. CLI overrides), validated like a file."""
-    return _validate(PlannerSettings, data or {}, source)
+    return validate_model(PlannerSettings, data or {}, source)

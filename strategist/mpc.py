@@ -125,7 +125,7 @@ class Strategist:
             depart_clock = max(depart_clock, cal.clock_at(t))
             depart_wall = cal.wall_time(depart_clock)[0]
             gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, depart_wall, step_s=120.0)[0]) if depart_wall > t else 0.0
-            return InitialState(clock_s=depart_clock, soc=state.soc + gain / veh.battery.energy_j, node=node,
+            return InitialState(clock_s=depart_clock, soc=self._charged(state.soc, gain), node=node,
                                 from_rest=True, stop_done=True)
         clock = cal.clock_at(t)
         k0 = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
@@ -143,11 +143,16 @@ class Strategist:
             # adding what the array collects until then.
             start_wall = cal.wall_time(clock)[0]
             gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, start_wall, step_s=120.0)[0]) if start_wall > t else 0.0
-            return InitialState(clock_s=clock, soc=state.soc + gain / veh.battery.energy_j, node=k0,
+            return InitialState(clock_s=clock, soc=self._charged(state.soc, gain), node=k0,
                                 distance_m=distance, from_rest=True, stop_done=stop_done)
         moving = state.speed_ms > 0.5 and not state.parked
         return InitialState(clock_s=clock, soc=state.soc, node=k0, distance_m=distance,
                             speed_ms=state.speed_ms if moving else None, from_rest=not moving, stop_done=stop_done)
+
+    def _charged(self, soc: float, gain_j: float) -> float:
+        """SoC after a parked charge: a full pack (soc_max) takes no more."""
+        bat = self.problem.vehicle.battery
+        return min(soc + gain_j / bat.energy_j, max(bat.soc_max, soc))
 
     # ---------------------------------------------------------------- re-plan
     def replan(self, state: RaceState | None = None, *, max_wall_time_s: float | None = None,
@@ -171,7 +176,7 @@ class Strategist:
                     base = self._baseline(initial)
                     if base is not None and base.result is not None:
                         guess = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
-                sol = ocp.solve_race(initial, guess)
+                sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
                 used_warm = False
             if sol.status in ("optimal", "slack"):
                 self._last = sol

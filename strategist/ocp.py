@@ -61,7 +61,8 @@ F_SCALE = 100.0  # drag in hN
 V_REF = 20.0  # m/s, scales the clock equation
 NX, NU = 5, 3  # node states, segment controls
 N_SEG_G = 8  # constraints per segment
-BATTERY_SWITCH_W = 50.0  # width of the smooth R_dis / R_chg switch
+BATTERY_SWITCH_W = 50.0
+SLACK_FALLBACK_MAX_ITER = 400  # the least-violating plan after a proven-infeasible hard solve  # width of the smooth R_dis / R_chg switch
 
 
 @dataclass(frozen=True)
@@ -483,11 +484,15 @@ class RaceOCP:
         x[ix["soc"]] = self.start_soc_state(initial)
         return x
 
-    def constraint_bounds(self, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
-        """Constraint bounds; the segments behind the start are switched off."""
+    def constraint_bounds(self, setup: Setup, start_soc: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Constraint bounds; the segments behind the start are switched off, and a
+        measured SoC above soc_max at the start is allowed (the pack is what it is)."""
         lbg, ubg = self._lbg.copy(), self._ubg.copy()
         off = np.arange(N_SEG_G * setup.k0)
         lbg[off], ubg[off] = -np.inf, np.inf
+        if start_soc is not None:
+            row = N_SEG_G * setup.k0 + 7  # maximum on leaving the start node
+            ubg[row] = max(ubg[row], start_soc + 1e-6)
         return lbg, ubg
 
     # ------------------------------------------------------------------ numpy side
@@ -578,7 +583,7 @@ class RaceOCP:
         return x
 
     # ------------------------------------------------------------------ solve
-    def solve_race(self, initial: InitialState, guess_speed_ms=None) -> OCPSolution:
+    def solve_race(self, initial: InitialState, guess_speed_ms=None, *, max_wall_time_s: float | None = None) -> OCPSolution:
         """A cold solve in two stages.
 
         First with hard SoC bounds (no slack) and the overnight charge smoothed in the
@@ -589,13 +594,22 @@ class RaceOCP:
         the SoC bounds, the answer is 'infeasible' with the violations where IPOPT
         found the problem least infeasible.
         """
-        first = self.solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True)
-        if first.status == "iteration_limit" or first.status == "error":
-            # Hard to solve, not proven infeasible: the slack version decides.
-            first = self.solve(initial, guess_speed_ms, camp_step=0.0)
-        if first.status not in ("optimal", "slack"):
+        first = self.solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True, max_wall_time_s=max_wall_time_s)
+        if first.status != "optimal":
+            # Not solved, or no plan within the SoC bounds: the slack version (eq. 12-14)
+            # finds the least violating plan, which says where the bounds break and is
+            # still the best the car can do. Its iterations are capped: if it does not
+            # settle, the hard solve's answer stands.
+            fallback = self.solve(initial, guess_speed_ms, camp_step=0.0, max_wall_time_s=max_wall_time_s,
+                                  max_iter=SLACK_FALLBACK_MAX_ITER)
+            fallback.iterations += first.iterations
+            fallback.solve_time_s += first.solve_time_s
+            if fallback.status not in ("optimal", "slack"):
+                return first
+            first = fallback
+        second = self.solve(initial, warm=first, camp_step=1.0, max_wall_time_s=max_wall_time_s)
+        if second.status not in ("optimal", "slack"):
             return first
-        second = self.solve(initial, warm=first, camp_step=1.0)
         second.iterations += first.iterations
         second.solve_time_s += first.solve_time_s
         second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
@@ -617,7 +631,8 @@ class RaceOCP:
         return lo, hi
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
-              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None) -> OCPSolution:
+              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None,
+              max_iter: int | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
         speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
@@ -634,15 +649,15 @@ class RaceOCP:
         lbx, ubx = self.bounds(initial, x_ref)
         if hard_soc:
             ubx[self._ix["eps_lo"]] = ubx[self._ix["eps_hi"]] = 0.0
-        lbg, ubg = self.constraint_bounds(setup)
+        lbg, ubg = self.constraint_bounds(setup, initial.soc)
         args = dict(x0=np.clip(x_ref, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=self.parameters(setup))
         if warm is not None:
             solver = self._warm_solver()
             args.update(lam_x0=warm.lam_x, lam_g0=warm.lam_g)
         else:
             solver = self._solver
-        if max_wall_time_s is not None:
-            solver = self._timed_solver(warm is not None, max_wall_time_s)
+        if max_wall_time_s is not None or max_iter is not None:
+            solver = self._limited_solver(warm is not None, max_wall_time_s, max_iter)
         t0 = time.perf_counter()
         res = solver(**args)
         wall = time.perf_counter() - t0
@@ -684,14 +699,18 @@ class RaceOCP:
             x[ix["E"][k0]] = initial.speed_ms**2 / 2 / E_SCALE
         return x
 
-    def _timed_solver(self, warm: bool, max_wall_time_s: float):
-        """A solver with IPOPT's wall-time limit (cached per limit)."""
-        cache = self.__dict__.setdefault("_timed", {})
-        key = (warm, round(float(max_wall_time_s), 3))
+    def _limited_solver(self, warm: bool, max_wall_time_s: float | None, max_iter: int | None):
+        """A solver with IPOPT's wall-time and/or iteration limit (cached per limits)."""
+        cache = self.__dict__.setdefault("_limited", {})
+        key = (warm, None if max_wall_time_s is None else round(float(max_wall_time_s), 3), max_iter)
         if key not in cache:
             base = self._opts_warm if warm else self._opts_cold
-            opts = {**base, "ipopt": {**base["ipopt"], "max_wall_time": float(max_wall_time_s)}}
-            cache[key] = ca.nlpsol("race_timed", "ipopt", self._nlp, opts)
+            ipopt = dict(base["ipopt"])
+            if max_wall_time_s is not None:
+                ipopt["max_wall_time"] = float(max_wall_time_s)
+            if max_iter is not None:
+                ipopt["max_iter"] = int(max_iter)
+            cache[key] = ca.nlpsol("race_limited", "ipopt", self._nlp, {**base, "ipopt": ipopt})
         return cache[key]
 
     def _classify(self, ret: str, sol: OCPSolution) -> str:

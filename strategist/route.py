@@ -146,6 +146,8 @@ class Route:
     elevation_report: ElevationReport | None = None
     places: tuple[tuple[str, float], ...] = field(default=())
     """Named places (name, distance_m) the route knows, e.g. towns of a waypoint route."""
+    smooth_m: float = 300.0
+    """Elevation smoothing the route was cleaned with (to rebuild it from raw points)."""
 
     @property
     def length_m(self) -> float:
@@ -245,7 +247,8 @@ def route_from_points(lat, lon, alt_m, speed_limit_kmh=None, *, name: str = "rou
     if distance[-1] < 1000.0:
         raise InputError(f"route is only {distance[-1]:.0f} m long", source=src)
     alt_clean, report = clean_elevation(distance, alt, smooth_m=smooth_m)
-    return Route(name, src, distance, lat, lon, alt_clean, limit, alt_raw_m=alt, elevation_report=report)
+    return Route(name, src, distance, lat, lon, alt_clean, limit, alt_raw_m=alt, elevation_report=report,
+                 smooth_m=smooth_m)
 
 
 def route_from_config(cfg: RouteConfig, source: str = "") -> Route:

@@ -42,6 +42,10 @@ class Camp:
     soc_evening: float
     soc_morning: float
     energy_j: float
+    point: int = 0
+    """Fine point at which the night's charge is applied (the first one after the camp,
+    or the control stop's point if the night falls inside a stop)."""
+    in_stop: bool = False
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,7 @@ class StopVisit:
     soc_arrival: float
     soc_departure: float
     energy_j: float
+    point: int = 0
 
 
 @dataclass(frozen=True)
@@ -208,7 +213,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         for ev in evs:
             if ev[0] == "camp" and not ev[6]:
                 evening = soc_now
-                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1]))
+                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, False))
         soc[i] = soc_now  # on arrival at point i
         for ev in evs:
             if ev[0] == "start":  # a standing start draws the first speed's kinetic energy
@@ -218,11 +223,11 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
                 j = ev[2]
                 arrival = soc_now
                 visits.append(StopVisit(grid.stop_names[j], float(s[i]), float(clock[i]), float(clock[i] + pause[i]),
-                                        float(arrival), float(charge(ev[1])), float(ev[1])))
+                                        float(arrival), float(charge(ev[1])), float(ev[1]), i))
         for ev in evs:
             if ev[0] == "camp" and ev[6]:  # the night falls inside a control stop
                 evening = soc_now
-                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1]))
+                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, True))
         if i < len(dt):
             charge(-p_batt[i] * dt[i])
     node_idx = np.searchsorted(s, nodes)

@@ -2,7 +2,17 @@
 
 from .reader import LogMessage, read_log, to_dataframe
 from .recorder import FlightRecorder
-from .schemas import TOPICS, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, TelemetryRecord
+from .schemas import (
+    TOPICS,
+    ForecastMessage,
+    LocationFix,
+    PlanRecord,
+    ReplanRequest,
+    RouteData,
+    SessionInfo,
+    StateRecord,
+    TelemetryRecord,
+)
 
 __all__ = [
     "FlightRecorder",
@@ -16,4 +26,6 @@ __all__ = [
     "PlanRecord",
     "StateRecord",
     "LocationFix",
+    "SessionInfo",
+    "RouteData",
 ]

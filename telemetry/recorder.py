@@ -46,10 +46,14 @@ class FlightRecorder:
     fsync : bool
         Force each append to disk before returning (turn off only for benchmarks of
         what durability costs).
+    file_name : str, optional
+        Write one file of this name and never rotate (a simulation's log).
     """
 
-    def __init__(self, log_dir: str | Path, *, max_bytes: int = 256 * 1024 * 1024, fsync: bool = True):
+    def __init__(self, log_dir: str | Path, *, max_bytes: int = 256 * 1024 * 1024, fsync: bool = True,
+                 file_name: str | None = None):
         self.log_dir = Path(log_dir)
+        self.file_name = file_name
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.max_bytes = int(max_bytes)
         self.fsync = fsync
@@ -65,7 +69,7 @@ class FlightRecorder:
     def _open(self, day: dt.date) -> None:
         self._close_file()
         stamp = dt.datetime.now(dt.timezone.utc).strftime("%H%M%S%f")
-        self.path = self.log_dir / f"strategist-{day:%Y%m%d}-{stamp}.mcap"
+        self.path = self.log_dir / (self.file_name or f"strategist-{day:%Y%m%d}-{stamp}.mcap")
         self._fh = open(self.path, "wb")
         self._writer = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
         self._writer.start(profile="", library="solar-strategist")
@@ -107,7 +111,8 @@ class FlightRecorder:
         with self._lock:
             for topic, message, log_time in items:
                 day = log_time.astimezone(dt.timezone.utc).date()
-                if self._writer is None or day != self._day or self._fh.tell() > self.max_bytes:
+                if self._writer is None or (self.file_name is None and (day != self._day
+                                                                        or self._fh.tell() > self.max_bytes)):
                     self._open(day)
                 data = message.model_dump_json().encode()
                 t = _ns(log_time)

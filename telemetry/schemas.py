@@ -19,6 +19,8 @@ __all__ = [
     "PlanRecord",
     "StateRecord",
     "LocationFix",
+    "SessionInfo",
+    "RouteData",
     "TOPICS",
 ]
 
@@ -112,6 +114,34 @@ class PlanRecord(_Message):
     plan: dict[str, Any] | None = None
 
 
+class RouteData(_Message):
+    """A route as the planner had it (raw points), so a log replays without the file."""
+
+    name: str
+    source: str
+    distance_m: list[float]
+    lat: list[float]
+    lon: list[float]
+    alt_m: list[float]
+    """Cleaned altitude, as the planner used it."""
+    speed_limit_kmh: list[float | None]
+    """None where no limit is posted."""
+    smooth_m: float = 300.0
+
+
+class SessionInfo(_Message):
+    """What a service run planned with: written when it starts (the /session channel)."""
+
+    started_at: AwareDatetime
+    software: str
+    event: dict[str, Any]
+    vehicle: dict[str, Any]
+    planner: dict[str, Any]
+    route: RouteData
+    telemetry_count: int = 0
+    """Telemetry records the run restored from its log before this session began."""
+
+
 class _FoxgloveTime(_Message):
     sec: int
     nsec: int
@@ -141,6 +171,7 @@ TOPICS: dict[str, tuple[str, type[BaseModel]]] = {
     "/forecast": ("strategist.ForecastMessage", ForecastMessage),
     "/replan": ("strategist.ReplanRequest", ReplanRequest),
     "/plan": ("strategist.PlanRecord", PlanRecord),
+    "/session": ("strategist.SessionInfo", SessionInfo),
 }
 """Topic -> (schema name, model). Foxglove's map recognises the schema name
 ``foxglove.LocationFix``."""

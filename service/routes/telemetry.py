@@ -42,4 +42,4 @@ def post_telemetry(request: Request, body: Any = Body(..., include_in_schema=Fal
     t0 = time.perf_counter()
     out = rt.ingest(parse_records(body))
     rt.metrics.ingest_seconds.observe(time.perf_counter() - t0)
-    return out
+    return out.to_json()

@@ -12,11 +12,11 @@ import sys
 import warnings
 
 from ..errors import StrategistError
-from . import _evpcm, _plan, _serve
+from . import _evpcm, _plan, _replay, _serve, _simulate
 
 __all__ = ["main"]
 
-_COMMANDS = (_plan, _evpcm, _serve)
+_COMMANDS = (_plan, _evpcm, _serve, _replay, _simulate)
 
 
 def build_parser() -> argparse.ArgumentParser:

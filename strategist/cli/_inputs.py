@@ -5,9 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import EventConfig, PlannerSettings, VehicleConfig, load_event, load_planner_settings, load_vehicle
-from ..route import Route, load_route
-from ..weather import ClearSkyWeather, Weather
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
+    from ..config import EventConfig, PlannerSettings, VehicleConfig
+    from ..route import Route
+    from ..weather import Weather
 
 
 def add_input_arguments(p) -> None:
@@ -26,15 +29,19 @@ def add_input_arguments(p) -> None:
 
 @dataclass
 class Inputs:
-    event: EventConfig
-    vehicle: VehicleConfig
-    route: Route
-    weather: Weather
-    settings: PlannerSettings
+    event: "EventConfig"
+    vehicle: "VehicleConfig"
+    route: "Route"
+    weather: "Weather"
+    settings: "PlannerSettings"
 
 
 def load_inputs(args) -> Inputs:
     """Everything a plan needs, from the command line (bad input raises InputError)."""
+    from ..config import load_event, load_planner_settings, load_vehicle
+    from ..route import load_route
+    from ..weather import ClearSkyWeather
+
     overrides = {} if args.step_km is None else {"step_km": args.step_km}
     settings = load_planner_settings(overrides, source="--step-km")
     event = load_event(args.event)
@@ -49,7 +56,7 @@ def load_inputs(args) -> Inputs:
         from ..matching import stops_from_places
 
         event = event.with_control_stops(stops_from_places(route, read_places(args.stops)), source=str(args.stops))
-    weather: Weather = ClearSkyWeather()
+    weather = ClearSkyWeather()
     if args.forecast:
         from ..forecast import read_forecast
 

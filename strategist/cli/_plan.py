@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
-from ._inputs import add_input_arguments, load_inputs
+from ._inputs import add_input_arguments
 
 EXIT_FOR_STATUS = {"optimal": 0, "infeasible": 3, "iteration_limit": 4, "error": 4}
 
@@ -26,6 +26,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from ..planner import plan_race
+    from ._inputs import load_inputs
 
     inputs = load_inputs(args)
     t0 = time.perf_counter()

@@ -1,0 +1,81 @@
+"""``strategist simulate``: a closed-loop race (truth weather, car, MPC loop)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+from ._inputs import add_input_arguments, load_inputs
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("simulate", help="race in closed loop: a truth weather drives the car, the MPC re-plans",
+                       description="The car follows the current plan through the physics under a TRUTH weather; "
+                                   "its telemetry feeds the service's MPC loop (in process, or --url); re-plans "
+                                   "happen as --replan says.")
+    add_input_arguments(p)  # --forecast is what the planner believes
+    p.add_argument("--truth", type=Path, help="the weather that really happens: a forecast file "
+                                               "(default: the planning weather with seeded clouds and wind)")
+    p.add_argument("--replan", choices=("daily", "stops", "adaptive", "never"), default="daily",
+                   help="daily: 07:30 each morning; stops: also on arriving at each control stop; adaptive: also "
+                        "whenever the SoC strays 4 %% from the plan; never: open loop")
+    p.add_argument("--log", type=Path, default=Path("simulation.mcap"), help="MCAP flight log to write")
+    p.add_argument("--seed", type=int, default=0, help="seed of the truth perturbation and driver noise")
+    p.add_argument("--driver-noise", type=float, default=0.0, help="driver speed noise, fraction of the plan (e.g. 0.03)")
+    p.add_argument("--telemetry-hz", type=float, default=1.0, help="telemetry rate while driving (default 1 Hz)")
+    p.add_argument("--url", help="a running service to feed instead of the in-process loop "
+                                 "(tokens: STRATEGIST_WRITE_TOKEN, STRATEGIST_READ_TOKEN)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from service.runtime import RaceInputs
+    from service.simulator import simulate_race
+    from strategist.weather import PerturbedWeather
+
+    inputs = load_inputs(args)
+    if args.truth:
+        from ..forecast import read_forecast
+
+        truth = read_forecast(args.truth)
+    else:
+        truth = PerturbedWeather(inputs.weather, seed=args.seed)
+    body = None
+    if args.forecast:
+        text = args.forecast.read_text()
+        try:
+            body = json.loads(text)
+        except json.JSONDecodeError:
+            body = text
+    if args.log.exists() and args.url is None:
+        args.log.unlink()  # a new race, a new log
+
+    shown = [None]
+
+    def progress(t):  # one line per simulated hour
+        hour = t.floor("h")
+        if not args.quiet and hour != shown[0]:
+            shown[0] = hour
+            print(f"  {t.tz_convert(inputs.event.timezone):%a %d %b %H:%M}", file=sys.stderr, flush=True)
+
+    res = simulate_race(RaceInputs(inputs.event, inputs.vehicle, inputs.route, body), truth, replan=args.replan,
+                        log_path=args.log, step_km=inputs.settings.step_km, seed=args.seed,
+                        driver_noise=args.driver_noise, telemetry_period_s=1.0 / args.telemetry_hz, url=args.url,
+                        token=os.environ.get("STRATEGIST_WRITE_TOKEN"), read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
+                        progress=progress)
+    if args.json:
+        print(json.dumps(res.to_json()))
+    else:
+        print(f"{'finished' if res.finished else 'did not finish'}: {res.reason}")
+        if res.finished:
+            print(f"driving time {res.driving_time_h:.2f} h, finish {res.finish_time}")
+        print(f"min SoC {res.min_soc:.3f} at km {res.min_soc_km:.0f}; {res.replans} plans made, "
+              f"{res.plans_followed} followed; log {res.log}")
+        for d in res.days:
+            print(f"  {d['date']}: km {d['km_start']:6.0f} -> {d['km_end']:6.0f}, SoC {d['soc_start']:.2f} -> "
+                  f"{d['soc_end']:.2f} (min {d['soc_min']:.2f})")
+    return 0 if res.finished else 3

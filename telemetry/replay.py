@@ -1,0 +1,269 @@
+"""Offline replay of recorded race logs: re-run the MPC at every recorded re-plan with
+only what was known at that moment, and compare with what the service planned then.
+
+The log holds everything needed: the /session record (event, car, planner settings and
+the route as used), every telemetry record in arrival order, every forecast, and every
+plan with the state it started from (``started_from.telemetry_count`` says how many
+records the service had taken when it snapshot the state). Replay feeds the same records
+to the same estimator, re-plans at the same points with the forecast the plan names, and
+warm-starts each solve from the previous one as the service did (cold again after each
+restart), so the same log gives the same report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from .reader import LogReport, log_files, read_log
+from .schemas import PlanRecord, SessionInfo
+from .session import configs_from_session
+
+__all__ = ["ReplayReport", "ReplanComparison", "replay_logs", "plot_replay"]
+
+TOPICS = ("/session", "/telemetry", "/forecast", "/plan")
+
+
+@dataclass
+class ReplanComparison:
+    plan_id: str
+    created_at: str
+    status_recorded: str
+    status_replayed: str
+    telemetry_count: int
+    start_km: float | None
+    finish_recorded: str | None
+    finish_replayed: str | None
+    finish_diff_s: float | None
+    max_speed_diff_kmh: float | None
+    warm_start: bool
+    solve_time_s: float | None
+    iterations: int | None
+    predicted_driving_h: float | None
+
+
+@dataclass
+class ReplayReport:
+    files: list[str]
+    messages: dict[str, int]
+    torn: list[str]
+    replans: list[ReplanComparison] = field(default_factory=list)
+    driven: dict[str, list] = field(default_factory=dict)
+    """What the car did: time, distance_km, speed_kmh, soc after each record."""
+    wall_s: float = 0.0
+    solve_s: float = 0.0
+
+    @property
+    def max_finish_diff_s(self) -> float | None:
+        d = [r.finish_diff_s for r in self.replans if r.finish_diff_s is not None]
+        return max(d) if d else None
+
+    @property
+    def max_speed_diff_kmh(self) -> float | None:
+        d = [r.max_speed_diff_kmh for r in self.replans if r.max_speed_diff_kmh is not None]
+        return max(d) if d else None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "replans": len(self.replans),
+            "max_finish_diff_s": self.max_finish_diff_s,
+            "max_speed_diff_kmh": self.max_speed_diff_kmh,
+            "messages": self.messages,
+            "files": self.files,
+            "torn": self.torn,
+            "wall_s": self.wall_s,
+            "solve_s": self.solve_s,
+            "replan_details": [r.__dict__ for r in self.replans],
+        }
+
+
+def _finish(plan) -> tuple[str | None, float | None]:
+    if plan is None or not plan.get("totals"):
+        return None, None
+    t = plan["totals"]
+    return t.get("finish_time"), t.get("race_clock_h")
+
+
+def _speed_diff(recorded: dict | None, replayed: dict | None) -> float | None:
+    if not recorded or not replayed or not recorded.get("nodes", {}).get("speed_kmh"):
+        return None
+    a, b = recorded["nodes"], replayed["nodes"]
+    if not b.get("speed_kmh"):
+        return None
+    # Compare on the recorded plan's nodes (the grids are the same; interpolate anyway).
+    vb = np.interp(a["distance_km"], b["distance_km"], b["speed_kmh"])
+    return float(np.max(np.abs(np.asarray(a["speed_kmh"]) - vb)))
+
+
+def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[[int], None] | None = None,
+                total: Callable[[int], None] | None = None) -> ReplayReport:
+    """Replay one or several flight logs (rotated files in order, torn files up to their
+    last complete record). ``progress(n)`` is called as telemetry records are taken;
+    ``total(n)`` once with their count."""
+    import time
+
+    from strategist.estimator import RaceEstimator
+    from strategist.forecast import read_forecast
+    from strategist.mpc import Strategist
+
+    t_start = time.perf_counter()
+    files = log_files(paths)
+    if not files:
+        from strategist.errors import InputError
+
+        raise InputError("no MCAP logs found", source=", ".join(map(str, paths if not isinstance(paths, (str, Path)) else [paths])))
+    # Pass 1: the small things (sessions, forecasts, plans) and how many records there are.
+    sessions: list[SessionInfo] = []
+    forecasts: dict[str, Any] = {}
+    plans: list[PlanRecord] = []
+    n_tel = 0
+    scan = LogReport()
+    for m in read_log(files, topics=TOPICS, report=scan):
+        if m.topic == "/telemetry":
+            n_tel += 1
+        elif m.topic == "/session":
+            sessions.append(m.message)
+        elif m.topic == "/forecast":
+            forecasts[m.message.forecast_id] = m.message.body
+        elif m.topic == "/plan":
+            plans.append(m.message)
+    report = ReplayReport(files=[str(f) for f in files], messages=dict(scan.counts),
+                          torn=[f"{p}: {why}" for p, why in scan.torn])
+    if not sessions:
+        from strategist.errors import InputError
+
+        raise InputError("the log has no /session record (not written by the strategist service?)", source=str(files[0]))
+    event, vehicle, route, planner = configs_from_session(sessions[0])
+    strategist = Strategist(event, vehicle, route, settings=planner, check=True)
+    estimator = RaceEstimator(strategist.problem, replan_times=event.replan.daily_times)
+    if total:
+        total(n_tel)
+    # Re-plans and session starts, keyed by how many records were in by then.
+    due: dict[int, list] = {}
+    for p in plans:
+        due.setdefault(p.started_from.telemetry_count if p.started_from else 0, []).append(("plan", p))
+    for s in sessions[1:]:
+        due.setdefault(s.telemetry_count, []).insert(0, ("session", s))
+    weather_id = [None]
+    driven = {"time": [], "distance_km": [], "speed_kmh": [], "soc": []}
+
+    def run_due(count: int):
+        for kind, item in due.pop(count, []):
+            if kind == "session":
+                strategist._last = None  # the service restarted: its next solve was cold
+                continue
+            fid = item.forecast_id
+            if fid != weather_id[0]:
+                if fid in forecasts:
+                    strategist.set_weather(read_forecast(forecasts[fid]))
+                elif fid is None:
+                    from strategist.weather import ClearSkyWeather
+
+                    strategist.set_weather(ClearSkyWeather())
+                weather_id[0] = fid
+            report.replans.append(_replan(strategist, estimator, item))
+            report.solve_s += report.replans[-1].solve_time_s or 0.0
+
+    run_due(0)
+    count = 0
+    for m in read_log(files, topics=["/telemetry"]):
+        estimator.ingest(m.message)
+        count += 1
+        if estimator.time is not None and estimator.distance_m is not None:
+            driven["time"].append(estimator.time.isoformat())
+            driven["distance_km"].append(estimator.distance_m / 1000.0)
+            driven["speed_kmh"].append(estimator.speed_kmh)
+            driven["soc"].append(estimator.soc)
+        if progress and count % 1000 == 0:
+            progress(1000)
+        if count in due:
+            run_due(count)
+    for c in sorted(due):  # plans whose snapshot count was never reached (a torn log)
+        run_due(c)
+    if progress:
+        progress(count % 1000)
+    report.driven = driven
+    report.wall_s = time.perf_counter() - t_start
+    return report
+
+
+def _replan(strategist, estimator, recorded: PlanRecord) -> ReplanComparison:
+    state = estimator.race_state()
+    try:
+        res = strategist.replan(state)
+        plan = res.plan.to_dict()
+        status, warm, solve, iters = res.plan.status, res.warm, res.plan.solver.get("solve_time_s"), res.plan.solver.get("iterations")
+    except ValueError as exc:  # e.g. the car had finished
+        plan, status, warm, solve, iters = None, "error", False, None, None
+        del exc
+    f_rec, c_rec = _finish(recorded.plan)
+    f_rep, c_rep = _finish(plan)
+    diff = abs(c_rec - c_rep) * 3600.0 if c_rec is not None and c_rep is not None else None
+    return ReplanComparison(
+        plan_id=recorded.plan_id, created_at=recorded.created_at.isoformat(), status_recorded=recorded.status,
+        status_replayed=status, telemetry_count=estimator.count,
+        start_km=None if estimator.distance_m is None else estimator.distance_m / 1000.0,
+        finish_recorded=f_rec, finish_replayed=f_rep, finish_diff_s=diff,
+        max_speed_diff_kmh=_speed_diff(recorded.plan, plan), warm_start=warm, solve_time_s=solve, iterations=iters,
+        predicted_driving_h=None if not plan else plan["totals"].get("driving_time_h"))
+
+
+def plot_replay(report: ReplayReport, plans: dict[str, dict], out_dir: str | Path) -> list[Path]:
+    """PNG plots: planned vs driven speed and SoC along the route, predicted finish over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    d = report.driven
+    cmap = plt.get_cmap("viridis")
+    fig, ax = plt.subplots(2, 1, figsize=(13, 8), constrained_layout=True)
+    for i, (pid, plan) in enumerate(plans.items()):
+        if not plan or not plan.get("nodes", {}).get("speed_kmh"):
+            continue
+        c = cmap(i / max(1, len(plans) - 1))
+        ax[0].plot(plan["nodes"]["distance_km"], plan["nodes"]["speed_kmh"], color=c, lw=0.8, alpha=0.7)
+        ax[1].plot(plan["nodes"]["distance_km"], plan["nodes"]["soc"], color=c, lw=0.8, alpha=0.7)
+    if d["distance_km"]:
+        ax[0].plot(d["distance_km"], d["speed_kmh"], color="k", lw=0.6, alpha=0.6, label="driven (telemetry)")
+        ax[1].plot(d["distance_km"], d["soc"], color="k", lw=1.2, label="driven (telemetry)")
+    ax[0].set_ylabel("speed, km/h")
+    ax[1].set_ylabel("state of charge")
+    for a in ax:
+        a.set_xlabel("distance, km")
+        a.grid(alpha=0.3)
+        a.legend(loc="lower left", fontsize=8)
+    ax[0].set_title("planned (one line per re-plan, dark = early) vs driven")
+    p = out / "planned_vs_driven.png"
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, a = plt.subplots(figsize=(12, 4), constrained_layout=True)
+    rows = [r for r in report.replans if r.finish_recorded or r.finish_replayed]
+    if rows:
+        created = pd.to_datetime([r.created_at for r in rows], format="ISO8601", utc=True)
+        for attr, label, style in (("finish_recorded", "recorded plans", "o-"), ("finish_replayed", "replayed", "x--")):
+            vals = pd.to_datetime([getattr(r, attr) for r in rows], format="ISO8601", utc=True)
+            a.plot(created, vals, style, label=label)
+    a.set_xlabel("when the plan was made (UTC)")
+    a.set_ylabel("predicted finish (UTC)")
+    a.grid(alpha=0.3)
+    a.legend()
+    p = out / "predicted_finish.png"
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def recorded_plans(paths) -> dict[str, dict]:
+    """plan_id -> plan dict of every recorded plan (for plots)."""
+    return {m.message.plan_id: m.message.plan for m in read_log(paths, topics=["/plan"])}

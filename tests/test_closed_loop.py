@@ -1,0 +1,137 @@
+"""Closed-loop races and replay: re-planning beats the open-loop plan when the sun lets
+the forecast down, the logs replay to the same plans, and a torn log still reads."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from strategist.config import load_vehicle
+from strategist.route import load_route
+from telemetry import read_log
+from telemetry.reader import LogReport
+
+from forecast_fixtures import halved_day_truth, openmeteo_multi, route_sites, write_json
+
+CLI = [sys.executable, "-m", "strategist.cli"]
+CLOUDY_DAY = 3  # 27 Aug, the race's fourth day (0-based from 24 Aug)
+
+
+def _simulate(tmp, truth, mode, *extra):
+    log = tmp / f"{mode}.mcap"
+    r = subprocess.run([*CLI, "simulate", "--truth", str(truth), "--replan", mode, "--step-km", "6",
+                        "--telemetry-hz", "0.1", "--log", str(log), "--json", "--quiet", *extra],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode in (0, 3), r.stderr
+    out = json.loads(r.stdout)
+    assert (r.returncode == 0) == out["finished"]
+    return out, log
+
+
+@pytest.fixture(scope="module")
+def races(tmp_path_factory):
+    """The same race twice under a truth with a tenth less sun all day on 27 Aug than the
+    (clear-sky) forecast the planner believes: open loop, and re-planned each morning.
+
+    A tenth of a day's sun is about a fifth of this car's 3 kWh pack: the open loop runs
+    flat before Adelaide. Much more than that in one day cannot be made up by a plan made
+    the morning before (the slow test below needs re-plans during the day)."""
+    tmp = tmp_path_factory.mktemp("loop")
+    truth = tmp / "truth.json"
+    write_json(truth, openmeteo_multi(halved_day_truth(day=CLOUDY_DAY, factor=0.9), route_sites(load_route()),
+                                      "2025-08-23", 9))
+    never, never_log = _simulate(tmp, truth, "never")
+    daily, daily_log = _simulate(tmp, truth, "daily")
+    return {"never": never, "daily": daily, "daily_log": daily_log, "tmp": tmp, "truth": truth}
+
+
+def test_daily_replanning_beats_the_open_loop_plan(races):
+    soc_min = load_vehicle().battery.soc_min
+    never, daily = races["never"], races["daily"]
+    # Open loop: the plan counted on sun that never came.
+    assert (not never["finished"]) or never["min_soc"] < soc_min
+    assert never["plans_followed"] == 1
+    # Closed loop: each morning's plan starts from the measured state and gets there.
+    assert daily["finished"], daily["reason"]
+    assert daily["min_soc"] >= soc_min - 0.005  # the forward check's own agreement is ~0.004
+    assert daily["plans_followed"] >= 5 and daily["replans"] >= 5
+    cloudy = [d for d in daily["days"] if d["date"] == "2025-08-27"][0]
+    assert cloudy["soc_end"] < [d for d in races["never"]["days"] if d["date"] == "2025-08-26"][0]["soc_end"]
+
+
+def test_replay_reproduces_the_recorded_plans(races, tmp_path):
+    r = subprocess.run([*CLI, "replay", str(races["daily_log"]), "--json", "--quiet", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    recorded = sum(1 for _ in read_log(races["daily_log"], topics=["/plan"]))
+    assert rep["replans"] == recorded == races["daily"]["replans"]
+    # Same inputs, same answers (within solver tolerance).
+    assert rep["max_finish_diff_s"] < 5.0
+    assert rep["max_speed_diff_kmh"] < 0.5
+    assert rep["messages"]["/telemetry"] > 10000
+    for name in ("report.json", "planned_vs_driven.png", "predicted_finish.png"):
+        assert (tmp_path / name).stat().st_size > 1000
+    # Deterministic: the same log gives the same report.
+    again = subprocess.run([*CLI, "replay", str(races["daily_log"]), "--json", "--quiet"], capture_output=True,
+                           text=True, timeout=900)
+    rep2 = json.loads(again.stdout)
+    strip = lambda d: [{k: v for k, v in x.items() if k != "solve_time_s"} for x in d["replan_details"]]  # noqa: E731
+    assert strip(rep2) == strip(rep)
+
+
+def test_a_log_cut_mid_write_reads_to_its_last_record(races, tmp_path):
+    log = races["daily_log"]
+    data = log.read_bytes()
+    full = LogReport()
+    n_full = sum(1 for _ in read_log(log, report=full))
+    assert not full.torn
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: len(data) * 2 // 3 + 7])  # a crash in the middle of a record
+    rep = LogReport()
+    msgs = list(read_log(torn, report=rep))
+    assert rep.torn and 0 < len(msgs) < n_full
+    # Every message read is whole, and they are the first ones of the full log.
+    first = [m.message for m in read_log(log)][: len(msgs)]
+    assert [m.message for m in msgs] == first
+    # Replay accepts the torn file too.
+    r = subprocess.run([*CLI, "replay", str(torn), "--json", "--quiet"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["torn"]
+
+
+def test_python_readers_and_pandas_export(races, tmp_path):
+    from telemetry import to_dataframe
+
+    df = to_dataframe(races["daily_log"], "/telemetry")
+    assert len(df) > 10000 and {"time", "lat", "lon", "speed_kmh", "soc"} <= set(df.columns)
+    assert df["time"].is_monotonic_increasing
+    plans = to_dataframe(races["daily_log"], "/plan")
+    assert set(plans["status"]) == {"optimal"}
+    df.to_csv(tmp_path / "telemetry.csv", index=False)
+    assert (tmp_path / "telemetry.csv").stat().st_size > 100_000
+
+
+@pytest.mark.slow
+def test_stops_replanning_survives_a_darker_day(races, tmp_path):
+    """With a quarter less sun on the cloudy day, a morning plan is too late: the car
+    does better re-planning during the day (at the control stops)."""
+    truth = tmp_path / "darker.json"
+    write_json(truth, openmeteo_multi(halved_day_truth(day=CLOUDY_DAY, factor=0.75), route_sites(load_route()),
+                                      "2025-08-23", 9))
+    daily, _ = _simulate(tmp_path, truth, "daily")
+    stops, _ = _simulate(tmp_path, truth, "stops")
+    soc_min = load_vehicle().battery.soc_min
+    assert not daily["finished"] or daily["min_soc"] < soc_min
+    assert stops["min_soc"] > daily["min_soc"]
+
+
+def test_simulate_rejects_bad_input(tmp_path):
+    r = subprocess.run([*CLI, "simulate", "--truth", str(tmp_path / "missing.json"), "--quiet"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "missing.json" in r.stderr and "Traceback" not in r.stderr
+    shutil.rmtree(tmp_path, ignore_errors=True)
