@@ -330,18 +330,13 @@ def format_validation_error(exc: ValidationError) -> list[tuple[str, str]]:
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
+    """A TOML file's content, or an InputError naming the file."""
+    from .iotools import read_text_file
+
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError("file not found", source=str(path)) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, expected a TOML file", source=str(path)) from None
+        return tomllib.loads(read_text_file(path, "a UTF-8 TOML file"))
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML ({exc})", source=str(path)) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text file (expected UTF-8 TOML)", source=str(path)) from None
 
 
 def validate_model(model: type[BaseModel], data: dict[str, Any], source: str):

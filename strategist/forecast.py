@@ -629,14 +629,10 @@ def _load(source) -> tuple[Any, str]:
     if isinstance(source, str) and (source.lstrip()[:1] in ("{", "[") or "\n" in source):
         text, name = source, "forecast"
     elif isinstance(source, (str, Path)):
-        path = Path(source)
-        name = str(path)
-        try:
-            text = path.read_text(encoding="utf-8-sig")
-        except FileNotFoundError:
-            raise InputError("no such file", source=name) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"cannot read the file: {exc}", source=name) from None
+        from .iotools import read_text_file
+
+        name = str(source)
+        text = read_text_file(source, "a Solcast or Open-Meteo forecast (JSON or CSV)")
     else:
         return source, "forecast"
     stripped = text.lstrip()

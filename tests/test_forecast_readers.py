@@ -262,7 +262,7 @@ def test_bad_period_and_unknown_format(tmp_path, multisite):
     broken = tmp_path / "broken.json"
     broken.write_text('{"sites": [ {"latitude": 1, ')
     _raises(str(broken), "not valid JSON.*line 1")
-    _raises(str(tmp_path / "absent.json"), "no such file")
+    _raises(str(tmp_path / "absent.json"), "file not found")
 
 
 def test_openmeteo_error_response_and_interior_null(om_location):

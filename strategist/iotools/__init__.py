@@ -4,3 +4,21 @@ Each reader returns the strategist's own objects and reports a bad file as an
 :class:`~strategist.errors.InputError` naming the file, the row or field, and what was
 expected.
 """
+
+from pathlib import Path
+
+from ..errors import InputError
+
+
+def read_text_file(path: str | Path, expected: str) -> str:
+    """A text file's content, or an InputError naming the file and saying what was
+    ``expected`` (e.g. "a CSV of lat, lon, name")."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InputError("file not found", source=str(path)) from None
+    except IsADirectoryError:
+        raise InputError(f"is a directory, expected {expected}", source=str(path)) from None
+    except UnicodeDecodeError:
+        raise InputError(f"not a text file (expected {expected})", source=str(path)) from None

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from . import read_text_file
 
 __all__ = ["read_route_gpx", "parse_gpx_points", "read_gpx_places"]
 
@@ -27,14 +28,7 @@ def _parse(path: Path):
         import gpxpy.gpx
     except ImportError:  # pragma: no cover - gpxpy is a dependency
         raise InputError("reading GPX needs the gpxpy package (pip install gpxpy)", source=str(path)) from None
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError("file not found", source=str(path)) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, expected a GPX file", source=str(path)) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text file (expected GPX XML)", source=str(path)) from None
+    text = read_text_file(path, "a GPX file")
     try:
         return gpxpy.parse(text), text
     except gpxpy.gpx.GPXException as exc:

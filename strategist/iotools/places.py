@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
+from . import read_text_file
 
 __all__ = ["Place", "read_places", "parse_places"]
 
@@ -140,12 +141,5 @@ def parse_places(text: str, source: str = "places") -> list[Place]:
 def read_places(path: str | Path) -> list[Place]:
     """Read a table of named places (see the module doc), in file order."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError("file not found", source=str(path)) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, expected a CSV of lat, lon, name", source=str(path)) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text file (expected a CSV of lat, lon, name)", source=str(path)) from None
+    text = read_text_file(path, "a CSV of lat, lon, name")
     return parse_places(text, str(path))

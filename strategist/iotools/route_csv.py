@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from . import read_text_file
 
 __all__ = ["read_route_csv", "parse_route_table"]
 
@@ -145,14 +146,7 @@ def read_route_csv(path: str | Path, name: str | None = None):
     from ..route import route_from_points
 
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError("file not found", source=str(path)) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, expected a CSV/TSV of lat, lon, altitude", source=str(path)) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text file (expected CSV of lat, lon, altitude)", source=str(path)) from None
+    text = read_text_file(path, "a CSV/TSV of lat, lon, altitude")
     cols = parse_route_table(text, str(path))
     return route_from_points(cols["lat"], cols["lon"], cols["alt"], cols.get("limit"),
                              name=name or path.stem, source=str(path))

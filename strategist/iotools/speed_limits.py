@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from . import read_text_file
 
 __all__ = ["SpeedRange", "read_speed_limits", "parse_speed_limits", "apply_speed_limits"]
 
@@ -118,14 +119,7 @@ def parse_speed_limits(text: str, source: str = "speed limits") -> list[SpeedRan
 def read_speed_limits(path: str | Path) -> list[SpeedRange]:
     """Read a speed-limit table file (see the module doc)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise InputError("file not found", source=str(path)) from None
-    except IsADirectoryError:
-        raise InputError("is a directory, expected a CSV of from_km, to_km, limit_kmh", source=str(path)) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text file (expected a CSV of from_km, to_km, limit_kmh)", source=str(path)) from None
+    text = read_text_file(path, "a CSV of from_km, to_km, limit_kmh")
     return parse_speed_limits(text, str(path))
 
 
