@@ -60,6 +60,17 @@ class RaceEstimator:
         self.off_route_m = off_route_m
         self.replan_times = sorted(replan_times)
         self.tracker = RouteTracker(problem.route, noise_m=15.0, max_offset_m=300.0)
+        cal = problem.calendar
+        # Epoch seconds of the driving windows and of the scheduled re-plans: the checks
+        # run for every record, so they are lookups, not calendar arithmetic.
+        self._opens = np.array([o.timestamp() for o in cal.opens])
+        self._closes = np.array([c.timestamp() for c in cal.closes])
+        days = pd.date_range(cal.opens[0].normalize() - pd.Timedelta(days=1), cal.closes[-1].normalize()
+                             + pd.Timedelta(days=1), freq="1D")
+        sched = [(pd.Timestamp(dt.datetime.combine(d.date(), tod), tz=cal.timezone), tod)
+                 for d in days for tod in self.replan_times]
+        self._sched_epoch = np.array([t.timestamp() for t, _ in sched])
+        self._sched_label = [tod.strftime("%H:%M") for _, tod in sched]
         self._stop_km = np.array([problem.grid.node_m[k] for k in problem.grid.stop_nodes]) / 1000.0
         self._seen: set = set()
         self.count = 0
@@ -150,15 +161,10 @@ class RaceEstimator:
             self.at_stop, self.stop_arrival = None, None
 
     def _schedule(self, previous: pd.Timestamp, now: pd.Timestamp, out: IngestResult) -> None:
-        tz = self.problem.calendar.timezone
-        a, b = previous.tz_convert(tz), now.tz_convert(tz)
-        day = a.normalize()
-        while day <= b.normalize():
-            for tod in self.replan_times:
-                at = pd.Timestamp(dt.datetime.combine(day.date(), tod), tz=tz)
-                if a < at <= b:
-                    out.events.append(("schedule", tod.strftime("%H:%M")))
-            day += pd.Timedelta(days=1)
+        a = np.searchsorted(self._sched_epoch, previous.timestamp(), side="right")
+        b = np.searchsorted(self._sched_epoch, now.timestamp(), side="right")
+        for i in range(a, b):
+            out.events.append(("schedule", self._sched_label[i]))
 
     # ------------------------------------------------------------ state
     @property
@@ -169,11 +175,12 @@ class RaceEstimator:
 
     @property
     def parked_for_night(self) -> bool:
+        """Outside the driving windows, after the start."""
         if self.time is None:
             return False
-        cal = self.problem.calendar
-        d = cal.day_index(cal.clock_at(self.time))
-        return not (cal.opens[d] <= self.time < cal.closes[d]) and self.time >= cal.start
+        t = self.time.timestamp()
+        d = int(np.searchsorted(self._opens, t, side="right")) - 1
+        return d >= 0 and not t < self._closes[d]
 
     def parked_reason(self) -> str | None:
         if self.time is None:

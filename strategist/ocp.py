@@ -155,15 +155,8 @@ class OCPSolution:
         return float(max(self.slack_lo.max(initial=0.0), self.slack_hi.max(initial=0.0)))
 
 
-def _battery(p_net, vehicle: VehicleConfig, lib):
-    """Battery root of eq. 6 with a smooth R_dis/R_chg switch (and a guarded square root
-    in the NLP, which only matters at absurd powers during iterations)."""
-    if lib is ca:
-        bat = vehicle.battery
-        r = bat.resistance_charge_ohm + (bat.resistance_discharge_ohm - bat.resistance_charge_ohm) / (
-            1.0 + ca.exp(-p_net / BATTERY_SWITCH_W))
-        disc = ca.fmax(1.0 - 4.0 * r * p_net / bat.open_circuit_voltage_v**2, 1e-3)
-        return 2.0 * p_net / (1.0 + ca.sqrt(disc))
+def _battery(p_net, vehicle: VehicleConfig):
+    """Battery root of eq. 6 with the smooth R_dis/R_chg switch the NLP needs."""
     return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W)
 
 
@@ -205,7 +198,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     for z, w in zip(GRADE_NODES, GRADE_WEIGHTS):
         # Uphill power comes through the motor's efficiency, downhill through regen.
         scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
-        p_batt = p_batt + w * _battery(p_motor - p_solar + z * scale * swing, veh, lib)
+        p_batt = p_batt + w * _battery(p_motor - p_solar + z * scale * swing, veh)
     e_pack = veh.battery.energy_j
     q_dep = q0 + jump
     d_soc = (-p_batt * dt + d("night")) / e_pack
@@ -355,15 +348,15 @@ class RaceOCP:
             z = self._table.map(2 * len(k_idx))(ca.horzcat(ca.DM(rows).T + clamp(ta), ca.DM(rows).T + clamp(ta + d)))
             z0, z1 = z[:, : len(k_idx)], z[:, len(k_idx):]
             solar = (z1[io["solar"], :] - z0[io["solar"], :]) / ca.fmax(d, 1.0)
-            stored = -_battery(-solar, veh, ca) * d + z1[io["night"], :] - z0[io["night"], :]
+            stored = -_battery(-solar, veh) * d + z1[io["night"], :] - z0[io["night"], :]
             gain = stop_active.T * (stored - m * E_SCALE * ek * kin_loss)
-            select = np.zeros((len(k_idx), self.n))
-            select[np.arange(len(k_idx)), k_idx] = 1.0
-            return jump + ca.mtimes(gain / e_pack, ca.DM(select)), stored
+            # A structurally sparse selection: each node's jump depends on its own stop only.
+            select = ca.DM(ca.Sparsity.triplet(len(k_idx), self.n, list(range(len(k_idx))), k_idx), 1.0)
+            return jump + ca.mtimes(gain / e_pack, select), stored
         ta, d, ek = (np.asarray(a)[k_idx] for a in (t_arr_s, dur, e_scaled))
         z0, z1 = self._spline_np(rows + clamp(ta)), self._spline_np(rows + clamp(ta + d))
         solar = (z1[:, io["solar"]] - z0[:, io["solar"]]) / np.maximum(d, 1.0)
-        stored = -_battery(-solar, veh, np) * d + z1[:, io["night"]] - z0[:, io["night"]]
+        stored = -_battery(-solar, veh) * d + z1[:, io["night"]] - z0[:, io["night"]]
         gain = np.asarray(stop_active) * (stored - m * E_SCALE * ek * kin_loss)
         jump = jump.copy()
         jump[k_idx] += gain / e_pack

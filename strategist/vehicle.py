@@ -34,12 +34,12 @@ def _sqrt(x):
     return np.sqrt(x)
 
 
-def _exp(x):
+def _tanh(x):
     if _is_symbolic(x):
         import casadi
 
-        return casadi.exp(x)
-    return np.exp(x)
+        return casadi.tanh(x)
+    return np.tanh(x)
 
 
 def aero_drag_coefficient(vehicle: VehicleConfig, air_density_kg_m3=None):
@@ -98,18 +98,23 @@ def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float 
     ``P_b = 2 P_net / (1 + sqrt(1 - 4 R P_net / V_oc^2))``, with ``R = R_dis`` when
     discharging (``P_net > 0``) and ``R_chg`` when charging. ``switch_w > 0`` blends the
     two resistances with a logistic of that width (for the NLP); 0 switches exactly.
-    Demands beyond the pack's maximum power ``V_oc^2 / (4 R_dis)`` have no root; NumPy
-    returns NaN there.
+    Demands beyond the pack's maximum power ``V_oc^2 / (4 R_dis)`` have no root: NumPy
+    returns NaN there, CasADi expressions are guarded instead.
     """
     bat = vehicle.battery
     r_dis, r_chg = bat.resistance_discharge_ohm, bat.resistance_charge_ohm
     v2 = bat.open_circuit_voltage_v**2
-    if switch_w > 0:
-        r = r_chg + (r_dis - r_chg) / (1.0 + _exp(-net_power_w / switch_w))
+    if switch_w > 0:  # a logistic, written with tanh so it never overflows
+        r = r_chg + (r_dis - r_chg) * 0.5 * (1.0 + _tanh(0.5 * net_power_w / switch_w))
     else:
         r = np.where(np.asarray(net_power_w) > 0, r_dis, r_chg)
     disc = 1.0 - 4.0 * r * net_power_w / v2
-    if not _is_symbolic(net_power_w):
+    if _is_symbolic(net_power_w):
+        import casadi
+
+        # Guarded for the NLP: only iterates at absurd powers come near it.
+        disc = casadi.fmax(disc, 1e-3)
+    else:
         disc = np.where(disc >= 0, disc, np.nan)
     return 2.0 * net_power_w / (1.0 + _sqrt(disc))
 

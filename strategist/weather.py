@@ -130,7 +130,7 @@ class PerturbedWeather:
     veers slowly. Same seed, same weather.
     """
 
-    def __init__(self, base: Weather | None = None, *, seed: int = 0, cloud_depth: float = 0.15, wind_ms: float = 4.0,
+    def __init__(self, base: Weather | None = None, *, seed: int = 0, cloud_depth: float = 0.1, wind_ms: float = 1.5,
                  waves: int = 6):
         rng = np.random.default_rng(seed)
         self.base = base or ClearSkyWeather()

@@ -53,8 +53,14 @@ def log_files(paths: Iterable[str | Path] | str | Path) -> list[Path]:
     return out
 
 
-def read_log(paths, topics: Iterable[str] | None = None, report: LogReport | None = None) -> Iterator[LogMessage]:
-    """Messages of the logs, file by file in order, each file in log-time order of writing."""
+def read_log(paths, topics: Iterable[str] | None = None, report: LogReport | None = None,
+             decode: Iterable[str] | None = None) -> Iterator[LogMessage]:
+    """Messages of the logs, file by file in order of writing.
+
+    ``decode``: topics whose payload is parsed into its model (default: all); the
+    others come with ``message=None`` (cheap, e.g. to count records).
+    """
+    decode = None if decode is None else set(decode)
     wanted = set(topics) if topics is not None else None
     report = report if report is not None else LogReport()
     for path in log_files(paths):
@@ -73,12 +79,14 @@ def read_log(paths, topics: Iterable[str] | None = None, report: LogReport | Non
                 if wanted is not None and topic not in wanted:
                     continue
                 model = TOPICS.get(topic, (None, None))[1]
-                try:
-                    payload = json.loads(msg.data)
-                    obj = model.model_validate(payload) if model is not None else payload
-                except Exception:
-                    report.undecodable += 1
-                    continue
+                obj = None
+                if decode is None or topic in decode:
+                    try:
+                        payload = json.loads(msg.data)
+                        obj = model.model_validate(payload) if model is not None else payload
+                    except Exception:
+                        report.undecodable += 1
+                        continue
                 report.counts[topic] = report.counts.get(topic, 0) + 1
                 yield LogMessage(topic, dt.datetime.fromtimestamp(msg.log_time / 1e9, dt.timezone.utc), obj, path)
 

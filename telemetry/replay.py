@@ -55,6 +55,9 @@ class ReplayReport:
     """What the car did: time, distance_km, speed_kmh, soc after each record."""
     wall_s: float = 0.0
     solve_s: float = 0.0
+    """IPOPT time of the re-plans."""
+    replan_s: float = 0.0
+    """Whole re-plans: tables and NLP builds after a new forecast, solves, forward checks."""
 
     @property
     def max_finish_diff_s(self) -> float | None:
@@ -76,6 +79,7 @@ class ReplayReport:
             "torn": self.torn,
             "wall_s": self.wall_s,
             "solve_s": self.solve_s,
+            "replan_s": self.replan_s,
             "replan_details": [r.__dict__ for r in self.replans],
         }
 
@@ -121,7 +125,7 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     plans: list[PlanRecord] = []
     n_tel = 0
     scan = LogReport()
-    for m in read_log(files, topics=TOPICS, report=scan):
+    for m in read_log(files, topics=TOPICS, report=scan, decode=("/session", "/forecast", "/plan")):
         if m.topic == "/telemetry":
             n_tel += 1
         elif m.topic == "/session":
@@ -164,7 +168,9 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
 
                     strategist.set_weather(ClearSkyWeather())
                 weather_id[0] = fid
+            t0 = time.perf_counter()
             report.replans.append(_replan(strategist, estimator, item))
+            report.replan_s += time.perf_counter() - t0
             report.solve_s += report.replans[-1].solve_time_s or 0.0
 
     run_due(0)
