@@ -325,7 +325,9 @@ class ServiceRuntime:
             started = StateRecord(**self.estimator.snapshot())
         try:
             res = self.strategist.replan(state, max_wall_time_s=self.settings.solve_time_limit_s)
-        except ValueError as exc:  # e.g. the car has finished
+            if res is None:
+                raise ValueError(f"no feasible plan: {self.strategist.last_infeasibility}")
+        except ValueError as exc:  # e.g. the car has finished, or cannot reach a stop in time
             self.last_failure = str(exc)
             rec = PlanRecord(plan_id=uuid.uuid4().hex[:12], created_at=self.clock(), request_id=job.request_ids[-1],
                              status="error", message=str(exc), started_from=started, forecast_id=self.forecast_id)

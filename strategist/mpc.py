@@ -21,7 +21,7 @@ import pandas as pd
 from .config import EventConfig, PlannerSettings, VehicleConfig
 from .ocp import InitialState, OCPSolution, RaceOCP
 from .plan import Plan
-from .planner import PlanningProblem, build_plan, prepare
+from .planner import PlanningProblem, build_plan, prepare, time_infeasibility
 from .route import Route
 from .simulate import constant_speed_baseline, simulate_profile
 from .solar import parked_stored_energy
@@ -77,6 +77,7 @@ class Strategist:
         self._last: OCPSolution | None = None
         self._lock = threading.RLock()
         self.baseline = None
+        self.last_infeasibility: str | None = None
 
     # ---------------------------------------------------------------- inputs
     @property
@@ -156,13 +157,25 @@ class Strategist:
 
     # ---------------------------------------------------------------- re-plan
     def replan(self, state: RaceState | None = None, *, max_wall_time_s: float | None = None,
-               warm: bool = True, baseline: bool = False) -> ReplanResult:
-        """Plan from ``state`` (None: the race start) to the finish."""
+               warm: bool = True, baseline: bool = False, progress=None) -> ReplanResult | None:
+        """Plan from ``state`` (None: the race start) to the finish.
+
+        Returns None (with ``last_infeasibility`` set) when even the fastest drive
+        breaks a time constraint (a control stop's closing time, the last day's close):
+        there is nothing to solve.
+        """
+        say = progress or (lambda msg: None)
         with self._lock:
             t0 = time.perf_counter()
-            rebuilt = self._ensure_ocp()
-            ocp, p = self._ocp, self.problem
+            p = self.problem
             initial = self.initial_state(state)
+            self.last_infeasibility = time_infeasibility(p, initial)
+            if self.last_infeasibility is not None:
+                return None
+            if self._ocp is None:
+                say(f"tables: sun and weather along the route ({p.weather.name})")
+            rebuilt = self._ensure_ocp()
+            ocp = self._ocp
             sol = None
             used_warm = False
             if warm and self._last is not None:
@@ -173,15 +186,18 @@ class Strategist:
             if sol is None:
                 guess = self._last.rollout.speed_ms if self._last is not None else None
                 if guess is None:
+                    say("baseline: searching the best constant speed (the cold guess)")
                     base = self._baseline(initial)
                     if base is not None and base.result is not None:
                         guess = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+                say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
                 sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
                 used_warm = False
             if sol.status in ("optimal", "slack"):
                 self._last = sol
             fwd = None
             if self.check and sol.status in ("optimal", "slack"):
+                say("check: forward simulation of the plan")
                 fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, sol.rollout.speed_ms,
                                        start_node=initial.node, start_clock_s=initial.clock_s, start_soc=initial.soc,
                                        from_rest=initial.from_rest, step_m=p.settings.forward_step_m,

@@ -1,8 +1,9 @@
 """From configs, route and weather to a checked Plan: the planning pipeline.
 
-``prepare`` assembles the grid and calendar; ``plan_race`` builds the tables and the
-NLP, solves it, checks the result by forward simulation and compares it with the best
-constant speed.
+``prepare`` assembles the grid and calendar; ``build_plan`` turns a solution and its
+checks into the Plan value object; ``plan_race`` is the whole race's first plan (made by
+the MPC loop of :mod:`strategist.mpc`, which builds the tables and the NLP, solves it,
+checks it by forward simulation and compares it with the best constant speed).
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from .ocp import InitialState, OCPSolution, RaceOCP
 from .plan import CampPlan, ControlStopPlan, Plan
 from .racetime import RaceCalendar
 from .route import PlanningGrid, Route, build_grid
-from .simulate import BaselineResult, ForwardResult, constant_speed_baseline, simulate_profile
-from .tables import EnvironmentTables, build_tables
+from .simulate import BaselineResult, ForwardResult
+from .tables import EnvironmentTables
 from .weather import ClearSkyWeather, Weather
 
 __all__ = ["PlanningProblem", "prepare", "plan_race", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL"]
@@ -72,7 +73,7 @@ def prepare(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: W
     return PlanningProblem(event, vehicle, route, weather, settings, calendar, grid, close)
 
 
-def _time_feasibility(problem: PlanningProblem, initial: InitialState) -> str | None:
+def time_infeasibility(problem: PlanningProblem, initial: InitialState) -> str | None:
     """Why even the fastest drive (at every limit, stops included) breaks a time
     constraint; None if it does not."""
     g = problem.grid
@@ -115,38 +116,18 @@ def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:
 def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
               settings: PlannerSettings | None = None, *, baseline: bool = True, check: bool = True,
               progress: Progress | None = None) -> Plan:
-    """Plan the whole race from the start, on the given inputs."""
+    """Plan the whole race from the start, on the given inputs: the first plan of the
+    MPC loop (:class:`strategist.mpc.Strategist`), with the constant-speed baseline."""
+    from .mpc import Strategist
+
     say = progress or (lambda msg: None)
-    t_all = time.perf_counter()
-    problem = prepare(event, vehicle, route, weather, settings)
-    initial = InitialState(clock_s=0.0, soc=problem.start_soc, speed_ms=None, node=0, from_rest=True)
-    say(f"grid: {problem.grid.n_segments} segments of about {problem.settings.step_km:g} km")
-    reason = _time_feasibility(problem, initial)
-    say(f"tables: sun and weather along the route ({problem.weather.name})")
-    tables = build_tables(problem.grid, problem.calendar, problem.weather, problem.vehicle, problem.settings)
-    base = None
-    if baseline:
-        say("baseline: searching the best constant speed")
-        base = constant_speed_baseline(problem.route, problem.grid, problem.calendar, problem.weather, problem.vehicle,
-                                       start_soc=initial.soc, start_clock_s=initial.clock_s,
-                                       final_step_m=problem.settings.forward_step_m)
-    if reason is not None:
-        return _plan_without_solution(problem, tables, base, "infeasible", reason, time.perf_counter() - t_all)
-    say("nlp: building")
-    ocp = RaceOCP(problem.grid, tables, problem.vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
-                  stop_close_clock_s=problem.stop_close_clock_s)
-    say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
-    guess = None
-    if base is not None and base.result is not None:
-        guess = np.minimum(problem.grid.node_limit_ms, base.cruise_speed_ms)
-    sol = ocp.solve_race(initial, guess)
-    fwd = None
-    if check and sol.status in ("optimal", "slack"):
-        say("check: forward simulation of the plan")
-        fwd = simulate_profile(problem.route, problem.grid, problem.calendar, problem.weather, problem.vehicle,
-                               sol.rollout.speed_ms, start_clock_s=initial.clock_s, start_soc=initial.soc,
-                               from_rest=initial.from_rest, step_m=problem.settings.forward_step_m)
-    return build_plan(problem, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t_all)
+    t0 = time.perf_counter()
+    strategist = Strategist(event, vehicle, route, weather, settings, check=check)
+    say(f"grid: {strategist.problem.grid.n_segments} segments of about {strategist.problem.settings.step_km:g} km")
+    res = strategist.replan(baseline=baseline, progress=say)
+    if res is None:
+        return _plan_without_solution(strategist.problem, strategist.last_infeasibility, time.perf_counter() - t0)
+    return res.plan
 
 
 def _status_message(problem: PlanningProblem, sol: OCPSolution) -> tuple[str, str]:
@@ -289,15 +270,10 @@ def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> l
     return out
 
 
-def _plan_without_solution(problem, tables, base, status, message, wall_s) -> Plan:
-    cal = problem.calendar
-    bl = {}
-    if base is not None:
-        bl = {"cruise_speed_kmh": base.cruise_speed_ms * 3.6 if base.result is not None else None,
-              "driving_time_h": base.driving_time_s / 3600.0 if base.result is not None else None}
-    empty = {c: [] for c in ("distance_km",)}
-    return Plan(status=status, message=message, event=problem.event.name, vehicle=problem.vehicle.name,
-                route=problem.route.name, weather=problem.weather.name, timezone=cal.timezone,
+def _plan_without_solution(problem: PlanningProblem, message: str, wall_s: float) -> Plan:
+    """An infeasible plan with nothing solved: no nodes, the reason."""
+    return Plan(status="infeasible", message=message, event=problem.event.name, vehicle=problem.vehicle.name,
+                route=problem.route.name, weather=problem.weather.name, timezone=problem.calendar.timezone,
                 step_km=problem.settings.step_km, start={"race_clock_h": 0.0, "soc": problem.start_soc, "km": 0.0},
-                nodes=empty, segments={"start_km": []}, control_stops=[], camps=[], totals={},
-                solver={"planning_time_s": wall_s}, forward_check={}, baseline=bl)
+                nodes={"distance_km": []}, segments={"start_km": []}, control_stops=[], camps=[], totals={},
+                solver={"planning_time_s": wall_s})

@@ -200,6 +200,8 @@ def _replan(strategist, estimator, recorded: PlanRecord) -> ReplanComparison:
     state = estimator.race_state()
     try:
         res = strategist.replan(state)
+        if res is None:
+            raise ValueError(strategist.last_infeasibility)
         plan = res.plan.to_dict()
         status, warm, solve, iters = res.plan.status, res.warm, res.plan.solver.get("solve_time_s"), res.plan.solver.get("iterations")
     except ValueError as exc:  # e.g. the car had finished
