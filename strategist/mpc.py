@@ -173,7 +173,7 @@ class Strategist:
             if self.last_infeasibility is not None:
                 return None
             if self._ocp is None:
-                say(f"tables: sun and weather along the route ({p.weather.name})")
+                say(f"building the sun tables ({p.weather.name}) and the NLP")
             rebuilt = self._ensure_ocp()
             ocp = self._ocp
             sol = None
