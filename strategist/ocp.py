@@ -28,8 +28,12 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
 
 Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps)``.
 
-The NLP is an MX graph over one SX function per segment, mapped over all segments:
-derivatives are generated once for a segment, so building takes a fraction of a second.
+The NLP is an MX graph over one SX function per segment, mapped over all segments. IPOPT
+gets its derivatives from that segment function's own Jacobian and Hessian (generated once,
+compiled to machine code where a C compiler is found: :mod:`strategist.compiled`), with
+the tables entering through their value, slope and curvature at the point: no AD through
+the mapped graph or the spline, so building takes about a second and an iteration's
+derivatives a few milliseconds.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ import casadi as ca
 import numpy as np
 from scipy.interpolate import BSpline
 
+from .compiled import compiled
 from .config import PlannerSettings, VehicleConfig
 from .route import PlanningGrid
 from .tables import DEGREE, EnvironmentTables
@@ -246,11 +251,22 @@ def segment_bounds(vehicle: VehicleConfig) -> tuple[list[float], list[float]]:
     return lo, hi
 
 
-def _table_function(tables: EnvironmentTables) -> ca.Function:
-    u = ca.MX.sym("u")
+def _derivative_spline(knots: np.ndarray, coeffs: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """Knots and coefficients of a B-spline's derivative (degree one less)."""
+    span = (knots[degree + 1:-1] - knots[1:-degree - 1])[:, None]
+    return knots[1:-1], degree * np.diff(coeffs, axis=0) / span
+
+
+def _table_functions(tables: EnvironmentTables) -> list[ca.Function]:
+    """The tables' spline and its first two derivatives in the clock, each a function of
+    the position on the concatenated axis (one entry per output)."""
+    knots, coeffs = tables.spline_knots, tables.spline_coeffs
     m = len(tables.outputs)
-    spline = ca.bspline(u, ca.DM(tables.spline_coeffs.ravel(order="C")), [list(tables.spline_knots)], [DEGREE], m, {})
-    return ca.Function("env_table", [u], [spline], {"never_inline": True})
+    out = []
+    for order in range(3):
+        out.append(ca.Function.bspline(f"env_table_d{order}", [knots], coeffs.ravel(order="C"), [DEGREE - order], m, {}))
+        knots, coeffs = _derivative_spline(knots, coeffs, DEGREE - order)
+    return out
 
 
 class RaceOCP:
@@ -316,99 +332,165 @@ class RaceOCP:
                                [setup.camp_step]])
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
-    def _table_args(self, t_dep_s, t_arr_next_s, lib):
-        tab = self.tables
-        rows = np.arange(self.n, dtype=float) * tab.span_s
-        lo, hi = tab.clock_knots_s[0], tab.clock_knots_s[-1]
-        if lib is ca:
-            clamp = lambda x: ca.fmin(ca.fmax(x, lo), hi)  # noqa: E731
-            return ca.DM(rows).T + clamp(t_dep_s), ca.DM(rows).T + clamp(t_arr_next_s)
-        return rows + np.clip(t_dep_s, lo, hi), rows + np.clip(t_arr_next_s, lo, hi)
+    def _clocks(self, t_node_s, t_next_s, dur, lib):
+        """The clocks a segment reads the tables at, clamped to their span: departure and
+        arrival on its own row; arrival and departure of a control stop at its start
+        node on the stop's row."""
+        lo, hi = self.tables.clock_knots_s[0], self.tables.clock_knots_s[-1]
+        clamp = (lambda x: ca.fmin(ca.fmax(x, lo), hi)) if lib is ca else (lambda x: np.clip(x, lo, hi))  # noqa: E731
+        return [clamp(c) for c in (t_node_s + dur, t_next_s, t_node_s, t_node_s + dur)]
 
-    def _stop_jumps(self, t_arr_s, e_scaled, dur, start_mask, stop_active, lib):
-        """SoC added at each node 0..N-1: the control-stop charge (eq. 32-33) less the
-        stop-and-go kinetic loss, minus a standing start's kinetic energy. Returns
-        (jump per node, stored energy per stop, J)."""
-        veh, tab = self.vehicle, self.tables
+    def _node_jumps(self, e_scaled, dur, start_mask, stop_on, z0, z1, lib):
+        """SoC added at nodes: the control-stop charge (eq. 32-33) less the stop-and-go
+        kinetic loss where ``stop_on`` (1 at a stop still ahead, else 0), minus a standing
+        start's kinetic energy. ``z0``, ``z1``: the stop's table row on arrival and on
+        departure (anything where ``stop_on`` is 0). Returns (jump, stored energy, J)."""
+        veh, io = self.vehicle, {name: i for i, name in enumerate(self.tables.outputs)}
         e_pack, m = veh.battery.energy_j, veh.body.mass_kg
         kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
-        io = {name: i for i, name in enumerate(tab.outputs)}
-        lo, hi = tab.clock_knots_s[0], tab.clock_knots_s[-1]
-        start = m * E_SCALE * e_scaled[: self.n] / veh.motor.efficiency / e_pack
-        if lib is ca:
-            clamp = lambda x: ca.fmin(ca.fmax(x, lo), hi)  # noqa: E731
-            jump = -start_mask * start
-            stored = ca.MX(1, 0)
-        else:
-            clamp = lambda x: np.clip(x, lo, hi)  # noqa: E731
-            jump = -np.asarray(start_mask) * np.asarray(start)
-            stored = np.zeros(0)
-        if not self._stops:
-            return jump, stored
-        j_idx = [j for j, _ in self._stops]
-        k_idx = [k for _, k in self._stops]
-        rows = np.array([tab.stop_row(j) for j in j_idx], dtype=float) * tab.span_s
-        if lib is ca:
-            cat = lambda items: ca.horzcat(*items)  # noqa: E731
-            ta, d, ek = cat([t_arr_s[k] for k in k_idx]), cat([dur[k] for k in k_idx]), cat([e_scaled[k] for k in k_idx])
-            z = self._table.map(2 * len(k_idx))(ca.horzcat(ca.DM(rows).T + clamp(ta), ca.DM(rows).T + clamp(ta + d)))
-            z0, z1 = z[:, : len(k_idx)], z[:, len(k_idx):]
-            solar = (z1[io["solar"], :] - z0[io["solar"], :]) / ca.fmax(d, 1.0)
-            stored = -_battery(-solar, veh, ca) * d + z1[io["night"], :] - z0[io["night"], :]
-            gain = stop_active.T * (stored - m * E_SCALE * ek * kin_loss)
-            select = np.zeros((len(k_idx), self.n))
-            select[np.arange(len(k_idx)), k_idx] = 1.0
-            return jump + ca.mtimes(gain / e_pack, ca.DM(select)), stored
-        ta, d, ek = (np.asarray(a)[k_idx] for a in (t_arr_s, dur, e_scaled))
-        z0, z1 = self._spline_np(rows + clamp(ta)), self._spline_np(rows + clamp(ta + d))
-        solar = (z1[:, io["solar"]] - z0[:, io["solar"]]) / np.maximum(d, 1.0)
-        stored = -_battery(-solar, veh, np) * d + z1[:, io["night"]] - z0[:, io["night"]]
-        gain = np.asarray(stop_active) * (stored - m * E_SCALE * ek * kin_loss)
-        jump = jump.copy()
-        jump[k_idx] += gain / e_pack
-        return jump, stored
+        fmax = ca.fmax if lib is ca else np.maximum
+        start = m * E_SCALE * e_scaled / veh.motor.efficiency / e_pack
+        solar = (z1[io["solar"]] - z0[io["solar"]]) / fmax(dur, 1.0)
+        stored = -_battery(-solar, veh, lib) * dur + z1[io["night"]] - z0[io["night"]]
+        gain = stop_on * (stored - m * E_SCALE * e_scaled * kin_loss)
+        return -start_mask * start + gain / e_pack, stored
+
+    def _stop_select(self) -> np.ndarray:
+        """(stops, n) matrix putting per-stop numbers at their nodes."""
+        select = np.zeros((len(self._stops), self.n))
+        select[np.arange(len(self._stops)), [k for _, k in self._stops]] = 1.0
+        return select
 
     # ------------------------------------------------------------------ NLP
-    def _build(self):
-        n, veh, grid, s, tab = self.n, self.vehicle, self.grid, self.settings, self.tables
-        n_stop = len(self._stops)
-        m_out = len(tab.outputs)
-        # The per-segment function, in SX: its derivatives are generated once.
-        xk, xk1 = ca.SX.sym("xk", NX), ca.SX.sym("xk1", NX)
-        uk = ca.SX.sym("uk", NU)
-        pk = ca.SX.sym("pk", 5)  # h, slope, slope spread, stop time at node k, SoC jump at node k
-        y0, y1 = ca.SX.sym("y0", m_out), ca.SX.sym("y1", m_out)
-        camp = ca.SX.sym("camp_step")
-        res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, pk[0], pk[1], pk[2], pk[3], pk[4], y0, y1, camp, ca)
-        seg = ca.Function("segment", [xk, uk, xk1, pk, y0, y1, camp], [ca.vertcat(*res), aux["soc_arr_hi"]])
-        self._table = _table_function(tab)
+    def _segment_functions(self) -> tuple[ca.Function, ca.Function, ca.Function]:
+        """One segment's constraints as SX functions of its variables ``z = (x_k, u_k,
+        x_k1)``: the residuals (N_SEG_G, then the SoC maximum on arrival, which only the
+        last segment's node uses); the residuals and their Jacobian in ``z``; the Hessian
+        (upper triangle) of their sum weighted by ``lam``.
 
-        X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 4 * n + n_stop + 1)
-        h, slope, dur = P[:n].T, P[n:2 * n].T, P[2 * n:3 * n].T
-        start_mask = P[3 * n:4 * n].T
-        stop_active = P[4 * n:4 * n + n_stop]
-        camp_step = P[4 * n + n_stop]
-        stages = ca.reshape(X[: (NX + NU) * n], NX + NU, n)
-        x_k = stages[:NX, :]
-        u_k = stages[NX:, :]
-        x_last = X[(NX + NU) * n:]
-        x_k1 = ca.horzcat(x_k[:, 1:], x_last)
-        t_arr = T_SCALE * ca.horzcat(x_k[0, :], x_last[0])  # 1 x (n+1), s
-        e_all = ca.horzcat(x_k[1, :], x_last[1])
-        jump, _ = self._stop_jumps(t_arr, e_all, dur, start_mask, stop_active, ca)
-        u0, u1 = self._table_args(t_arr[:, :n] + dur, t_arr[:, 1:], ca)
-        y = self._table.map(2 * n)(ca.horzcat(u0, u1))
-        pk_all = ca.vertcat(h, slope, ca.DM(grid.seg_grade_std).T, dur, jump)
-        G, soc_arr = seg.map(n)(x_k, u_k, x_k1, pk_all, y[:, :n], y[:, n:], camp_step)
-        g_all = ca.vertcat(ca.vec(G), soc_arr[0, n - 1] - x_last[4])  # final node: maximum on arrival
+        Inputs besides ``z``: ``q`` = (h, slope, slope spread, stop time at node k,
+        standing start at node k, stop charge at node k on/off, camp_step); the tables at
+        the four clocks of :meth:`_clocks` as value, slope and curvature (outputs x 4)
+        around the centres ``c``. Each table output enters as its second-order Taylor
+        polynomial around ``c``: IPOPT evaluates everything with ``c`` at the clocks of
+        the point itself, where value, slope and curvature are the spline's, so the
+        residuals and all their derivatives are exact.
+        """
+        veh, tab = self.vehicle, self.tables
+        m = len(tab.outputs)
+        z = ca.SX.sym("z", 2 * NX + NU)
+        q = ca.SX.sym("q", 7)
+        c = ca.SX.sym("c", 4)
+        table = [ca.SX.sym(f"table_d{i}", m, 4) for i in range(3)]
+        xk, uk, xk1 = z[:NX], z[NX:NX + NU], z[NX + NU:]
+        h, slope, grade_std, dur, start, stop_on, camp = ca.vertsplit(q)
+        y = []
+        for j, clock in enumerate(self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)):
+            d = clock - c[j]
+            y.append(table[0][:, j] + d * (table[1][:, j] + 0.5 * d * table[2][:, j]))
+        jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca)
+        res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, h, slope, grade_std, dur, jump, y[0], y[1], camp,
+                                     ca)
+        out = ca.vertcat(*res, aux["soc_arr_hi"] - xk1[4])
+        lam = ca.SX.sym("lam", out.numel())
+        args = [z, q, c, *table]
+        return (ca.Function("segment", args, [out]),
+                ca.Function("segment_jac", args, [out, ca.jacobian(out, z)]),
+                ca.Function("segment_hess", args + [lam], [ca.triu(ca.hessian(ca.dot(lam, out), z)[0])]))
+
+    def _segment_variables(self) -> np.ndarray:
+        """(2 NX + NU, n): the NLP variables of each segment's ``z``."""
+        k = np.arange(self.n)
+        return np.vstack([(NX + NU) * k + i for i in range(2 * NX + NU)])
+
+    def _segment_inputs(self, X: ca.MX, P: ca.MX, derivatives: bool = True) -> list:
+        """The mapped segment functions' inputs (all but ``lam``) from the NLP's x and p;
+        without ``derivatives`` the tables' slope and curvature are left at zero (the
+        residuals do not need them)."""
+        n, tab = self.n, self.tables
+        n_stop = len(self._stops)
+        Z = ca.reshape(X[self._segment_variables().ravel(order="F").tolist()], 2 * NX + NU, n)
+        dur, start_mask = P[2 * n:3 * n].T, P[3 * n:4 * n].T
+        stop_on = ca.mtimes(P[4 * n:4 * n + n_stop].T, ca.DM(self._stop_select()))
+        camp = ca.repmat(P[4 * n + n_stop], 1, n)
+        Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp)
+        t = T_SCALE * X[self._ix["t"].tolist()].T
+        C = ca.vertcat(*self._clocks(t[:, :n], t[:, 1:], dur, ca))
+        # Table points: every segment's row at departure and arrival, each stop's row at
+        # its node's arrival and departure; then per segment its four (zero where no stop).
+        k_idx = [k for _, k in self._stops]
+        seg_rows = ca.DM(np.arange(n) * tab.span_s).T
+        stop_rows = ca.DM(np.array([tab.stop_row(j) for j, _ in self._stops], dtype=float) * tab.span_s).T
+        u = ca.horzcat(C[0, :] + seg_rows, C[1, :] + seg_rows, C[2, k_idx] + stop_rows, C[3, k_idx] + stop_rows)
+        values = [f.map(u.shape[1])(u) for f in (self._table if derivatives else self._table[:1])]
+        zero = 2 * n + 2 * n_stop
+        stop_col = np.full(n, zero)
+        stop_col[k_idx] = np.arange(n_stop)
+        cols = np.vstack([np.arange(n), n + np.arange(n), np.where(stop_col < zero, 2 * n + stop_col, zero),
+                          np.where(stop_col < zero, 2 * n + n_stop + stop_col, zero)]).ravel(order="F").tolist()
+        Y = [ca.horzcat(v, ca.DM.zeros(v.shape[0], 1))[:, cols] for v in values]
+        Y += [ca.DM.zeros(len(tab.outputs), 4)] * (3 - len(Y))  # one segment's worth: the map repeats it
+        return [Z, Q, C, *Y]
+
+    def _jacobian_pattern(self, block: ca.Sparsity) -> tuple[ca.Sparsity, list]:
+        """The constraint Jacobian's sparsity and, per nonzero, its place among the
+        mapped segment Jacobians' nonzeros."""
+        n, nb = self.n, block.nnz()
+        rb, cb = (np.array(a) for a in block.get_triplet())
+        k, j = np.repeat(np.arange(n), nb), np.tile(np.arange(nb), n)
+        rows, cols = N_SEG_G * k + rb[j], self._segment_variables()[cb[j], k]
+        keep = (rb[j] < N_SEG_G) | (k == n - 1)  # the SoC maximum on arrival: last node only
+        rows, cols, src = rows[keep], cols[keep], (k * nb + j)[keep]
+        order = np.lexsort((rows, cols))
+        return ca.Sparsity.triplet(self.n_g, self.n_x, rows[order].tolist(), cols[order].tolist()), src[order].tolist()
+
+    def _hessian_pattern(self, block: ca.Sparsity) -> tuple[ca.Sparsity, ca.DM]:
+        """The Lagrangian Hessian's sparsity (upper triangle) and the 0/1 matrix summing
+        the mapped segment Hessians' nonzeros into it (neighbours share a node)."""
+        n, nb = self.n, block.nnz()
+        rb, cb = (np.array(a) for a in block.get_triplet())
+        k, j = np.repeat(np.arange(n), nb), np.tile(np.arange(nb), n)
+        var = self._segment_variables()
+        key = var[cb[j], k] * self.n_x + var[rb[j], k]  # column-major, so sorted keys are CCS order
+        unique, place = np.unique(key, return_inverse=True)
+        sp = ca.Sparsity.triplet(self.n_x, self.n_x, (unique % self.n_x).tolist(), (unique // self.n_x).tolist())
+        total = ca.Sparsity.triplet(len(unique), n * nb, place.tolist(), np.arange(n * nb).tolist())
+        return sp, ca.DM(total, 1.0)
+
+    def _build(self):
+        n, veh, s = self.n, self.vehicle, self.settings
+        n_stop = len(self._stops)
+        self._table = _table_functions(self.tables)
+        residual, jacobian, hessian = compiled(list(self._segment_functions()), "race_segment")
         lo, hi = segment_bounds(veh)
         self._lbg = np.concatenate([np.tile(lo, n), [-np.inf]])
         self._ubg = np.concatenate([np.tile(hi, n), [veh.battery.soc_max]])
-        self.n_g = g_all.shape[0]
+        self.n_g = len(self._lbg)
+
+        X = ca.MX.sym("x", self.n_x)
+        P = ca.MX.sym("p", 4 * n + n_stop + 1)
+        constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
+        g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, derivatives=False)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
         objective = X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
+        # IPOPT's derivatives from the segments' own (AD through the mapped graph and the
+        # spline cost several times more per iteration): blocks scattered into place.
+        inputs = self._segment_inputs(X, P)
+        R, Jb = jacobian.map(n)(*inputs)
+        jac_sp, jac_src = self._jacobian_pattern(jacobian.sparsity_out(1))
+        J = ca.MX(jac_sp, Jb.nz[jac_src])
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
+        lam = ca.vertcat(ca.reshape(lam_g[:N_SEG_G * n], N_SEG_G, n),
+                         ca.horzcat(ca.DM.zeros(1, n - 1), lam_g[N_SEG_G * n]))
+        hess_sp, hess_sum = self._hessian_pattern(hessian.sparsity_out(0))
+        Hb = hessian.map(n)(*inputs, lam)
+        H = ca.MX(hess_sp, ca.mtimes(hess_sum, Hb.nz[:]))
+        derivatives = {
+            "jac_g": ca.Function("nlp_jac_g", [X, P], [constraints(R), J], ["x", "p"], ["g", "jac_g_x"]),
+            "hess_lag": ca.Function("nlp_hess_l", [X, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
+                                    ["triu_hess_gamma_x_x"]),
+        }
         ipopt = {
             "print_level": 0,
             "sb": "yes",
@@ -420,7 +502,7 @@ class RaceOCP:
             "bound_frac": 1e-6,
             "linear_solver": "mumps",
         }
-        opts = {"print_time": False, "ipopt": ipopt}
+        opts = {"print_time": False, "calc_lam_p": False, "no_nlp_grad": True, "ipopt": ipopt, **derivatives}
         self._opts_cold = opts
         self._solver = ca.nlpsol("race", "ipopt", nlp, opts)
         self._opts_warm = {**opts, "ipopt": {**ipopt, "warm_start_init_point": "yes", "mu_init": 1e-4,
@@ -441,7 +523,7 @@ class RaceOCP:
         k0 = initial.node
         t_dep = np.array([initial.clock_s + self.setup(initial).dur[k0]])
         row = np.array([k0])
-        ramp = self._spline_np(self._table_args(t_dep, t_dep, np)[0][k0:k0 + 1])[:, self.tables.output_index("night")]
+        ramp = self._spline_np(k0 * self.tables.span_s + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
         return initial.soc - float(self._exact_lag(row, t_dep, ramp)[0]) / self.vehicle.battery.energy_j
 
     def bounds(self, initial: InitialState, x_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -498,9 +580,18 @@ class RaceOCP:
         X1 = np.stack([x[ix[k][1:]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
         U = np.stack([x[ix[k]] for k in ("ap", "am", "fd")])
         t_arr = T_SCALE * x[ix["t"]]
-        jump, stored = self._stop_jumps(t_arr, x[ix["E"]], setup.dur, setup.start_mask, setup.stop_active, np)
-        u0, u1 = self._table_args(t_arr[:-1] + setup.dur, t_arr[1:], np)
-        y0, y1 = self._spline_np(u0).T, self._spline_np(u1).T
+        dep, arr, stop_arr, stop_dep = self._clocks(t_arr[:-1], t_arr[1:], setup.dur, np)
+        rows = np.arange(n) * self.tables.span_s
+        y0, y1 = self._spline_np(rows + dep).T, self._spline_np(rows + arr).T
+        # Stop rows at stop nodes only; zeros elsewhere (no charge there).
+        k_idx = [k for _, k in self._stops]
+        stop_rows = np.array([self.tables.stop_row(j) for j, _ in self._stops], dtype=float) * self.tables.span_s
+        z0, z1 = np.zeros_like(y0), np.zeros_like(y1)
+        z0[:, k_idx] = self._spline_np(stop_rows + stop_arr[k_idx]).T
+        z1[:, k_idx] = self._spline_np(stop_rows + stop_dep[k_idx]).T
+        stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
+        jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np)
+        stored = stored[k_idx]
         res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
                                      self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, np)
         return np.array(res), aux, stored
