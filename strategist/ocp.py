@@ -252,19 +252,22 @@ def segment_bounds(vehicle: VehicleConfig) -> tuple[list[float], list[float]]:
 
 
 def _derivative_spline(knots: np.ndarray, coeffs: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """Knots and coefficients of a B-spline's derivative (degree one less)."""
-    span = (knots[degree + 1:-1] - knots[1:-degree - 1])[:, None]
-    return knots[1:-1], degree * np.diff(coeffs, axis=0) / span
+    """Knots and coefficients (along axis 1) of a B-spline's derivative (degree one less)."""
+    span = (knots[degree + 1:-1] - knots[1:-degree - 1])[None, :, None]
+    return knots[1:-1], degree * np.diff(coeffs, axis=1) / span
 
 
 def _table_functions(tables: EnvironmentTables) -> list[ca.Function]:
-    """The tables' spline and its first two derivatives in the clock, each a function of
-    the position on the concatenated axis (one entry per output)."""
-    knots, coeffs = tables.spline_knots, tables.spline_coeffs
-    m = len(tables.outputs)
+    """The tables' splines and their first two derivatives in the clock, each a function
+    of (clock, row + 0.5) giving one entry per output. The row is a piecewise-constant
+    second dimension: the knot search then runs over one row's knots, not over all rows
+    end to end, which halves the cost of reading the tables at 1 km."""
+    knots, coeffs = tables.row_splines()
+    rows = np.arange(tables.n_rows + 1, dtype=float)
     out = []
     for order in range(3):
-        out.append(ca.Function.bspline(f"env_table_d{order}", [knots], coeffs.ravel(order="C"), [DEGREE - order], m, {}))
+        out.append(ca.Function.bspline(f"env_table_d{order}", [knots, rows], coeffs.ravel(order="C"),
+                                       [DEGREE - order, 0], coeffs.shape[2], {}))
         knots, coeffs = _derivative_spline(knots, coeffs, DEGREE - order)
     return out
 
@@ -403,10 +406,10 @@ class RaceOCP:
         k = np.arange(self.n)
         return np.vstack([(NX + NU) * k + i for i in range(2 * NX + NU)])
 
-    def _segment_inputs(self, X: ca.MX, P: ca.MX, derivatives: bool = True) -> list:
-        """The mapped segment functions' inputs (all but ``lam``) from the NLP's x and p;
-        without ``derivatives`` the tables' slope and curvature are left at zero (the
-        residuals do not need them)."""
+    def _segment_inputs(self, X: ca.MX, P: ca.MX, order: int) -> list:
+        """The mapped segment functions' inputs (all but ``lam``) from the NLP's x and p,
+        with the tables' derivatives up to ``order`` (the rest left at zero: the
+        residuals need none, their Jacobian the slope)."""
         n, tab = self.n, self.tables
         n_stop = len(self._stops)
         Z = ca.reshape(X[self._segment_variables().ravel(order="F").tolist()], 2 * NX + NU, n)
@@ -419,10 +422,9 @@ class RaceOCP:
         # Table points: every segment's row at departure and arrival, each stop's row at
         # its node's arrival and departure; then per segment its four (zero where no stop).
         k_idx = [k for _, k in self._stops]
-        seg_rows = ca.DM(np.arange(n) * tab.span_s).T
-        stop_rows = ca.DM(np.array([tab.stop_row(j) for j, _ in self._stops], dtype=float) * tab.span_s).T
-        u = ca.horzcat(C[0, :] + seg_rows, C[1, :] + seg_rows, C[2, k_idx] + stop_rows, C[3, k_idx] + stop_rows)
-        values = [f.map(u.shape[1])(u) for f in (self._table if derivatives else self._table[:1])]
+        rows = ca.DM(np.concatenate([np.arange(n), np.arange(n), [tab.stop_row(j) for j, _ in self._stops] * 2]) + 0.5).T
+        u = ca.vertcat(ca.horzcat(C[0, :], C[1, :], C[2, k_idx], C[3, k_idx]), rows)
+        values = [f.map(u.shape[1])(u) for f in self._table[:order + 1]]
         zero = 2 * n + 2 * n_stop
         stop_col = np.full(n, zero)
         stop_col[k_idx] = np.arange(n_stop)
@@ -470,21 +472,20 @@ class RaceOCP:
         X = ca.MX.sym("x", self.n_x)
         P = ca.MX.sym("p", 4 * n + n_stop + 1)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
-        g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, derivatives=False)))
+        g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
         objective = X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
         # IPOPT's derivatives from the segments' own (AD through the mapped graph and the
         # spline cost several times more per iteration): blocks scattered into place.
-        inputs = self._segment_inputs(X, P)
-        R, Jb = jacobian.map(n)(*inputs)
+        R, Jb = jacobian.map(n)(*self._segment_inputs(X, P, 1))
         jac_sp, jac_src = self._jacobian_pattern(jacobian.sparsity_out(1))
         J = ca.MX(jac_sp, Jb.nz[jac_src])
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", self.n_g)
         lam = ca.vertcat(ca.reshape(lam_g[:N_SEG_G * n], N_SEG_G, n),
                          ca.horzcat(ca.DM.zeros(1, n - 1), lam_g[N_SEG_G * n]))
         hess_sp, hess_sum = self._hessian_pattern(hessian.sparsity_out(0))
-        Hb = hessian.map(n)(*inputs, lam)
+        Hb = hessian.map(n)(*self._segment_inputs(X, P, 2), lam)
         H = ca.MX(hess_sp, ca.mtimes(hess_sum, Hb.nz[:]))
         derivatives = {
             "jac_g": ca.Function("nlp_jac_g", [X, P], [constraints(R), J], ["x", "p"], ["g", "jac_g_x"]),
@@ -687,9 +688,9 @@ class RaceOCP:
         if first.status not in ("optimal", "slack"):
             return first
         second = self.solve(initial, warm=first, camp_step=1.0)
+        second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
         second.iterations += first.iterations
         second.solve_time_s += first.solve_time_s
-        second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
         return second
 
     def soc_violations(self, x: np.ndarray, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
@@ -719,7 +720,7 @@ class RaceOCP:
         else:
             if guess_speed_ms is None:
                 guess_speed_ms = np.minimum(self.grid.node_limit_ms, 60 / 3.6)
-            x_ref = self.pack(self.rollout_speeds(guess_speed_ms, initial))
+            x_ref = self._cold_guess(guess_speed_ms, initial)
         behind = np.arange((NX + NU) * setup.k0)
         x_ref[np.intersect1d(behind, np.concatenate([self._ix["eps_lo"], self._ix["eps_hi"]]))] = 0.0
         lbx, ubx = self.bounds(initial, x_ref)
@@ -750,6 +751,19 @@ class RaceOCP:
         sol.status = self._classify(ret, sol)
         sol.violation_lo, sol.violation_hi = self.soc_violations(x, setup)
         return sol
+
+    def _cold_guess(self, speed_ms, initial: InitialState) -> np.ndarray:
+        """A cold solve's starting point: the rollout of the node speeds ``speed_ms`` with
+        its SoC held inside the bounds (no slack). A constant cruise charges past soc_max
+        wherever the pack is full (the NLP cannot curtail charge). Held inside, only the
+        charge equations of those stretches are off, which IPOPT repairs in far fewer
+        iterations than it takes to pull whole stretches of SoC back inside their
+        bounds (stage one at 3 km: 95 -> 53; at 1 km: 203 -> 87)."""
+        x = self.pack(self.rollout_speeds(speed_ms, initial))
+        bat, ix = self.vehicle.battery, self._ix
+        x[ix["soc"]] = np.clip(x[ix["soc"]], bat.soc_min, bat.soc_max)
+        x[ix["eps_lo"]] = x[ix["eps_hi"]] = 0.0
+        return x
 
     def shift_warm_start(self, x_old: np.ndarray, initial: InitialState, setup: Setup) -> np.ndarray:
         """The previous solution moved onto the measured start: its clock and SoC from

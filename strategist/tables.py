@@ -96,6 +96,15 @@ class EnvironmentTables:
         u = rows * self.span_s + self.clamp_clock(np.asarray(clock_s, dtype=float))
         return BSpline(self.spline_knots, self.spline_coeffs, DEGREE, extrapolate=False)(u)
 
+    def row_splines(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each row's B-spline on its own knots: (the knots of row 0, which every row has
+        less its offset ``r span``; coefficients, shape (n_rows, n_coeffs, n_outputs)).
+        The concatenated spline's coefficients row by row, less the four basis
+        functions that straddle two rows (zero inside both)."""
+        k = len(self.spline_knots) // self.n_rows
+        coeffs = np.concatenate([self.spline_coeffs, np.zeros((DEGREE + 1, len(self.outputs)))])
+        return self.spline_knots[:k], coeffs.reshape(self.n_rows, k, -1)[:, :k - DEGREE - 1]
+
     def night_ramp_fraction(self, clock_s) -> np.ndarray:
         """Fraction of each night's energy the ramp has released by ``clock_s``, (..., n_nights)."""
         c = np.asarray(clock_s, dtype=float)[..., None]
