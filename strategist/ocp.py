@@ -39,7 +39,7 @@ derivatives a few milliseconds.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -67,6 +67,7 @@ V_REF = 20.0  # m/s, scales the clock equation
 NX, NU = 5, 3  # node states, segment controls
 N_SEG_G = 8  # constraints per segment
 BATTERY_SWITCH_W = 50.0  # width of the smooth R_dis / R_chg switch
+COARSE_STEP_M = 3000.0  # grids finer than about half this start cold solves from one this coarse
 
 
 @dataclass(frozen=True)
@@ -308,6 +309,7 @@ class RaceOCP:
         # Control stops the NLP charges at (a stop at the finish node has no segment).
         self._stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k < n]
         self._build()
+        self._coarse = self._coarse_ocp()
         self.build_time_s = time.perf_counter() - t_build
 
     # ------------------------------------------------------------------ per-solve numbers
@@ -502,6 +504,9 @@ class RaceOCP:
             "bound_push": 1e-6,
             "bound_frac": 1e-6,
             "linear_solver": "mumps",
+            # MUMPS's workspace beyond its estimate (default 1000 %): the banded KKT needs
+            # little, and allocating (and zeroing) ten times that cost ~10 % per iteration.
+            "mumps_mem_percent": 10,
         }
         opts = {"print_time": False, "calc_lam_p": False, "no_nlp_grad": True, "ipopt": ipopt, **derivatives}
         self._opts_cold = opts
@@ -670,6 +675,30 @@ class RaceOCP:
         return x
 
     # ------------------------------------------------------------------ solve
+    def _coarse_ocp(self) -> tuple[RaceOCP, np.ndarray] | None:
+        """On a fine grid, this NLP on a grid of about COARSE_STEP_M (a subset of these
+        nodes, the same tables' rows), and its nodes' indices here; None on a grid that
+        coarse already."""
+        factor = int(round(COARSE_STEP_M / max(self.grid.step_m, 1.0)))
+        if factor < 2:
+            return None
+        grid, nodes, rows = self.grid.coarsened(factor)
+        ocp = RaceOCP(grid, self.tables.with_segment_rows(rows), self.vehicle, self.settings,
+                      end_clock_s=self.end_clock_s, stop_close_clock_s=self.stop_close_clock_s)
+        return ocp, nodes
+
+    def _coarse_solution(self, initial: InitialState, guess_speed_ms) -> OCPSolution | None:
+        """A cold solve of the coarse NLP from the same start (None without one)."""
+        if self._coarse is None:
+            return None
+        ocp, nodes = self._coarse
+        k = int(np.searchsorted(nodes, initial.node, side="right") - 1)
+        distance = initial.distance_m
+        if distance is None and nodes[k] != initial.node:
+            distance = float(self.grid.node_m[initial.node])
+        guess = None if guess_speed_ms is None else np.asarray(guess_speed_ms, dtype=float)[nodes]
+        return ocp.solve_race(replace(initial, node=k, distance_m=distance), guess)
+
     def solve_race(self, initial: InitialState, guess_speed_ms=None) -> OCPSolution:
         """A cold solve in two stages.
 
@@ -680,7 +709,16 @@ class RaceOCP:
         correction). Iterations and solve times are the sums of both. If no plan keeps
         the SoC bounds, the answer is 'infeasible' with the violations where IPOPT
         found the problem least infeasible.
+
+        On a fine grid the guess is first improved by the same solve on the coarse grid
+        (its optimal speeds, interpolated): from the cruise guess IPOPT spends most of
+        its iterations finding the shape of the plan, which costs a third as much there.
+        Its iterations and time are counted in the totals too.
         """
+        coarse = self._coarse_solution(initial, guess_speed_ms)
+        if coarse is not None and coarse.status == "optimal":
+            v = np.interp(self.grid.node_m, self._coarse[0].grid.node_m, coarse.rollout.speed_ms)
+            guess_speed_ms = np.minimum(v, self.grid.node_limit_ms)
         first = self.solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True)
         if first.status == "iteration_limit" or first.status == "error":
             # Hard to solve, not proven infeasible: the slack version decides.
@@ -691,6 +729,10 @@ class RaceOCP:
         second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]
         second.iterations += first.iterations
         second.solve_time_s += first.solve_time_s
+        if coarse is not None:
+            second.stats["coarse"] = (coarse.status, coarse.iterations)
+            second.iterations += coarse.iterations
+            second.solve_time_s += coarse.solve_time_s
         return second
 
     def soc_violations(self, x: np.ndarray, setup: Setup) -> tuple[np.ndarray, np.ndarray]:

@@ -396,6 +396,35 @@ class PlanningGrid:
             d[n] += dur
         return d
 
+    def coarsened(self, factor: int) -> tuple[PlanningGrid, np.ndarray, np.ndarray]:
+        """A grid of about ``factor`` of these segments in one, on a subset of these nodes
+        (every control stop, the finish and every speed-limit change kept), for a cheap
+        first solve. Returns it, its nodes' indices here, and for each of its segments
+        the segment here at its middle (whose sun and weather it takes)."""
+        n = self.n_segments
+        keep = np.zeros(n + 1, dtype=bool)
+        keep[::factor] = True
+        keep[[0, n, *self.stop_nodes]] = True
+        keep[1:-1] |= self.seg_limit_ms[1:] != self.seg_limit_ms[:-1]
+        nodes = np.flatnonzero(keep)
+        seg = np.searchsorted(nodes, np.arange(n), side="right") - 1  # its segment holding each of ours
+        h = self.seg_length_m
+
+        def mean(a):
+            return np.bincount(seg, h * a, len(nodes) - 1) / np.bincount(seg, h, len(nodes) - 1)
+
+        slope = mean(self.seg_slope)
+        spread = np.sqrt(mean(self.seg_grade_std**2 + (self.seg_slope - slope[seg]) ** 2))
+        mid = np.searchsorted(self.node_m, 0.5 * (self.node_m[nodes[:-1]] + self.node_m[nodes[1:]]), side="right") - 1
+        grid = PlanningGrid(
+            node_m=self.node_m[nodes], seg_slope=slope, seg_grade_std=spread, seg_heading_deg=self.seg_heading_deg[mid],
+            seg_limit_ms=np.minimum.reduceat(self.seg_limit_ms, nodes[:-1]), seg_mid_lat=self.seg_mid_lat[mid],
+            seg_mid_lon=self.seg_mid_lon[mid], seg_alt_m=self.seg_alt_m[mid], node_lat=self.node_lat[nodes],
+            node_lon=self.node_lon[nodes], stop_nodes=tuple(int(k) for k in np.searchsorted(nodes, self.stop_nodes)),
+            stop_names=self.stop_names, stop_duration_s=self.stop_duration_s, step_m=self.step_m * factor,
+        )
+        return grid, nodes, mid
+
 
 def build_grid(route: Route, *, step_m: float, stops_m=(), stop_names=(), stop_duration_s=(),
                finish_m: float | None = None, car_max_speed_ms: float, max_grade: float = 0.12,

@@ -31,7 +31,7 @@ on one axis (row ``r`` at ``r * span + t``) so the NLP needs one spline function
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -104,6 +104,17 @@ class EnvironmentTables:
         k = len(self.spline_knots) // self.n_rows
         coeffs = np.concatenate([self.spline_coeffs, np.zeros((DEGREE + 1, len(self.outputs)))])
         return self.spline_knots[:k], coeffs.reshape(self.n_rows, k, -1)[:, :k - DEGREE - 1]
+
+    def with_segment_rows(self, rows) -> EnvironmentTables:
+        """The tables of a grid whose segments read these segment rows (a coarsened grid,
+        see :meth:`PlanningGrid.coarsened`); stop rows kept. The rows' splines are
+        unchanged: whole rows of the concatenated spline are picked."""
+        keep = np.concatenate([np.asarray(rows, dtype=int), np.arange(self.n_segment_rows, self.n_rows)])
+        k, m = len(self.spline_knots) // self.n_rows, len(self.outputs)
+        blocks = np.concatenate([self.spline_coeffs, np.zeros((DEGREE + 1, m))]).reshape(self.n_rows, k, m)[keep]
+        return replace(self, values=self.values[keep], n_segment_rows=len(keep) - (self.n_rows - self.n_segment_rows),
+                       night_energy_j=self.night_energy_j[keep], spline_knots=self.spline_knots[: len(keep) * k],
+                       spline_coeffs=blocks.reshape(-1, m)[: -(DEGREE + 1)])
 
     def night_ramp_fraction(self, clock_s) -> np.ndarray:
         """Fraction of each night's energy the ramp has released by ``clock_s``, (..., n_nights)."""
