@@ -1,8 +1,15 @@
 # The strategist service: FastAPI on uvicorn, flight logs on a volume.
 FROM python:3.11-slim
 
+# gcc: the NLP's per-segment derivatives are compiled once and cached (without a
+# compiler they run in CasADi's interpreter, same numbers, several times slower).
+# One BLAS thread: the solver's linear algebra is small; threads only contend with
+# the telemetry ingestion on a 2-core chase-car box.
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    STRATEGIST_LOG_DIR=/data/logs
+    STRATEGIST_LOG_DIR=/data/logs STRATEGIST_CACHE=/data/cache \
+    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY strategist ./strategist
@@ -10,7 +17,7 @@ COPY telemetry ./telemetry
 COPY service ./service
 COPY configs ./configs
 RUN pip install --no-cache-dir . && useradd --create-home --uid 10001 strategist \
-    && mkdir -p /data/logs && chown -R strategist /data
+    && mkdir -p /data/logs /data/cache && chown -R strategist /data
 USER strategist
 VOLUME ["/data"]
 EXPOSE 8000

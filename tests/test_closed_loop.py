@@ -117,17 +117,23 @@ def test_python_readers_and_pandas_export(races, tmp_path):
 
 
 @pytest.mark.slow
-def test_stops_replanning_survives_a_darker_day(races, tmp_path):
-    """With a quarter less sun on the cloudy day, a morning plan is too late: the car
-    does better re-planning during the day (at the control stops)."""
+def test_replanning_on_soc_deviation_survives_a_darker_day(races, tmp_path):
+    """With a quarter less sun on the cloudy day, the morning plan is too late: the car
+    runs flat that afternoon. Re-planning whenever the measured SoC strays from the plan
+    (``adaptive``) slows the car within the day and gets it to Adelaide.
+
+    (Re-planning only on arrival at control stops is not enough here: the planner still
+    believes the clear-sky forecast for the rest of the afternoon.)"""
     truth = tmp_path / "darker.json"
     write_json(truth, openmeteo_multi(halved_day_truth(day=CLOUDY_DAY, factor=0.75), route_sites(load_route()),
                                       "2025-08-23", 9))
     daily, _ = _simulate(tmp_path, truth, "daily")
-    stops, _ = _simulate(tmp_path, truth, "stops")
+    adaptive, _ = _simulate(tmp_path, truth, "adaptive")
     soc_min = load_vehicle().battery.soc_min
     assert not daily["finished"] or daily["min_soc"] < soc_min
-    assert stops["min_soc"] > daily["min_soc"]
+    assert adaptive["finished"], adaptive["reason"]
+    assert adaptive["min_soc"] > daily["min_soc"] + 0.05
+    assert adaptive["replans"] > daily["replans"]
 
 
 def test_simulate_rejects_bad_input(tmp_path):
