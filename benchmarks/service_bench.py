@@ -65,7 +65,7 @@ def warm_replan(repeats: int) -> dict:
             "iteration_ratio": statistics.median(iters) / cold.iterations, "goal_s": 1.0, "goal_ratio": 0.4}
 
 
-def ingestion(seconds: float, rate: float) -> dict:
+def ingestion(seconds: float, rate: float, solving: bool = True) -> dict:
     import httpx
 
     from strategist.route import load_route
@@ -86,6 +86,12 @@ def ingestion(seconds: float, rate: float) -> dict:
                     break
             except httpx.HTTPError:
                 time.sleep(0.2)
+        # The start-up plan (tables, NLP build, first solve) is not what is measured.
+        reader = {"Authorization": "Bearer " + "r" * 32}
+        for _ in range(600):
+            if httpx.get(url + "/v1/plan", headers=reader, timeout=5).status_code == 200:
+                break
+            time.sleep(0.2)
         route = load_route()
         stop = threading.Event()
         solves = []
@@ -97,8 +103,8 @@ def ingestion(seconds: float, rate: float) -> dict:
                 c.post("/v1/replan", params={"wait": "true"})
                 solves.append(time.perf_counter() - t0)
 
-        solver = threading.Thread(target=keep_solving, daemon=True)
-        solver.start()
+        if solving:
+            threading.Thread(target=keep_solving, daemon=True).start()
         t_start = dt.datetime(2025, 8, 23, 23, 0, tzinfo=dt.timezone.utc)
         n = int(seconds * rate)
         lat_ms, codes = [0.0] * n, [0] * n
@@ -144,10 +150,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=200.0)
     ap.add_argument("--skip-ingestion", action="store_true")
+    ap.add_argument("--skip-warm", action="store_true")
+    ap.add_argument("--no-solves", action="store_true", help="ingestion alone, no re-plans running (a baseline)")
     args = ap.parse_args(argv)
-    out = {"benchmark": "service_bench", "cpus": os.cpu_count(), "warm_replan": warm_replan(args.repeats)}
+    out = {"benchmark": "service_bench", "cpus": os.cpu_count()}
+    if not args.skip_warm:
+        out["warm_replan"] = warm_replan(args.repeats)
     if not args.skip_ingestion:
-        out["ingestion"] = ingestion(args.seconds, args.rate)
+        out["ingestion"] = ingestion(args.seconds, args.rate, solving=not args.no_solves)
     json.dump(out, sys.stdout, indent=1)
     print()
     return 0

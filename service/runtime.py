@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import logging
+import os
 import threading
 import uuid
 from dataclasses import dataclass, field
@@ -44,6 +45,15 @@ class BadRecord(Exception):
     def __init__(self, errors: list[tuple[list, str]]):
         super().__init__("; ".join(m for _, m in errors))
         self.errors = errors
+
+
+def _lower_priority(niceness: int = 10) -> None:
+    """Make the calling thread yield the CPU to ingestion (Linux: threads have their own
+    nice value). Telemetry latency matters more than a re-plan finishing a few ms sooner."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+    except (AttributeError, OSError):  # not Linux, or not allowed: run at normal priority
+        pass
 
 
 def utcnow() -> dt.datetime:
@@ -300,6 +310,7 @@ class ServiceRuntime:
         return rid, job
 
     def _work(self) -> None:
+        _lower_priority()
         while True:
             with self._cond:
                 while self._pending is None and not self._stop:

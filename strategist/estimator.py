@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .matching import RouteTracker, place_on_route
+from .matching import RouteTracker
 from .mpc import RaceState
 from .planner import PlanningProblem
 
@@ -89,10 +89,9 @@ class RaceEstimator:
     def check(self, rec) -> tuple[str, str] | None:
         """(field, reason) if a record is bad input the service must refuse; None if fine."""
         if rec.lat is not None:
-            try:
-                _, offset = place_on_route(self.tracker.index, rec.lat, rec.lon, max_offset_m=float("inf"))
-            except Exception as exc:  # noqa: BLE001 - the matcher's own message
-                return "lat", str(exc)
+            # The nearest route point only (a k-d tree query and a few projections): this
+            # runs for every record on the ingestion path.
+            offset = self.tracker.index.nearest(rec.lat, rec.lon).offset_m
             if offset > self.off_route_m:
                 return "lat", (f"position ({rec.lat:.5f}, {rec.lon:.5f}) is {offset / 1000:.1f} km from the route "
                                f"(more than {self.off_route_m / 1000:.1f} km): wrong coordinates, or swapped lat/lon?")
