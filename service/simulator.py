@@ -53,6 +53,8 @@ class Sample:
     """'drive', 'stop' (parked at a control stop) or 'night'."""
     ref: int
     """Index of the stop visit or camp for 'stop'/'night', of the fine point for 'drive'."""
+    array_power_w: float | None = None
+    """What the array delivers while driving, W (None when parked)."""
 
 
 @dataclass
@@ -197,11 +199,14 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
                 phase[(grid >= st.arrival_clock_s) & (grid < st.departure_clock_s)] = j
             speed[phase >= 0] = 0.0
             point = np.searchsorted(s, dist)
+            solar = fwd.solar_power_w[np.clip(point - 1, 0, len(fwd.solar_power_w) - 1)] if len(fwd.solar_power_w) else \
+                np.zeros(len(grid))
             for k in range(len(grid)):
                 if phase[k] >= 0:
                     yield Sample(walls[k], float(dist[k]), 0.0, float(q[k]), "stop", int(phase[k]))
                 else:
-                    yield Sample(walls[k], float(dist[k]), float(speed[k]), float(q[k]), "drive", int(point[k]))
+                    yield Sample(walls[k], float(dist[k]), float(speed[k]), float(q[k]), "drive", int(point[k]),
+                                 max(float(solar[k]), 0.0))
         # The night after day d, if the car camps before the finish.
         night = nights.get(d)
         if night is None or d not in camp_of_night or night.clock_s >= finish:
@@ -313,7 +318,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
                 break
             lat, lon = route.position_at(smp.distance_m)
             batch.append(TelemetryRecord(time=smp.time.round("us").to_pydatetime(), lat=float(lat), lon=float(lon),
-                                         speed_kmh=smp.speed_ms * 3.6, soc=float(min(smp.soc, 1.0))))
+                                         speed_kmh=smp.speed_ms * 3.6, soc=float(min(smp.soc, 1.0)),
+                                         array_power_w=smp.array_power_w))
             batch_end = batch_end or smp.time + pd.Timedelta(seconds=batch_s)
             if smp.time >= batch_end:
                 jobs = loop.post(batch)

@@ -11,6 +11,7 @@ lets the service rebuild it from its flight log after a restart.
 from __future__ import annotations
 
 import datetime as dt
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,6 +19,7 @@ import pandas as pd
 
 from .matching import RouteTracker
 from .mpc import RaceState
+from .nowcast import ArraySamples
 from .planner import PlanningProblem
 
 __all__ = ["RaceEstimator", "IngestResult"]
@@ -84,6 +86,9 @@ class RaceEstimator:
         self.at_stop: int | None = None
         self.stop_arrival: pd.Timestamp | None = None
         self.stops_served = 0
+        # (epoch s, distance m, array power W) while driving, the nowcast's last hours.
+        self._array: deque[tuple[float, float, float]] = deque()
+        self._array_window_s = problem.settings.nowcast_window_h * 3600.0
 
     # ------------------------------------------------------------ validation
     def check(self, rec) -> tuple[str, str] | None:
@@ -130,6 +135,7 @@ class RaceEstimator:
         if distance is not None:
             self.distance_m = float(distance)
         self._update_stops(t, out)
+        self._record_array(t, rec)
         if previous is not None:
             self._schedule(previous, t, out)
         return out
@@ -158,6 +164,16 @@ class RaceEstimator:
             # It drove off: the stop is served (the MPC plans from its departure until then).
             self.stops_served = max(self.stops_served, self.at_stop + 1)
             self.at_stop, self.stop_arrival = None, None
+
+    def _record_array(self, t: pd.Timestamp, rec) -> None:
+        """Keep the array power of driving records (parked, the panel is tilted to the
+        sun: not the driving model's geometry) over the nowcast window."""
+        if rec.array_power_w is None or self.distance_m is None or rec.speed_kmh < 5.0 or self.parked_for_night:
+            return
+        now = t.timestamp()
+        self._array.append((now, self.distance_m, float(rec.array_power_w)))
+        while self._array and self._array[0][0] < now - self._array_window_s:
+            self._array.popleft()
 
     def _schedule(self, previous: pd.Timestamp, now: pd.Timestamp, out: IngestResult) -> None:
         a = np.searchsorted(self._sched_epoch, previous.timestamp(), side="right")
@@ -201,7 +217,14 @@ class RaceEstimator:
             return None
         return RaceState(time=self.time, distance_m=self.distance_m, soc=self.soc,
                          speed_ms=(self.speed_kmh or 0.0) / 3.6, parked=self.parked or self.parked_for_night,
-                         at_stop=self.at_stop, stop_arrival=self.stop_arrival, stops_served=self.stops_served)
+                         at_stop=self.at_stop, stop_arrival=self.stop_arrival, stops_served=self.stops_served,
+                         array_samples=self._array_samples())
+
+    def _array_samples(self) -> ArraySamples | None:
+        if not self._array:
+            return None
+        t, s, p = (np.array(c) for c in zip(*self._array))
+        return ArraySamples(t, s, p)
 
     def snapshot(self) -> dict:
         """The state as the service reports it (fields of telemetry.StateRecord)."""

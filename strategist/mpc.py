@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
 
 from .config import EventConfig, PlannerSettings, VehicleConfig
+from .nowcast import ArraySamples, nowcast_weather
 from .ocp import InitialState, OCPSolution, RaceOCP
 from .plan import Plan
 from .planner import PlanningProblem, build_plan, prepare, time_infeasibility
@@ -49,6 +50,8 @@ class RaceState:
     stop_arrival: pd.Timestamp | None = None
     stops_served: int = 0
     """How many control stops, in route order, are behind the car."""
+    array_samples: ArraySamples | None = None
+    """Array power measured while driving lately (the sun nowcast's input)."""
 
 
 @dataclass
@@ -59,6 +62,8 @@ class ReplanResult:
     warm: bool
     rebuilt: bool
     """True when this re-plan had to build the tables and the NLP (a new forecast)."""
+    sun_factor: float | None = None
+    """Measured / modelled array power of the last hours (None: no measurement)."""
 
 
 class Strategist:
@@ -92,13 +97,16 @@ class Strategist:
             self._tables = None
             self._ocp = None
 
+    def _build(self, weather: Weather) -> tuple[EnvironmentTables, RaceOCP]:
+        p = self.problem
+        tables = build_tables(p.grid, p.calendar, weather, p.vehicle, p.settings)
+        return tables, RaceOCP(p.grid, tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
+                               stop_close_clock_s=p.stop_close_clock_s)
+
     def _ensure_ocp(self) -> bool:
         if self._ocp is not None:
             return False
-        p = self.problem
-        self._tables = build_tables(p.grid, p.calendar, p.weather, p.vehicle, p.settings)
-        self._ocp = RaceOCP(p.grid, self._tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
-                            stop_close_clock_s=p.stop_close_clock_s)
+        self._tables, self._ocp = self._build(self.problem.weather)
         return True
 
     # ---------------------------------------------------------------- state -> NLP start
@@ -172,10 +180,20 @@ class Strategist:
             self.last_infeasibility = time_infeasibility(p, initial)
             if self.last_infeasibility is not None:
                 return None
-            if self._ocp is None:
-                say(f"building the sun tables ({p.weather.name}) and the NLP")
-            rebuilt = self._ensure_ocp()
-            ocp = self._ocp
+            # The sun the car measured lately overrides the forecast for the next hours:
+            # that needs tables and an NLP of its own (the forecast's are kept).
+            weather, factor = (p.weather, None) if state is None else nowcast_weather(
+                p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time)
+            if weather is not p.weather:
+                say(f"building the sun tables ({weather.name}) and the NLP")
+                tables, ocp = self._build(weather)
+                rebuilt = True
+                p = replace(p, weather=weather)
+            else:
+                if self._ocp is None:
+                    say(f"building the sun tables ({p.weather.name}) and the NLP")
+                rebuilt = self._ensure_ocp()
+                tables, ocp = self._tables, self._ocp
             sol = None
             used_warm = False
             if warm and self._last is not None:
@@ -203,9 +221,10 @@ class Strategist:
                                        from_rest=initial.from_rest, step_m=p.settings.forward_step_m,
                                        start_distance_m=initial.distance_m, stop_done=initial.stop_done)
             base = self._baseline(initial) if baseline else None
-            plan = build_plan(p, self._tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0)
+            plan = build_plan(p, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0)
             plan.solver["warm_start"] = used_warm
-            return ReplanResult(plan, sol, initial, used_warm, rebuilt)
+            plan.solver["sun_factor"] = factor
+            return ReplanResult(plan, sol, initial, used_warm, rebuilt, factor)
 
     def _baseline(self, initial: InitialState):
         if initial.node != 0:

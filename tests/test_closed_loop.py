@@ -117,23 +117,27 @@ def test_python_readers_and_pandas_export(races, tmp_path):
 
 
 @pytest.mark.slow
-def test_replanning_on_soc_deviation_survives_a_darker_day(races, tmp_path):
+def test_replanning_within_the_day_survives_a_darker_day(races, tmp_path):
     """With a quarter less sun on the cloudy day, the morning plan is too late: the car
-    runs flat that afternoon. Re-planning whenever the measured SoC strays from the plan
-    (``adaptive``) slows the car within the day and gets it to Adelaide.
-
-    (Re-planning only on arrival at control stops is not enough here: the planner still
-    believes the clear-sky forecast for the rest of the afternoon.)"""
+    runs flat that afternoon. Re-planning during the day gets it to Adelaide: at the
+    control stops (``stops``: the measured array power tells the re-plan how dark the
+    day is, strategist.nowcast), or whenever the SoC strays from the plan (``adaptive``)."""
     truth = tmp_path / "darker.json"
     write_json(truth, openmeteo_multi(halved_day_truth(day=CLOUDY_DAY, factor=0.75), route_sites(load_route()),
                                       "2025-08-23", 9))
     daily, _ = _simulate(tmp_path, truth, "daily")
-    adaptive, _ = _simulate(tmp_path, truth, "adaptive")
     soc_min = load_vehicle().battery.soc_min
     assert not daily["finished"] or daily["min_soc"] < soc_min
-    assert adaptive["finished"], adaptive["reason"]
-    assert adaptive["min_soc"] > daily["min_soc"] + 0.05
-    assert adaptive["replans"] > daily["replans"]
+    for mode in ("stops", "adaptive"):
+        out, log = _simulate(tmp_path, truth, mode)
+        assert out["finished"], (mode, out["reason"])
+        assert out["min_soc"] > daily["min_soc"] + 0.05, mode
+        assert out["replans"] > daily["replans"]
+        if mode == "stops":
+            factors = [(m.message.plan or {}).get("solver", {}).get("sun_factor") for m in read_log(log, topics=["/plan"])]
+            # The truth's 0.75 is found from the array power on the dark day, 1 on the others.
+            assert any(f is not None and abs(f - 0.75) < 0.02 for f in factors)
+            assert all(f is None or abs(f - 0.75) < 0.02 or abs(f - 1.0) < 0.02 for f in factors)
 
 
 def test_simulate_rejects_bad_input(tmp_path):

@@ -1,0 +1,134 @@
+"""The sun nowcast: the car's measured array power corrects the forecast for the next hours."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from strategist.estimator import RaceEstimator
+from strategist.nowcast import NowcastWeather, nowcast_weather, sun_factor
+from strategist.planner import prepare
+from strategist.simulate import simulate_profile
+from strategist.weather import ClearSkyWeather
+from telemetry import TelemetryRecord
+
+
+class HazyWeather:
+    """Clear sky with every irradiance component times ``k`` (the truth in these tests)."""
+
+    def __init__(self, k: float):
+        self.k, self.base, self.name = k, ClearSkyWeather(), f"hazy x{k}"
+
+    def irradiance(self, latitude, longitude, times, solar_position):
+        return {n: v * self.k for n, v in self.base.irradiance(latitude, longitude, times, solar_position).items()}
+
+    def wind(self, latitude, longitude, times):
+        return None
+
+    def air_temperature(self, latitude, longitude, times):
+        return None
+
+
+@pytest.fixture(scope="module")
+def problem(defaults):
+    event, vehicle, route = defaults
+    return prepare(event, vehicle, route)
+
+
+def _drive(problem, truth, hours: float, period_s: float = 10.0):
+    """Telemetry of the first ``hours`` of the race at 70 km/h under ``truth``, with the
+    array power the forward simulation (fine steps, its own geometry) says it delivers."""
+    from service.simulator import truth_samples
+
+    p = problem
+    speeds = np.minimum(p.grid.node_limit_ms, 70 / 3.6)
+    fwd = simulate_profile(p.route, p.grid, p.calendar, truth, p.vehicle, speeds, start_soc=0.95)
+    out = []
+    for smp in truth_samples(fwd, p.route, p.calendar, truth, p.vehicle, period_s=period_s, night_period_s=600,
+                             start_clock_s=0.0):
+        if smp.time > p.calendar.start + pd.Timedelta(hours=hours):
+            break
+        lat, lon = p.route.position_at(smp.distance_m)
+        out.append(TelemetryRecord(time=smp.time.tz_convert("UTC").to_pydatetime(), lat=float(lat), lon=float(lon),
+                                   speed_kmh=smp.speed_ms * 3.6, soc=min(smp.soc, 1.0), array_power_w=smp.array_power_w))
+    return out
+
+
+@pytest.mark.parametrize("k", [0.6, 0.85])
+def test_measured_array_power_gives_the_truths_sun_factor(problem, k):
+    """Telemetry from a drive under k x clear sky, through the estimator: the nowcast
+    finds k against the clear-sky forecast."""
+    est = RaceEstimator(problem)
+    for rec in _drive(problem, HazyWeather(k), hours=3.0):
+        est.ingest(rec)
+    samples = est.race_state().array_samples
+    # Only the nowcast window's driving records are kept.
+    window = problem.settings.nowcast_window_h * 3600
+    assert samples.time_s[-1] - samples.time_s[0] <= window + 1 and len(samples) > 100
+    f = sun_factor(samples, problem.route, ClearSkyWeather(), problem.vehicle)
+    assert f == pytest.approx(k, abs=0.01)
+
+
+def test_no_array_power_means_no_nowcast(problem):
+    est = RaceEstimator(problem)
+    for rec in _drive(problem, HazyWeather(0.6), hours=1.0):
+        est.ingest(rec.model_copy(update={"array_power_w": None}))
+    state = est.race_state()
+    assert state.array_samples is None
+    w, f = nowcast_weather(ClearSkyWeather(), state.array_samples, problem.route, problem.vehicle, 4 * 3600, state.time)
+    assert f is None and isinstance(w, ClearSkyWeather)
+
+
+def test_the_factor_relaxes_to_the_forecast():
+    since = pd.Timestamp("2025-08-27T04:00Z")
+    w = NowcastWeather(ClearSkyWeather(), 0.6, since, decay_s=4 * 3600)
+    t = pd.DatetimeIndex([since - pd.Timedelta(hours=1), since, since + pd.Timedelta(hours=4),
+                          since + pd.Timedelta(hours=40)])
+    np.testing.assert_allclose(w.scale(t), [0.6, 0.6, 1 - 0.4 / math.e, 1 - 0.4 * math.exp(-10)], rtol=1e-12)
+    assert w.wind(np.zeros(4), np.zeros(4), t) is None
+
+
+def test_yesterdays_clouds_do_not_reach_this_morning(problem):
+    """A factor measured yesterday afternoon has decayed by the next morning's plan."""
+    est = RaceEstimator(problem)
+    for rec in _drive(problem, HazyWeather(0.6), hours=3.0):
+        est.ingest(rec)
+    samples = est.race_state().array_samples
+    last = pd.Timestamp(samples.time_s[-1], unit="s", tz="UTC")
+    args = (ClearSkyWeather(), samples, problem.route, problem.vehicle, 4 * 3600)
+    soon, f = nowcast_weather(*args, last + pd.Timedelta(minutes=5))
+    assert isinstance(soon, NowcastWeather) and f == pytest.approx(0.6, abs=0.01)
+    tomorrow, _ = nowcast_weather(*args, last + pd.Timedelta(hours=18))
+    assert isinstance(tomorrow, ClearSkyWeather)
+
+
+@pytest.mark.slow
+def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
+    """Three hours into the race under 0.6 x clear sky: the re-plan that knows it drives
+    the rest of the day slower than the one that believes the forecast, and its clock
+    agrees with a forward simulation under the same nowcast weather.
+
+    (The SoC agreement of plans under this little sun from mid-day is 0.023-0.028, above
+    the 0.02 the forward check asks, with or without the nowcast: a known gap, see the
+    README's limitations.)"""
+    from dataclasses import replace
+
+    from strategist.mpc import Strategist
+
+    est = RaceEstimator(problem)
+    for rec in _drive(problem, HazyWeather(0.6), hours=3.0):
+        est.ingest(rec)
+    state = est.race_state()
+    s = Strategist(*defaults)
+    blind = s.replan(replace(state, array_samples=None))
+    seen = s.replan(state)
+    assert blind.sun_factor is None and seen.sun_factor == pytest.approx(0.6, abs=0.01)
+    assert "nowcast" in seen.plan.weather and seen.plan.status == "optimal"
+    today = lambda r: [n for n, c in zip(r.plan.node_array("speed_kmh"), r.plan.node_array("race_clock_h"))  # noqa: E731
+                       if c < problem.calendar.day_lengths_s[0] / 3600]
+    assert np.mean(today(seen)) < np.mean(today(blind)) - 2.0
+    assert seen.plan.totals["driving_time_h"] > blind.plan.totals["driving_time_h"]
+    assert seen.plan.forward_check["clock_error_pct"] < 0.5
