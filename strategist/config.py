@@ -275,8 +275,14 @@ class PlannerSettings(StrictModel):
     table_station_km: Annotated[float, Field(gt=0, le=50)] = 10.0
     """Spacing of the places where sun and wind are evaluated for the NLP's tables."""
     table_time_step_s: Annotated[float, Field(ge=60, le=3600)] = 600.0
-    night_ramp_s: Annotated[float, Field(ge=300, le=7200)] = 1800.0
-    """Width t_delta of the smoothed overnight charging impulse in the dynamics (eq. 29-30)."""
+    night_ramp_s: Annotated[float, Field(ge=300, le=7200)] = 900.0
+    """Width t_delta of the smoothed overnight charging impulse in the dynamics (eq. 29-30).
+
+    The ramp releases the night's charge over the first minutes of the next day's
+    driving, each segment at its own row's overnight energy, so a wide ramp credits the
+    energy of places the car reaches after its camp. Where that energy changes along the
+    road (Linke turbidity, 1 % per 3 km south of Katherine) 30 min put the plan's SoC
+    0.023 off the forward simulation; 15 min: 0.011, at the same solve time."""
     night_step_s: Annotated[float, Field(ge=10, le=1800)] = 120.0
     """Width of the near-step that puts the overnight charge at the camp in the SoC bounds."""
     slack_penalty: Positive = 1000.0

@@ -108,12 +108,9 @@ def test_yesterdays_clouds_do_not_reach_this_morning(problem):
 @pytest.mark.slow
 def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
     """Three hours into the race under 0.6 x clear sky: the re-plan that knows it drives
-    the rest of the day slower than the one that believes the forecast, and its clock
-    agrees with a forward simulation under the same nowcast weather.
-
-    (The SoC agreement of plans under this little sun from mid-day is 0.023-0.028, above
-    the 0.02 the forward check asks, with or without the nowcast: a known gap, see the
-    README's limitations.)"""
+    the rest of the day slower than the one that believes the forecast, and it agrees
+    with a forward simulation under the same nowcast weather (its camp lies where the
+    overnight energy changes fast along the road: the test of ``night_ramp_s``)."""
     from dataclasses import replace
 
     from strategist.mpc import Strategist
@@ -132,3 +129,4 @@ def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
     assert np.mean(today(seen)) < np.mean(today(blind)) - 2.0
     assert seen.plan.totals["driving_time_h"] > blind.plan.totals["driving_time_h"]
     assert seen.plan.forward_check["clock_error_pct"] < 0.5
+    assert seen.plan.forward_check["max_soc_error"] < 0.02
