@@ -260,11 +260,12 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
                   night_period_s: float = 300.0, batch_s: float = 60.0, url: str | None = None,
                   token: str | None = None, read_token: str | None = None, progress=None) -> SimulationResult:
     """Race the whole event in closed loop; see the module docstring."""
-    if replan not in REPLAN_MODES:
-        raise ValueError(f"replan must be one of {sorted(REPLAN_MODES)}")
+    if replan != "event" and replan not in REPLAN_MODES:
+        raise ValueError(f"replan must be 'event' or one of {sorted(REPLAN_MODES)}")
     t_wall = time.perf_counter()
     rng = np.random.default_rng(seed)
-    event = inputs.event.model_copy(update={"replan": REPLAN_MODES[replan]})
+    # "event": the event config's own [replan] schedule, as the service would run it.
+    event = inputs.event if replan == "event" else inputs.event.model_copy(update={"replan": REPLAN_MODES[replan]})
     inputs = RaceInputs(event, inputs.vehicle, inputs.route, inputs.forecast_body)
     clock_ref = [None]
     log_path = Path(log_path) if log_path else None

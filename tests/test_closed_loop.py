@@ -140,6 +140,24 @@ def test_replanning_within_the_day_survives_a_darker_day(races, tmp_path):
             assert all(f is None or abs(f - 0.75) < 0.02 or abs(f - 1.0) < 0.02 for f in factors)
 
 
+@pytest.mark.slow
+def test_the_event_schedule_survives_the_default_truth(tmp_path):
+    """The default truth (seeded clouds and wind the clear-sky plan does not know) with
+    the event config's own re-plan schedule, as the service runs it: the car gets to
+    Adelaide, while a plan made each morning alone runs the battery flat."""
+    def race(*mode):
+        r = subprocess.run([*CLI, "simulate", *mode, "--step-km", "6", "--telemetry-hz", "0.1", "--log",
+                            str(tmp_path / "default.mcap"), "--json", "--quiet"], capture_output=True, text=True,
+                           timeout=900)
+        assert r.returncode in (0, 3), r.stderr
+        return json.loads(r.stdout)
+
+    event, daily = race(), race("--replan", "daily")
+    assert event["finished"], event["reason"]
+    assert event["min_soc"] > 0.05
+    assert not daily["finished"] or daily["min_soc"] < event["min_soc"]
+
+
 def test_simulate_rejects_bad_input(tmp_path):
     r = subprocess.run([*CLI, "simulate", "--truth", str(tmp_path / "missing.json"), "--quiet"], capture_output=True,
                        text=True, timeout=120)

@@ -18,8 +18,9 @@ def add_parser(sub) -> None:
     add_input_arguments(p)  # --forecast is what the planner believes
     p.add_argument("--truth", type=Path, help="the weather that really happens: a forecast file "
                                                "(default: the planning weather with seeded clouds and wind)")
-    p.add_argument("--replan", choices=("daily", "stops", "adaptive", "never"), default="daily",
-                   help="daily: 07:30 each morning; stops: also on arriving at each control stop; adaptive: also "
+    p.add_argument("--replan", choices=("event", "daily", "stops", "adaptive", "never"), default="event",
+                   help="event (default): the event config's [replan] schedule, as the service runs it; daily: "
+                        "07:30 each morning; stops: also on arriving at each control stop; adaptive: also "
                         "whenever the SoC strays 4 %% from the plan; never: open loop")
     p.add_argument("--log", type=Path, default=Path("simulation.mcap"), help="MCAP flight log to write")
     p.add_argument("--seed", type=int, default=0, help="seed of the truth perturbation and driver noise")
