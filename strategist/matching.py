@@ -544,11 +544,7 @@ class RouteTracker:
         # Not in the window, or an implausible jump: look at the whole route to say which.
         passes = self.index._passes(q, up, self.max_offset_m, self.separation_m)
         if not passes:
-            m = self.index._project_idx(q, up, self.index._near_segments(q, None))
-            k = int(np.argmin(m[0]))
-            o, sm = float(m[0][k]), float(m[1][k])
-            return self._result(t, o, sm, False, "off_route",
-                                f"off route: {o:.0f} m from the route (tolerance {self.max_offset_m:.0f} m)")
+            return self._off_route(t, q, up, "")
         cand = min(passes, key=lambda p: abs(p.distance_m - s_pred))
         jump = cand.distance_m - self._s
         if self._pending and self._consistent(self._pending[-1], (t, cand.distance_m)):
@@ -588,15 +584,18 @@ class RouteTracker:
         (ta, sa), (tb, sb) = a, b
         return tb > ta and -self.slack_m <= sb - sa <= self.max_speed_ms * (tb - ta) + self.slack_m
 
+    def _off_route(self, t, q, up, note: str) -> TrackResult:
+        """A rejection for a fix farther than the tolerance from every pass of the route."""
+        m = self.index._project_idx(q, up, self.index._near_segments(q, None))
+        k = int(np.argmin(m[0]))
+        o, sm = float(m[0][k]), float(m[1][k])
+        return self._result(t, o, sm, False, "off_route",
+                            f"off route: {o:.0f} m from the route (tolerance {self.max_offset_m:.0f} m){note}")
+
     def _acquire(self, t, q, up, speed) -> TrackResult:
         passes = self.index._passes(q, up, self.max_offset_m, self.separation_m)
         if not passes:
-            m = self.index._project_idx(q, up, self.index._near_segments(q, None))
-            k = int(np.argmin(m[0]))
-            o, sm = float(m[0][k]), float(m[1][k])
-            return self._result(t, o, sm, False, "off_route",
-                                f"off route: {o:.0f} m from the route (tolerance {self.max_offset_m:.0f} m); "
-                                "not acquired yet")
+            return self._off_route(t, q, up, "; not acquired yet")
         best = passes[0]
         if self._hint is not None and len(passes) > 1:
             best = min(passes, key=lambda p: abs(p.distance_m - self._hint))
