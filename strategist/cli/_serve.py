@@ -25,8 +25,8 @@ def run(args) -> int:
     # The re-plan worker shares the interpreter with the HTTP threads. While it runs
     # Python (plan tables, the forward check) a request waiting for the GIL waits up to
     # the switch interval, at every hand-off (event loop, thread pool, back). 5 ms by
-    # default: p99 telemetry latency 30 ms during solves; 0.1 ms: 16 ms, solves as fast
-    # (benchmarks/service_bench.py).
+    # default: p99 telemetry latency 29 ms during back-to-back solves; 0.1 ms: 12-16 ms,
+    # solves as fast (benchmarks/service_bench.py).
     sys.setswitchinterval(1e-4)
 
     from service import create_app, load_settings
