@@ -48,7 +48,7 @@ def warm_replan(repeats: int) -> dict:
                       stops_served=sum(1 for st in plan.control_stops if st.km < km - 0.01))
     times, iters = [], []
     for _ in range(repeats):
-        s._last = first.solution  # warm from the day-1 plan every time
+        s.warm_from(first.solution)  # warm from the day-1 plan every time
         t0 = time.perf_counter()
         res = s.replan(state)
         wall = time.perf_counter() - t0

@@ -10,13 +10,11 @@ that was acknowledged and comes back with the same state.
 from __future__ import annotations
 
 import datetime as dt
-import json
 import logging
 import os
 import threading
 import uuid
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -93,11 +91,9 @@ class RaceInputs:
             event = event.with_control_stops(stops_from_places(route, read_places(settings.stops)), str(settings.stops))
         body = None
         if settings.forecast:
-            text = Path(settings.forecast).read_text()
-            try:
-                body = json.loads(text)
-            except json.JSONDecodeError:
-                body = text  # CSV: the readers take text too
+            from strategist.forecast import forecast_body
+
+            body = forecast_body(settings.forecast)
         return cls(event, load_vehicle(settings.vehicle), route, body)
 
 

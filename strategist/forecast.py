@@ -44,7 +44,7 @@ import pvlib
 from .errors import InputError
 from .weather import ClearSkyWeather, Weather
 
-__all__ = ["ForecastSite", "ForecastData", "ForecastWeather", "read_forecast", "load_forecast_data",
+__all__ = ["ForecastSite", "ForecastData", "ForecastWeather", "read_forecast", "load_forecast_data", "forecast_body",
            "detect_format", "haversine_km"]
 
 EARTH_RADIUS_KM = 6371.0
@@ -642,6 +642,12 @@ def _load(source) -> tuple[Any, str]:
         except json.JSONDecodeError as exc:
             raise InputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}", source=name) from None
     return text, name
+
+
+def forecast_body(source) -> Any:
+    """A forecast file's content as the service receives it: the parsed JSON object, or
+    the text of a CSV (an InputError naming the file if it cannot be read)."""
+    return _load(source)[0]
 
 
 def load_forecast_data(source, *, latitude: float | None = None, longitude: float | None = None,

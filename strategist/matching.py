@@ -133,7 +133,9 @@ class RouteIndex:
 
     def nearest(self, lat: float, lon: float) -> RouteMatch:
         """The nearest route point to one position (global search)."""
-        q, up = _ecef_up(float(lat), float(lon))
+        return self._nearest(*_ecef_up(float(lat), float(lon)))
+
+    def _nearest(self, q: np.ndarray, up: np.ndarray) -> RouteMatch:
         seg = self._near_segments(q, None)
         off, s = self._project_idx(q, up, seg)
         k = int(np.argmin(off))
@@ -165,17 +167,6 @@ class RouteIndex:
         i0 = max(0, int(np.searchsorted(self.distance_m, lo_m, side="right")) - 1)
         i1 = min(self.n_segments, int(np.searchsorted(self.distance_m, hi_m, side="left")) + 1)
         return i0, max(i1, i0 + 1)
-
-    def match_many(self, lat, lon) -> tuple[np.ndarray, np.ndarray]:
-        """Global nearest (distance_m, offset_m) of many positions (one query each)."""
-        lat = np.atleast_1d(np.asarray(lat, dtype=float))
-        lon = np.atleast_1d(np.asarray(lon, dtype=float))
-        s = np.empty(len(lat))
-        o = np.empty(len(lat))
-        for k, (a, b) in enumerate(zip(lat, lon)):
-            m = self.nearest(a, b)
-            s[k], o[k] = m.distance_m, m.offset_m
-        return s, o
 
 
 def _local_passes(off: np.ndarray, radius_m: float, separation_m: float, seg: np.ndarray | None = None) -> list[int]:
@@ -586,9 +577,8 @@ class RouteTracker:
 
     def _off_route(self, t, q, up, note: str) -> TrackResult:
         """A rejection for a fix farther than the tolerance from every pass of the route."""
-        m = self.index._project_idx(q, up, self.index._near_segments(q, None))
-        k = int(np.argmin(m[0]))
-        o, sm = float(m[0][k]), float(m[1][k])
+        m = self.index._nearest(q, up)
+        o, sm = m.offset_m, m.distance_m
         return self._result(t, o, sm, False, "off_route",
                             f"off route: {o:.0f} m from the route (tolerance {self.max_offset_m:.0f} m){note}")
 

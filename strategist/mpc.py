@@ -97,6 +97,12 @@ class Strategist:
             self._tables = None
             self._ocp = None
 
+    def warm_from(self, solution: OCPSolution | None) -> None:
+        """Warm-start the next re-plan from ``solution`` (None: the next solve is cold, as
+        after a service restart)."""
+        with self._lock:
+            self._last = solution
+
     def _build(self, weather: Weather) -> tuple[EnvironmentTables, RaceOCP]:
         p = self.problem
         tables = build_tables(p.grid, p.calendar, weather, p.vehicle, p.settings)
@@ -234,7 +240,3 @@ class Strategist:
             self.baseline = constant_speed_baseline(p.route, p.grid, p.calendar, p.weather, p.vehicle,
                                                     start_soc=initial.soc, final_step_m=p.settings.forward_step_m)
         return self.baseline
-
-    @property
-    def last_solution(self) -> OCPSolution | None:
-        return self._last

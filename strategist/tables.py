@@ -116,11 +116,6 @@ class EnvironmentTables:
                        night_energy_j=self.night_energy_j[keep], spline_knots=self.spline_knots[: len(keep) * k],
                        spline_coeffs=blocks.reshape(-1, m)[: -(DEGREE + 1)])
 
-    def night_ramp_fraction(self, clock_s) -> np.ndarray:
-        """Fraction of each night's energy the ramp has released by ``clock_s``, (..., n_nights)."""
-        c = np.asarray(clock_s, dtype=float)[..., None]
-        return night_ramp((c - self.night_clock_s) / self.night_ramp_s)
-
 
 def _day_knots(calendar: RaceCalendar, step_s: float, ramp_s: float, step_ramp_s: float):
     """Per day: the coarse knots (every ``step_s``, both ends included) where the weather

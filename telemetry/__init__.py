@@ -2,6 +2,7 @@
 
 from .reader import LogMessage, read_log, to_dataframe
 from .recorder import FlightRecorder
+from . import schemas
 from .schemas import (
     TOPICS,
     ForecastMessage,
@@ -14,18 +15,4 @@ from .schemas import (
     TelemetryRecord,
 )
 
-__all__ = [
-    "FlightRecorder",
-    "LogMessage",
-    "read_log",
-    "to_dataframe",
-    "TOPICS",
-    "TelemetryRecord",
-    "ForecastMessage",
-    "ReplanRequest",
-    "PlanRecord",
-    "StateRecord",
-    "LocationFix",
-    "SessionInfo",
-    "RouteData",
-]
+__all__ = ["FlightRecorder", "LogMessage", "read_log", "to_dataframe", *schemas.__all__]

@@ -157,7 +157,7 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     def run_due(count: int):
         for kind, item in due.pop(count, []):
             if kind == "session":
-                strategist._last = None  # the service restarted: its next solve was cold
+                strategist.warm_from(None)  # the service restarted: its next solve was cold
                 continue
             fid = item.forecast_id
             if fid != weather_id[0]:

@@ -13,7 +13,7 @@ import pytest
 from forecast_fixtures import (openmeteo_location, openmeteo_multi, realistic_truth, solcast_csv,
                                solcast_multisite, solcast_records, write_json)
 from strategist.errors import InputError
-from strategist.forecast import ForecastWeather, detect_format, load_forecast_data, read_forecast
+from strategist.forecast import ForecastWeather, detect_format, forecast_body, load_forecast_data, read_forecast
 
 DARWIN = (-12.4634, 130.8456)
 SITES = [("Darwin", -12.4634, 130.8456), ("Katherine", -14.465, 132.2635), ("Daly Waters", -16.2539, 133.3722)]
@@ -282,3 +282,27 @@ def test_sites_must_agree_on_wind(multisite):
     for r in bad["sites"][1]["forecasts"]:
         del r["wind_speed_10m"], r["wind_direction_10m"]
     _raises(bad, "no wind while other sites do")
+
+
+def test_a_forecast_file_as_the_service_receives_it(tmp_path, multisite, darwin_records):
+    """JSON files give the parsed object, CSV files their text; both read back to the
+    same weather as the file itself; an unreadable file is an InputError naming it."""
+    js = tmp_path / "multi.json"
+    write_json(js, multisite)
+    assert forecast_body(js) == json.loads(js.read_text())
+    csv = tmp_path / "darwin.csv"
+    csv.write_text(solcast_csv(darwin_records, latitude=DARWIN[0], longitude=DARWIN[1]))
+    body = forecast_body(csv)
+    assert body == csv.read_text()
+    from_body = load_forecast_data(body).sites[0]
+    from_file = load_forecast_data(csv).sites[0]
+    assert (from_body.latitude, from_body.longitude) == (from_file.latitude, from_file.longitude)
+    assert from_body.period_end.equals(from_file.period_end)
+    np.testing.assert_array_equal(from_body.ghi, from_file.ghi)
+    for path in (tmp_path / "missing.json", tmp_path):
+        with pytest.raises(InputError, match=str(path)):
+            forecast_body(path)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"sites": [')
+    with pytest.raises(InputError, match="not valid JSON"):
+        forecast_body(bad)

@@ -47,11 +47,9 @@ def run(args) -> int:
         truth = PerturbedWeather(inputs.weather, seed=args.seed)
     body = None
     if args.forecast:
-        text = args.forecast.read_text()
-        try:
-            body = json.loads(text)
-        except json.JSONDecodeError:
-            body = text
+        from ..forecast import forecast_body
+
+        body = forecast_body(args.forecast)
     if args.log.exists() and args.url is None:
         args.log.unlink()  # a new race, a new log
 
