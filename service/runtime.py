@@ -86,9 +86,16 @@ class RaceInputs:
             route = apply_speed_limits(route, read_speed_limits(settings.speed_limits))
         if settings.stops:
             from strategist.iotools.places import read_places
-            from strategist.matching import stops_from_places
+            from strategist.matching import event_with_places
 
-            event = event.with_control_stops(stops_from_places(route, read_places(settings.stops)), str(settings.stops))
+            # A stops file's last place may be the timed finish (as for `strategist plan`).
+            event = event_with_places(event, route, read_places(settings.stops), str(settings.stops))
+        elif settings.route and all(s.lat is not None and s.lon is not None for s in event.control_stops):
+            from strategist.matching import event_on_route
+
+            # The event's km belong to the embedded route; on a team's survey its stops go
+            # where the route passes their coordinates.
+            event = event_on_route(event, route, str(settings.event or "event"))
         body = None
         if settings.forecast:
             from strategist.forecast import forecast_body

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import ReplanSchedule
+from strategist.errors import InfeasibleError, SolverError, StrategistError
 from strategist.ocp import InitialState
 from strategist.plan import Plan
 from strategist.simulate import ForwardResult, simulate_profile
@@ -70,6 +71,11 @@ class SimulationResult:
     days: list[dict] = field(default_factory=list)
     log: str | None = None
     wall_s: float = 0.0
+    battery_limited_km: float = 0.0
+    """Distance the car drove slower than its plan because the pack could not deliver
+    the power (the motor controller's limit, see ``simulate_profile``)."""
+    ran_flat_km: float | None = None
+    """Where the pack ran empty and the car stopped (None if it never did)."""
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -105,12 +111,26 @@ class _HttpLoop:
     def __init__(self, url: str, token: str, read_token: str | None):
         import httpx
 
+        self.url = url
         self.w = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=600)
         self.r = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {read_token or token}"}, timeout=60)
         self.n = 0
 
+    def _call(self, what: str, fn):
+        """One request; a network or HTTP failure becomes a StrategistError (a message)."""
+        import httpx
+
+        try:
+            return fn()
+        except httpx.HTTPStatusError as exc:
+            detail = exc.response.text[:300]
+            raise StrategistError(f"the service at {self.url} refused {what}: HTTP {exc.response.status_code} "
+                                  f"{detail}") from None
+        except httpx.HTTPError as exc:
+            raise StrategistError(f"cannot reach the service at {self.url} ({what}): {exc}") from None
+
     def current(self):
-        r = self.r.get("/v1/plan")
+        r = self._call("GET /v1/plan", lambda: self.r.get("/v1/plan"))
         if r.status_code != 200:
             return None
         rec = r.json()
@@ -118,8 +138,12 @@ class _HttpLoop:
 
     def post(self, records):
         body = [rec.model_dump(mode="json") for rec in records]
-        r = self.w.post("/v1/telemetry", json=body)
-        r.raise_for_status()
+        def send():
+            resp = self.w.post("/v1/telemetry", json=body)
+            resp.raise_for_status()
+            return resp
+
+        r = self._call("POST /v1/telemetry", send)
         return [None] * r.json().get("replans_triggered", 0)
 
     def wait(self, jobs) -> None:
@@ -243,6 +267,12 @@ def _state_after(sample: Sample, fwd: ForwardResult, grid, calendar) -> InitialS
                         speed_ms=max(float(fwd.speed_ms[i]), 1.0), from_rest=False)
 
 
+def _has_speeds(plan: Plan) -> bool:
+    """A plan the car can follow: a finite speed at every node (else it keeps the last one)."""
+    sp = np.asarray(plan.nodes.get("speed_kmh", []), dtype=float) if plan.nodes else np.array([])
+    return len(sp) > 0 and bool(np.all(np.isfinite(sp)))
+
+
 def _grid_speeds(plan: Plan, grid, noise: float, rng) -> np.ndarray:
     """The plan's node speeds on the full grid (nodes behind the plan's start: unused)."""
     v = np.full(len(grid.node_m), 15.0)
@@ -292,60 +322,90 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     route, grid, cal, vehicle = problem.route, problem.grid, problem.calendar, problem.vehicle
     current = loop.current()
     if current is None:
+        why = getattr(getattr(loop, "rt", None), "last_failure", None) or "no answer from the MPC loop"
         loop.close()
-        raise RuntimeError("the MPC loop made no plan to start from")
+        error = InfeasibleError if "feasib" in why.lower() else SolverError
+        raise error(f"the MPC loop made no plan to start from: {why}")
     plan_id, plan = current
+    if not _has_speeds(plan):
+        loop.close()
+        raise SolverError(f"the MPC loop's first plan has no usable speeds ({plan.status}: {plan.message})")
     state = InitialState(clock_s=0.0, soc=problem.start_soc, node=0, from_rest=True)
     followed = 1
     soc_trace, km_trace, times = [], [], []
     reason = ""
     finished = False
     fwd = None
-    while True:
-        speeds = _grid_speeds(plan, grid, driver_noise, rng)
-        fwd = simulate_profile(route, grid, cal, truth, vehicle, speeds, start_node=state.node,
-                               start_clock_s=state.clock_s, start_soc=state.soc, from_rest=state.from_rest,
-                               start_distance_m=state.distance_m, stop_done=state.stop_done)
-        batch: list[TelemetryRecord] = []
-        cut = None
-        batch_end = None
-        for smp in truth_samples(fwd, route, cal, truth, vehicle, period_s=telemetry_period_s,
-                                 night_period_s=night_period_s, start_clock_s=state.clock_s):
-            soc_trace.append(smp.soc)
-            km_trace.append(smp.distance_m / 1000.0)
-            times.append(smp.time)
-            if smp.soc < 0.0:
-                reason = f"battery empty at km {smp.distance_m / 1000:.0f} ({smp.time.isoformat()})"
+    limited_m = 0.0
+    ran_flat_km = None
+    try:  # the service loop is closed whatever happens
+        while True:
+            speeds = _grid_speeds(plan, grid, driver_noise, rng)
+            fwd = simulate_profile(route, grid, cal, truth, vehicle, speeds, start_node=state.node,
+                                   start_clock_s=state.clock_s, start_soc=state.soc, from_rest=state.from_rest,
+                                   start_distance_m=state.distance_m, stop_done=state.stop_done)
+            batch: list[TelemetryRecord] = []
+            cut = None
+            batch_end = None
+            for smp in truth_samples(fwd, route, cal, truth, vehicle, period_s=telemetry_period_s,
+                                     night_period_s=night_period_s, start_clock_s=state.clock_s):
+                if not (np.isfinite(smp.soc) and np.isfinite(smp.distance_m) and np.isfinite(smp.speed_ms)):
+                    # Never posted: the simulated car's state is broken, not the car's battery.
+                    raise StrategistError(f"the simulated car's state is not finite at km {smp.distance_m / 1000:.0f} "
+                                          f"({smp.time.isoformat()}: SoC {smp.soc}, speed {smp.speed_ms} m/s)")
+                if smp.soc < 0.0:
+                    # The pack is empty: the car stops where it ran flat (SoC 0), and is out.
+                    flat_m = fwd.ran_flat_m if fwd.ran_flat_m is not None else smp.distance_m
+                    ran_flat_km = min(flat_m, smp.distance_m) / 1000.0
+                    soc_trace.append(0.0)
+                    km_trace.append(ran_flat_km)
+                    times.append(smp.time)
+                    reason = f"ran flat: battery empty at km {ran_flat_km:.0f} ({smp.time.isoformat()})"
+                    break
+                soc_trace.append(smp.soc)
+                km_trace.append(smp.distance_m / 1000.0)
+                times.append(smp.time)
+                lat, lon = route.position_at(smp.distance_m)
+                array_w = None if smp.array_power_w is None else float(np.clip(smp.array_power_w, 0.0, 10000.0))
+                batch.append(TelemetryRecord(time=smp.time.round("us").to_pydatetime(), lat=float(lat), lon=float(lon),
+                                             speed_kmh=float(np.clip(smp.speed_ms * 3.6, 0.0, 250.0)),
+                                             soc=float(np.clip(smp.soc, 0.0, 1.0)), array_power_w=array_w))
+                batch_end = batch_end or smp.time + pd.Timedelta(seconds=batch_s)
+                if smp.time >= batch_end:
+                    jobs = loop.post(batch)
+                    batch, batch_end = [], None
+                    if jobs and replan != "never":
+                        loop.wait(jobs)
+                        now = loop.current()
+                        if now is not None and now[0] != plan_id and _has_speeds(now[1]):
+                            cut = smp
+                            plan_id, plan = now
+                            break
+                    if progress:
+                        progress(smp.time)
+            # The distance of this drive the pack held the car back on (up to where the car
+            # left this plan, or stopped).
+            if fwd.battery_limited is not None and fwd.battery_limited.any():
+                upto = ran_flat_km * 1000.0 if reason else (cut.distance_m if cut is not None else np.inf)
+                steps = fwd.battery_limited & (fwd.distance_m[:-1] < upto)
+                limited_m += float(np.sum(np.diff(fwd.distance_m)[steps]))
+            if reason:
                 break
-            lat, lon = route.position_at(smp.distance_m)
-            batch.append(TelemetryRecord(time=smp.time.round("us").to_pydatetime(), lat=float(lat), lon=float(lon),
-                                         speed_kmh=smp.speed_ms * 3.6, soc=float(min(smp.soc, 1.0)),
-                                         array_power_w=smp.array_power_w))
-            batch_end = batch_end or smp.time + pd.Timedelta(seconds=batch_s)
-            if smp.time >= batch_end:
-                jobs = loop.post(batch)
-                batch, batch_end = [], None
-                if jobs and replan != "never":
-                    loop.wait(jobs)
-                    now = loop.current()
-                    if now is not None and now[0] != plan_id:
-                        cut = smp
-                        plan_id, plan = now
-                        break
-                if progress:
-                    progress(smp.time)
-        if reason:
-            break
-        if cut is None:
-            if batch:
-                loop.post(batch)
-            finished = fwd.finished
-            reason = "finished" if finished else "out of driving days before the finish"
-            break
-        followed += 1
-        state = _state_after(cut, fwd, grid, cal)
-    replans = loop.replans()
-    loop.close()
+            if cut is None:
+                if batch:
+                    loop.post(batch)
+                finished = fwd.finished
+                if fwd.ran_flat_m is not None:  # empty between two samples
+                    ran_flat_km = fwd.ran_flat_m / 1000.0
+                    reason = f"ran flat: battery empty at km {ran_flat_km:.0f}"
+                else:
+                    reason = "finished" if finished else "out of driving days before the finish"
+                break
+            followed += 1
+            state = _state_after(cut, fwd, grid, cal)
+        replans = loop.replans()
+    finally:
+        loop.close()
     soc_arr = np.asarray(soc_trace) if soc_trace else np.array([state.soc])
     i_min = int(np.argmin(soc_arr))
     stop_time = sum(grid.stop_duration_s)
@@ -356,7 +416,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
         finish_time=cal.wall_time(fwd.finish_clock_s, arrival=True)[0].round("s").isoformat() if finished else None,
         min_soc=float(soc_arr[i_min]), min_soc_km=float(km_trace[i_min]) if km_trace else 0.0, replans=replans,
         plans_followed=followed, days=days, log=str(log_path) if (log_path and url is None) else None,
-        wall_s=time.perf_counter() - t_wall)
+        wall_s=time.perf_counter() - t_wall, battery_limited_km=limited_m / 1000.0, ran_flat_km=ran_flat_km)
 
 
 def _day_summary(times, km, soc, cal) -> list[dict]:

@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from .errors import InputError
 
@@ -116,6 +117,11 @@ class VehicleConfig(StrictModel):
 
 
 # ----------------------------------------------------------------------------- event
+def _field_error(field: str, reason: str) -> PydanticCustomError:
+    """A model validator's error that names its field (see format_validation_error)."""
+    return PydanticCustomError("field_error", "{reason}", {"field": field, "reason": reason})
+
+
 class DrivingWindow(StrictModel):
     open: dt.time = dt.time(8, 0)
     close: dt.time = dt.time(17, 0)
@@ -161,7 +167,12 @@ class EventConfig(StrictModel):
     start_soc: Fraction | None = None
     """State of charge at the start; default: the vehicle's soc_max."""
     finish_km: Annotated[float, Field(gt=0)] | None = None
-    """Finish line; default: the end of the route."""
+    """Finish line; default: the end of the route (or ``finish_lat``/``finish_lon``)."""
+    finish_lat: Annotated[float, Field(ge=-90, le=90)] | None = None
+    """Finish line by its coordinates (degrees WGS84, with ``finish_lon``; not with
+    ``finish_km``): :func:`strategist.planner.prepare` places it on whatever route is
+    planned on (within 3 km), e.g. the timing line on Adelaide's outskirts."""
+    finish_lon: Annotated[float, Field(ge=-180, le=180)] | None = None
     control_stops: list[ControlStop] = []
     replan: ReplanSchedule = ReplanSchedule()
 
@@ -183,21 +194,30 @@ class EventConfig(StrictModel):
             raise ValueError("control_stops must be listed in route order (increasing km)")
         if self.finish_km is not None and kms and kms[-1] >= self.finish_km:
             raise ValueError(f"control stop at km {kms[-1]} is not before finish_km {self.finish_km}")
+        if (self.finish_lat is None) != (self.finish_lon is None):
+            missing = "finish_lon" if self.finish_lon is None else "finish_lat"
+            raise _field_error(missing, "give both finish_lat and finish_lon (degrees) or neither")
+        if self.finish_lat is not None and self.finish_km is not None:
+            raise _field_error("finish_km", "give the finish as finish_km or as finish_lat/finish_lon, not both")
         return self
 
     @property
     def tz(self) -> ZoneInfo:
         return ZoneInfo(self.timezone)
 
-    def with_control_stops(self, stops: list["ControlStop"], source: str = "control stops") -> "EventConfig":
+    def with_control_stops(self, stops: list["ControlStop"], source: str = "control stops", *,
+                           finish_km: float | None = None) -> "EventConfig":
         """The same event with other control stops (validated like a file); a stop whose
-        name matches one of this event's keeps that stop's duration and closing time."""
+        name matches one of this event's keeps that stop's duration and closing time.
+        ``finish_km``: also move the finish there (replacing finish_lat/finish_lon)."""
         old = {s.name.casefold(): s for s in self.control_stops}
         merged = []
         for st in stops:
             prev = old.get(st.name.casefold())
             merged.append(st.model_copy(update={"duration_min": prev.duration_min, "closes": prev.closes}) if prev else st)
         data = {**self.model_dump(), "control_stops": [m.model_dump() for m in merged]}
+        if finish_km is not None:
+            data.update(finish_km=finish_km, finish_lat=None, finish_lon=None)
         return validate_model(EventConfig, data, source)
 
     def localize(self, value: dt.datetime) -> dt.datetime:
@@ -287,6 +307,13 @@ class PlannerSettings(StrictModel):
     """Width of the near-step that puts the overnight charge at the camp in the SoC bounds."""
     slack_penalty: Positive = 1000.0
     """mu_eps of eq. 14, in hours of race clock per unit of SoC violation."""
+    spill_smoothing_soc: Annotated[float, Field(gt=0, le=0.05)] = 0.002
+    """Width of the softplus by which a full pack spills (curtails) charge in the NLP, SoC:
+    the pack sits ``width * ln 2`` below soc_max where it is full."""
+    final_soc_reward_h: Annotated[float, Field(ge=0, le=1)] = 0.01
+    """mu_q, hours of race clock per unit of SoC left at the finish (36 s a pack): too
+    small to move a plan whose SoC binds, it stops the NLP burning charge that has no use
+    (eq. 8's relaxed drag is exact only while charge is worth something)."""
     slack_tolerance: Positive = 1e-4
     """Slack (SoC units) above which a plan counts as violating the SoC bounds."""
     max_iterations: Annotated[int, Field(ge=10)] = 1000
@@ -308,7 +335,9 @@ _CONFIG_DIRS = (
 
 _DEFAULTS = {
     "vehicle": "vehicles/montalto-2026.toml",
-    "event": "events/bwsc-2025.toml",
+    # The seed paper's case (Table 1: its car, BWSC 2025 with the paper's control stops):
+    # what the planner reproduces and the tests check. The real events: events/bwsc-*.toml.
+    "event": "events/montalto-2026.toml",
     "route": "routes/stuart-highway.toml",
     "evpcm_vehicle": "vehicles/evpcm-toyota-coms.toml",
 }
@@ -327,7 +356,11 @@ def format_validation_error(exc: ValidationError) -> list[tuple[str, str]]:
     """(dotted field path, reason) for every problem pydantic found."""
     out = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err.get("loc", ())) or "(top level)"
+        loc = ".".join(str(p) for p in err.get("loc", ()))
+        named = (err.get("ctx") or {}).get("field") if err.get("type") == "field_error" else None
+        if named:  # a model validator's error about one field (_field_error)
+            loc = f"{loc}.{named}" if loc else named
+        loc = loc or "(top level)"
         msg = err.get("msg", "invalid")
         if err.get("type") == "extra_forbidden":
             msg = "unknown field (check the spelling; see the configs/ examples)"
@@ -366,7 +399,8 @@ def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
 
 
 def load_event(path: str | Path | None = None) -> EventConfig:
-    """Load an event TOML file (default: BWSC 2025)."""
+    """Load an event TOML file (default: BWSC 2025 with the seed paper's control stops,
+    ``configs/events/montalto-2026.toml``; the real events are ``configs/events/bwsc-*.toml``)."""
     path = Path(path) if path is not None else default_config("event")
     return validate_model(EventConfig, read_toml(path), str(path))
 

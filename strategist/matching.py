@@ -21,8 +21,9 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import re
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -37,6 +38,12 @@ __all__ = [
     "place_on_route",
     "match_places",
     "stops_from_places",
+    "stops_and_finish_from_places",
+    "event_with_places",
+    "event_on_route",
+    "is_finish_name",
+    "FINISH_NAME",
+    "FINISH_TOLERANCE_M",
     "TrackResult",
     "RouteTracker",
 ]
@@ -288,14 +295,36 @@ def _place_fields(p) -> tuple[str, float, float, int | None, str | None]:
     return str(p.name), float(p.lat), float(p.lon), getattr(p, "row", None), getattr(p, "source", None)
 
 
-def match_places(route, places: Iterable, *, max_offset_m: float = 3000.0,
-                 end_tolerance_m: float = 2000.0) -> list[MatchedPlace]:
+FINISH_NAME = re.compile(r"\b(finish|adelaide(?![\s_-]*river)|timing[\s_-]*line|end)\b", re.IGNORECASE)
+"""A place whose name matches this (the whole word ``finish``, ``adelaide``, ``timing line``
+or ``end``, any case: ``Finish``, ``Adelaide (timing line)``, ``Route end``; not ``Adelaide
+River``, a town 110 km south of Darwin) names the finish when it is the last place."""
+
+FINISH_TOLERANCE_M = 50_000.0
+"""A last place this close to the route's end is the finish. BWSC's timed section ends on
+Adelaide's outskirts, about 22 km before the end of most published routes (Victoria Square);
+the nearest control stop before it, Port Augusta, is some 280 km away."""
+
+
+def is_finish_name(name: str) -> bool:
+    """Whether a place's name says it is the finish (:data:`FINISH_NAME`)."""
+    return FINISH_NAME.search(name) is not None
+
+
+def match_places(route, places: Iterable, *, max_offset_m: float = 3000.0, start_tolerance_m: float = 2000.0,
+                 finish_tolerance_m: float = FINISH_TOLERANCE_M) -> list[MatchedPlace]:
     """Put named places on the route, in route order.
 
     ``places`` are :class:`~strategist.iotools.places.Place` records, mappings with
-    ``name, lat, lon`` or ``(name, lat, lon)`` tuples. A first place within
-    ``end_tolerance_m`` of the route's start is its ``"start"``; a last one within
-    ``end_tolerance_m`` of its end is the ``"finish"``; the others are ``"stop"``.
+    ``name, lat, lon`` or ``(name, lat, lon)`` tuples. Roles:
+
+    - a first place within ``start_tolerance_m`` (2 km) of the route's start is its
+      ``"start"``;
+    - the last place (in route order, unless it is the start) is the ``"finish"`` when it
+      lies within ``finish_tolerance_m`` (50 km) of the route's end, or when its name says
+      so (:data:`FINISH_NAME`: the whole word ``finish``, ``adelaide``, ``timing line`` or
+      ``end``, any case), wherever it is;
+    - every other place is a ``"stop"``.
     """
     idx = route_index(route)
     out: list[MatchedPlace] = []
@@ -310,19 +339,24 @@ def match_places(route, places: Iterable, *, max_offset_m: float = 3000.0,
         out.append(MatchedPlace(name, lat, lon, s, off, "stop"))
         prev = s
     out.sort(key=lambda m: m.distance_m)
-    if out and out[0].distance_m <= end_tolerance_m:
-        out[0] = MatchedPlace(*[getattr(out[0], f) for f in ("name", "lat", "lon", "distance_m", "offset_m")], "start")
-    if out and idx.length_m - out[-1].distance_m <= end_tolerance_m and out[-1].role == "stop":
-        out[-1] = MatchedPlace(*[getattr(out[-1], f) for f in ("name", "lat", "lon", "distance_m", "offset_m")], "finish")
+    if out and out[0].distance_m <= start_tolerance_m:
+        out[0] = replace(out[0], role="start")
+    if out and out[-1].role == "stop" and (idx.length_m - out[-1].distance_m <= finish_tolerance_m
+                                           or is_finish_name(out[-1].name)):
+        out[-1] = replace(out[-1], role="finish")
     return out
 
 
-def stops_from_places(route, places: Iterable, *, max_offset_m: float = 3000.0, duration_min: float = 30.0,
-                      end_tolerance_m: float = 2000.0) -> list:
-    """Control stops (:class:`~strategist.config.ControlStop`, km along the route) from places.
+def stops_and_finish_from_places(route, places: Iterable, *, max_offset_m: float = 3000.0,
+                                 duration_min: float = 30.0, start_tolerance_m: float = 2000.0,
+                                 finish_tolerance_m: float = FINISH_TOLERANCE_M) -> tuple[list, float | None]:
+    """Control stops (:class:`~strategist.config.ControlStop`, km along the route, in route
+    order) from places, and the finish's km (None if no place is the finish).
 
-    A place at the route's end (within ``end_tolerance_m``, e.g. Adelaide) is the finish,
-    and one at its start the start: neither is a stop. Stops are returned in route order.
+    The roles are those of :func:`match_places`: a first place within 2 km of the route's
+    start is the start, and the last place is the finish when it lies within 50 km of the
+    route's end or its name says so (``finish``, ``Adelaide``, ``timing line``, ``end``);
+    neither is a stop.
 
     Raises
     ------
@@ -331,9 +365,73 @@ def stops_from_places(route, places: Iterable, *, max_offset_m: float = 3000.0, 
     """
     from .config import ControlStop
 
-    matched = match_places(route, places, max_offset_m=max_offset_m, end_tolerance_m=end_tolerance_m)
-    return [ControlStop(name=m.name, km=m.distance_m / 1000.0, duration_min=duration_min, lat=m.lat, lon=m.lon)
-            for m in matched if m.role == "stop"]
+    matched = match_places(route, places, max_offset_m=max_offset_m, start_tolerance_m=start_tolerance_m,
+                           finish_tolerance_m=finish_tolerance_m)
+    stops = [ControlStop(name=m.name, km=m.distance_m / 1000.0, duration_min=duration_min, lat=m.lat, lon=m.lon)
+             for m in matched if m.role == "stop"]
+    finish = next((m.distance_m / 1000.0 for m in matched if m.role == "finish"), None)
+    return stops, finish
+
+
+def stops_from_places(route, places: Iterable, *, max_offset_m: float = 3000.0, duration_min: float = 30.0,
+                      start_tolerance_m: float = 2000.0, finish_tolerance_m: float = FINISH_TOLERANCE_M) -> list:
+    """Control stops (:class:`~strategist.config.ControlStop`, km along the route) from places.
+
+    The start and the finish (see :func:`stops_and_finish_from_places`) are not stops.
+    Stops are returned in route order.
+
+    Raises
+    ------
+    InputError
+        A place lies farther than ``max_offset_m`` from the route (the message names it).
+    """
+    return stops_and_finish_from_places(route, places, max_offset_m=max_offset_m, duration_min=duration_min,
+                                        start_tolerance_m=start_tolerance_m,
+                                        finish_tolerance_m=finish_tolerance_m)[0]
+
+
+def event_with_places(event, route, places: Iterable, source: str = "control stops"):
+    """The event with its control stops replaced by ``places`` put on the route (a stops
+    file, ``--stops``): a stop whose name is one of the event's keeps that stop's duration
+    and closing time; a finish place (see :func:`stops_and_finish_from_places`) becomes
+    the event's ``finish_km``. Bad input raises InputError naming ``source``."""
+    stops, finish_km = stops_and_finish_from_places(route, places)
+    return event.with_control_stops(stops, source=source, finish_km=finish_km)
+
+
+def event_on_route(event, route, source: str = "event", max_offset_m: float = 3000.0):
+    """The event with each control stop moved to where the route passes its coordinates
+    (within ``max_offset_m``), keeping its name, duration and closing time: an event's km
+    belong to the route they were measured on (the embedded one), its coordinates to any.
+
+    Unchanged if the event has no stops or any stop lacks ``lat``/``lon``. Where the route
+    passes a place twice, the pass after the previous stop is taken.
+
+    Raises
+    ------
+    InputError
+        A stop lies farther than ``max_offset_m`` from the route, or the stops come out of
+        route order; the message names the stop (field ``control_stops[i]``).
+    """
+    stops = event.control_stops
+    if not stops or any(s.lat is None or s.lon is None for s in stops):
+        return event
+    idx = route_index(route)
+    moved, prev = [], None
+    for i, st in enumerate(stops):
+        try:
+            s_m, _ = place_on_route(idx, st.lat, st.lon, max_offset_m, name=st.name, after_m=prev)
+        except InputError as exc:
+            raise InputError(f"{exc.reason} (placing the event's stops on route {route.name!r} by coordinates)",
+                             source=source, field=f"control_stops[{i}] ({st.name})") from None
+        if prev is not None and s_m <= prev:
+            raise InputError(f"control stop {st.name!r} lies at km {s_m / 1000:.1f} of route {route.name!r}, not "
+                             f"after the stop before it (km {prev / 1000:.1f}): the stops' coordinates are not in "
+                             "the route's order (wrong direction or wrong route?)", source=source,
+                             field=f"control_stops[{i}] ({st.name})")
+        moved.append(st.model_copy(update={"km": s_m / 1000.0}))
+        prev = s_m
+    return event.with_control_stops(moved, source=source)
 
 
 # ------------------------------------------------------------------------ GPS tracking

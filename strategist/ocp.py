@@ -22,11 +22,19 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
   clock interval;
 - control stops: ``SoC`` jumps by the stored energy of the sun-facing array over the stop
   (eq. 32-33), from the stop's own table row;
+- curtailment: what a full pack cannot take is spilled, as the MPPTs do: on leaving
+  node ``k`` (after its stop charge; the array's surplus on the segment before it and the
+  overnight charge included) the SoC over ``soc_max`` goes, through a softplus of width
+  ``spill_smoothing_soc`` (smooth for IPOPT, exponentially nothing below the bound). The
+  SoC maximum then always has an answer. (A spill *variable* with a small penalty was
+  tried: IPOPT's barrier pushes a thousand of them into their interior at the first
+  iterations' large mu, bleeding the pack: 1000 iterations without convergence.)
 - SoC bounds (eq. 13) on the charge the car has: the dynamics' SoC plus the overnight
   energy already at the camp but still in the ramp (near-steps of ``night_step_s`` just
   after the camp for the minimum and just before it for the maximum).
 
-Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps)``.
+Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps) - mu_q SoC_N`` (a small reward for the SoC
+left at the finish: see :meth:`RaceOCP._build`).
 
 The NLP is an MX graph over one SX function per segment, mapped over all segments. IPOPT
 gets its derivatives from that segment function's own Jacobian and Hessian (generated once,
@@ -107,6 +115,11 @@ class Setup:
     stop_active: np.ndarray
     """Per control stop: 1 if its charge and time are still ahead."""
     camp_step: float
+    cap: np.ndarray
+    """SoC above which the pack spills on leaving each node (soc_max; at the start a
+    measured SoC above it, which the pack has and keeps)."""
+    soc_reward: float = 0.0
+    """Hours of objective per unit of SoC left at the finish (see RaceOCP.polish)."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +147,8 @@ class Rollout:
     """Energy stored at each control stop, J."""
     wind_along_ms: np.ndarray
     air_density: np.ndarray
+    spill: np.ndarray
+    """Charge spilled (curtailed) on leaving each node, SoC, shape (N,)."""
 
 
 @dataclass
@@ -172,8 +187,17 @@ GRADE_NODES = (-np.sqrt(3.0), 0.0, np.sqrt(3.0))
 GRADE_WEIGHTS = (1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0)
 
 
+def softplus(x, width: float, lib):
+    """``width * log(1 + exp(x / width))``, overflow-free: max(x, 0) smoothed over about
+    ``width`` (C-infinity; below zero it vanishes like ``exp(x / width)``)."""
+    if lib is ca:
+        return ca.fmax(x, 0.0) + width * ca.log(1.0 + ca.exp(-ca.fabs(x) / width))
+    x = np.asarray(x, dtype=float)
+    return np.maximum(x, 0.0) + width * np.log1p(np.exp(-np.abs(x) / width))
+
+
 def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, xk1, h, slope, grade_std, dur, jump,
-                      y0, y1, camp_step, lib):
+                      y0, y1, camp_step, cap, spill_width: float, lib, soc_cap: float | None = None):
     """The equations of one segment (SX scalars) or of all segments (NumPy arrays).
 
     ``xk``, ``xk1``: node states (t, E, soc, eps_lo, eps_hi) at both ends (scaled);
@@ -181,10 +205,12 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     segment (the battery sees the hills' power swings, and its losses are convex in
     power, so it is charged at three powers, not at the mean); ``dur``: stop time at node k, s; ``jump``:
     SoC added at node k (stop charge, standing start); ``y0``, ``y1``: table outputs at the
-    segment's departure and arrival clocks. Returns residuals (N_SEG_G, bounds in
+    segment's departure and arrival clocks; ``cap``: the SoC above which a full pack
+    spills on leaving node k; ``spill_width``: the spill's smoothing, SoC. Returns residuals (N_SEG_G, bounds in
     :data:`SEGMENT_BOUNDS`) and the physical quantities.
     """
     veh = vehicle
+    soc_cap = veh.battery.soc_max if soc_cap is None else soc_cap
     sqrt = ca.sqrt if lib is ca else np.sqrt
     io = {name: i for i, name in enumerate(outputs)}
     t0, e0, q0, _, eps_hi0 = (xk[i] for i in range(NX))
@@ -206,14 +232,34 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
         scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
         p_batt = p_batt + w * _battery(p_motor - p_solar + z * scale * swing, veh)
     e_pack = veh.battery.energy_j
-    q_dep = q0 + jump
-    d_soc = (-p_batt * dt + d("night")) / e_pack
+    # The ramp's overnight energy, made the camp's own by the next-row correction
+    # (tables.night_next; with the bounds' near-steps, camp_step 1).
+    d_night = d("night") + camp_step * y1[io["night_next"]]
+    d_soc = (-p_batt * dt + d_night) / e_pack
     # Overnight energy the car has but the ramp has not released (near-step minus ramp):
     # counted late for the minimum and early for the maximum, so both bounds are safe.
+    # On arrival at node k+1 the lag is that of row k+1 (the correction's telescoping).
     lag_dep = (y0[io["night_early"]] - y0[io["night"]]) / e_pack
-    lag_arr = (y1[io["night_late"]] - y1[io["night"]]) / e_pack
-    soc_arr = q1 + camp_step * lag_arr
-    soc_arr_hi = q1 + camp_step * (y1[io["night_early"]] - y1[io["night"]]) / e_pack
+    lead_dep = camp_step * lag_dep
+    # Curtailment: a full pack spills what it cannot take (the SoC it has on leaving, with
+    # the overnight charge it holds, above the cap: soc_max, or a higher measured start).
+    spill_dep = softplus(q0 + jump + lead_dep - cap, spill_width, lib)
+    q_dep = q0 + jump - spill_dep
+    lag_arr = (y1[io["night_late"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
+    # ... and on arrival, where a camp inside the segment filled it: the pack spills at the
+    # camp, so the drive after the camp (share ``after`` of the segment) comes out of a
+    # full pack, not out of the surplus (the cap is checked as if at the camp).
+    after = camp_step * (d("time_after_nights") / dt - y0[io["nights_begun"]])
+    drain = p_batt * dt / e_pack
+    lead_arr = (y1[io["night_early"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
+    spill_arr = softplus(q_dep + d_soc + camp_step * lead_arr + after * drain - soc_cap, spill_width, lib)
+    spill = spill_dep + spill_arr
+    # The minimum counts the night late: a node just after the camp has only part of it,
+    # so it sees the part of the spill that part makes (else the early-counted spill
+    # would leave it short of charge it has).
+    spill_late = softplus(q_dep + d_soc + camp_step * lag_arr + after * drain - soc_cap, spill_width, lib)
+    soc_arr = q1 + spill_arr - spill_late + camp_step * lag_arr
+    soc_arr_hi = q1 + camp_step * lead_arr
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
     # which also leaves the NLP no free zig-zag between node speeds.
@@ -225,16 +271,17 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     residuals = [
         (T_SCALE * t1 - t_dep) * V_REF / h - V_REF / vbar,  # eq. 15a, O(1)
         10.0 * ((e1 - e0) * E_SCALE / h - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh))),  # 15b
-        (q1 - q_dep - d_soc) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
+        (q1 - q_dep - d_soc + spill_arr) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
         fd - drag_sq,  # eq. 8a
         fd + drag_sq,  # eq. 8b
         m * ap * vbar / veh.motor.peak_power_w,  # motor peak power
         soc_arr + eps_lo1,  # eq. 13, minimum, on arrival at node k+1
-        q_dep + camp_step * lag_dep - eps_hi0,  # eq. 13, maximum, on leaving node k
+        q_dep + lead_dep - eps_hi0,  # eq. 13, maximum, on leaving node k (kept by the spill)
     ]
     return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
-                           p_batt=p_batt, d_soc=d_soc, d_night=d("night"), q_dep=q_dep, soc_arr=soc_arr,
-                           soc_arr_hi=soc_arr_hi,
+                           p_batt=p_batt, d_soc=d_soc, d_night=d_night, q_dep=q_dep, soc_arr=soc_arr,
+                           soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, lead_dep=lead_dep,
+                           arrival_lead=camp_step * lead_arr + after * drain,
                            drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
                            night1=y1[io["night"]])
 
@@ -307,7 +354,7 @@ class RaceOCP:
         self.build_time_s = time.perf_counter() - t_build
 
     # ------------------------------------------------------------------ per-solve numbers
-    def setup(self, initial: InitialState, camp_step: float = 1.0) -> Setup:
+    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0) -> Setup:
         g, n, k0 = self.grid, self.n, initial.node
         if not 0 <= k0 < n:
             raise ValueError(f"start node {k0} outside the grid (0..{n - 1})")
@@ -324,11 +371,14 @@ class RaceOCP:
         start = np.zeros(n)
         start[k0] = 1.0 if initial.from_rest else 0.0
         active = np.array([1.0 if (k > k0 or (k == k0 and not initial.stop_done)) else 0.0 for _, k in self._stops])
-        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step))
+        cap = np.full(n, self.vehicle.battery.soc_max)
+        # The start is what it is (a pack at or above soc_max spills nothing there).
+        cap[k0] = max(cap[k0], initial.soc) + 12.0 * self.settings.spill_smoothing_soc
+        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward))
 
     def parameters(self, setup: Setup) -> np.ndarray:
         return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
-                               [setup.camp_step]])
+                               [setup.camp_step], setup.cap, [setup.soc_reward]])
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
     def _clocks(self, t_node_s, t_next_s, dur, lib):
@@ -378,18 +428,18 @@ class RaceOCP:
         veh, tab = self.vehicle, self.tables
         m = len(tab.outputs)
         z = ca.SX.sym("z", 2 * NX + NU)
-        q = ca.SX.sym("q", 7)
+        q = ca.SX.sym("q", 8)
         c = ca.SX.sym("c", 4)
         table = [ca.SX.sym(f"table_d{i}", m, 4) for i in range(3)]
         xk, uk, xk1 = z[:NX], z[NX:NX + NU], z[NX + NU:]
-        h, slope, grade_std, dur, start, stop_on, camp = ca.vertsplit(q)
+        h, slope, grade_std, dur, start, stop_on, camp, cap = ca.vertsplit(q)
         y = []
         for j, clock in enumerate(self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)):
             d = clock - c[j]
             y.append(table[0][:, j] + d * (table[1][:, j] + 0.5 * d * table[2][:, j]))
         jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca)
         res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, h, slope, grade_std, dur, jump, y[0], y[1], camp,
-                                     ca)
+                                     cap, self.settings.spill_smoothing_soc, ca)
         out = ca.vertcat(*res, aux["soc_arr_hi"] - xk1[4])
         lam = ca.SX.sym("lam", out.numel())
         args = [z, q, c, *table]
@@ -412,7 +462,8 @@ class RaceOCP:
         dur, start_mask = P[2 * n:3 * n].T, P[3 * n:4 * n].T
         stop_on = ca.mtimes(P[4 * n:4 * n + n_stop].T, ca.DM(self._stop_select()))
         camp = ca.repmat(P[4 * n + n_stop], 1, n)
-        Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp)
+        cap = P[4 * n + n_stop + 1:5 * n + n_stop + 1].T
+        Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp, cap)
         t = T_SCALE * X[self._ix["t"].tolist()].T
         C = ca.vertcat(*self._clocks(t[:, :n], t[:, 1:], dur, ca))
         # Table points: every segment's row at departure and arrival, each stop's row at
@@ -466,11 +517,16 @@ class RaceOCP:
         self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 4 * n + n_stop + 1)
+        P = ca.MX.sym("p", 5 * n + n_stop + 2)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
         g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
-        objective = X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
+        # The small reward for the SoC left at the finish (a parameter: 0 but in a
+        # polish, see :meth:`polish`) removes the degeneracy where
+        # charge has no use (a short last day at the limits): without it the relaxed drag
+        # of eq. 8 and simultaneous drive and brake burn the surplus for nothing, and the
+        # plan's SoC there parts from what the car does (0.18 at the finish, Oct 2023).
+        objective = X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps) - P[5 * n + n_stop + 1] * X[self._ix["soc"][-1]]
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
         # IPOPT's derivatives from the segments' own (AD through the mapped graph and the
         # spline cost several times more per iteration): blocks scattered into place.
@@ -597,7 +653,8 @@ class RaceOCP:
         jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np)
         stored = stored[k_idx]
         res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
-                                     self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, np)
+                                     self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
+                                     self.settings.spill_smoothing_soc, np)
         return np.array(res), aux, stored
 
     def rollout_speeds(self, speed_ms, initial: InitialState) -> Rollout:
@@ -623,12 +680,18 @@ class RaceOCP:
         sel = slice(k0, None)
         x[ix["ap"][sel]], x[ix["am"][sel]] = np.maximum(need, 0.0)[sel], np.minimum(need, 0.0)[sel]
         x[ix["fd"][sel]] = (drag / F_SCALE)[sel]
-        # SoC: the NLP's recursion, node by node (d_soc does not depend on the SoC).
+        # SoC: the NLP's recursion, node by node (d_soc does not depend on the SoC; the
+        # spill of a full pack does, so this runs node after node).
         _, aux, _ = self.evaluate(x, setup)
-        jump = aux["q_dep"] - x[ix["soc"]][:-1]
+        jump = aux["q_dep"] + aux["spill_dep"] - x[ix["soc"]][:-1]
         soc0 = self.start_soc_state(initial)
         soc = np.full(n + 1, soc0)
-        soc[k0 + 1:] = soc0 + np.cumsum((jump + aux["d_soc"])[k0:])
+        width, soc_max = self.settings.spill_smoothing_soc, veh.battery.soc_max
+        for k in range(k0, n):
+            raw = soc[k] + jump[k]
+            dep = raw - softplus(raw + aux["lead_dep"][k] - setup.cap[k], width, np)
+            arr = dep + aux["d_soc"][k]
+            soc[k + 1] = arr - softplus(arr + aux["arrival_lead"][k] - soc_max, width, np)
         x[ix["soc"]] = soc
         return self.rollout(x, setup)
 
@@ -640,7 +703,12 @@ class RaceOCP:
         t = T_SCALE * x[ix["t"]]
         soc = x[ix["soc"]]
         rows = np.arange(n)
-        lag_arr = self._exact_lag(rows, t[1:], aux["night1"]) / e_pack
+        if setup.camp_step > 0.5:  # with the next-row correction the lag on arrival is row k+1's
+            nxt = np.minimum(rows + 1, n - 1)
+            night_next = self._spline_np(nxt * self.tables.span_s + self.tables.clamp_clock(t[1:]))
+            lag_arr = self._exact_lag(nxt, t[1:], night_next[:, self.tables.output_index("night")]) / e_pack
+        else:
+            lag_arr = self._exact_lag(rows, t[1:], aux["night1"]) / e_pack
         lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"]) / e_pack
         v = np.concatenate([aux["v0"], aux["v1"][-1:]])
         bc = lambda a: np.broadcast_to(a, (n,)).copy()  # noqa: E731
@@ -649,7 +717,7 @@ class RaceOCP:
                        accel_minus=x[ix["am"]], drag_n=x[ix["fd"]] * F_SCALE, solar_power_w=aux["p_solar"],
                        battery_power_w=aux["p_batt"], motor_power_w=aux["p_motor"], night_energy_j=aux["d_night"],
                        stop_energy_j=np.asarray(stored, dtype=float), wind_along_ms=bc(aux["wind"]),
-                       air_density=bc(aux["rho"]))
+                       air_density=bc(aux["rho"]), spill=np.asarray(aux["spill"], dtype=float).copy())
 
     def _exact_lag(self, rows, clock_s, night_ramp_j) -> np.ndarray:
         """Overnight energy the car has at ``clock_s`` but the ramped dynamics have not
@@ -740,7 +808,26 @@ class RaceOCP:
             second.stats["coarse"] = (coarse.status, coarse.iterations)
             second.iterations += coarse.iterations
             second.solve_time_s += coarse.solve_time_s
-        return second
+        return self.polish(initial, second, max_wall_time_s=max_wall_time_s)
+
+    def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
+        """Where a plan finishes with charge to spare (its SoC has no use there: a short
+        last day at the speed limits), re-solve it warm with a small reward for the SoC
+        left (``final_soc_reward_h``): the relaxed drag of eq. 8 and simultaneous drive
+        and brake would otherwise burn the surplus in the plan (not in the car), and its
+        SoC part from the forward simulation (0.18 at the finish, Oct 2023 under clouds).
+        Cheap where needed; not done where the SoC binds at the finish, where the reward
+        would only cost iterations. Counts its iterations and time into the result."""
+        bat, reward = self.vehicle.battery, self.settings.final_soc_reward_h
+        if reward <= 0 or sol.status not in ("optimal", "slack") or sol.rollout.soc[-1] < bat.soc_min + 0.01:
+            return sol
+        better = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=reward, max_wall_time_s=max_wall_time_s)
+        if better.status != sol.status:
+            return sol
+        better.iterations += sol.iterations
+        better.solve_time_s += sol.solve_time_s
+        better.stats["stages"] = sol.stats.get("stages", []) + [("polish", better.stats.get("iter_count"))]
+        return better
 
     def soc_violations(self, x: np.ndarray, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
         """How far below soc_min (on arrival) and above soc_max (on leaving) the car's
@@ -758,13 +845,13 @@ class RaceOCP:
         return lo, hi
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
-              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None,
+              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None, soc_reward: float = 0.0,
               max_iter: int | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
         speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
         constraints IPOPT may report infeasible)."""
-        setup = self.setup(initial, camp_step)
+        setup = self.setup(initial, camp_step, soc_reward)
         if warm is not None:
             x_ref = self.shift_warm_start(warm.x, initial, setup)
         else:
@@ -805,7 +892,8 @@ class RaceOCP:
     def _cold_guess(self, speed_ms, initial: InitialState) -> np.ndarray:
         """A cold solve's starting point: the rollout of the node speeds ``speed_ms`` with
         its SoC held inside the bounds (no slack). A constant cruise charges past soc_max
-        wherever the pack is full (the NLP cannot curtail charge). Held inside, only the
+        wherever the pack is full unless it spills (the rollout spills what a full pack
+        cannot take); below the minimum it would still run flat. Held inside, only the
         charge equations of those stretches are off, which IPOPT repairs in far fewer
         iterations than it takes to pull whole stretches of SoC back inside their
         bounds (stage one at 3 km: 95 -> 53; at 1 km: 203 -> 87)."""

@@ -24,10 +24,14 @@ from .simulate import BaselineResult, ForwardResult
 from .tables import EnvironmentTables
 from .weather import ClearSkyWeather, Weather
 
-__all__ = ["PlanningProblem", "prepare", "plan_race", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL"]
+__all__ = ["PlanningProblem", "prepare", "plan_race", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
+           "FORWARD_MIN_SOC_TOL"]
 
 FORWARD_CLOCK_TOL_PCT = 0.5
 FORWARD_SOC_TOL = 0.02
+FORWARD_MIN_SOC_TOL = 0.01
+"""The forward simulation's lowest SoC may lie at most this far below soc_min (it sees
+every 100 m; the NLP's bounds hold at the nodes)."""
 
 Progress = Callable[[str], None]
 
@@ -52,11 +56,30 @@ class PlanningProblem:
 
 def prepare(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
             settings: PlannerSettings | None = None) -> PlanningProblem:
-    """Validate the inputs against each other and cut the planning grid."""
+    """Validate the inputs against each other and cut the planning grid.
+
+    The finish is the event's ``finish_km``, or where the route passes its
+    ``finish_lat``/``finish_lon`` (within 3 km; the pass after the last control stop where
+    the route passes it twice), or else the route's end.
+    """
     settings = settings or PlannerSettings()
     weather = weather or ClearSkyWeather()
     calendar = RaceCalendar.from_event(event)
     finish_m = route.length_m if event.finish_km is None else event.finish_km * 1000.0
+    if event.finish_lat is not None and event.finish_lon is not None:
+        from .matching import place_on_route
+
+        last_stop_m = max((s.km * 1000.0 for s in event.control_stops), default=None)
+        try:
+            finish_m, _ = place_on_route(route, event.finish_lat, event.finish_lon, name="finish",
+                                         after_m=last_stop_m)
+        except InputError as exc:
+            raise InputError(f"{exc.reason} (finish_lat {event.finish_lat}, finish_lon {event.finish_lon} on "
+                             f"route {route.name!r})", field="finish_lat") from None
+        if finish_m < 1000.0:
+            raise InputError(f"finish_lat {event.finish_lat}, finish_lon {event.finish_lon} lies at km "
+                             f"{finish_m / 1000:.2f} of route {route.name!r}, its start (lat, lon swapped, or the "
+                             "route reversed?)", field="finish_lat")
     if finish_m > route.length_m + 1.0:
         raise InputError(f"finish_km {event.finish_km} lies beyond the end of route {route.name!r} "
                          f"(km {route.length_m / 1000:.1f})", field="finish_km")
@@ -210,6 +233,8 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
         "energy_motor_j": float(np.sum(r.motor_power_w[ss] * dt[ss])),
         "energy_battery_out_j": float(np.sum(np.maximum(r.battery_power_w[ss], 0.0) * dt[ss])),
         "energy_battery_in_j": float(np.sum(np.maximum(-r.battery_power_w[ss], 0.0) * dt[ss])),
+        "energy_curtailed_j": float(np.sum(r.spill[k0:]) * veh.battery.energy_j),
+        "curtailed_by_day_j": _spill_by_day(problem, r, k0),
     }
     solver = {"iterations": sol.iterations, "solve_time_s": sol.solve_time_s, "build_time_s": ocp.build_time_s,
               "return_status": sol.return_status, "max_slack": sol.max_slack, "objective": sol.objective,
@@ -226,7 +251,29 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             "max_soc_error": float(soc_err[worst]), "max_soc_error_km": float(km[sl][worst]),
             "min_soc": fwd.min_soc, "final_soc": float(fwd.soc[-1]), "curtailed_j": fwd.curtailed_j,
         }
-        check["passed"] = bool(check["clock_error_pct"] <= FORWARD_CLOCK_TOL_PCT and check["max_soc_error"] <= FORWARD_SOC_TOL)
+        check["curtailed_by_day_j"] = _curtailed_by_day(problem, fwd)
+        check["curtailed_error_pct"] = (100.0 * abs(totals["energy_curtailed_j"] - fwd.curtailed_j) / fwd.curtailed_j
+                                        if fwd.curtailed_j > 1e4 else None)
+        failures = []
+        if check["clock_error_pct"] > FORWARD_CLOCK_TOL_PCT:
+            failures.append(f"finish clock {check['clock_error_pct']:.2f} % off (allowed {FORWARD_CLOCK_TOL_PCT} %)")
+        if check["max_soc_error"] > FORWARD_SOC_TOL:
+            failures.append(f"SoC {check['max_soc_error']:.3f} off at km {check['max_soc_error_km']:.0f} "
+                            f"(allowed {FORWARD_SOC_TOL})")
+        warnings = []
+        if fwd.min_soc < veh.battery.soc_min - FORWARD_MIN_SOC_TOL:
+            # Reported, not (yet) failed: the NLP's SoC minimum holds at its nodes, and a
+            # camp inside a segment can still dip below it by up to one segment's drive.
+            i = int(np.argmin(fwd.soc))
+            warnings.append(f"the simulated car goes down to SoC {fwd.min_soc:.3f} at km {fwd.distance_m[i] / 1000:.0f} "
+                            f"(minimum {veh.battery.soc_min:.2f}, allowed {FORWARD_MIN_SOC_TOL} below)")
+        check["passed"] = not failures
+        check["failures"] = failures
+        check["warnings"] = warnings
+        if failures and status == "optimal":
+            # The solver's optimum is not what the car would do: never report it as optimal.
+            status = "check_failed"
+            message = "the forward simulation disagrees with the plan: " + "; ".join(failures)
     bl = {}
     if base is not None:
         bl = {"cruise_speed_kmh": base.cruise_speed_ms * 3.6 if base.result is not None else None,
@@ -239,6 +286,29 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
                 weather=problem.weather.name, timezone=cal.timezone, step_km=problem.settings.step_km, start=start,
                 nodes=nodes, segments=segments, control_stops=stops, camps=camps, totals=totals, solver=solver,
                 forward_check=check, baseline=bl)
+
+
+def _spill_by_day(problem: PlanningProblem, r, k0: int) -> dict[str, float]:
+    """The plan's curtailed (spilled) energy per local date, J: what a full pack could not
+    take (overnight and stop charge, the array's surplus), credited to the date of the
+    node the car leaves when it spills (a night's spill to the morning after)."""
+    e = r.spill[k0:] * problem.vehicle.battery.energy_j
+    dates = [w.date().isoformat() for w in problem.calendar.wall_time(r.clock_s[k0:-1])]
+    out: dict[str, float] = {}
+    for d, v in zip(dates, e):
+        if v > 1.0:
+            out[d] = out.get(d, 0.0) + float(v)
+    return out
+
+
+def _curtailed_by_day(problem: PlanningProblem, fwd) -> dict[str, float]:
+    """The forward simulation's curtailment per local date (camps to the morning after), J."""
+    out: dict[str, float] = {}
+    clocks, energy = fwd.curtailed_clock_s, fwd.curtailed_event_j
+    if len(clocks):
+        for w, v in zip(problem.calendar.wall_time(np.asarray(clocks)), energy):
+            out[w.date().isoformat()] = out.get(w.date().isoformat(), 0.0) + float(v)
+    return out
 
 
 def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> list[CampPlan]:

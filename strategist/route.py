@@ -330,8 +330,10 @@ def load_route(path: str | Path | None = None) -> Route:
     CSV/TSV of points (any other suffix: ``.csv``, ``.tsv``, ``.txt``, ...).
 
     CSV files may have a header (``lat, lon, alt_m[, speed_limit_kmh]``, other common
-    spellings accepted) or none (``lat,lon,alt`` columns, as in published BWSC files);
-    fields separated by commas, tabs, semicolons or whitespace.
+    spellings in any case accepted, units in parentheses such as ``Elevation (metres)``,
+    other columns ignored: :mod:`strategist.iotools.route_csv`) or none (``lat,lon,alt``
+    columns, as in published BWSC files); fields separated by commas, tabs, semicolons
+    (then decimal commas are read) or whitespace.
     """
     from .config import default_config
 

@@ -11,7 +11,7 @@ battery's resistance switched exactly, and charge curtailed when the pack is ful
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -25,6 +25,7 @@ from .vehicle import (
     battery_internal_power,
     drag_force,
     grade_and_rolling_accel,
+    max_battery_output_w,
     motor_loss_power,
     propulsion_power,
 )
@@ -82,6 +83,20 @@ class ForwardResult:
     curtailed_j: float
     power_limit_exceeded_m: float
     """Distance over which the profile needed more than the motor's peak power, m."""
+    battery_limited_m: float = 0.0
+    """Distance driven slower than the profile because the pack could not deliver the
+    power it needed (:func:`strategist.vehicle.max_battery_output_w`), m."""
+    battery_limited: np.ndarray | None = None
+    """Per fine step (length n - 1): True where the pack limited the speed."""
+    step_speed_ms: np.ndarray | None = None
+    """Per fine step: the mean speed actually driven (the profile's, or the limited one)."""
+    curtailed_clock_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Race clock of each curtailment (a full pack spilling), with ..."""
+    curtailed_event_j: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """... the energy spilled there, J."""
+    ran_flat_m: float | None = None
+    """Where the pack ran empty (SoC 0), m: the car stops there and does not finish (the
+    SoC arrays carry on below 0, the deficit of the profile). None if it never did."""
 
     @property
     def min_soc(self) -> float:
@@ -144,10 +159,44 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     rho = None if temp is None else air_density(np.asarray(temp, dtype=float), route.altitude_at(mid))
     slope = np.diff(route.altitude_at(s)) / ds
     accel = (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * ds)
-    need = accel + drag_force(vbar, wind_along, veh, rho) / veh.body.mass_kg + grade_and_rolling_accel(slope, veh)
-    ap, am = np.maximum(need, 0.0), np.minimum(need, 0.0)
-    p_motor = propulsion_power(vbar, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w
+    grade = grade_and_rolling_accel(slope, veh)
+
+    def motor_power(u, sel=slice(None)):
+        """Electrical power of steps ``sel`` driven at mean speed ``u`` (the steps' own
+        change of kinetic energy and grade), W; and their traction per unit mass."""
+        w_sel = np.broadcast_to(wind_along, accel.shape)[sel]
+        rho_sel = None if rho is None else np.broadcast_to(rho, accel.shape)[sel]
+        need = accel[sel] + drag_force(u, w_sel, veh, rho_sel) / veh.body.mass_kg + grade[sel]
+        ap, am = np.maximum(need, 0.0), np.minimum(need, 0.0)
+        return propulsion_power(u, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w, ap
+
+    p_motor, ap = motor_power(vbar)
     over = veh.body.mass_kg * ap * vbar > veh.motor.peak_power_w * (1 + 1e-6)
+    # A demand beyond what the pack delivers is limited, as the motor controller does:
+    # the step is driven at the (lower) mean speed at which motor power minus array
+    # power equals the pack's maximum, found by bisection (the power rises with speed
+    # wherever the pack discharges). The step keeps its change of kinetic energy and
+    # takes longer; the clock behind it moves on (the weather stays the one sampled at
+    # the profile's own times, a shift of seconds to minutes).
+    p_avail = max_battery_output_w(veh)
+    limited = p_motor - p_sun > p_avail
+    if limited.any():
+        idx = np.flatnonzero(limited)
+        sun_idx = np.broadcast_to(p_sun, accel.shape)[idx]
+        lo, hi = np.zeros(len(idx)), vbar[idx].copy()
+        for _ in range(50):
+            u = 0.5 * (lo + hi)
+            ok = motor_power(u, idx)[0] - sun_idx <= p_avail
+            lo, hi = np.where(ok, u, lo), np.where(ok, hi, u)
+        # Where not even a crawl fits (an auxiliary load beyond the pack): 0.1 m/s.
+        vbar = vbar.copy()
+        vbar[idx] = np.maximum(lo, 0.1)
+        delay = ds / vbar - dt
+        dt = dt + delay
+        clock = clock + np.concatenate([[0.0], np.cumsum(delay)])
+        p_motor = p_motor.copy()
+        p_motor[idx] = motor_power(vbar[idx], idx)[0]
+    battery_limited_m = float(ds[limited].sum())
     p_batt = battery_internal_power(p_motor - p_sun, veh)
 
     # Discrete events: standing start, control stops, nights (the car parks where the
@@ -199,16 +248,23 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     # Integrate the state of charge; charge beyond soc_max is curtailed (a full pack).
     soc = np.empty(len(s))
     soc_now, curtailed = start_soc, 0.0
+    spill_clock, spill_j = [], []
+    at = 0
 
     def charge(energy_j: float) -> float:
         nonlocal soc_now, curtailed
         cap = max(bat.soc_max, soc_now)
         new = min(soc_now + energy_j / bat.energy_j, cap) if energy_j > 0 else soc_now + energy_j / bat.energy_j
-        curtailed += max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
+        lost = max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
+        if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
+            curtailed += lost
+            spill_clock.append(float(clock[at]))
+            spill_j.append(lost)
         soc_now = new
         return new
 
     for i in range(len(s)):
+        at = i
         evs = events.get(i, [])
         for ev in evs:
             if ev[0] == "camp" and not ev[6]:
@@ -230,6 +286,15 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
                 camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, True))
         if i < len(dt):
             charge(-p_batt[i] * dt[i])
+    # An empty pack stops the car: where the SoC first falls below 0 it ran flat.
+    ran_flat_m = None
+    empty = np.flatnonzero(soc < 0.0)
+    if len(empty):
+        i = int(empty[0])
+        ran_flat_m = float(s[i])
+        if i > 0 and soc[i - 1] > 0.0 and soc[i - 1] - soc[i] > 0:  # inside step i - 1
+            ran_flat_m = float(s[i - 1] + ds[i - 1] * soc[i - 1] / (soc[i - 1] - soc[i]))
+        finished = False
     node_idx = np.searchsorted(s, nodes)
     total_pause = float(pause[:-1].sum())
     return ForwardResult(
@@ -237,7 +302,9 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         node_clock_s=clock[node_idx], node_soc=soc[node_idx], finished=bool(finished),
         finish_clock_s=float(finish_clock), driving_time_s=float(finish_clock - start_clock_s - total_pause),
         stops=tuple(visits), camps=tuple(sorted(camps, key=lambda c: c.day)), curtailed_j=float(curtailed),
-        power_limit_exceeded_m=float(ds[over].sum()),
+        power_limit_exceeded_m=float(ds[over].sum()), battery_limited_m=battery_limited_m,
+        battery_limited=limited, step_speed_ms=vbar, ran_flat_m=ran_flat_m,
+        curtailed_clock_s=np.asarray(spill_clock), curtailed_event_j=np.asarray(spill_j),
     )
 
 

@@ -15,6 +15,12 @@ as functions of the race clock ``t``:
   SoC from below with the late step and from above with the early one, so both bounds
   hold for the car whatever the grid (else it could plan to use, during the ramp,
   energy it cannot store at the camp);
+- ``night_next``: the correction that makes the ramp deliver the camp's own energy where
+  it changes along the road (see :func:`_next_row_difference`), J;
+- ``nights_begun`` and ``time_after_nights``: how many nights have begun (the early
+  near-step, unitless) and the time since each began (its integral, s); the difference
+  over a segment says which part of it lies after a camp inside it (the pack full of
+  the night's charge spills *at the camp*, before the rest of the segment's drive);
 - ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
   has wind);
 - ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
@@ -112,7 +118,12 @@ class EnvironmentTables:
         keep = np.concatenate([np.asarray(rows, dtype=int), np.arange(self.n_segment_rows, self.n_rows)])
         k, m = len(self.spline_knots) // self.n_rows, len(self.outputs)
         blocks = np.concatenate([self.spline_coeffs, np.zeros((DEGREE + 1, m))]).reshape(self.n_rows, k, m)[keep]
-        return replace(self, values=self.values[keep], n_segment_rows=len(keep) - (self.n_rows - self.n_segment_rows),
+        values = self.values[keep].copy()
+        n_seg = len(rows)
+        i_next, i_ramp, i_late = (self.output_index(x) for x in ("night_next", "night", "night_late"))
+        for arr in (values, blocks):  # the next row is another one here: recompute (linear in the rows)
+            arr[..., i_next] = _next_row_difference(arr[..., i_ramp] - arr[..., i_late], n_seg)
+        return replace(self, values=values, n_segment_rows=len(keep) - (self.n_rows - self.n_segment_rows),
                        night_energy_j=self.night_energy_j[keep], spline_knots=self.spline_knots[: len(keep) * k],
                        spline_coeffs=blocks.reshape(-1, m)[: -(DEGREE + 1)])
 
@@ -155,6 +166,32 @@ def _cumulative(coarse, values, full) -> np.ndarray:
         sel = np.searchsorted(knots, kf)
         out[:, sel] = CubicHermiteSpline(kc, cum, v, axis=1)(kf)
         base = cum[:, -1]
+    return out
+
+
+def _ramp_integral(x):
+    """Integral of :func:`night_ramp` from -inf to ``x`` (in the ramp's widths)."""
+    xc = np.clip(x, 0.0, 1.0)
+    return xc**4 * (2.5 - 3.0 * xc + xc**2) + np.maximum(x - 1.0, 0.0) * 1.0
+
+
+def _next_row_difference(ramp_lead, n_segment_rows: int) -> np.ndarray:
+    """``night_next``: per segment row ``k``, the ramp's lead over the near-step (``night
+    - night_late``) of row ``k + 1`` less that of row ``k`` (zero for the last segment
+    and the stop rows).
+
+    Why: the ramp credits each segment with *its own* row's overnight energy while it
+    runs (the first minutes of the next morning), so where that energy changes along the
+    road (clouds differ from town to town; Linke turbidity) the dynamics collect a mix
+    of the rows the car drives through after its camp, not the camp's energy. Summed by
+    parts, the sum of ``E_k (R(t_k+1) - R(t_k))`` over segments differs from the
+    near-step's ``E_k (S(t_k+1) - S(t_k))`` by the sum of ``(R - S)(t_k+1) (E_k+1 - E_k)``:
+    adding this column at each segment's arrival clock makes the night's total the
+    energy of the row where the near-step falls, the camp's, whatever the ramp's width.
+    Linear in the rows, so a coarsened grid recomputes it from its own rows
+    (:meth:`EnvironmentTables.with_segment_rows`)."""
+    out = np.zeros_like(ramp_lead)
+    out[: n_segment_rows - 1] = ramp_lead[1:n_segment_rows] - ramp_lead[: n_segment_rows - 1]
     return out
 
 
@@ -227,10 +264,25 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     for j, n in enumerate(nights):
         e_places[:, j] = parked_stored_energy(weather, vehicle, lat_all, lon_all, n.start, n.end, step_s=300.0)
     e_rows = to_rows(e_places)
+    # A night that falls inside a control stop charges, in the NLP, at the row of the
+    # segment leaving the stop (its node's place, 1-2 km on): the ramp then runs on one
+    # row through the stop and on, and the correction below stays a segment-to-segment one.
+    leaving = np.minimum(stops, n_seg - 1)
+    e_rows[n_seg:] = e_rows[leaving]
     for name, width, lead in (("night", settings.night_ramp_s, 0.0), ("night_late", settings.night_step_s, 0.0),
                               ("night_early", settings.night_step_s, settings.night_step_s)):
         outputs.append(name)
         columns.append(e_rows @ night_ramp((knots[:, None] - night_clock[None, :] + lead) / width).T)
+    outputs.append("night_next")
+    columns.append(_next_row_difference(columns[-3] - columns[-2], n_seg))
+    # Where the camp falls inside a segment: nights begun (the early near-step, unit, as
+    # the SoC maximum counts them) and time since each began (its integral), the same on
+    # every row.
+    x = (knots[:, None] - night_clock[None, :]) / settings.night_step_s + 1.0
+    for name, col in (("nights_begun", night_ramp(x).sum(axis=1)),
+                      ("time_after_nights", settings.night_step_s * _ramp_integral(x).sum(axis=1))):
+        outputs.append(name)
+        columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))

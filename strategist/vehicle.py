@@ -18,6 +18,8 @@ __all__ = [
     "propulsion_power",
     "motor_loss_power",
     "battery_internal_power",
+    "max_battery_output_w",
+    "BATTERY_OUTPUT_MARGIN",
     "air_density",
 ]
 
@@ -91,6 +93,25 @@ def motor_loss_power(accel_plus, accel_minus, vehicle: VehicleConfig):
     return loss.coil_resistance_ohm / loss.motor_constant_n_per_a**2 * force * force
 
 
+BATTERY_OUTPUT_MARGIN = 0.02
+"""Share of the pack's theoretical maximum power the motor controller keeps in reserve."""
+
+
+def max_battery_output_w(vehicle: VehicleConfig, margin: float = BATTERY_OUTPUT_MARGIN) -> float:
+    """Most terminal power the pack delivers, ``(1 - margin) V_oc^2 / (4 R_dis)``, W.
+
+    ``V_oc^2 / (4 R_dis)`` is the top of eq. 6: there the terminal voltage is half
+    ``V_oc``, the internal power twice the terminal one, and beyond it there is no root.
+    A motor controller stops short of it (``margin``, 2 % by default: the internal power
+    is then 1.75 times the terminal one); ``margin=0`` gives the theoretical maximum.
+    Infinite for a pack without discharge resistance.
+    """
+    bat = vehicle.battery
+    if bat.resistance_discharge_ohm <= 0:
+        return float("inf")
+    return (1.0 - margin) * bat.open_circuit_voltage_v**2 / (4.0 * bat.resistance_discharge_ohm)
+
+
 def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float = 0.0):
     """Battery internal (chemical) power ``P_b`` for a terminal demand, W (eq. 6).
 
@@ -98,25 +119,34 @@ def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float 
     ``P_b = 2 P_net / (1 + sqrt(1 - 4 R P_net / V_oc^2))``, with ``R = R_dis`` when
     discharging (``P_net > 0``) and ``R_chg`` when charging. ``switch_w > 0`` blends the
     two resistances with a logistic of that width (for the NLP); 0 switches exactly.
-    Demands beyond the pack's maximum power ``V_oc^2 / (4 R_dis)`` have no root: NumPy
-    returns NaN there, CasADi expressions are guarded instead.
+
+    Demands beyond the pack's maximum power :func:`max_battery_output_w` have no root.
+    For NumPy input the discriminant is clipped at 0 there, so such a demand costs
+    ``2 P_net`` (continuous and increasing at the maximum, never NaN for finite input;
+    the forward simulation never asks for it, it limits the car first). CasADi
+    expressions are guarded instead (the NLP's own domain).
     """
     bat = vehicle.battery
     r_dis, r_chg = bat.resistance_discharge_ohm, bat.resistance_charge_ohm
     v2 = bat.open_circuit_voltage_v**2
+    symbolic = _is_symbolic(net_power_w)
+    if not symbolic:
+        net_power_w = np.asarray(net_power_w, dtype=float)
     if switch_w > 0:  # a logistic, written with tanh so it never overflows
         r = r_chg + (r_dis - r_chg) * 0.5 * (1.0 + _tanh(0.5 * net_power_w / switch_w))
     else:
         r = np.where(np.asarray(net_power_w) > 0, r_dis, r_chg)
-    disc = 1.0 - 4.0 * r * net_power_w / v2
-    if _is_symbolic(net_power_w):
+    if symbolic:
         import casadi
 
+        disc = 1.0 - 4.0 * r * net_power_w / v2
         # Guarded for the NLP: only iterates at absurd powers come near it.
         disc = casadi.fmax(disc, 1e-3)
-    else:
-        disc = np.where(disc >= 0, disc, np.nan)
-    return 2.0 * net_power_w / (1.0 + _sqrt(disc))
+        return 2.0 * net_power_w / (1.0 + _sqrt(disc))
+    # (4 R / V^2) first: no overflow for any finite demand.
+    disc = np.maximum(1.0 - (4.0 * r / v2) * net_power_w, 0.0)
+    with np.errstate(over="ignore"):
+        return net_power_w * (2.0 / (1.0 + np.sqrt(disc)))
 
 
 def air_density(temperature_c, altitude_m):

@@ -314,3 +314,25 @@ def headwind_stretch(route, from_km: float, to_km: float, speed_ms: float = 10.0
     inside = (kms >= from_km - 1e-6) & (kms <= to_km + 1e-6)
     sites = [(f"km {k:.0f}", round(float(a), 4), round(float(b), 4)) for k, a, b in zip(kms, lat, lon)]
     return sites, np.where(inside, speed_ms, 0.0), np.where(inside, heading % 360.0, 0.0)
+
+
+def cloud_field_truth(seed: int, first_day: str = "2025-08-24", days: int = 8, low: float = 0.3,
+                      cell_deg: float = 1.0, period_s: float = 1800.0, clear_share: float = 0.4) -> SyntheticWeather:
+    """Uneven weather: a clear-sky index that changes every ``period_s`` (half hour) and
+    from one ``cell_deg`` latitude band to the next (a town and its neighbours), drawn
+    from ``low``..1 with a seeded generator; a share of the cells and periods clear.
+    Piecewise constant, so a planner's tables must follow real steps in the sun."""
+    rng = np.random.default_rng(seed)
+    t0 = pd.Timestamp(first_day, tz=TZ).timestamp()
+    n_t = int(days * 86400.0 / period_s) + 2
+    lat_cells = np.arange(-40.0, -10.0, cell_deg)
+    field = rng.uniform(low, 1.0, (len(lat_cells), n_t))
+    field[rng.uniform(size=field.shape) < clear_share] = 1.0
+
+    def k(lat, lon, t):
+        lat, t = np.broadcast_arrays(np.asarray(lat, float), np.asarray(t, float))
+        i = np.clip(((lat - lat_cells[0]) / cell_deg).astype(int), 0, len(lat_cells) - 1)
+        j = np.clip(((t - t0) / period_s).astype(int), 0, n_t - 1)
+        return field[i, j]
+
+    return SyntheticWeather(k=k, beam_exponent=2.0, name=f"cloud field (seed {seed})")

@@ -189,6 +189,79 @@ def test_bad_csv_rows_are_named(tmp_path, text, match):
     assert str(p) in str(err.value)
 
 
+def _team_table(lat, lon, alt, delim, header, *, decimal_comma=False, extra=None, order=(0, 1, 2), alt_scale=1.0):
+    """A route table as a team's spreadsheet writes it: ``header`` as given, the lat, lon,
+    alt columns in ``order``, an ``extra`` column (cumulative km) after them."""
+    dist = np.concatenate([[0.0], np.cumsum(geodesic_distance_m(lat[:-1], lon[:-1], lat[1:], lon[1:]))]) / 1000.0
+    rows = [delim.join(header)]
+    for k in range(len(lat)):
+        vals = [f"{lat[k]:.6f}", f"{lon[k]:.6f}", f"{alt[k] / alt_scale:.3f}"]
+        f = [vals[j] for j in order] + ([f"{dist[k]:.3f}"] if extra else [])
+        if decimal_comma:
+            f = [v.replace(".", ",") for v in f]
+        rows.append(delim.join(f))
+    return "\n".join(rows) + "\n"
+
+
+def test_route_headers_as_teams_have_them(tmp_path):
+    lat, lon, alt = _meridian_points()
+    expected = float(geodesic_distance_m(lat[0], lon[0], lat[-1], lon[-1]))
+    files = {
+        # A European spreadsheet export: semicolons, decimal commas, units, a distance column.
+        "team.csv": _team_table(lat, lon, alt, ";", ["Latitude", "Longitude", "Elevation (metres)", "Distance (KMs)"],
+                                decimal_comma=True, extra=True),
+        "team_dots.csv": _team_table(lat, lon, alt, ";", ["Latitude", "Longitude", "Elevation (metres)",
+                                                          "Distance (KMs)"], extra=True),
+        "upper.csv": _team_table(lat, lon, alt, ",", ["LATITUDE", "LONGITUDE", "ELE"]),
+        "reordered.csv": _team_table(lat, lon, alt, ",", ["lon", "Lat", "elevation", "km"], order=(1, 0, 2),
+                                     extra=True),
+        "altitude.tsv": _team_table(lat, lon, alt, "\t", ["Lat", "Lng", "Altitude (m)", "Distance (km)"], extra=True),
+        "feet.csv": _team_table(lat, lon, alt, ",", ["latitude", "longitude", "Altitude [ft]"], alt_scale=0.3048),
+        "elev.csv": _team_table(lat, lon, alt, ", ", ["Lat (deg)", "Lon (deg)", "Elev"]),
+    }
+    for name, text in files.items():
+        p = tmp_path / name
+        p.write_text(text)
+        route = load_route(p)
+        assert route.length_m == pytest.approx(expected, rel=1e-6), name
+        np.testing.assert_allclose(route.alt_raw_m, alt, atol=0.006, err_msg=name)
+    # Speed limits with their unit in parentheses.
+    limit = np.where(np.arange(len(lat)) < 30, 60.0, 130.0)
+    for unit, factor in (("km/h", 1.0), ("mph", 1.609344), ("m/s", 3.6)):
+        p = tmp_path / "limits.csv"
+        body = _table(lat, lon, alt, ";", limit=limit / factor, fmt="{:.6f}").replace(".", ",")
+        p.write_text(f"Latitude;Longitude;Elevation (metres);Speed limit ({unit})\n" + body)
+        route = load_route(p)
+        assert route.speed_limit_at(1000.0) * 3.6 == pytest.approx(60.0, rel=1e-4), unit
+        assert route.speed_limit_at(route.length_m - 1000.0) * 3.6 == pytest.approx(130.0, rel=1e-4), unit
+
+
+@pytest.mark.parametrize("text, match", [
+    ("Latitude;Longitude;Distance (KMs)\n-12,1;131;0\n-12,2;131;11,1\n",
+     r"has no column for alt_m \(expected columns lat \(or latitude\), lon .* alt_m \(or altitude, elevation, ele"),
+    ("Northing,Easting,Height\n8600000,700000,10\n8599000,700000,11\n", r"has no column for lat, lon \(expected"),
+    ("lat,lon,Elevation (yards)\n-12.1,131,10\n-12.2,131,11\n", r"'Elevation \(yards\)': unit 'yards' not understood"),
+    ("Lat;Latitude;Longitude;Ele\n-12;-12;131;1\n-12,1;-12,1;131;1\n", r"repeats column\(s\) for lat: 'Lat', 'Latitude'"),
+    ("Latitude;Longitude;Elevation (metres)\n-12,1;131;10\n-12,2;131\n", r"row 3: 2 column\(s\), expected at least 3 "
+     r"\(Latitude, Longitude, Elevation \(metres\)\)"),
+    ("", r"empty file \(expected columns lat"),
+])
+def test_unreadable_route_tables_say_what_was_expected(tmp_path, text, match):
+    p = tmp_path / "team route.csv"
+    p.write_text(text)
+    with pytest.raises(InputError, match=match) as err:
+        load_route(p)
+    assert str(p) in str(err.value)
+
+
+def test_binary_route_file_is_named(tmp_path):
+    p = tmp_path / "route.xlsx"
+    p.write_bytes(b"PK\x03\x04\x14\x00\x06\x00\x08\x00\x00\x00!\x00\xff\xfe\x9c\x8f" * 20)
+    with pytest.raises(InputError, match=r"not a text file \(expected a CSV/TSV of lat, lon, altitude\)") as err:
+        load_route(p)
+    assert str(p) in str(err.value)
+
+
 def test_directory_is_not_a_route(tmp_path):
     with pytest.raises(InputError, match="is a directory"):
         load_route(tmp_path)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-
 from typing import TYPE_CHECKING
+
+from ..errors import InputError
 
 if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
     from ..config import EventConfig, PlannerSettings, VehicleConfig
@@ -14,7 +15,9 @@ if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
 
 
 def add_input_arguments(p) -> None:
-    p.add_argument("--event", type=Path, help="event TOML (default: BWSC 2025)")
+    p.add_argument("--event", type=Path,
+                   help="event TOML, e.g. configs/events/bwsc-2023.toml (default: BWSC 2025 with the seed paper's "
+                        "control stops); with --route, stops that have lat/lon are placed on that route by coordinates")
     p.add_argument("--vehicle", type=Path, help="vehicle TOML (default: the seed paper's car)")
     p.add_argument("--route", type=Path,
                    help="route: waypoint TOML, GPX, or CSV/TSV of lat, lon, alt[, speed_limit_kmh] "
@@ -22,7 +25,8 @@ def add_input_arguments(p) -> None:
     p.add_argument("--speed-limits", type=Path, help="CSV of from_km, to_km, limit_kmh written onto the route")
     p.add_argument("--stops", type=Path,
                    help="control stops: CSV of lat, lon, name matched onto the route by coordinates (replaces "
-                        "the event's stops; a place at the route's end is the finish)")
+                        "the event's stops; the last place is the finish if within 50 km of the route's end or "
+                        "named finish, Adelaide, timing line or end)")
     p.add_argument("--forecast", type=Path, help="weather forecast: Solcast or Open-Meteo JSON/CSV (default: clear sky)")
     p.add_argument("--step-km", type=float, default=None, help="planning grid step in km (default 3)")
 
@@ -36,8 +40,33 @@ class Inputs:
     settings: "PlannerSettings"
 
 
+def _is_default_route(path) -> bool:
+    from ..config import default_config
+
+    if path is None:
+        return True
+    try:
+        return Path(path).resolve() == default_config("route").resolve()
+    except (OSError, InputError):
+        return False
+
+
 def load_inputs(args) -> Inputs:
-    """Everything a plan needs, from the command line (bad input raises InputError)."""
+    """Everything a plan needs, from the command line (bad input raises InputError).
+
+    The event's control stops are at its km on the route, except:
+
+    - ``--stops``: the stops file's places replace them, put on the route by coordinates
+      (within 3 km); its last place is the finish (the event's ``finish_km``) when it lies
+      within 50 km of the route's end or its name says so (see
+      :func:`strategist.matching.stops_and_finish_from_places`);
+    - ``--route`` other than the embedded default, and every stop of the event has
+      ``lat``/``lon`` (the shipped ``configs/events/bwsc-*.toml``): each stop is moved to
+      where that route passes its coordinates (within 3 km), keeping its duration and
+      closing time (:func:`strategist.matching.event_on_route`).
+
+    A ``finish_lat``/``finish_lon`` in the event is placed on the route by ``prepare``.
+    """
     from ..config import load_event, load_planner_settings, load_vehicle
     from ..route import load_route
     from ..weather import ClearSkyWeather
@@ -53,9 +82,14 @@ def load_inputs(args) -> Inputs:
         route = apply_speed_limits(route, read_speed_limits(args.speed_limits))
     if args.stops:
         from ..iotools.places import read_places
-        from ..matching import stops_from_places
+        from ..matching import event_with_places
 
-        event = event.with_control_stops(stops_from_places(route, read_places(args.stops)), source=str(args.stops))
+        event = event_with_places(event, route, read_places(args.stops), source=str(args.stops))
+    elif not _is_default_route(args.route):
+        from ..config import default_config
+        from ..matching import event_on_route
+
+        event = event_on_route(event, route, source=str(args.event or default_config("event")))
     weather = ClearSkyWeather()
     if args.forecast:
         from ..forecast import read_forecast

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 from pathlib import Path
@@ -34,11 +35,52 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    """Every failure ends as a message and an exit code, never a traceback: bad input 2,
+    no plan to start from 3 or 4 (as ``plan``), a race not finished 3, anything else 1
+    (``STRATEGIST_DEBUG=1`` shows the traceback)."""
+    from ..errors import InputError, StrategistError
+
+    try:
+        return _run(args)
+    except (StrategistError, KeyboardInterrupt):
+        raise
+    except OSError as exc:  # a truth file or log that cannot be read or written
+        raise InputError(exc.strerror or str(exc), source=exc.filename) from exc
+    except Exception as exc:  # noqa: BLE001 - a message, not a traceback
+        if os.environ.get("STRATEGIST_DEBUG"):
+            raise
+        raise StrategistError(f"the simulation failed unexpectedly: {type(exc).__name__}: {exc} "
+                              "(STRATEGIST_DEBUG=1 shows where)") from exc
+
+
+class _OneLine(logging.Formatter):
+    """Log records as one line each: a failed re-plan is a message, not a traceback."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = f"strategist simulate: {record.getMessage()}"
+        if record.exc_info and record.exc_info[1] is not None:
+            exc = record.exc_info[1]
+            msg += f" ({type(exc).__name__}: {exc})"
+        return msg
+
+
+def _quiet_service_log() -> None:
+    log = logging.getLogger("strategist.service")
+    if not log.handlers and not logging.getLogger().handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_OneLine())
+        handler.setLevel(logging.WARNING)
+        log.addHandler(handler)
+
+
+def _run(args) -> int:
     from service.runtime import RaceInputs
     from service.simulator import simulate_race
     from strategist.weather import PerturbedWeather
 
     inputs = load_inputs(args)
+    if not os.environ.get("STRATEGIST_DEBUG"):
+        _quiet_service_log()
     if args.truth:
         from ..forecast import read_forecast
 
@@ -74,6 +116,9 @@ def run(args) -> int:
             print(f"driving time {res.driving_time_h:.2f} h, finish {res.finish_time}")
         print(f"min SoC {res.min_soc:.3f} at km {res.min_soc_km:.0f}; {res.replans} plans made, "
               f"{res.plans_followed} followed; log {res.log}")
+        if res.battery_limited_km > 0:
+            print(f"the pack could not deliver the power asked over {res.battery_limited_km:.1f} km: "
+                  "driven slower there")
         for d in res.days:
             print(f"  {d['date']}: km {d['km_start']:6.0f} -> {d['km_end']:6.0f}, SoC {d['soc_start']:.2f} -> "
                   f"{d['soc_end']:.2f} (min {d['soc_min']:.2f})")

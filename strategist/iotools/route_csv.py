@@ -1,10 +1,15 @@
 """Route points from CSV/TSV text, with or without a header.
 
-With a header, columns are found by name (``lat``/``latitude``, ``lon``/``lng``/
-``longitude``, ``alt_m``/``alt``/``altitude``/``elevation``/``ele``, optional
-``speed_limit_kmh``; a limit column named ``..._ms`` or ``..._mph`` is converted to km/h).
-Without one, the columns are ``lat, lon, alt`` and an optional fourth, the speed limit in
-km/h, as in the published BWSC route files.
+With a header, columns are found by name, in any order and any case (``lat``/``latitude``,
+``lon``/``lng``/``long``/``longitude``, ``alt_m``/``alt``/``altitude``/``elevation``/``elev``/
+``ele``/``height``, optional ``speed_limit_kmh``/``speed_limit``/``limit``); a unit may follow
+in parentheses or brackets (``Elevation (metres)``, ``Altitude [ft]``, ``Speed limit (mph)``)
+or as a suffix (``alt_ft``, ``speed_limit_ms``): altitude in m or ft, limits in km/h, m/s or
+mph, all converted (to m, km/h); another unit is an error naming the column. Other columns
+(``Distance (KMs)``, ``Time``, ...) are ignored. So a team's export such as
+``Latitude;Longitude;Elevation (metres);Distance (KMs)`` reads as it is. Without a header,
+the columns are ``lat, lon, alt`` and an optional fourth, the speed limit in km/h, as in
+the published BWSC route files.
 
 Fields are separated by tabs (TSV), semicolons, commas or whitespace, found from the first
 row (tab, then semicolon, then comma); with semicolons, decimal commas (``-12,46``) are
@@ -16,6 +21,7 @@ limit there.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +34,50 @@ __all__ = ["read_route_csv", "parse_route_table"]
 _ALIASES = {
     "lat": {"lat", "latitude", "lat_deg", "latitude_deg"},
     "lon": {"lon", "lng", "long", "longitude", "lon_deg", "longitude_deg"},
-    "alt": {"alt", "alt_m", "altitude", "altitude_m", "elevation", "elevation_m", "ele", "height_m", "z"},
+    "alt": {"alt", "alt_m", "altitude", "altitude_m", "elevation", "elevation_m", "elev", "elev_m", "ele", "ele_m",
+            "height", "height_m", "z", "alt_ft", "altitude_ft", "elevation_ft", "elev_ft", "ele_ft", "height_ft"},
     "limit": {"speed_limit_kmh", "speed_limit", "limit_kmh", "vmax_kmh", "max_speed_kmh", "limit",
               "speed_limit_ms", "limit_ms", "speed_limit_mph", "limit_mph"},
 }
-_LIMIT_SCALE = {"speed_limit_ms": 3.6, "limit_ms": 3.6, "speed_limit_mph": 1.609344, "limit_mph": 1.609344}
+_WANT = {"lat": "lat", "lon": "lon", "alt": "alt_m", "limit": "speed_limit_kmh"}
+_EXPECTED = ("expected columns lat (or latitude), lon (or longitude, lng), alt_m (or altitude, elevation, ele; "
+             "m or ft) and optionally speed_limit_kmh, in any order, a unit in parentheses allowed, other columns "
+             "ignored; or no header and lat, lon, alt[, speed_limit_kmh]")
+# Unit -> factor to the strategist's unit (degrees, m, km/h); "" is the column's default.
+_UNITS = {
+    "lat": {"": 1.0, "deg": 1.0, "degree": 1.0, "degrees": 1.0, "°": 1.0, "dd": 1.0, "decimal_degrees": 1.0,
+            "wgs84": 1.0},
+    "alt": {"": 1.0, "m": 1.0, "metre": 1.0, "metres": 1.0, "meter": 1.0, "meters": 1.0, "m_amsl": 1.0,
+            "amsl": 1.0, "masl": 1.0, "ft": 0.3048, "feet": 0.3048, "foot": 0.3048},
+    "limit": {"": 1.0, "kmh": 1.0, "km_h": 1.0, "kph": 1.0, "kmph": 1.0, "ms": 3.6, "m_s": 3.6, "mps": 3.6,
+              "mph": 1.609344},
+}
+_UNITS["lon"] = _UNITS["lat"]
+_SUFFIX_UNIT = {"_ms": "ms", "_mph": "mph", "_kmh": "kmh", "_ft": "ft", "_m": "m", "_deg": "deg"}
+_UNIT_IN_BRACKETS = re.compile(r"[(\[]([^)\]]*)[)\]]")
+
+
+def _header_name(token: str) -> str:
+    """A header cell as a column name: lower case, the unit in brackets removed, runs of
+    spaces, hyphens, dots and slashes as ``_`` (``'Elevation (metres)'`` -> ``elevation``)."""
+    name = _UNIT_IN_BRACKETS.sub(" ", token.strip().lower())
+    return re.sub(r"[\s\-./]+", "_", name).strip("_")
+
+
+def _unit_name(text: str) -> str:
+    return re.sub(r"[\s\-./]+", "_", text.strip().lower()).strip("_")
+
+
+def _header_unit(token: str, name: str) -> str:
+    """The unit a header cell states: in brackets (``Elevation (metres)``), else as the
+    name's suffix (``alt_ft``, ``speed_limit_ms``), else ''."""
+    m = _UNIT_IN_BRACKETS.search(token)
+    if m:
+        return _unit_name(m.group(1))
+    for suffix, unit in _SUFFIX_UNIT.items():
+        if name.endswith(suffix):
+            return unit
+    return ""
 
 
 def _split(line: str, delim: str | None, decimal_comma: bool = False) -> list[str]:
@@ -53,7 +98,7 @@ def _detect_delimiter(line: str) -> str | None:
 def _is_header(tokens: list[str]) -> bool:
     """A header names at least one known column or holds no number at all; a row with
     numbers and no known name is data (so a typo is reported as a bad field of row 1)."""
-    names = {h.lower().replace(" ", "_") for h in tokens}
+    names = {_header_name(h) for h in tokens}
     known = any(names & aliases for aliases in _ALIASES.values())
     return known or not any(_is_number(t) for t in tokens if t)
 
@@ -70,10 +115,11 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     """Columns ``lat``, ``lon``, ``alt`` (and ``limit`` if present) parsed from text."""
     lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
-        raise InputError("empty file: expected rows of lat, lon, altitude", source=source)
+        raise InputError(f"empty file ({_EXPECTED})", source=source)
     if lines[0][1].lstrip().startswith("<"):
         raise InputError("looks like XML (GPX?), not a CSV of lat, lon, altitude: name GPX files *.gpx",
                          source=source)
+    scale = {"lat": 1.0, "lon": 1.0, "alt": 1.0, "limit": 1.0}
     delim = _detect_delimiter(lines[0][1])
     decimal_comma = delim == ";" and any("," in ln for _, ln in lines[:50])
     first = _split(lines[0][1], delim, decimal_comma)
@@ -83,24 +129,28 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
         if len(first) >= 4:
             columns["limit"] = 3
         rows = lines
-        names = ["lat", "lon", "alt", "speed_limit_kmh"][: len(first)]
+        names = ["lat", "lon", "alt", "speed_limit_kmh"][: max(len(first), 3)]
     else:
-        header = [h.lower().replace(" ", "_") for h in first]
-        duplicate = sorted({h for h in header if h and header.count(h) > 1})
-        if duplicate:
-            raise InputError(f"header {first} repeats column(s) {', '.join(duplicate)}", source=source, field="header")
+        header = [_header_name(h) for h in first]
         columns = {}
         for key, aliases in _ALIASES.items():
-            for j, h in enumerate(header):
-                if h in aliases:
-                    columns[key] = j
-                    break
+            found = [j for j, h in enumerate(header) if h in aliases]
+            if len(found) > 1:
+                raise InputError(f"header {first} repeats column(s) for {_WANT[key]}: "
+                                 f"{', '.join(repr(first[j]) for j in found)} (keep one)", source=source,
+                                 field="header")
+            if found:
+                columns[key] = found[0]
         missing = [k for k in ("lat", "lon", "alt") if k not in columns]
         if missing:
-            want = {"lat": "lat", "lon": "lon", "alt": "alt_m"}
-            raise InputError(
-                f"header {first} has no column for {', '.join(want[m] for m in missing)} "
-                "(expected lat, lon, alt_m[, speed_limit_kmh])", source=source, field="header")
+            raise InputError(f"header {first} has no column for {', '.join(_WANT[m] for m in missing)} ({_EXPECTED})",
+                             source=source, field="header")
+        for key, j in columns.items():
+            unit = _header_unit(first[j], header[j])
+            if unit not in _UNITS[key]:
+                raise InputError(f"column {first[j]!r}: unit {unit!r} not understood (expected "
+                                 f"{', '.join(sorted(u for u in _UNITS[key] if u))})", source=source, field=first[j])
+            scale[key] = _UNITS[key][unit]
         rows = lines[1:]
         names = first
     if len(rows) < 2:
@@ -110,7 +160,10 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     for r, (lineno, line) in enumerate(rows):
         tokens = _split(line, delim, decimal_comma)
         if len(tokens) < ncol:
-            raise InputError(f"row {lineno}: {len(tokens)} column(s), expected at least {ncol}", source=source)
+            want = ", ".join(str(names[j]) if j < len(names) else _WANT[k] for k, j in sorted(columns.items(),
+                                                                                            key=lambda kv: kv[1]))
+            raise InputError(f"row {lineno}: {len(tokens)} column(s), expected at least {ncol} ({want})",
+                             source=source)
         for key, j in columns.items():
             tok = tokens[j]
             try:
@@ -129,9 +182,10 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
             hint = " (columns swapped? expected lat, lon, altitude)" if key == "lat" else ""
             raise InputError(f"row {rows[r][0]}: {label} {out[key][r]} out of range [-{bound:g}, {bound:g}]{hint}",
                              source=source, field=names[columns[key]] if columns[key] < len(names) else key)
+    for key in out:
+        if scale[key] != 1.0:
+            out[key] *= scale[key]
     if "limit" in out:
-        if has_header:
-            out["limit"] *= _LIMIT_SCALE.get(header[columns["limit"]], 1.0)
         lim = out["limit"]
         bad = np.isfinite(lim) & ((lim <= 0) | (lim > 200))
         if bad.any():

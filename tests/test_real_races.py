@@ -1,0 +1,119 @@
+"""Real races (issue 9): the October season, full packs, uneven weather, honest exits.
+
+Full-race solves (slow). A representative subset of the season sweep runs here; the whole
+sweep is ``benchmarks/season_bench.py``. Every check compares the plan with an
+independent forward simulation of its speeds (pvlib at every 100 m step, the car parked
+where each day ends, curtailment when the pack is full), never with numbers the planner
+printed.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from forecast_fixtures import cloud_field_truth, event_window, route_sites, solcast_multisite, write_json
+from strategist.config import PlannerSettings, default_config, load_event
+from strategist.forecast import read_forecast
+from strategist.planner import FORWARD_MIN_SOC_TOL, FORWARD_SOC_TOL, plan_race
+from strategist.route import load_route
+
+pytestmark = pytest.mark.slow
+
+EVENTS = default_config("event").parent
+
+
+def event(year: int):
+    return load_event(EVENTS / f"bwsc-{year}.toml")
+
+
+def assert_checked(plan, vehicle):
+    """Optimal, and the forward simulation of its speeds agrees (clock, SoC, floor)."""
+    fc = plan.forward_check
+    assert plan.status == "optimal", plan.message
+    assert fc["passed"], fc["failures"]
+    assert fc["clock_error_pct"] <= 0.5
+    assert fc["max_soc_error"] <= FORWARD_SOC_TOL
+    # The simulated car's lowest SoC: the NLP's minimum holds at its nodes; where a camp
+    # falls inside a segment the car can still dip below it by up to one segment's
+    # drive (issue 9, still open; the plan's forward_check.warnings says so).
+    assert fc["min_soc"] >= vehicle.battery.soc_min - 2 * FORWARD_MIN_SOC_TOL
+
+
+@pytest.fixture(scope="module")
+def october_clear(defaults):
+    """BWSC 2023 (22-29 Oct), clear sky: the overnight and stop charge overfill the pack."""
+    _, vehicle, route = defaults
+    return plan_race(event(2023), vehicle, route), vehicle
+
+
+def test_october_clear_sky_is_optimal_and_checked(october_clear):
+    plan, vehicle = october_clear
+    assert_checked(plan, vehicle)
+
+
+def test_full_pack_curtails_as_the_car_does(october_clear):
+    """The NLP spills what a full pack cannot take; the forward simulation (which caps the
+    pack step by step) spills the same within 5 %."""
+    plan, _ = october_clear
+    spilled = plan.totals["energy_curtailed_j"]
+    simulated = plan.forward_check["curtailed_j"]
+    assert simulated > 3e5, "October clear sky should fill the pack overnight"
+    assert abs(spilled - simulated) <= 0.05 * simulated
+    # Per day: where the plan spills, the simulated car spills on the same date.
+    assert set(plan.totals["curtailed_by_day_j"]) & set(plan.forward_check["curtailed_by_day_j"])
+
+
+@pytest.mark.parametrize("start", ["2025-08-10", "2025-09-28"])
+def test_season_clear_sky_embedded_route(defaults, start):
+    """Two more weeks of the season sweep (August and late September starts)."""
+    base, vehicle, route = defaults
+    begin = pd.Timestamp(start)
+    ev = base.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
+                                 "last_day": (begin + pd.Timedelta(days=7)).date()})
+    assert_checked(plan_race(ev, vehicle, route), vehicle)
+
+
+def test_october_2017_on_the_surveyed_route(defaults, route_2017_path, stops_2017_path):
+    """BWSC 2017 dates on the real 2017 survey with its control stops (placed by
+    coordinates; its last place, Adelaide, is the timed finish)."""
+    from strategist.iotools.places import read_places
+    from strategist.matching import event_with_places
+
+    _, vehicle, _ = defaults
+    route = load_route(route_2017_path)
+    ev = event_with_places(event(2017), route, read_places(stops_2017_path), str(stops_2017_path))
+    assert len(ev.control_stops) == 9
+    assert_checked(plan_race(ev, vehicle, route), vehicle)
+
+
+@pytest.mark.parametrize("seed", [3])
+def test_august_uneven_weather(defaults, tmp_path, seed):
+    """A half-hourly cloud field (clearness 0.3-1 by latitude band and half hour, seeded),
+    measured as a Solcast multi-site forecast: plan and forward simulation agree."""
+    base, vehicle, route = defaults
+    truth = cloud_field_truth(seed, "2025-08-24", 8)
+    start, end = event_window("2025-08-24", "2025-08-31")
+    path = write_json(tmp_path / "clouds.json", solcast_multisite(truth, route_sites(route, 150.0), start, end))
+    assert_checked(plan_race(base, vehicle, route, read_forecast(path)), vehicle)
+
+
+def test_a_failed_forward_check_is_not_optimal(defaults, monkeypatch, tmp_path, capsys):
+    """A plan whose forward check fails gets status check_failed and exit code 5 (here
+    forced by a tolerance no plan can meet), with where and by how much."""
+    import strategist.planner as planner
+    from strategist.cli import main
+
+    monkeypatch.setattr(planner, "FORWARD_SOC_TOL", 1e-9)
+    out = tmp_path / "plan.json"
+    code = main(["plan", "--json", "--quiet", "--step-km", "6", "--out", str(out)])
+    assert code == 5
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["status"] == "check_failed"
+    saved = json.loads(out.read_text())
+    assert saved["status"] == "check_failed"
+    assert "SoC" in saved["message"] and "km" in saved["message"]
+    assert not saved["forward_check"]["passed"]
+
