@@ -358,7 +358,11 @@ class ServiceRuntime:
         self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
         if plan.solver.get("solve_time_s") is not None:
             self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])
-        if plan.status == "optimal" or res.solution.status == "slack":
+        # A plan that failed its forward check is a failed solve: the last good plan stays.
+        # With none yet it is served (better than no plan at all), its status and
+        # last_failure saying so.
+        first_checked = plan.status == "check_failed" and self.plan is None
+        if plan.status == "optimal" or res.solution.status == "slack" or first_checked:
             # A plan that must break the SoC bounds (the car is already below its minimum,
             # the sun failed) is still the least bad one to follow; its status says so.
             self.plan = rec

@@ -219,12 +219,14 @@ def _finite_days(out):
 
 
 def test_closed_loop_with_a_weak_pack_ends_in_a_message_not_a_traceback(october):
-    """A 20 ohm pack (2 kW at most) planned on a clear sky under an October cloud field:
-    the truth car used to ask the pack for more than it has, eq. 6 gave NaN, and
-    ``strategist simulate`` died posting ``TelemetryRecord(soc=nan)``. Now the car runs
-    flat on the first afternoon, stops there, and the command says so (exit 3)."""
+    """An 18 ohm pack (2.2 kW at most) planned on a clear sky under an October cloud
+    field. The truth car's forward simulation asked the pack for more than it has late on
+    the first day, eq. 6 gave NaN there, the NaN reached the night's camp and through it
+    every telemetry sample, and ``strategist simulate`` died posting
+    ``TelemetryRecord(soc=nan)``. Now the car runs flat on the first afternoon, stops
+    there, and the command says so (exit 3)."""
     tmp, event, truth = october
-    r = _simulate(tmp, event, _vehicle_toml(tmp, 20.0), truth)
+    r = _simulate(tmp, event, _vehicle_toml(tmp, 18.0), truth)
     assert "Traceback" not in r.stderr, r.stderr
     assert r.returncode == 3, r.stderr
     out = json.loads(r.stdout)
