@@ -260,6 +260,12 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     spill_late = softplus(q_dep + d_soc + camp_step * lag_arr + after * drain - soc_cap, spill_width, lib)
     soc_arr = q1 + spill_arr - spill_late + camp_step * lag_arr
     soc_arr_hi = q1 + camp_step * lead_arr
+    # The minimum holds *at* a camp inside the segment, before the night's charge (the
+    # arrival already has it): take the arrival's SoC back to the camp (late view: less
+    # the night's charge the segment received, plus its spill, plus the drive after the
+    # camp). Where no camp falls inside, this is the arrival's SoC.
+    after_late = camp_step * (d("time_after_nights_late") / dt - y0[io["nights_begun_late"]])
+    soc_min_point = soc_arr + spill_late - camp_step * d("night_late") / e_pack + after_late * drain
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
     # which also leaves the NLP no free zig-zag between node speeds.
@@ -275,7 +281,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
         fd - drag_sq,  # eq. 8a
         fd + drag_sq,  # eq. 8b
         m * ap * vbar / veh.motor.peak_power_w,  # motor peak power
-        soc_arr + eps_lo1,  # eq. 13, minimum, on arrival at node k+1
+        soc_min_point + eps_lo1,  # eq. 13, minimum, on arrival at node k+1 (or at the camp before it)
         q_dep + lead_dep - eps_hi0,  # eq. 13, maximum, on leaving node k (kept by the spill)
     ]
     return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
@@ -799,6 +805,15 @@ class RaceOCP:
                 return first
             first = fallback
         second = self.solve(initial, warm=first, camp_step=1.0, max_wall_time_s=max_wall_time_s)
+        if second.status == "slack" and first.status == "optimal":
+            # Warm from the smoothed night, IPOPT can stall in a corner where the camp's
+            # minimum and the spill of the night's charge meet (October, a full pack): the
+            # same stage started cold from stage one's speeds finds the feasible plan.
+            retry = self.solve(initial, first.rollout.speed_ms, camp_step=1.0, max_wall_time_s=max_wall_time_s)
+            retry.iterations += second.iterations
+            retry.solve_time_s += second.solve_time_s
+            if retry.status == "optimal":
+                second = retry
         if second.status not in ("optimal", "slack"):
             return first
         second.stats["stages"] = [(first.return_status, first.iterations), (second.return_status, second.iterations)]

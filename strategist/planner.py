@@ -260,16 +260,12 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
         if check["max_soc_error"] > FORWARD_SOC_TOL:
             failures.append(f"SoC {check['max_soc_error']:.3f} off at km {check['max_soc_error_km']:.0f} "
                             f"(allowed {FORWARD_SOC_TOL})")
-        warnings = []
         if fwd.min_soc < veh.battery.soc_min - FORWARD_MIN_SOC_TOL:
-            # Reported, not (yet) failed: the NLP's SoC minimum holds at its nodes, and a
-            # camp inside a segment can still dip below it by up to one segment's drive.
             i = int(np.argmin(fwd.soc))
-            warnings.append(f"the simulated car goes down to SoC {fwd.min_soc:.3f} at km {fwd.distance_m[i] / 1000:.0f} "
+            failures.append(f"the simulated car goes down to SoC {fwd.min_soc:.3f} at km {fwd.distance_m[i] / 1000:.0f} "
                             f"(minimum {veh.battery.soc_min:.2f}, allowed {FORWARD_MIN_SOC_TOL} below)")
         check["passed"] = not failures
         check["failures"] = failures
-        check["warnings"] = warnings
         if failures and status == "optimal":
             # The solver's optimum is not what the car would do: never report it as optimal.
             status = "check_failed"

@@ -21,6 +21,7 @@ as functions of the race clock ``t``:
   near-step, unitless) and the time since each began (its integral, s); the difference
   over a segment says which part of it lies after a camp inside it (the pack full of
   the night's charge spills *at the camp*, before the rest of the segment's drive);
+  ``..._late``: the same with the late near-step (the SoC minimum holds *at* the camp);
 - ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
   has wind);
 - ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
@@ -278,11 +279,13 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     # Where the camp falls inside a segment: nights begun (the early near-step, unit, as
     # the SoC maximum counts them) and time since each began (its integral), the same on
     # every row.
-    x = (knots[:, None] - night_clock[None, :]) / settings.night_step_s + 1.0
-    for name, col in (("nights_begun", night_ramp(x).sum(axis=1)),
-                      ("time_after_nights", settings.night_step_s * _ramp_integral(x).sum(axis=1))):
-        outputs.append(name)
-        columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
+    # Early (as the spill counts the night) and late (as the minimum does).
+    for suffix, lead in (("", 1.0), ("_late", 0.0)):
+        x = (knots[:, None] - night_clock[None, :]) / settings.night_step_s + lead
+        for name, col in (("nights_begun", night_ramp(x).sum(axis=1)),
+                          ("time_after_nights", settings.night_step_s * _ramp_integral(x).sum(axis=1))):
+            outputs.append(name + suffix)
+            columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))

@@ -36,10 +36,9 @@ def assert_checked(plan, vehicle):
     assert fc["passed"], fc["failures"]
     assert fc["clock_error_pct"] <= 0.5
     assert fc["max_soc_error"] <= FORWARD_SOC_TOL
-    # The simulated car's lowest SoC: the NLP's minimum holds at its nodes; where a camp
-    # falls inside a segment the car can still dip below it by up to one segment's
-    # drive (issue 9, still open; the plan's forward_check.warnings says so).
-    assert fc["min_soc"] >= vehicle.battery.soc_min - 2 * FORWARD_MIN_SOC_TOL
+    # The simulated car's lowest SoC, every 100 m (the NLP's minimum holds at its nodes
+    # and at a camp inside a segment).
+    assert fc["min_soc"] >= vehicle.battery.soc_min - FORWARD_MIN_SOC_TOL
 
 
 @pytest.fixture(scope="module")
@@ -66,10 +65,9 @@ def test_full_pack_curtails_as_the_car_does(october_clear):
     assert set(plan.totals["curtailed_by_day_j"]) & set(plan.forward_check["curtailed_by_day_j"])
 
 
-@pytest.mark.parametrize("start", ["2025-08-10"])
+@pytest.mark.parametrize("start", ["2025-08-10", "2025-09-28"])
 def test_season_clear_sky_embedded_route(defaults, start):
-    """Another week of the season sweep (an early-August start). (A 28 Sep start still
-    fails its check: SoC 0.023 off at the Daly Waters stop, km 588; issue 9 stays open.)"""
+    """Two more weeks of the season sweep (August and late September starts)."""
     base, vehicle, route = defaults
     begin = pd.Timestamp(start)
     ev = base.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
