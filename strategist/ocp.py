@@ -120,6 +120,8 @@ class Setup:
     measured SoC above it, which the pack has and keeps)."""
     soc_reward: float = 0.0
     """Hours of objective per unit of SoC left at the finish (see RaceOCP.polish)."""
+    work_penalty: float = 0.0
+    """Hours of objective per pack's worth of traction, braking and drag work (polish)."""
 
 
 @dataclass(frozen=True)
@@ -185,6 +187,7 @@ def _battery(p_net, vehicle: VehicleConfig):
 # inside a segment: offsets in standard deviations and their weights.
 GRADE_NODES = (-np.sqrt(3.0), 0.0, np.sqrt(3.0))
 GRADE_WEIGHTS = (1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0)
+TRACTION_SPLIT_M_S2 = 0.005  # width of the smooth drive/regen split at the grade points
 
 
 def softplus(x, width: float, lib):
@@ -225,12 +228,23 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     rho = d("density") / dt if "density" in io else veh.body.air_density_kg_m3 + 0.0 * dt
     p_solar = d("solar") / dt
     p_motor = propulsion_power(vbar, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w
-    swing = veh.body.mass_kg * veh.body.gravity_m_s2 * vbar * grade_std
     p_batt = 0.0
+    a_net = ap + am
+    traction = lambda a: softplus(a, TRACTION_SPLIT_M_S2, lib)  # noqa: E731 (a smooth max(a, 0))
+    lossless = veh.motor.efficiency == 1.0 and veh.motor.regen_efficiency == 1.0
     for z, w in zip(GRADE_NODES, GRADE_WEIGHTS):
-        # Uphill power comes through the motor's efficiency, downhill through regen.
-        scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
-        p_batt = p_batt + w * _battery(p_motor - p_solar + z * scale * swing, veh)
+        # The hills a segment's mean slope hides: at each grade point the net force is
+        # driven through the motor while it pulls and regenerated once it brakes (a
+        # smooth split), so a small hill that only eases the motor is not charged regen's
+        # losses (with mu_e = 0.9, mu_r = 0.8 that overcharged a surveyed route by 0.07
+        # SoC over 1700 km). With mu_e = mu_r = 1 this is the plain swing m g v sigma z.
+        a_z = a_net + z * veh.body.gravity_m_s2 * grade_std
+        if lossless:  # the same, written so IPOPT sees no split at all
+            swing = veh.body.mass_kg * vbar * z * veh.body.gravity_m_s2 * grade_std
+        else:
+            swing = (propulsion_power(vbar, traction(a_z), a_z - traction(a_z), veh)
+                     - propulsion_power(vbar, traction(a_net), a_net - traction(a_net), veh))
+        p_batt = p_batt + w * _battery(p_motor - p_solar + swing, veh)
     e_pack = veh.battery.energy_j
     # The ramp's overnight energy, made the camp's own by the next-row correction
     # (tables.night_next; with the bounds' near-steps, camp_step 1).
@@ -360,7 +374,8 @@ class RaceOCP:
         self.build_time_s = time.perf_counter() - t_build
 
     # ------------------------------------------------------------------ per-solve numbers
-    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0) -> Setup:
+    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0,
+              work_penalty: float = 0.0) -> Setup:
         g, n, k0 = self.grid, self.n, initial.node
         if not 0 <= k0 < n:
             raise ValueError(f"start node {k0} outside the grid (0..{n - 1})")
@@ -380,11 +395,12 @@ class RaceOCP:
         cap = np.full(n, self.vehicle.battery.soc_max)
         # The start is what it is (a pack at or above soc_max spills nothing there).
         cap[k0] = max(cap[k0], initial.soc) + 12.0 * self.settings.spill_smoothing_soc
-        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward))
+        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward),
+                     float(work_penalty))
 
     def parameters(self, setup: Setup) -> np.ndarray:
         return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
-                               [setup.camp_step], setup.cap, [setup.soc_reward]])
+                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.work_penalty]])
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
     def _clocks(self, t_node_s, t_next_s, dur, lib):
@@ -523,7 +539,7 @@ class RaceOCP:
         self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 5 * n + n_stop + 2)
+        P = ca.MX.sym("p", 5 * n + n_stop + 3)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
         g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
@@ -532,7 +548,10 @@ class RaceOCP:
         # charge has no use (a short last day at the limits): without it the relaxed drag
         # of eq. 8 and simultaneous drive and brake burn the surplus for nothing, and the
         # plan's SoC there parts from what the car does (0.18 at the finish, Oct 2023).
-        objective = X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps) - P[5 * n + n_stop + 1] * X[self._ix["soc"][-1]]
+        ix = self._ix
+        work = ca.dot(P[:n], F_SCALE * X[ix["fd"]] + veh.body.mass_kg * (X[ix["ap"]] - X[ix["am"]])) / veh.battery.energy_j
+        objective = (X[ix["t"][-1]] + s.slack_penalty * ca.sum1(eps) - P[5 * n + n_stop + 1] * X[ix["soc"][-1]]
+                     + P[5 * n + n_stop + 2] * work)
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
         # IPOPT's derivatives from the segments' own (AD through the mapped graph and the
         # spline cost several times more per iteration): blocks scattered into place.
@@ -826,17 +845,20 @@ class RaceOCP:
         return self.polish(initial, second, max_wall_time_s=max_wall_time_s)
 
     def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
-        """Where a plan finishes with charge to spare (its SoC has no use there: a short
-        last day at the speed limits), re-solve it warm with a small reward for the SoC
-        left (``final_soc_reward_h``): the relaxed drag of eq. 8 and simultaneous drive
-        and brake would otherwise burn the surplus in the plan (not in the car), and its
-        SoC part from the forward simulation (0.18 at the finish, Oct 2023 under clouds).
-        Cheap where needed; not done where the SoC binds at the finish, where the reward
-        would only cost iterations. Counts its iterations and time into the result."""
+        """Where charge has no use (the plan finishes with some to spare, or a full pack
+        spills it), re-solve warm with a small reward for the SoC left and a small price
+        on traction, braking and drag work (both ``final_soc_reward_h`` per pack): eq. 8's
+        relaxed drag and simultaneous drive and brake would otherwise burn that charge in
+        the plan (not in the car), and the plan's SoC part from the forward simulation
+        (0.18 at the finish, Oct 2023 under clouds; 0.014 before a full pack's spill,
+        2017 route). Not done where the SoC binds throughout, where it would only cost
+        iterations. Counts its iterations and time into the result."""
         bat, reward = self.vehicle.battery, self.settings.final_soc_reward_h
-        if reward <= 0 or sol.status not in ("optimal", "slack") or sol.rollout.soc[-1] < bat.soc_min + 0.01:
+        surplus = sol.rollout.soc[-1] >= bat.soc_min + 0.01 or float(np.sum(sol.rollout.spill)) > 1e-3
+        if reward <= 0 or sol.status not in ("optimal", "slack") or not surplus:
             return sol
-        better = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=reward, max_wall_time_s=max_wall_time_s)
+        better = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=reward, work_penalty=reward,
+                            max_wall_time_s=max_wall_time_s)
         if better.status != sol.status:
             return sol
         better.iterations += sol.iterations
@@ -861,12 +883,13 @@ class RaceOCP:
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
               camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None, soc_reward: float = 0.0,
+              work_penalty: float = 0.0,
               max_iter: int | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
         speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
         constraints IPOPT may report infeasible)."""
-        setup = self.setup(initial, camp_step, soc_reward)
+        setup = self.setup(initial, camp_step, soc_reward, work_penalty)
         if warm is not None:
             x_ref = self.shift_warm_start(warm.x, initial, setup)
         else:
