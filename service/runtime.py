@@ -362,11 +362,11 @@ class ServiceRuntime:
         # With none yet it is served (better than no plan at all), its status and
         # last_failure saying so.
         first_checked = plan.status == "check_failed" and self.plan is None
-        if plan.status == "optimal" or res.solution.status == "slack" or first_checked:
+        if plan.status in ("optimal", "baseline") or res.solution.status == "slack" or first_checked:
             # A plan that must break the SoC bounds (the car is already below its minimum,
             # the sun failed) is still the least bad one to follow; its status says so.
             self.plan = rec
-            self.last_failure = None if plan.status == "optimal" else f"{plan.status}: {plan.message}"
+            self.last_failure = None if plan.status in ("optimal", "baseline") else f"{plan.status}: {plan.message}"
             self.metrics.plan_driving_h.set(plan.totals["driving_time_h"])
         else:
             self.last_failure = f"{plan.status}: {plan.message}"

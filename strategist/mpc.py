@@ -229,9 +229,34 @@ class Strategist:
                                        start_distance_m=initial.distance_m, stop_done=initial.stop_done)
             base = self._baseline(initial) if baseline else None
             plan = build_plan(p, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0)
+            if base is not None and base.result is not None and plan.status in ("optimal", "check_failed") \
+                    and base.driving_time_s < plan.totals["driving_time_h"] * 3600.0 - 1.0:
+                # Never behind what a team gets with one speed: follow the constant speed,
+                # labelled, and say why (the NLP's plan is kept in the solver block).
+                plan = self._baseline_plan(p, tables, ocp, sol, initial, base, plan, time.perf_counter() - t0)
             plan.solver["warm_start"] = used_warm
             plan.solver["sun_factor"] = factor
             return ReplanResult(plan, sol, initial, used_warm, rebuilt, factor)
+
+    def _baseline_plan(self, p, tables, ocp, sol: OCPSolution, initial: InitialState, base, nlp_plan: Plan,
+                       wall_s: float) -> Plan:
+        """The constant-speed baseline as a Plan (status ``baseline``), when the NLP's own
+        plan is slower: its nodes from the NLP's equations of that speed profile, its
+        forward check the baseline's own simulation."""
+        v = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+        rollout = ocp.rollout_speeds(v, initial)
+        as_solution = replace(sol, status="baseline", rollout=rollout, x=ocp.pack(rollout))
+        plan = build_plan(p, tables, ocp, as_solution, initial, base.result, base, wall_s)
+        why = ("NLP's plan failed its forward check" if nlp_plan.status == "check_failed"
+               else "NLP converged to a local optimum that the constant speed beats")
+        plan.status = "baseline"
+        plan.message = (f"following the best constant speed, {base.cruise_speed_ms * 3.6:.1f} km/h "
+                        f"({base.driving_time_s / 3600:.2f} h of driving): the NLP's plan took "
+                        f"{nlp_plan.totals['driving_time_h']:.2f} h ({why}"
+                        + (f": {nlp_plan.message}" if nlp_plan.message else "") + ")")
+        plan.solver["nlp_driving_time_h"] = nlp_plan.totals["driving_time_h"]
+        plan.solver["nlp_status"] = nlp_plan.status
+        return plan
 
     def _baseline(self, initial: InitialState):
         if initial.node != 0:

@@ -240,7 +240,8 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
         # SoC over 1700 km). With mu_e = mu_r = 1 this is the plain swing m g v sigma z.
         a_z = a_net + z * veh.body.gravity_m_s2 * grade_std
         if lossless:  # the same, written so IPOPT sees no split at all
-            swing = veh.body.mass_kg * vbar * z * veh.body.gravity_m_s2 * grade_std
+            scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
+            swing = z * scale * (veh.body.mass_kg * veh.body.gravity_m_s2 * vbar * grade_std)
         else:
             swing = (propulsion_power(vbar, traction(a_z), a_z - traction(a_z), veh)
                      - propulsion_power(vbar, traction(a_net), a_net - traction(a_net), veh))
@@ -845,19 +846,22 @@ class RaceOCP:
         return self.polish(initial, second, max_wall_time_s=max_wall_time_s)
 
     def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
-        """Where charge has no use (the plan finishes with some to spare, or a full pack
-        spills it), re-solve warm with a small reward for the SoC left and a small price
-        on traction, braking and drag work (both ``final_soc_reward_h`` per pack): eq. 8's
-        relaxed drag and simultaneous drive and brake would otherwise burn that charge in
-        the plan (not in the car), and the plan's SoC part from the forward simulation
-        (0.18 at the finish, Oct 2023 under clouds; 0.014 before a full pack's spill,
-        2017 route). Not done where the SoC binds throughout, where it would only cost
-        iterations. Counts its iterations and time into the result."""
+        """Where the plan finishes with charge to spare (its SoC has no use there: a short
+        last day at the speed limits), re-solve it warm with a small reward for the SoC
+        left (``final_soc_reward_h``): eq. 8's relaxed drag and simultaneous drive and
+        brake would otherwise burn the surplus in the plan (not in the car), and its SoC
+        part from the forward simulation (0.18 at the finish, Oct 2023 under clouds). Not
+        done where the SoC binds at the finish, where it would only cost iterations.
+
+        ``work_penalty`` (a price on traction, braking and drag work) does the same for
+        charge a full pack would spill anyway (0.014 SoC off before a spill on the 2017
+        route, curtailment 30 % off); it is not used yet: as a second polish it moved an
+        October plan into a worse corner. Counts its iterations and time into the result."""
         bat, reward = self.vehicle.battery, self.settings.final_soc_reward_h
-        surplus = sol.rollout.soc[-1] >= bat.soc_min + 0.01 or float(np.sum(sol.rollout.spill)) > 1e-3
+        surplus = sol.rollout.soc[-1] >= bat.soc_min + 0.01
         if reward <= 0 or sol.status not in ("optimal", "slack") or not surplus:
             return sol
-        better = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=reward, work_penalty=reward,
+        better = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=reward,
                             max_wall_time_s=max_wall_time_s)
         if better.status != sol.status:
             return sol

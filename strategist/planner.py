@@ -154,8 +154,8 @@ def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather:
 
 
 def _status_message(problem: PlanningProblem, sol: OCPSolution) -> tuple[str, str]:
-    if sol.status == "optimal":
-        return "optimal", ""
+    if sol.status in ("optimal", "baseline"):
+        return sol.status, ""
     if sol.status == "slack":
         return "infeasible", "no plan keeps the SoC bounds: " + _violations(problem, sol, problem.settings.slack_tolerance)
     if sol.status == "infeasible":

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -116,3 +117,31 @@ def test_a_failed_forward_check_is_not_optimal(defaults, monkeypatch, tmp_path, 
     assert "SoC" in saved["message"] and "km" in saved["message"]
     assert not saved["forward_check"]["passed"]
 
+
+
+def test_never_behind_the_constant_speed(defaults, monkeypatch):
+    """Where the NLP's plan is slower than the best constant speed the project finds, the
+    plan is that constant speed, labelled ``baseline`` and saying why. Forced here by an
+    NLP whose speeds are capped at 60 km/h (a real, optimal answer to a narrower problem)."""
+    from strategist.mpc import Strategist
+    from strategist.ocp import E_SCALE, RaceOCP
+
+    event, vehicle, route = defaults
+    real = RaceOCP.bounds
+
+    def capped(self, initial, x_ref=None):
+        lb, ub = real(self, initial, x_ref)
+        ub[self._ix["E"]] = np.minimum(ub[self._ix["E"]], (60 / 3.6) ** 2 / 2 / E_SCALE)
+        return lb, ub
+
+    monkeypatch.setattr(RaceOCP, "bounds", capped)
+    st = Strategist(event, vehicle, route, settings=PlannerSettings(step_km=6.0))
+    plan = st.replan(baseline=True).plan
+    base = st.baseline
+    assert plan.status == "baseline", plan.message
+    assert plan.solver["nlp_status"] in ("optimal", "check_failed")
+    assert plan.solver["nlp_driving_time_h"] > plan.totals["driving_time_h"]
+    assert plan.totals["driving_time_h"] == pytest.approx(base.driving_time_s / 3600.0, rel=5e-3)
+    assert "constant speed" in plan.message
+    speeds, limits = plan.node_array("speed_kmh"), plan.node_array("speed_limit_kmh")
+    assert speeds[1:] == pytest.approx(np.minimum(base.cruise_speed_ms * 3.6, limits[1:]), abs=1e-6)

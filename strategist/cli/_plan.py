@@ -10,9 +10,10 @@ from pathlib import Path
 from ..errors import InputError
 from ._inputs import add_input_arguments
 
-EXIT_FOR_STATUS = {"optimal": 0, "infeasible": 3, "iteration_limit": 4, "error": 4, "check_failed": 5}
+EXIT_FOR_STATUS = {"optimal": 0, "baseline": 0, "infeasible": 3, "iteration_limit": 4, "error": 4, "check_failed": 5}
 """Exit codes; 2 is bad input. ``check_failed`` (5): the solver converged, but the forward
-simulation of the plan disagrees with it (the message says where and by how much)."""
+simulation of the plan disagrees with it (the message says where and by how much).
+``baseline`` (0): the best constant speed beat the NLP's plan and is the plan (labelled)."""
 
 
 def add_parser(sub) -> None:
