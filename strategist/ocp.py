@@ -279,8 +279,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     # arrival already has it): take the arrival's SoC back to the camp (late view: less
     # the night's charge the segment received, plus its spill, plus the drive after the
     # camp). Where no camp falls inside, this is the arrival's SoC.
-    after_late = camp_step * (d("time_after_nights_late") / dt - y0[io["nights_begun_late"]])
-    soc_min_point = soc_arr + spill_late - camp_step * d("night_late") / e_pack + after_late * drain
+    soc_min_point = soc_arr + spill_late - camp_step * d("night_late") / e_pack + after * drain
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
     # which also leaves the NLP no free zig-zag between node speeds.

@@ -17,11 +17,11 @@ as functions of the race clock ``t``:
   energy it cannot store at the camp);
 - ``night_next``: the correction that makes the ramp deliver the camp's own energy where
   it changes along the road (see :func:`_next_row_difference`), J;
-- ``nights_begun`` and ``time_after_nights``: how many nights have begun (the early
-  near-step, unitless) and the time since each began (its integral, s); the difference
-  over a segment says which part of it lies after a camp inside it (the pack full of
-  the night's charge spills *at the camp*, before the rest of the segment's drive);
-  ``..._late``: the same with the late near-step (the SoC minimum holds *at* the camp);
+- ``nights_begun`` and ``time_after_nights``: how many nights have begun (a step of
+  :data:`CAMP_STEP_S` centred on each night's clock, unitless) and the time since each
+  began (its integral, s); the difference over a segment says which part of it lies
+  after a camp inside it (the pack full of the night's charge spills *at the camp*,
+  before the rest of the segment's drive; the SoC minimum holds *at* the camp);
 - ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
   has wind);
 - ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
@@ -54,6 +54,8 @@ from .weather import Weather
 __all__ = ["EnvironmentTables", "build_tables", "night_ramp"]
 
 DEGREE = 3
+CAMP_STEP_S = 60.0
+"""Width of the step that says which part of a segment lies after a camp inside it, s."""
 
 
 def night_ramp(x):
@@ -279,13 +281,13 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     # Where the camp falls inside a segment: nights begun (the early near-step, unit, as
     # the SoC maximum counts them) and time since each began (its integral), the same on
     # every row.
-    # Early (as the spill counts the night) and late (as the minimum does).
-    for suffix, lead in (("", 1.0), ("_late", 0.0)):
-        x = (knots[:, None] - night_clock[None, :]) / settings.night_step_s + lead
-        for name, col in (("nights_begun", night_ramp(x).sum(axis=1)),
-                          ("time_after_nights", settings.night_step_s * _ramp_integral(x).sum(axis=1))):
-            outputs.append(name + suffix)
-            columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
+    # A narrow step centred on the night's clock: the near-steps, two minutes wide and
+    # ending or starting there, put a camp a minute off, a large share of a 3 km segment.
+    x = (knots[:, None] - night_clock[None, :]) / CAMP_STEP_S + 0.5
+    for name, col in (("nights_begun", night_ramp(x).sum(axis=1)),
+                      ("time_after_nights", CAMP_STEP_S * _ramp_integral(x).sum(axis=1))):
+        outputs.append(name)
+        columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))
