@@ -1,11 +1,13 @@
 """Cold-solve benchmark of the race NLP: prints one JSON object.
 
-For each grid step (3 km and 1 km by default): build the tables and the NLP once, then
-solve it cold (from the constant-speed-baseline guess, no warm start) ``--repeats``
-times. Reports the median and spread of the NLP solve alone (IPOPT, both stages) and of
-the iterations, and the one-off times (tables, baseline search, NLP build).
+For each grid step (3 km and 1 km by default) on the default clear sky, and at 3 km for
+each weather case (``--cases``: August 2025 and October 2023, clear sky and a seeded
+half-hourly cloud field measured as a Solcast forecast): build the tables and the NLP
+once, then solve it cold (from the constant-speed-baseline guess, no warm start)
+``--repeats`` times. Reports the median and spread of the NLP solve alone (IPOPT, all
+stages) and of the iterations, and the one-off times (tables, baseline search, NLP build).
 
-    python benchmarks/plan_bench.py [--steps 3 1] [--repeats 5]
+    python benchmarks/plan_bench.py [--steps 3 1] [--cases aug-clear aug-cloud oct-clear oct-cloud] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -24,16 +26,39 @@ import numpy as np
 warnings.filterwarnings("ignore", category=RuntimeWarning)
 
 
-def bench_step(step_km: float, repeats: int) -> dict:
-    from strategist.config import PlannerSettings, load_event, load_vehicle
+def _weather(case: str, event, route):
+    """The planning weather of a case: clear sky, or a seeded cloud field as a Solcast file."""
+    if case.endswith("clear"):
+        return None
+    import tempfile
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from forecast_fixtures import cloud_field_truth, event_window, route_sites, solcast_multisite, write_json
+    from strategist.forecast import read_forecast
+
+    first, last = str(event.start.date()), str(event.last_day)
+    truth = cloud_field_truth(1, first, 8)
+    start, end = event_window(first, last)
+    with tempfile.TemporaryDirectory() as d:
+        return read_forecast(write_json(Path(d) / "clouds.json", solcast_multisite(truth, route_sites(route, 150.0),
+                                                                                     start, end)))
+
+
+def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
+    from strategist.config import PlannerSettings, default_config, load_event, load_vehicle
     from strategist.ocp import InitialState, RaceOCP
     from strategist.planner import prepare
     from strategist.route import load_route
     from strategist.simulate import constant_speed_baseline
     from strategist.tables import build_tables
 
-    event, vehicle, route = load_event(), load_vehicle(), load_route()
-    problem = prepare(event, vehicle, route, settings=PlannerSettings(step_km=step_km))
+    events = {"default": None, "aug": "bwsc-2025.toml", "oct": "bwsc-2023.toml"}
+    name = events[case.split("-")[0]]
+    event = load_event(None if name is None else default_config("event").parent / name)
+    vehicle, route = load_vehicle(), load_route()
+    weather = _weather(case, event, route) if case != "default" else None
+    problem = prepare(event, vehicle, route, weather, settings=PlannerSettings(step_km=step_km))
     t0 = time.perf_counter()
     tables = build_tables(problem.grid, problem.calendar, problem.weather, vehicle, problem.settings)
     t_tables = time.perf_counter() - t0
@@ -50,11 +75,12 @@ def bench_step(step_km: float, repeats: int) -> dict:
     solve_s, iters, driving = [], [], []
     for _ in range(repeats):
         sol = ocp.solve_race(init, guess)
-        assert sol.status == "optimal", sol.return_status
+        assert sol.status == "optimal", (case, sol.return_status)
         solve_s.append(sol.solve_time_s)
         iters.append(sol.iterations)
         driving.append((sol.rollout.clock_s[-1] - sum(problem.grid.stop_duration_s)) / 3600.0)
     return {
+        "case": case,
         "step_km": step_km,
         "segments": problem.grid.n_segments,
         "variables": ocp.n_x,
@@ -74,13 +100,15 @@ def bench_step(step_km: float, repeats: int) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=float, nargs="+", default=[3.0, 1.0])
+    ap.add_argument("--cases", nargs="*", default=["aug-clear", "aug-cloud", "oct-clear", "oct-cloud"])
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     out = {
         "benchmark": "plan_bench",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
         "goals_s": {"3.0": 3.0, "1.0": 15.0},
-        "results": [bench_step(s, args.repeats) for s in args.steps],
+        "results": [bench_step(s, args.repeats) for s in args.steps]
+        + [bench_step(3.0, args.repeats, c) for c in args.cases],
     }
     json.dump(out, sys.stdout, indent=1)
     print()

@@ -264,7 +264,8 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     # ... and on arrival, where a camp inside the segment filled it: the pack spills at the
     # camp, so the drive after the camp (share ``after`` of the segment) comes out of a
     # full pack, not out of the surplus (the cap is checked as if at the camp).
-    after = camp_step * (d("time_after_nights") / dt - y0[io["nights_begun"]])
+    after_share = d("time_after_nights") / dt - y0[io["nights_begun"]]
+    after = camp_step * after_share
     drain = p_batt * dt / e_pack
     lead_arr = (y1[io["night_early"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
     spill_arr = softplus(q_dep + d_soc + camp_step * lead_arr + after * drain - soc_cap, spill_width, lib)
@@ -279,7 +280,12 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     # arrival already has it): take the arrival's SoC back to the camp (late view: less
     # the night's charge the segment received, plus its spill, plus the drive after the
     # camp). Where no camp falls inside, this is the arrival's SoC.
-    soc_min_point = soc_arr + spill_late - camp_step * d("night_late") / e_pack + after * drain
+    # With the night smoothed (stage one) the same, the ramp's share counted only where no
+    # camp falls inside (its charge comes after the camp).
+    in_camp = y1[io["nights_begun"]] - y0[io["nights_begun"]]
+    smoothed = q_dep - (1.0 - after_share) * drain + (1.0 - in_camp) * d_night / e_pack
+    soc_min_point = (camp_step * (soc_arr + spill_late - d("night_late") / e_pack + after_share * drain)
+                     + (1.0 - camp_step) * smoothed)
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
     # which also leaves the NLP no free zig-zag between node speeds.
