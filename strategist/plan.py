@@ -49,7 +49,7 @@ class CampPlan:
     soc: float
     """State of charge on arrival at the camp (17:00)."""
     soc_morning: float
-    """... and at 08:00 after the overnight charge."""
+    """... and at 08:00 after the overnight charge (what a full pack cannot take is spilled)."""
     energy_kwh: float
 
 

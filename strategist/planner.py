@@ -325,14 +325,16 @@ def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> l
         else:
             frac = (T - dep) / (t[k + 1] - dep)
             s_camp = g.node_m[k] + frac * (g.node_m[k + 1] - g.node_m[k])
-            # Linear in time over the segment, leaving out the night's own ramped charge.
-            driving_change = r.soc_state[k + 1] - r.soc_departure[k] - r.night_energy_j[k] / problem.vehicle.battery.energy_j
-            soc_eve = r.soc_departure[k] + frac * driving_change
+            # The SoC the car leaves node k with, less the segment's drive before the camp.
+            drain = r.battery_power_w[k] * (t[k + 1] - dep) / problem.vehicle.battery.energy_j
+            soc_eve = r.soc_departure[k] - frac * drain
             e = tables.night_energy_j[k, j]
         lat, lon = problem.route.position_at(s_camp)
         out.append(CampPlan(day=night.day + 1, date=night.start.date().isoformat(), km=float(s_camp / 1000.0),
                             lat=float(lat), lon=float(lon), soc=float(soc_eve),
-                            soc_morning=float(soc_eve + e / problem.vehicle.battery.energy_j), energy_kwh=float(e) / 3.6e6))
+                            soc_morning=float(min(soc_eve + e / problem.vehicle.battery.energy_j,
+                                                  max(problem.vehicle.battery.soc_max, soc_eve))),
+                            energy_kwh=float(e) / 3.6e6))
     return out
 
 
