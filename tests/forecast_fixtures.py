@@ -83,6 +83,22 @@ class SyntheticWeather:
                                (len(times),)).astype(float)
 
 
+class DarkWeather:
+    """No sun, no wind: every joule comes from the pack."""
+
+    name = "dark"
+
+    def irradiance(self, latitude, longitude, times, solar_position):
+        z = np.zeros(len(times))
+        return {"ghi": z, "dni": z, "dhi": z}
+
+    def wind(self, latitude, longitude, times):
+        return None
+
+    def air_temperature(self, latitude, longitude, times):
+        return None
+
+
 # ----------------------------------------------------------------------------- truths
 def _bump(x, centre, width):
     return np.exp(-0.5 * ((x - centre) / width) ** 2)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from forecast_fixtures import DarkWeather
 from strategist.config import load_event, load_vehicle
 from strategist.racetime import RaceCalendar
 from strategist.route import build_grid, route_from_points
@@ -24,20 +25,6 @@ CLI = [sys.executable, "-m", "strategist.cli"]
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-class DarkWeather:
-    """No sun, no wind: every joule comes from the pack."""
-
-    name = "dark"
-
-    def irradiance(self, latitude, longitude, times, solar_position):
-        z = np.zeros(len(times))
-        return {"ghi": z, "dni": z, "dhi": z}
-
-    def wind(self, latitude, longitude, times):
-        return None
-
-    def air_temperature(self, latitude, longitude, times):
-        return None
 
 
 def weak_pack(r_dis: float):

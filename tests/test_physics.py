@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from forecast_fixtures import DarkWeather
 from strategist.config import PlannerSettings, load_event, load_vehicle
 from strategist.ocp import InitialState, RaceOCP
 from strategist.racetime import RaceCalendar
@@ -21,20 +22,6 @@ def car():
     return load_vehicle()
 
 
-class DarkWeather:
-    """No sun at all: every joule comes from the pack."""
-
-    name = "dark"
-
-    def irradiance(self, latitude, longitude, times, solar_position):
-        z = np.zeros(len(times))
-        return {"ghi": z, "dni": z, "dhi": z}
-
-    def wind(self, latitude, longitude, times):
-        return None
-
-    def air_temperature(self, latitude, longitude, times):
-        return None
 
 
 # ---------------------------------------------------------------------------- drag
