@@ -122,6 +122,9 @@ class Setup:
     """Hours of objective per unit of SoC left at the finish (see RaceOCP.polish)."""
     work_penalty: float = 0.0
     """Hours of objective per pack's worth of traction, braking and drag work (polish)."""
+    camp_min: float = 0.0
+    """1: with the night smoothed (camp_step 0), hold the minimum at a camp inside a
+    segment too (the middle stage of :meth:`RaceOCP.solve_race`)."""
 
 
 @dataclass(frozen=True)
@@ -200,7 +203,8 @@ def softplus(x, width: float, lib):
 
 
 def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, xk1, h, slope, grade_std, dur, jump,
-                      y0, y1, camp_step, cap, spill_width: float, lib, soc_cap: float | None = None):
+                      y0, y1, camp_step, cap, spill_width: float, lib, soc_cap: float | None = None,
+                      camp_min=0.0):
     """The equations of one segment (SX scalars) or of all segments (NumPy arrays).
 
     ``xk``, ``xk1``: node states (t, E, soc, eps_lo, eps_hi) at both ends (scaled);
@@ -280,12 +284,15 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     # arrival already has it): take the arrival's SoC back to the camp (late view: less
     # the night's charge the segment received, plus its spill, plus the drive after the
     # camp). Where no camp falls inside, this is the arrival's SoC.
-    # With the night smoothed (stage one) the same, the ramp's share counted only where no
-    # camp falls inside (its charge comes after the camp).
+    # With the night smoothed (stage one) the arrival's, or (``camp_min``, the middle
+    # stage) at the camp too, the ramp's share counted only where no camp falls inside:
+    # held at the camp from the start, IPOPT wandered on plans that cannot keep the
+    # minimum (1000 iterations instead of an infeasibility); not held before stage two,
+    # it stalled there with slack (October, a full pack).
     in_camp = y1[io["nights_begun"]] - y0[io["nights_begun"]]
     smoothed = q_dep - (1.0 - after_share) * drain + (1.0 - in_camp) * d_night / e_pack
     soc_min_point = (camp_step * (soc_arr + spill_late - d("night_late") / e_pack + after_share * drain)
-                     + (1.0 - camp_step) * smoothed)
+                     + (1.0 - camp_step) * ((1.0 - camp_min) * (soc_arr + spill_late) + camp_min * smoothed))
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
     # which also leaves the NLP no free zig-zag between node speeds.
@@ -380,7 +387,7 @@ class RaceOCP:
         self.build_time_s = time.perf_counter() - t_build
 
     # ------------------------------------------------------------------ per-solve numbers
-    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0,
+    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0, camp_min: float = 0.0,
               work_penalty: float = 0.0) -> Setup:
         g, n, k0 = self.grid, self.n, initial.node
         if not 0 <= k0 < n:
@@ -402,11 +409,11 @@ class RaceOCP:
         # The start is what it is (a pack at or above soc_max spills nothing there).
         cap[k0] = max(cap[k0], initial.soc) + 12.0 * self.settings.spill_smoothing_soc
         return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward),
-                     float(work_penalty))
+                     float(work_penalty), float(camp_min))
 
     def parameters(self, setup: Setup) -> np.ndarray:
         return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
-                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.work_penalty]])
+                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.work_penalty, setup.camp_min]])
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
     def _clocks(self, t_node_s, t_next_s, dur, lib):
@@ -456,18 +463,18 @@ class RaceOCP:
         veh, tab = self.vehicle, self.tables
         m = len(tab.outputs)
         z = ca.SX.sym("z", 2 * NX + NU)
-        q = ca.SX.sym("q", 8)
+        q = ca.SX.sym("q", 9)
         c = ca.SX.sym("c", 4)
         table = [ca.SX.sym(f"table_d{i}", m, 4) for i in range(3)]
         xk, uk, xk1 = z[:NX], z[NX:NX + NU], z[NX + NU:]
-        h, slope, grade_std, dur, start, stop_on, camp, cap = ca.vertsplit(q)
+        h, slope, grade_std, dur, start, stop_on, camp, cap, camp_min = ca.vertsplit(q)
         y = []
         for j, clock in enumerate(self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)):
             d = clock - c[j]
             y.append(table[0][:, j] + d * (table[1][:, j] + 0.5 * d * table[2][:, j]))
         jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca)
         res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, h, slope, grade_std, dur, jump, y[0], y[1], camp,
-                                     cap, self.settings.spill_smoothing_soc, ca)
+                                     cap, self.settings.spill_smoothing_soc, ca, camp_min=camp_min)
         out = ca.vertcat(*res, aux["soc_arr_hi"] - xk1[4])
         lam = ca.SX.sym("lam", out.numel())
         args = [z, q, c, *table]
@@ -491,7 +498,9 @@ class RaceOCP:
         stop_on = ca.mtimes(P[4 * n:4 * n + n_stop].T, ca.DM(self._stop_select()))
         camp = ca.repmat(P[4 * n + n_stop], 1, n)
         cap = P[4 * n + n_stop + 1:5 * n + n_stop + 1].T
-        Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp, cap)
+        camp_min = ca.repmat(P[5 * n + n_stop + 3], 1, n)
+        Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp, cap,
+                       camp_min)
         t = T_SCALE * X[self._ix["t"].tolist()].T
         C = ca.vertcat(*self._clocks(t[:, :n], t[:, 1:], dur, ca))
         # Table points: every segment's row at departure and arrival, each stop's row at
@@ -545,7 +554,7 @@ class RaceOCP:
         self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 5 * n + n_stop + 3)
+        P = ca.MX.sym("p", 5 * n + n_stop + 4)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
         g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
@@ -685,7 +694,7 @@ class RaceOCP:
         stored = stored[k_idx]
         res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
                                      self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
-                                     self.settings.spill_smoothing_soc, np)
+                                     self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min)
         return np.array(res), aux, stored
 
     def rollout_speeds(self, speed_ms, initial: InitialState) -> Rollout:
@@ -829,6 +838,14 @@ class RaceOCP:
             if fallback.status not in ("optimal", "slack"):
                 return first
             first = fallback
+        if first.status == "optimal":
+            # The middle stage: the minimum held at the camps too, the night still smooth.
+            middle = self.solve(initial, warm=first, camp_step=0.0, hard_soc=True, camp_min=1.0,
+                                max_wall_time_s=max_wall_time_s)
+            if middle.status == "optimal":
+                middle.iterations += first.iterations
+                middle.solve_time_s += first.solve_time_s
+                first = middle
         second = self.solve(initial, warm=first, camp_step=1.0, max_wall_time_s=max_wall_time_s)
         if second.status == "slack" and first.status == "optimal":
             # Warm from the smoothed night, IPOPT can stall in a corner where the camp's
@@ -892,13 +909,13 @@ class RaceOCP:
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
               camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None, soc_reward: float = 0.0,
-              work_penalty: float = 0.0,
+              work_penalty: float = 0.0, camp_min: float = 0.0,
               max_iter: int | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
         speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
         constraints IPOPT may report infeasible)."""
-        setup = self.setup(initial, camp_step, soc_reward, work_penalty)
+        setup = self.setup(initial, camp_step, soc_reward=soc_reward, camp_min=camp_min, work_penalty=work_penalty)
         if warm is not None:
             x_ref = self.shift_warm_start(warm.x, initial, setup)
         else:
