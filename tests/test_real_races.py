@@ -145,3 +145,29 @@ def test_never_behind_the_constant_speed(defaults, monkeypatch):
     assert "constant speed" in plan.message
     speeds, limits = plan.node_array("speed_kmh"), plan.node_array("speed_limit_kmh")
     assert speeds[1:] == pytest.approx(np.minimum(base.cruise_speed_ms * 3.6, limits[1:]), abs=1e-6)
+
+
+def test_a_measured_car_on_the_surveyed_route(route_2017_path, stops_2017_path, tmp_path):
+    """A car unlike the seed's (5.2 kWh at 400 V and 8 ohm, floor 0.05, motor 0.9 / regen
+    0.8, 20 W standing load, 3.5 kW motor) on the 2017 survey: it used to end in
+    Invalid_Number_Detected, then a failed check (the hills' regen losses charged where
+    the motor only eased off). Now a checked plan, not behind the constant speed."""
+    from strategist.cli import main
+
+    text = default_config("vehicle").read_text()
+    for old, new in (("energy_j = 1.08e7", "energy_j = 1.872e7"), ("resistance_discharge_ohm = 3.04", "resistance_discharge_ohm = 8.0"),
+                     ("resistance_charge_ohm = 7.36", "resistance_charge_ohm = 8.0"), ("soc_min = 0.15", "soc_min = 0.05"),
+                     ("regen_efficiency = 1.0", "regen_efficiency = 0.8"), ("efficiency = 1.0 ", "efficiency = 0.9 "),
+                     ("peak_power_w = 5000.0", "peak_power_w = 3500.0"), ("auxiliary_power_w = 0.0", "auxiliary_power_w = 20.0")):
+        assert old in text, old
+        text = text.replace(old, new)
+    car = tmp_path / "car.toml"
+    car.write_text(text)
+    out = tmp_path / "plan.json"
+    code = main(["plan", "--quiet", "--vehicle", str(car), "--route", str(route_2017_path), "--stops", str(stops_2017_path),
+                 "--event", str(EVENTS / "bwsc-2017.toml"), "--out", str(out)])
+    plan = json.loads(out.read_text())
+    assert code == 0, plan["message"]
+    assert plan["status"] in ("optimal", "baseline")
+    assert plan["forward_check"]["passed"], plan["forward_check"]["failures"]
+    assert plan["totals"]["driving_time_h"] <= plan["baseline"]["driving_time_h"] + 1e-6
