@@ -838,7 +838,7 @@ class RaceOCP:
             if fallback.status not in ("optimal", "slack"):
                 return first
             first = fallback
-        if first.status == "optimal":
+        if first.status == "optimal" and self._camp_dips(first.x, initial):
             # The middle stage: the minimum held at the camps too, the night still smooth.
             middle = self.solve(initial, warm=first, camp_step=0.0, hard_soc=True, camp_min=1.0,
                                 max_wall_time_s=max_wall_time_s)
@@ -866,6 +866,14 @@ class RaceOCP:
             second.iterations += coarse.iterations
             second.solve_time_s += coarse.solve_time_s
         return self.polish(initial, second, max_wall_time_s=max_wall_time_s)
+
+    def _camp_dips(self, x: np.ndarray, initial: InitialState) -> bool:
+        """Whether a point (stage one's) goes below the SoC minimum at a camp inside a
+        segment, with the night smoothed: only then is the middle stage worth solving."""
+        setup = self.setup(initial, camp_step=0.0, camp_min=1.0)
+        res, _, _ = self.evaluate(x, setup)
+        eps = x[self._ix["eps_lo"]][1:]
+        return bool(np.any(res[6][setup.k0:] + eps[setup.k0:] < self.vehicle.battery.soc_min - 1e-6))
 
     def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
         """Where the plan finishes with charge to spare (its SoC has no use there: a short
