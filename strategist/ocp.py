@@ -149,7 +149,7 @@ class Rollout:
     night_energy_j: np.ndarray
     """Overnight energy the ramp releases in each segment, J."""
     stop_energy_j: np.ndarray
-    """Energy stored at each control stop, J."""
+    """Energy the sun stores at each control stop (the night ramp's share left out), J."""
     wind_along_ms: np.ndarray
     air_density: np.ndarray
     spill: np.ndarray
@@ -691,7 +691,10 @@ class RaceOCP:
         z1[:, k_idx] = self._spline_np(stop_rows + stop_dep[k_idx]).T
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
         jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np)
-        stored = stored[k_idx]
+        # Reported: the sun's charge at the stop (the night ramp's share running through a
+        # morning stop is the camp's, reported there).
+        i_night = self.tables.output_index("night")
+        stored = (stored - (z1[i_night] - z0[i_night]))[k_idx]
         res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
                                      self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
                                      self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min)
