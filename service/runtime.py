@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from strategist.config import EventConfig, PlannerSettings, VehicleConfig, load_event, load_vehicle
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config, load_event, load_vehicle
 from strategist.errors import StrategistError
 from strategist.estimator import RaceEstimator
 from strategist.mpc import Strategist
@@ -90,7 +90,7 @@ class RaceInputs:
 
             # A stops file's last place may be the timed finish (as for `strategist plan`).
             event = event_with_places(event, route, read_places(settings.stops), str(settings.stops))
-        elif settings.route and all(s.lat is not None and s.lon is not None for s in event.control_stops):
+        elif not is_default_config("route", settings.route):
             from strategist.matching import event_on_route
 
             # The event's km belong to the embedded route; on a team's survey its stops go

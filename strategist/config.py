@@ -352,6 +352,16 @@ def default_config(kind: Literal["vehicle", "event", "route", "evpcm_vehicle"]) 
     raise InputError(f"embedded default {kind} config {rel} not found in {', '.join(map(str, _CONFIG_DIRS))}")
 
 
+def is_default_config(kind: Literal["vehicle", "event", "route", "evpcm_vehicle"], path) -> bool:
+    """Whether ``path`` (None: not given) names the embedded default config of a kind."""
+    if path is None:
+        return True
+    try:
+        return Path(path).resolve() == default_config(kind).resolve()
+    except (OSError, InputError):
+        return False
+
+
 def format_validation_error(exc: ValidationError) -> list[tuple[str, str]]:
     """(dotted field path, reason) for every problem pydantic found."""
     out = []

@@ -120,8 +120,6 @@ class Setup:
     measured SoC above it, which the pack has and keeps)."""
     soc_reward: float = 0.0
     """Hours of objective per unit of SoC left at the finish (see RaceOCP.polish)."""
-    work_penalty: float = 0.0
-    """Hours of objective per pack's worth of traction, braking and drag work (polish)."""
     camp_min: float = 0.0
     """1: with the night smoothed (camp_step 0), hold the minimum at a camp inside a
     segment too (the middle stage of :meth:`RaceOCP.solve_race`)."""
@@ -203,8 +201,7 @@ def softplus(x, width: float, lib):
 
 
 def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, xk1, h, slope, grade_std, dur, jump,
-                      y0, y1, camp_step, cap, spill_width: float, lib, soc_cap: float | None = None,
-                      camp_min=0.0):
+                      y0, y1, camp_step, cap, spill_width: float, lib, camp_min=0.0):
     """The equations of one segment (SX scalars) or of all segments (NumPy arrays).
 
     ``xk``, ``xk1``: node states (t, E, soc, eps_lo, eps_hi) at both ends (scaled);
@@ -213,11 +210,12 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     power, so it is charged at three powers, not at the mean); ``dur``: stop time at node k, s; ``jump``:
     SoC added at node k (stop charge, standing start); ``y0``, ``y1``: table outputs at the
     segment's departure and arrival clocks; ``cap``: the SoC above which a full pack
-    spills on leaving node k; ``spill_width``: the spill's smoothing, SoC. Returns residuals (N_SEG_G, bounds in
+    spills on leaving node k (on arrival: soc_max); ``spill_width``: the spill's smoothing,
+    SoC; ``camp_min``: with the night smoothed (``camp_step`` 0), 1 holds the minimum at a
+    camp inside the segment too. Returns residuals (N_SEG_G, bounds in
     :data:`SEGMENT_BOUNDS`) and the physical quantities.
     """
     veh = vehicle
-    soc_cap = veh.battery.soc_max if soc_cap is None else soc_cap
     sqrt = ca.sqrt if lib is ca else np.sqrt
     io = {name: i for i, name in enumerate(outputs)}
     t0, e0, q0, _, eps_hi0 = (xk[i] for i in range(NX))
@@ -272,23 +270,22 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     after = camp_step * after_share
     drain = p_batt * dt / e_pack
     lead_arr = (y1[io["night_early"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
-    spill_arr = softplus(q_dep + d_soc + camp_step * lead_arr + after * drain - soc_cap, spill_width, lib)
+    spill_arr = softplus(q_dep + d_soc + camp_step * lead_arr + after * drain - veh.battery.soc_max, spill_width, lib)
     spill = spill_dep + spill_arr
     # The minimum counts the night late: a node just after the camp has only part of it,
     # so it sees the part of the spill that part makes (else the early-counted spill
     # would leave it short of charge it has).
-    spill_late = softplus(q_dep + d_soc + camp_step * lag_arr + after * drain - soc_cap, spill_width, lib)
+    spill_late = softplus(q_dep + d_soc + camp_step * lag_arr + after * drain - veh.battery.soc_max, spill_width, lib)
     soc_arr = q1 + spill_arr - spill_late + camp_step * lag_arr
     soc_arr_hi = q1 + camp_step * lead_arr
     # The minimum holds *at* a camp inside the segment, before the night's charge (the
-    # arrival already has it): take the arrival's SoC back to the camp (late view: less
+    # arrival already has it): the arrival's SoC taken back to the camp (late view: less
     # the night's charge the segment received, plus its spill, plus the drive after the
-    # camp). Where no camp falls inside, this is the arrival's SoC.
-    # With the night smoothed (stage one) the arrival's, or (``camp_min``, the middle
-    # stage) at the camp too, the ramp's share counted only where no camp falls inside:
-    # held at the camp from the start, IPOPT wandered on plans that cannot keep the
-    # minimum (1000 iterations instead of an infeasibility); not held before stage two,
-    # it stalled there with slack (October, a full pack).
+    # camp); where no camp falls inside, the arrival's SoC. With the night smoothed
+    # (stage one) the arrival's, or (``camp_min``, the middle stage) at the camp too, the
+    # ramp's share counted only where no camp falls inside: held at the camp from the
+    # start, IPOPT wandered on plans that cannot keep the minimum (1000 iterations instead
+    # of an infeasibility); not held before stage two, it stalled there with slack.
     in_camp = y1[io["nights_begun"]] - y0[io["nights_begun"]]
     smoothed = q_dep - (1.0 - after_share) * drain + (1.0 - in_camp) * d_night / e_pack
     soc_min_point = (camp_step * (soc_arr + spill_late - d("night_late") / e_pack + after_share * drain)
@@ -387,8 +384,8 @@ class RaceOCP:
         self.build_time_s = time.perf_counter() - t_build
 
     # ------------------------------------------------------------------ per-solve numbers
-    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0, camp_min: float = 0.0,
-              work_penalty: float = 0.0) -> Setup:
+    def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0,
+              camp_min: float = 0.0) -> Setup:
         g, n, k0 = self.grid, self.n, initial.node
         if not 0 <= k0 < n:
             raise ValueError(f"start node {k0} outside the grid (0..{n - 1})")
@@ -409,11 +406,11 @@ class RaceOCP:
         # The start is what it is (a pack at or above soc_max spills nothing there).
         cap[k0] = max(cap[k0], initial.soc) + 12.0 * self.settings.spill_smoothing_soc
         return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward),
-                     float(work_penalty), float(camp_min))
+                     float(camp_min))
 
     def parameters(self, setup: Setup) -> np.ndarray:
         return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
-                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.work_penalty, setup.camp_min]])
+                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.camp_min]])
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
     def _clocks(self, t_node_s, t_next_s, dur, lib):
@@ -498,7 +495,7 @@ class RaceOCP:
         stop_on = ca.mtimes(P[4 * n:4 * n + n_stop].T, ca.DM(self._stop_select()))
         camp = ca.repmat(P[4 * n + n_stop], 1, n)
         cap = P[4 * n + n_stop + 1:5 * n + n_stop + 1].T
-        camp_min = ca.repmat(P[5 * n + n_stop + 3], 1, n)
+        camp_min = ca.repmat(P[5 * n + n_stop + 2], 1, n)
         Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp, cap,
                        camp_min)
         t = T_SCALE * X[self._ix["t"].tolist()].T
@@ -554,7 +551,7 @@ class RaceOCP:
         self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 5 * n + n_stop + 4)
+        P = ca.MX.sym("p", 5 * n + n_stop + 3)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
         g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
@@ -563,10 +560,8 @@ class RaceOCP:
         # charge has no use (a short last day at the limits): without it the relaxed drag
         # of eq. 8 and simultaneous drive and brake burn the surplus for nothing, and the
         # plan's SoC there parts from what the car does (0.18 at the finish, Oct 2023).
-        ix = self._ix
-        work = ca.dot(P[:n], F_SCALE * X[ix["fd"]] + veh.body.mass_kg * (X[ix["ap"]] - X[ix["am"]])) / veh.battery.energy_j
-        objective = (X[ix["t"][-1]] + s.slack_penalty * ca.sum1(eps) - P[5 * n + n_stop + 1] * X[ix["soc"][-1]]
-                     + P[5 * n + n_stop + 2] * work)
+        objective = (X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
+                     - P[5 * n + n_stop + 1] * X[self._ix["soc"][-1]])
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
         # IPOPT's derivatives from the segments' own (AD through the mapped graph and the
         # spline cost several times more per iteration): blocks scattered into place.
@@ -885,11 +880,12 @@ class RaceOCP:
         brake would otherwise burn the surplus in the plan (not in the car), and its SoC
         part from the forward simulation (0.18 at the finish, Oct 2023 under clouds). Not
         done where the SoC binds at the finish, where it would only cost iterations.
+        Counts its iterations and time into the result.
 
-        ``work_penalty`` (a price on traction, braking and drag work) does the same for
-        charge a full pack would spill anyway (0.014 SoC off before a spill on the 2017
-        route, curtailment 30 % off); it is not used yet: as a second polish it moved an
-        October plan into a worse corner. Counts its iterations and time into the result."""
+        (Charge a full pack will spill anyway has no use either, and the relaxed drag
+        burns it the same way: 0.014 SoC off before a spill on the 2017 route. A price on
+        traction and drag work in this polish removed it, but moved an October plan into
+        a worse optimum, so it was taken out.)"""
         bat, reward = self.vehicle.battery, self.settings.final_soc_reward_h
         surplus = sol.rollout.soc[-1] >= bat.soc_min + 0.01
         if reward <= 0 or sol.status not in ("optimal", "slack") or not surplus:
@@ -920,13 +916,13 @@ class RaceOCP:
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
               camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None, soc_reward: float = 0.0,
-              work_penalty: float = 0.0, camp_min: float = 0.0,
+              camp_min: float = 0.0,
               max_iter: int | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
         speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
         constraints IPOPT may report infeasible)."""
-        setup = self.setup(initial, camp_step, soc_reward=soc_reward, camp_min=camp_min, work_penalty=work_penalty)
+        setup = self.setup(initial, camp_step, soc_reward=soc_reward, camp_min=camp_min)
         if warm is not None:
             x_ref = self.shift_warm_start(warm.x, initial, setup)
         else:

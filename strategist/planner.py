@@ -251,7 +251,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             "max_soc_error": float(soc_err[worst]), "max_soc_error_km": float(km[sl][worst]),
             "min_soc": fwd.min_soc, "final_soc": float(fwd.soc[-1]), "curtailed_j": fwd.curtailed_j,
         }
-        check["curtailed_by_day_j"] = _curtailed_by_day(problem, fwd)
+        check["curtailed_by_day_j"] = _energy_by_date(problem, fwd.curtailed_clock_s, fwd.curtailed_event_j)
         check["curtailed_error_pct"] = (100.0 * abs(totals["energy_curtailed_j"] - fwd.curtailed_j) / fwd.curtailed_j
                                         if fwd.curtailed_j > 1e4 else None)
         failures = []
@@ -284,27 +284,23 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
                 forward_check=check, baseline=bl)
 
 
+def _energy_by_date(problem: PlanningProblem, clock_s, energy_j, floor_j: float = 0.0) -> dict[str, float]:
+    """Energies summed per local date of their race clocks (a night's to the morning
+    after), J; entries of ``floor_j`` or less left out."""
+    out: dict[str, float] = {}
+    clock_s, energy_j = np.asarray(clock_s, dtype=float), np.asarray(energy_j, dtype=float)
+    if len(clock_s):
+        for w, v in zip(problem.calendar.wall_time(clock_s), energy_j):
+            if v > floor_j:
+                out[w.date().isoformat()] = out.get(w.date().isoformat(), 0.0) + float(v)
+    return out
+
+
 def _spill_by_day(problem: PlanningProblem, r, k0: int) -> dict[str, float]:
     """The plan's curtailed (spilled) energy per local date, J: what a full pack could not
-    take (overnight and stop charge, the array's surplus), credited to the date of the
-    node the car leaves when it spills (a night's spill to the morning after)."""
-    e = r.spill[k0:] * problem.vehicle.battery.energy_j
-    dates = [w.date().isoformat() for w in problem.calendar.wall_time(r.clock_s[k0:-1])]
-    out: dict[str, float] = {}
-    for d, v in zip(dates, e):
-        if v > 1.0:
-            out[d] = out.get(d, 0.0) + float(v)
-    return out
-
-
-def _curtailed_by_day(problem: PlanningProblem, fwd) -> dict[str, float]:
-    """The forward simulation's curtailment per local date (camps to the morning after), J."""
-    out: dict[str, float] = {}
-    clocks, energy = fwd.curtailed_clock_s, fwd.curtailed_event_j
-    if len(clocks):
-        for w, v in zip(problem.calendar.wall_time(np.asarray(clocks)), energy):
-            out[w.date().isoformat()] = out.get(w.date().isoformat(), 0.0) + float(v)
-    return out
+    take (overnight and stop charge, the array's surplus), at the clock of the node the
+    car leaves when it spills; the softplus's sub-joule trickle left out."""
+    return _energy_by_date(problem, r.clock_s[k0:-1], r.spill[k0:] * problem.vehicle.battery.energy_j, floor_j=1.0)
 
 
 def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> list[CampPlan]:

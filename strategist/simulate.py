@@ -249,7 +249,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     soc = np.empty(len(s))
     soc_now, curtailed = start_soc, 0.0
     spill_clock, spill_j = [], []
-    at = 0
+    point = 0  # the fine point being integrated (where a curtailment happens)
 
     def charge(energy_j: float) -> float:
         nonlocal soc_now, curtailed
@@ -258,13 +258,13 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         lost = max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
         if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
             curtailed += lost
-            spill_clock.append(float(clock[at]))
+            spill_clock.append(float(clock[point]))
             spill_j.append(lost)
         soc_now = new
         return new
 
     for i in range(len(s)):
-        at = i
+        point = i
         evs = events.get(i, [])
         for ev in evs:
             if ev[0] == "camp" and not ev[6]:

@@ -175,7 +175,7 @@ def _cumulative(coarse, values, full) -> np.ndarray:
 def _ramp_integral(x):
     """Integral of :func:`night_ramp` from -inf to ``x`` (in the ramp's widths)."""
     xc = np.clip(x, 0.0, 1.0)
-    return xc**4 * (2.5 - 3.0 * xc + xc**2) + np.maximum(x - 1.0, 0.0) * 1.0
+    return xc**4 * (2.5 - 3.0 * xc + xc**2) + np.maximum(x - 1.0, 0.0)
 
 
 def _next_row_difference(ramp_lead, n_segment_rows: int) -> np.ndarray:
@@ -278,11 +278,10 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         columns.append(e_rows @ night_ramp((knots[:, None] - night_clock[None, :] + lead) / width).T)
     outputs.append("night_next")
     columns.append(_next_row_difference(columns[-3] - columns[-2], n_seg))
-    # Where the camp falls inside a segment: nights begun (the early near-step, unit, as
-    # the SoC maximum counts them) and time since each began (its integral), the same on
-    # every row.
-    # A narrow step centred on the night's clock: the near-steps, two minutes wide and
-    # ending or starting there, put a camp a minute off, a large share of a 3 km segment.
+    # Where the camp falls inside a segment: nights begun and the time since each began
+    # (its integral), the same on every row, on a narrow step centred on the night's
+    # clock: the near-steps, two minutes wide and ending or starting there, put a camp a
+    # minute off, a large share of a 3 km segment.
     x = (knots[:, None] - night_clock[None, :]) / CAMP_STEP_S + 0.5
     for name, col in (("nights_begun", night_ramp(x).sum(axis=1)),
                       ("time_after_nights", CAMP_STEP_S * _ramp_integral(x).sum(axis=1))):

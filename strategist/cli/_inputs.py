@@ -6,8 +6,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..errors import InputError
-
 if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
     from ..config import EventConfig, PlannerSettings, VehicleConfig
     from ..route import Route
@@ -40,17 +38,6 @@ class Inputs:
     settings: "PlannerSettings"
 
 
-def _is_default_route(path) -> bool:
-    from ..config import default_config
-
-    if path is None:
-        return True
-    try:
-        return Path(path).resolve() == default_config("route").resolve()
-    except (OSError, InputError):
-        return False
-
-
 def load_inputs(args) -> Inputs:
     """Everything a plan needs, from the command line (bad input raises InputError).
 
@@ -67,7 +54,7 @@ def load_inputs(args) -> Inputs:
 
     A ``finish_lat``/``finish_lon`` in the event is placed on the route by ``prepare``.
     """
-    from ..config import load_event, load_planner_settings, load_vehicle
+    from ..config import is_default_config, load_event, load_planner_settings, load_vehicle
     from ..route import load_route
     from ..weather import ClearSkyWeather
 
@@ -85,7 +72,7 @@ def load_inputs(args) -> Inputs:
         from ..matching import event_with_places
 
         event = event_with_places(event, route, read_places(args.stops), source=str(args.stops))
-    elif not _is_default_route(args.route):
+    elif not is_default_config("route", args.route):
         from ..config import default_config
         from ..matching import event_on_route
 
