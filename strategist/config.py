@@ -313,7 +313,7 @@ class PlannerSettings(StrictModel):
     final_soc_reward_h: Annotated[float, Field(ge=0, le=1)] = 0.01
     """mu_q, hours of race clock per unit of SoC left at the finish (36 s a pack): too
     small to move a plan whose SoC binds, it stops the NLP burning charge that has no use
-    (eq. 8's relaxed drag is exact only while charge is worth something)."""
+    (by simultaneous drive and brake)."""
     slack_tolerance: Positive = 1e-4
     """Slack (SoC units) above which a plan counts as violating the SoC bounds."""
     max_iterations: Annotated[int, Field(ge=10)] = 1000

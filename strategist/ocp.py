@@ -14,8 +14,14 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
 - clock (eq. 15a): ``t_{k+1} = t_k + D_k + dt`` with ``D_k`` the control-stop time at node
   ``k`` (eq. 33-34d);
 - kinetic energy (eq. 15b): ``(E_{k+1} - E_k) / h = a+ + a- - F_drag / m - g sin - C_r g cos``;
-- drag (eq. 8): ``F_drag >= +-0.5 rho c_D A_f <(v - alpha_w w)^2>``, the mean over the
-  segment with ``E`` linear in ``s`` (equal to ``(vbar - alpha_w w)^2`` at constant speed);
+- drag (eq. 8): ``F_drag = 0.5 rho c_D A_f <(v - alpha_w w)^2>``, the mean over the
+  segment with ``E`` linear in ``s`` (equal to ``(vbar - alpha_w w)^2`` at constant speed).
+  Eq. 8a holds with equality (8b, ``F_drag >= -...``, stays as the seed writes it): the
+  seed's relaxation ``F_drag >= ...`` is exact only where charge is worth something, and
+  charge a full pack will spill, or that is left at a finish the car cannot reach
+  sooner, is not: there IPOPT let the plan burn it on a drag the car does not have (the
+  plan's SoC 0.027 below the car's before an October spill, 0.08 at a cloudy finish). The
+  equality also cut IPOPT's iterations (default 162 -> 92, October under clouds 261 -> 144);
 - charge (eq. 6, 15c): the solar energy ``Q(t_{k+1}) - Q(t_k + D_k)`` from the segment's
   cumulative table (:mod:`strategist.tables`), the battery root on the segment's mean
   power, and the overnight energy released by the smooth ramp (eq. 29-30) over the same
@@ -265,30 +271,40 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     lag_arr = (y1[io["night_late"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
     # ... and on arrival, where a camp inside the segment filled it: the pack spills at the
     # camp, so the drive after the camp (share ``after`` of the segment) comes out of a
-    # full pack, not out of the surplus (the cap is checked as if at the camp).
+    # full pack, not out of the surplus (the cap is checked as if at the camp). The night
+    # is seen on the centred step here (where the camp is), not early: counted early on
+    # arriving at a node just before the camp, the spill was out of the pack before the
+    # segment that holds the camp, whose minimum then took the whole night back from a
+    # pack short of the spill (a false dip of 0.21 SoC, late October); counted late, the
+    # drive from the camp to a node inside the late step came out of the surplus.
     after_share = d("time_after_nights") / dt - y0[io["nights_begun"]]
     after = camp_step * after_share
     drain = p_batt * dt / e_pack
-    lead_arr = (y1[io["night_early"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
-    spill_arr = softplus(q_dep + d_soc + camp_step * lead_arr + after * drain - veh.battery.soc_max, spill_width, lib)
+    lag_camp_arr = (y1[io["night_centred"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
+    spill_arr = softplus(q_dep + d_soc + camp_step * lag_camp_arr + after * drain - veh.battery.soc_max,
+                         spill_width, lib)
     spill = spill_dep + spill_arr
-    # The minimum counts the night late: a node just after the camp has only part of it,
-    # so it sees the part of the spill that part makes (else the early-counted spill
-    # would leave it short of charge it has).
+    # The SoC the car has on arrival counts the night late: a node just after the camp
+    # has only part of it, so it sees the part of the spill that part makes.
     spill_late = softplus(q_dep + d_soc + camp_step * lag_arr + after * drain - veh.battery.soc_max, spill_width, lib)
     soc_arr = q1 + spill_arr - spill_late + camp_step * lag_arr
+    lead_arr = (y1[io["night_early"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
     soc_arr_hi = q1 + camp_step * lead_arr
     # The minimum holds *at* a camp inside the segment, before the night's charge (the
-    # arrival already has it): the arrival's SoC taken back to the camp (late view: less
-    # the night's charge the segment received, plus its spill, plus the drive after the
-    # camp); where no camp falls inside, the arrival's SoC. With the night smoothed
-    # (stage one) the arrival's, or (``camp_min``, the middle stage) at the camp too, the
-    # ramp's share counted only where no camp falls inside: held at the camp from the
-    # start, IPOPT wandered on plans that cannot keep the minimum (1000 iterations instead
-    # of an infeasibility); not held before stage two, it stalled there with slack.
+    # arrival already has it): the arrival's SoC (on the centred step) taken back to the
+    # camp: less the night's charge the segment received there, plus the spills on the
+    # way (the departure's too: the early view's share of this night spills there), plus
+    # the drive after the camp. That is the SoC on leaving before any spill, less the
+    # drive to the camp; where no camp falls inside, the arrival's SoC (the spills add
+    # only where the pack is full). With the night smoothed (stage one) the arrival's,
+    # or (``camp_min``, the middle stage) at the camp too, the ramp's share counted only
+    # where no camp falls inside: held at the camp from the start, IPOPT wandered on
+    # plans that cannot keep the minimum (1000 iterations instead of an infeasibility);
+    # not held before stage two, it stalled there with slack.
     in_camp = y1[io["nights_begun"]] - y0[io["nights_begun"]]
     smoothed = q_dep - (1.0 - after_share) * drain + (1.0 - in_camp) * d_night / e_pack
-    soc_min_point = (camp_step * (soc_arr + spill_late - d("night_late") / e_pack + after_share * drain)
+    at_camp = q1 + lag_camp_arr + spill - d("night_centred") / e_pack + after_share * drain
+    soc_min_point = (camp_step * at_camp
                      + (1.0 - camp_step) * ((1.0 - camp_min) * (soc_arr + spill_late) + camp_min * smoothed))
     # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
     # speed that changes inside a segment costs more drag than its mean speed says,
@@ -302,7 +318,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
         (T_SCALE * t1 - t_dep) * V_REF / h - V_REF / vbar,  # eq. 15a, O(1)
         10.0 * ((e1 - e0) * E_SCALE / h - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh))),  # 15b
         (q1 - q_dep - d_soc + spill_arr) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
-        fd - drag_sq,  # eq. 8a
+        fd - drag_sq,  # eq. 8a, an equality (module docstring)
         fd + drag_sq,  # eq. 8b
         m * ap * vbar / veh.motor.peak_power_w,  # motor peak power
         soc_min_point + eps_lo1,  # eq. 13, minimum, on arrival at node k+1 (or at the camp before it)
@@ -311,7 +327,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
                            p_batt=p_batt, d_soc=d_soc, d_night=d_night, q_dep=q_dep, soc_arr=soc_arr,
                            soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, lead_dep=lead_dep,
-                           arrival_lead=camp_step * lead_arr + after * drain,
+                           arrival_lead=camp_step * lag_camp_arr + after * drain,
                            drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
                            night1=y1[io["night"]])
 
@@ -319,7 +335,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
 def segment_bounds(vehicle: VehicleConfig) -> tuple[list[float], list[float]]:
     bat = vehicle.battery
     lo = [0.0, 0.0, 0.0, 0.0, 0.0, -np.inf, bat.soc_min, -np.inf]
-    hi = [0.0, 0.0, 0.0, np.inf, np.inf, 1.0, np.inf, bat.soc_max]
+    hi = [0.0, 0.0, 0.0, 0.0, np.inf, 1.0, np.inf, bat.soc_max]
     return lo, hi
 
 
@@ -557,9 +573,9 @@ class RaceOCP:
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
         # The small reward for the SoC left at the finish (a parameter: 0 but in a
         # polish, see :meth:`polish`) removes the degeneracy where
-        # charge has no use (a short last day at the limits): without it the relaxed drag
-        # of eq. 8 and simultaneous drive and brake burn the surplus for nothing, and the
-        # plan's SoC there parts from what the car does (0.18 at the finish, Oct 2023).
+        # charge has no use (a short last day at the limits): without it simultaneous
+        # drive and brake (and, before eq. 8a was an equality, drag the car does not have)
+        # burn the surplus for nothing, and the plan's SoC there parts from the car's.
         objective = (X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
                      - P[5 * n + n_stop + 1] * X[self._ix["soc"][-1]])
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
@@ -748,9 +764,13 @@ class RaceOCP:
         else:
             lag_arr = self._exact_lag(rows, t[1:], aux["night1"]) / e_pack
         lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"]) / e_pack
+        arrival = soc[1:] + lag_arr
+        # A node just after a camp whose spill the NLP completes on leaving it (the early
+        # view's rest of the night): the car spilled at the camp, its pack is not above full.
+        arrival[:-1] -= np.clip(arrival[:-1] - self.vehicle.battery.soc_max, 0.0, aux["spill_dep"][1:])
         v = np.concatenate([aux["v0"], aux["v1"][-1:]])
         bc = lambda a: np.broadcast_to(a, (n,)).copy()  # noqa: E731
-        return Rollout(clock_s=t, speed_ms=v, soc=np.concatenate([[soc[0]], soc[1:] + lag_arr]),
+        return Rollout(clock_s=t, speed_ms=v, soc=np.concatenate([[soc[0]], arrival]),
                        soc_departure=aux["q_dep"] + lag_dep, soc_state=soc, accel_plus=x[ix["ap"]],
                        accel_minus=x[ix["am"]], drag_n=x[ix["fd"]] * F_SCALE, solar_power_w=aux["p_solar"],
                        battery_power_w=aux["p_batt"], motor_power_w=aux["p_motor"], night_energy_j=aux["d_night"],
@@ -876,16 +896,11 @@ class RaceOCP:
     def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
         """Where the plan finishes with charge to spare (its SoC has no use there: a short
         last day at the speed limits), re-solve it warm with a small reward for the SoC
-        left (``final_soc_reward_h``): eq. 8's relaxed drag and simultaneous drive and
-        brake would otherwise burn the surplus in the plan (not in the car), and its SoC
-        part from the forward simulation (0.18 at the finish, Oct 2023 under clouds). Not
-        done where the SoC binds at the finish, where it would only cost iterations.
-        Counts its iterations and time into the result.
-
-        (Charge a full pack will spill anyway has no use either, and the relaxed drag
-        burns it the same way: 0.014 SoC off before a spill on the 2017 route. A price on
-        traction and drag work in this polish removed it, but moved an October plan into
-        a worse optimum, so it was taken out.)"""
+        left (``final_soc_reward_h``): simultaneous drive and brake would otherwise burn
+        the surplus in the plan (not in the car), and its SoC part from the forward
+        simulation (0.18 at the finish, Oct 2023 under clouds, when eq. 8 was still
+        relaxed). Not done where the SoC binds at the finish, where it would only cost
+        iterations. Counts its iterations and time into the result."""
         bat, reward = self.vehicle.battery, self.settings.final_soc_reward_h
         surplus = sol.rollout.soc[-1] >= bat.soc_min + 0.01
         if reward <= 0 or sol.status not in ("optimal", "slack") or not surplus:

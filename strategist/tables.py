@@ -22,6 +22,8 @@ as functions of the race clock ``t``:
   began (its integral, s); the difference over a segment says which part of it lies
   after a camp inside it (the pack full of the night's charge spills *at the camp*,
   before the rest of the segment's drive; the SoC minimum holds *at* the camp);
+- ``night_centred``: the night energy on that centred step, J (the spill at the camp
+  and the minimum there, both seen where the camp is);
 - ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
   has wind);
 - ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
@@ -287,6 +289,10 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
                       ("time_after_nights", CAMP_STEP_S * _ramp_integral(x).sum(axis=1))):
         outputs.append(name)
         columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
+    # The night's energy on that same centred step: where a full pack spills and the
+    # minimum is held at the camp, one view of where the camp is for both.
+    outputs.append("night_centred")
+    columns.append(e_rows @ night_ramp(x).T)
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))

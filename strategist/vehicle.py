@@ -54,8 +54,9 @@ def drag_force(speed_ms, wind_along_ms, vehicle: VehicleConfig, air_density_kg_m
     """Signed aerodynamic drag along the track, eq. 4-5, N.
 
     ``v_rel = v - alpha_w * w_eff`` with ``w_eff`` the along-track wind (positive:
-    tailwind). Positive drag opposes motion. NumPy only: the NLP uses the relaxation of
-    eq. 8 instead of the absolute value.
+    tailwind). Positive drag opposes motion. NumPy only: the NLP uses eq. 8's square
+    (``v_rel^2``, the same wherever the car is faster than the tailwind at its height)
+    instead of the absolute value.
     """
     c = aero_drag_coefficient(vehicle, air_density_kg_m3)
     v_rel = np.asarray(speed_ms) - vehicle.body.wind_altitude_coefficient * np.asarray(wind_along_ms)
