@@ -6,6 +6,10 @@ half-hourly cloud field measured as a Solcast forecast): build the tables and th
 once, then solve it cold (from the constant-speed-baseline guess, no warm start)
 ``--repeats`` times. Reports the median and spread of the NLP solve alone (IPOPT, all
 stages) and of the iterations, and the one-off times (tables, baseline search, NLP build).
+Then warm re-plans, as the MPC loop makes them: from the plan's own state at a quarter,
+half and three quarters of the race, the SoC 0.02 below the plan's (a measurement that
+disagrees), warm-started from the cold solution (and polished, as the loop does); their
+median iterations and IPOPT time.
 
     python benchmarks/plan_bench.py [--steps 3 1] [--cases aug-clear aug-cloud oct-clear oct-cloud] [--repeats 5]
 """
@@ -79,6 +83,15 @@ def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
         solve_s.append(sol.solve_time_s)
         iters.append(sol.iterations)
         driving.append((sol.rollout.clock_s[-1] - sum(problem.grid.stop_duration_s)) / 3600.0)
+    warm_s, warm_it = [], []
+    for frac in (0.25, 0.5, 0.75):
+        k = int(frac * problem.grid.n_segments)
+        at = InitialState(clock_s=float(sol.rollout.clock_s[k]), soc=float(sol.rollout.soc[k]) - 0.02, node=k,
+                          from_rest=False)
+        re = ocp.polish(at, ocp.solve(at, warm=sol, camp_step=1.0))
+        assert re.status in ("optimal", "slack"), (case, frac, re.return_status)
+        warm_s.append(re.solve_time_s)
+        warm_it.append(re.iterations)
     return {
         "case": case,
         "step_km": step_km,
@@ -91,6 +104,8 @@ def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
         "solve_time_s_max": max(solve_s),
         "iterations_median": statistics.median(iters),
         "driving_time_h": statistics.median(driving),
+        "warm_replan_iterations_median": statistics.median(warm_it),
+        "warm_replan_solve_time_s_median": statistics.median(warm_s),
         "tables_s": t_tables,
         "baseline_search_s": t_base,
         "nlp_build_s": t_build,

@@ -544,6 +544,13 @@ class ForecastWeather:
         return ws * acc + (1.0 - ws) * fb
 
     # ------------------------------------------------------------ the Weather protocol
+    def breakpoints(self) -> pd.DatetimeIndex:
+        """The instants where the forecast's values change slope: the indices' period
+        midpoints and the wind and temperature instants, all sites (the tables sample
+        the weather there too, so their integrals of power do not cut these corners)."""
+        t = np.unique(np.concatenate([np.concatenate([s.k_t, s.kb_t, s.met_t]) for s in self._sites]))
+        return pd.to_datetime(t, unit="s", utc=True)
+
     def clear_sky_index(self, latitude, longitude, times) -> tuple[np.ndarray, np.ndarray]:
         """The global and beam clear-sky indices (K, K_b) the forecast gives, pointwise."""
         n = len(times)

@@ -327,7 +327,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
                            p_batt=p_batt, d_soc=d_soc, d_night=d_night, q_dep=q_dep, soc_arr=soc_arr,
                            soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, lead_dep=lead_dep,
-                           arrival_lead=camp_step * lag_camp_arr + after * drain,
+                           arrival_lead=camp_step * lag_camp_arr + after * drain, after_drain=after * drain,
                            drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
                            night1=y1[io["night"]])
 
@@ -764,10 +764,13 @@ class RaceOCP:
         else:
             lag_arr = self._exact_lag(rows, t[1:], aux["night1"]) / e_pack
         lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"]) / e_pack
-        arrival = soc[1:] + lag_arr
-        # A node just after a camp whose spill the NLP completes on leaving it (the early
-        # view's rest of the night): the car spilled at the camp, its pack is not above full.
-        arrival[:-1] -= np.clip(arrival[:-1] - self.vehicle.battery.soc_max, 0.0, aux["spill_dep"][1:])
+        # On arrival, the spill as the car makes it: at the camp itself (the NLP's spill
+        # sees the night on the centred step, a node just before the camp would otherwise
+        # show a spill the car has not made yet, and one just after it part of one).
+        spill_arr = aux["spill"] - aux["spill_dep"]
+        before = soc[1:] + spill_arr + lag_arr
+        width = self.settings.spill_smoothing_soc
+        arrival = before - softplus(before + aux["after_drain"] - self.vehicle.battery.soc_max, width, np)
         v = np.concatenate([aux["v0"], aux["v1"][-1:]])
         bc = lambda a: np.broadcast_to(a, (n,)).copy()  # noqa: E731
         return Rollout(clock_s=t, speed_ms=v, soc=np.concatenate([[soc[0]], arrival]),

@@ -45,6 +45,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 from scipy.interpolate import BSpline, CubicHermiteSpline
+from scipy.sparse.linalg import splu
 
 from .config import PlannerSettings, VehicleConfig
 from .racetime import RaceCalendar
@@ -56,6 +57,14 @@ from .weather import Weather
 __all__ = ["EnvironmentTables", "build_tables", "night_ramp"]
 
 DEGREE = 3
+INTERPOLATED = ("solar", "wind", "density")
+"""Outputs whose spline passes through their values at the knots. Schoenberg's spline
+(the others: the night family's steps must stay monotone and flat where they are flat)
+is off a cumulative by about ``h^2/6`` times its second derivative, the power's slope:
+under clouds that change by the half hour, 20 kJ in a segment's energy near each change
+of trend, which added up to 0.015 SoC over a race."""
+NIGHT_STATION_KM = 3.0
+"""Spacing of the places where the overnight charge is evaluated, km (see build_tables)."""
 CAMP_STEP_S = 60.0
 """Width of the step that says which part of a segment lies after a camp inside it, s."""
 
@@ -125,9 +134,9 @@ class EnvironmentTables:
         blocks = np.concatenate([self.spline_coeffs, np.zeros((DEGREE + 1, m))]).reshape(self.n_rows, k, m)[keep]
         values = self.values[keep].copy()
         n_seg = len(rows)
-        i_next, i_ramp, i_late = (self.output_index(x) for x in ("night_next", "night", "night_late"))
+        i_next, i_ramp, i_ref = (self.output_index(x) for x in ("night_next", "night", "night_centred"))
         for arr in (values, blocks):  # the next row is another one here: recompute (linear in the rows)
-            arr[..., i_next] = _next_row_difference(arr[..., i_ramp] - arr[..., i_late], n_seg)
+            arr[..., i_next] = _next_row_difference(arr[..., i_ramp] - arr[..., i_ref], n_seg)
         return replace(self, values=values, n_segment_rows=len(keep) - (self.n_rows - self.n_segment_rows),
                        night_energy_j=self.night_energy_j[keep], spline_knots=self.spline_knots[: len(keep) * k],
                        spline_coeffs=blocks.reshape(-1, m)[: -(DEGREE + 1)])
@@ -151,6 +160,30 @@ def _day_knots(calendar: RaceCalendar, step_s: float, ramp_s: float, step_ramp_s
             k = np.union1d(k, end - np.arange(0.0, min(L, step_ramp_s + 2 * fine) + finest / 2, finest))
         full.append(k)
     return coarse, full
+
+
+def _with_breakpoints(coarse, full, calendar: RaceCalendar, weather: Weather, step_s: float):
+    """The day knots plus the weather's own breakpoints (``weather.breakpoints()``, if it
+    has them: a forecast's period midpoints), where its power changes slope. Sampled on
+    a plain 10-minute grid, a power that turns at a half-hourly midpoint between two
+    samples is integrated as a straight line: up to 30 kJ off in one segment's energy
+    under clouds that change by the half hour. Breakpoints closer than a tenth of a step
+    to a knot are left out (the knot already catches them)."""
+    points = getattr(weather, "breakpoints", None)
+    if points is None:
+        return coarse, full
+    wall = (pd.DatetimeIndex(points()) - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
+    wall = np.asarray(wall, dtype=float)
+    out_c, out_f = [], []
+    for d, (kc, kf) in enumerate(zip(coarse, full)):
+        t_open = (calendar.opens[d] - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
+        clock = calendar.day_starts_s[d] + (wall - t_open)
+        inside = clock[(clock > kc[0]) & (clock < kc[-1])]
+        near = np.abs(inside[:, None] - kc[None, :]).min(axis=1) < step_s / 10.0 if inside.size else inside
+        extra = inside[~near] if inside.size else inside
+        out_c.append(np.union1d(kc, extra))
+        out_f.append(np.union1d(kf, extra))
+    return out_c, out_f
 
 
 def _cumulative(coarse, values, full) -> np.ndarray:
@@ -181,9 +214,9 @@ def _ramp_integral(x):
 
 
 def _next_row_difference(ramp_lead, n_segment_rows: int) -> np.ndarray:
-    """``night_next``: per segment row ``k``, the ramp's lead over the near-step (``night
-    - night_late``) of row ``k + 1`` less that of row ``k`` (zero for the last segment
-    and the stop rows).
+    """``night_next``: per segment row ``k``, the ramp's lead over the centred step
+    (``night - night_centred``) of row ``k + 1`` less that of row ``k`` (zero for the
+    last segment and the stop rows).
 
     Why: the ramp credits each segment with *its own* row's overnight energy while it
     runs (the first minutes of the next morning), so where that energy changes along the
@@ -192,7 +225,10 @@ def _next_row_difference(ramp_lead, n_segment_rows: int) -> np.ndarray:
     parts, the sum of ``E_k (R(t_k+1) - R(t_k))`` over segments differs from the
     near-step's ``E_k (S(t_k+1) - S(t_k))`` by the sum of ``(R - S)(t_k+1) (E_k+1 - E_k)``:
     adding this column at each segment's arrival clock makes the night's total the
-    energy of the row where the near-step falls, the camp's, whatever the ramp's width.
+    energy of the row where the step falls, the camp's, whatever the ramp's width. The
+    step is the centred one (the camp's place within a minute): on the late step, a
+    node half a minute after the camp took the next row's energy (0.002 SoC where clouds
+    change the evening's charge from one 3 km row to the next).
     Linear in the rows, so a coarsened grid recomputes it from its own rows
     (:meth:`EnvironmentTables.with_segment_rows`)."""
     out = np.zeros_like(ramp_lead)
@@ -211,6 +247,7 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
                  settings: PlannerSettings) -> EnvironmentTables:
     """Evaluate the weather along the grid and build the NLP's cumulative tables."""
     coarse, full = _day_knots(calendar, settings.table_time_step_s, settings.night_ramp_s, settings.night_step_s)
+    coarse, full = _with_breakpoints(coarse, full, calendar, weather, settings.table_time_step_s)
     knots = np.unique(np.concatenate(full))
     n_seg = grid.n_segments
     every = max(1, int(round(settings.table_station_km * 1000.0 / max(grid.step_m, 1.0))))
@@ -262,13 +299,20 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
 
     outputs, columns = ["solar"], [to_rows(_cumulative(coarse, solar_days, full))]
 
-    # Night energy: stored charge of the sun-facing array from close to the next open.
+    # Night energy: stored charge of the sun-facing array from close to the next open, at
+    # stations of their own, NIGHT_STATION_KM apart: a forecast's sites make bull's-eyes
+    # in its cloud field a few km wide (inverse-distance weights), and a low sun's
+    # charge, interpolated over the day stations' 10 km, was 0.002 SoC off at camps.
     nights = calendar.nights()
     night_clock = np.array([n.clock_s for n in nights])
-    e_places = np.zeros((n_places, len(nights)))
+    st_night = _station_indices(n_seg, max(1, int(round(NIGHT_STATION_KM * 1000.0 / max(grid.step_m, 1.0)))))
+    lat_n = np.concatenate([grid.seg_mid_lat[st_night], grid.node_lat[stops]])
+    lon_n = np.concatenate([grid.seg_mid_lon[st_night], grid.node_lon[stops]])
+    e_n = np.zeros((len(lat_n), len(nights)))
     for j, n in enumerate(nights):
-        e_places[:, j] = parked_stored_energy(weather, vehicle, lat_all, lon_all, n.start, n.end, step_s=300.0)
-    e_rows = to_rows(e_places)
+        e_n[:, j] = parked_stored_energy(weather, vehicle, lat_n, lon_n, n.start, n.end, step_s=300.0)
+    e_rows = np.concatenate([np.stack([np.interp(s_seg, grid.seg_mid_m[st_night], e_n[: len(st_night), j])
+                                       for j in range(len(nights))], axis=1), e_n[len(st_night):]], axis=0)
     # A night that falls inside a control stop charges, in the NLP, at the row of the
     # segment leaving the stop (its node's place, 1-2 km on): the ramp then runs on one
     # row through the stop and on, and the correction below stays a segment-to-segment one.
@@ -278,8 +322,6 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
                               ("night_early", settings.night_step_s, settings.night_step_s)):
         outputs.append(name)
         columns.append(e_rows @ night_ramp((knots[:, None] - night_clock[None, :] + lead) / width).T)
-    outputs.append("night_next")
-    columns.append(_next_row_difference(columns[-3] - columns[-2], n_seg))
     # Where the camp falls inside a segment: nights begun and the time since each began
     # (its integral), the same on every row, on a narrow step centred on the night's
     # clock: the near-steps, two minutes wide and ending or starting there, put a camp a
@@ -290,9 +332,12 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         outputs.append(name)
         columns.append(np.broadcast_to(col, (e_rows.shape[0], len(knots))).copy())
     # The night's energy on that same centred step: where a full pack spills and the
-    # minimum is held at the camp, one view of where the camp is for both.
+    # minimum is held at the camp, one view of where the camp is for both; and the row
+    # whose energy the night delivers (the correction's reference).
     outputs.append("night_centred")
     columns.append(e_rows @ night_ramp(x).T)
+    outputs.append("night_next")
+    columns.append(_next_row_difference(columns[outputs.index("night")] - columns[-1], n_seg))
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))
@@ -305,7 +350,8 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         outputs.append("density")
 
     values = np.stack(columns, axis=2)
-    spline_knots, coeffs, span = _concatenated_spline(knots, values, settings.table_time_step_s)
+    spline_knots, coeffs, span = _concatenated_spline(knots, values, settings.table_time_step_s,
+                                                      interpolate=[name in INTERPOLATED for name in outputs])
     return EnvironmentTables(
         outputs=tuple(outputs), clock_knots_s=knots, values=values, n_segment_rows=n_seg,
         night_clock_s=night_clock, night_energy_j=e_rows, night_ramp_s=settings.night_ramp_s,
@@ -314,11 +360,13 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     )
 
 
-def _concatenated_spline(knots: np.ndarray, values: np.ndarray, pad_s: float):
+def _concatenated_spline(knots: np.ndarray, values: np.ndarray, pad_s: float, interpolate=None):
     """One cubic B-spline holding every row: row ``r`` lives on ``[r span, r span + T]``.
 
     Each row's knots are extended by three knots ``pad_s`` apart on both sides, so the
-    knot vector is strictly increasing (no repeated knots) and rows never mix.
+    knot vector is strictly increasing (no repeated knots) and rows never mix. Outputs
+    flagged in ``interpolate`` get the spline through their values at the knots instead
+    of Schoenberg's (see :data:`INTERPOLATED`).
     """
     n_rows, n_k, m = values.shape
     lo, hi = knots[0], knots[-1]
@@ -338,4 +386,18 @@ def _concatenated_spline(knots: np.ndarray, values: np.ndarray, pad_s: float):
     slope_hi = (values[:, -1] - values[:, -2]) / (knots[-1] - knots[-2])
     coeffs += np.where((local < lo)[:, None], (local - lo)[:, None] * slope_lo[row], 0.0)
     coeffs += np.where((local > hi)[:, None], (local - hi)[:, None] * slope_hi[row], 0.0)
+    if interpolate is not None and any(interpolate):
+        cols = np.flatnonzero(interpolate)
+        # Every row has the same local knots: one collocation matrix (banded, at the knots
+        # and one point beyond each end, continued linearly) for all rows and outputs.
+        x = ext[2:-2]
+        design = BSpline.design_matrix(x, ext, DEGREE, extrapolate=True).tocsc()
+        v = values[:, :, cols]
+        rhs = np.concatenate([v[:, :1] - pad_s * slope_lo[:, None, cols], v, v[:, -1:] + pad_s * slope_hi[:, None, cols]],
+                             axis=1)  # (n_rows, n_k + 2, n_cols)
+        sol = splu(design).solve(np.ascontiguousarray(rhs.transpose(1, 0, 2).reshape(len(x), -1)))
+        per_row = len(ext)
+        block = np.zeros((n_rows, per_row, len(cols)))
+        block[:, : per_row - DEGREE - 1] = sol.reshape(len(x), n_rows, len(cols)).transpose(1, 0, 2)
+        coeffs[:, cols] = block.reshape(-1, len(cols))[: len(coeffs)]
     return T, coeffs, span

@@ -66,9 +66,57 @@ def test_full_pack_curtails_as_the_car_does(october_clear):
     assert set(plan.totals["curtailed_by_day_j"]) & set(plan.forward_check["curtailed_by_day_j"])
 
 
-@pytest.mark.parametrize("start", ["2025-08-10", "2025-09-28"])
+def late_october(base, start: str = "2025-10-26"):
+    begin = pd.Timestamp(start)
+    return base.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
+                                   "last_day": (begin + pd.Timedelta(days=7)).date()})
+
+
+def test_the_minimum_at_a_camp_is_the_cars(defaults):
+    """Late October a full pack spills most nights. Wherever the nodes fall around a camp
+    (constant speeds put them at every offset, some inside the night's near-steps), the
+    NLP's SoC minimum at the camp is the SoC the forward-simulated car has there: no false
+    dip (a spill counted before the segment that holds the camp once showed 0.21 SoC too
+    little) and nothing optimistic. Measured against the simulation's SoC at the camp,
+    less the offset the NLP's own SoC already has at the node before it (a constant speed
+    is no optimum, and its SoC drifts a little with full packs by day)."""
+    from strategist.mpc import Strategist
+    from strategist.ocp import InitialState
+    from strategist.simulate import simulate_profile
+
+    base, vehicle, route = defaults
+    st = Strategist(late_october(base), vehicle, route, settings=PlannerSettings(step_km=3.0))
+    st._ensure_ocp()
+    ocp, p = st._ocp, st.problem
+    initial = InitialState(soc=p.start_soc)
+    setup = ocp.setup(initial, camp_step=1.0)
+    spilled = 0
+    for kmh in (63.0, 66.0, 69.0, 72.0, 75.0):  # none runs the pack down to its floor
+        v = np.minimum(p.grid.node_limit_ms, kmh / 3.6)
+        rollout = ocp.rollout_speeds(v, initial)
+        res, _, _ = ocp.evaluate(ocp.pack(rollout), setup)
+        minimum = res[6]  # row 6: the minimum's point of each segment (arrival, or at its camp)
+        fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, vehicle, v, start_soc=initial.soc)
+        assert fwd.min_soc > vehicle.battery.soc_min - 0.05
+        for camp in fwd.camps:
+            seg = int(np.searchsorted(p.grid.node_m, camp.distance_m)) - 1
+            offset = rollout.soc[seg] - fwd.node_soc[seg]
+            spilled += camp.soc_evening + camp.energy_j / vehicle.battery.energy_j > vehicle.battery.soc_max
+            around = minimum[seg - 1: seg + 2]
+            # The binding one of the segments around the camp is the camp's SoC ...
+            assert around.min() <= camp.soc_evening + offset + 0.006, (kmh, camp.distance_m)
+            # ... and none of them dips below what the car has in it.
+            for k, value in zip(range(seg - 1, seg + 2), around):
+                inside = (fwd.distance_m >= p.grid.node_m[k]) & (fwd.distance_m <= p.grid.node_m[k + 1])
+                lowest = min(fwd.soc[inside].min(), camp.soc_evening) if k == seg else fwd.soc[inside].min()
+                assert value >= lowest + offset - 0.006, (kmh, camp.distance_m, k)
+    assert spilled >= 5, "late October should fill the pack at most camps"
+
+
+@pytest.mark.parametrize("start", ["2025-08-10", "2025-09-28", "2025-10-26"])
 def test_season_clear_sky_embedded_route(defaults, start):
-    """Two more weeks of the season sweep (August and late September starts)."""
+    """More weeks of the season sweep (August, late September and the last, late October
+    start: full packs every night)."""
     base, vehicle, route = defaults
     begin = pd.Timestamp(start)
     ev = base.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
