@@ -1,7 +1,7 @@
-"""Service settings: a TOML file and ``STRATEGIST_*`` environment variables.
+"""Service settings: a TOML file, ``STRATEGIST_*`` environment variables, the command line.
 
-Environment variables win over the file (so tokens can stay out of files). Unknown keys
-in the file are errors naming the key.
+Environment variables win over the file (so tokens can stay out of files), command-line
+flags over both. Unknown keys in the file are errors naming the key.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from pydantic import Field, SecretStr, ValidationError
-from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
+from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
 from strategist.config import read_toml, format_validation_error
 from strategist.errors import InputError
@@ -45,8 +45,9 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings: PydanticBaseSettingsSource,
                                    env_settings: PydanticBaseSettingsSource, dotenv_settings, file_secret_settings):
-        # Environment first: it overrides the config file (passed as init values).
-        return env_settings, init_settings
+        # Explicit values (a command-line flag, the simulator's own choices) beat the
+        # environment; load_settings puts the environment over the file itself.
+        return init_settings, env_settings
 
     def configured_tokens(self) -> None:
         missing = [n for n in ("write_token", "read_token") if getattr(self, n) is None]
@@ -58,7 +59,8 @@ class ServiceSettings(BaseSettings):
 
 def load_settings(path: str | Path | None = None, **overrides: Any) -> ServiceSettings:
     """Settings from an optional TOML file (a ``[service]`` table or top-level keys),
-    the environment, and explicit overrides (e.g. from the command line)."""
+    the environment, and explicit overrides (e.g. from the command line; None: not
+    given), each winning over the one before."""
     data: dict[str, Any] = {}
     if path is not None:
         raw = read_toml(path)
@@ -67,6 +69,7 @@ def load_settings(path: str | Path | None = None, **overrides: Any) -> ServiceSe
         for key in ("event", "vehicle", "route", "stops", "speed_limits", "forecast", "log_dir"):
             if key in data and not Path(data[key]).is_absolute():
                 data[key] = str(base / data[key])  # relative to the config file
+    data.update(EnvSettingsSource(ServiceSettings)())
     data.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return ServiceSettings(**data)

@@ -88,3 +88,19 @@ def test_event_consistency_errors(tmp_path):
     with pytest.raises(InputError) as err:
         load_event(p)
     assert err.value.field == "control_stops.9.closez"
+
+
+def test_service_settings_flags_beat_environment_beat_file(tmp_path, monkeypatch):
+    from strategist.cli import build_parser
+    from strategist.cli._serve import settings_from_args
+
+    cfg = _write(tmp_path, "service.toml", '[service]\nlog_dir = "from-file"\nstep_km = 6.0\n')
+    monkeypatch.setenv("STRATEGIST_LOG_DIR", str(tmp_path / "from-env"))
+    monkeypatch.setenv("STRATEGIST_STEP_KM", "9")
+    args = build_parser().parse_args(["serve", "--config", str(cfg), "--log-dir", str(tmp_path / "from-flag")])
+    s = settings_from_args(args)
+    assert s.log_dir == tmp_path / "from-flag"  # the flag wins
+    assert s.step_km == 9.0  # no flag: the environment wins over the file
+    monkeypatch.delenv("STRATEGIST_LOG_DIR")
+    s = settings_from_args(build_parser().parse_args(["serve", "--config", str(cfg)]))
+    assert s.log_dir == tmp_path / "from-file"

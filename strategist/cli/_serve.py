@@ -29,9 +29,15 @@ def run(args) -> int:
     # solves as fast (benchmarks/service_bench.py).
     sys.setswitchinterval(1e-4)
 
-    from service import create_app, load_settings
+    from service import create_app
 
-    settings = load_settings(args.config, log_dir=args.log_dir)
-    app = create_app(settings)
+    app = create_app(settings_from_args(args))
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level)
     return 0
+
+
+def settings_from_args(args):
+    """The service settings: flags over ``STRATEGIST_*`` variables over ``--config`` over defaults."""
+    from service import load_settings
+
+    return load_settings(args.config, log_dir=args.log_dir)
