@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import ReplanSchedule
-from strategist.errors import InfeasibleError, SolverError, StrategistError
+from strategist.errors import InfeasibleError, InputError, SolverError, StrategistError
 from strategist.ocp import InitialState
 from strategist.plan import Plan
 from strategist.simulate import ForwardResult, simulate_profile
@@ -129,6 +129,20 @@ class _HttpLoop:
         except httpx.HTTPError as exc:
             raise StrategistError(f"cannot reach the service at {self.url} ({what}): {exc}") from None
 
+    def _post(self, path: str, **kwargs):
+        def send():
+            resp = self.w.post(path, **kwargs)
+            resp.raise_for_status()
+            return resp
+
+        return self._call(f"POST {path}", send)
+
+    def upload_forecast(self, body) -> None:
+        """Give the service the forecast the planner is to believe, and wait for its plan
+        on it (the service re-plans on a forecast only if its schedule says so)."""
+        self._post("/v1/forecast", json=body)
+        self._post("/v1/replan", params={"wait": "true"})
+
     def current(self):
         r = self._call("GET /v1/plan", lambda: self.r.get("/v1/plan"))
         if r.status_code != 200:
@@ -137,13 +151,7 @@ class _HttpLoop:
         return rec["plan_id"], Plan.from_dict(rec["plan"])
 
     def post(self, records):
-        body = [rec.model_dump(mode="json") for rec in records]
-        def send():
-            resp = self.w.post("/v1/telemetry", json=body)
-            resp.raise_for_status()
-            return resp
-
-        r = self._call("POST /v1/telemetry", send)
+        r = self._post("/v1/telemetry", json=[rec.model_dump(mode="json") for rec in records])
         return [None] * r.json().get("replans_triggered", 0)
 
     def wait(self, jobs) -> None:
@@ -274,14 +282,17 @@ def _has_speeds(plan: Plan) -> bool:
 
 
 def _grid_speeds(plan: Plan, grid, noise: float, rng) -> np.ndarray:
-    """The plan's node speeds on the full grid (nodes behind the plan's start: unused)."""
+    """The plan's speeds at the car's grid nodes, m/s, interpolated by distance: a running
+    service plans on its own grid (its step, its route's snaps), not the car's. Nodes
+    behind the node at or before the plan's start are unused."""
     v = np.full(len(grid.node_m), 15.0)
-    km = np.asarray(plan.nodes["distance_km"])
-    sp = np.asarray(plan.nodes["speed_kmh"]) / 3.6
-    n = len(km)
-    v[-n:] = sp
+    km = np.asarray(plan.nodes["distance_km"], dtype=float)
+    sp = np.asarray(plan.nodes["speed_kmh"], dtype=float) / 3.6
+    node_km = grid.node_m / 1000.0
+    k0 = max(int(np.searchsorted(node_km, km[0], side="right")) - 1, 0)
+    v[k0:] = np.interp(node_km[k0:], km, sp)
     if noise > 0:
-        v[-n:] *= 1.0 + noise * rng.standard_normal(n)
+        v[k0:] *= 1.0 + noise * rng.standard_normal(len(v) - k0)
     return np.clip(v, 1.0, grid.node_limit_ms)
 
 
@@ -292,6 +303,11 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     """Race the whole event in closed loop; see the module docstring."""
     if replan != "event" and replan not in REPLAN_MODES:
         raise ValueError(f"replan must be 'event' or one of {sorted(REPLAN_MODES)}")
+    if url is not None and replan not in ("event", "never"):
+        # A running service re-plans on its own event config's schedule: the car can follow
+        # its plans or keep the first one, nothing in between.
+        raise InputError(f"--replan {replan} cannot apply to a running service (--url): it re-plans on its own "
+                         "event config's [replan] schedule; use --replan event (follow its plans) or never")
     t_wall = time.perf_counter()
     rng = np.random.default_rng(seed)
     # "event": the event config's own [replan] schedule, as the service would run it.
@@ -315,6 +331,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
         from strategist.planner import prepare
 
         loop = _HttpLoop(url, token or "", read_token)
+        if inputs.forecast_body is not None:
+            loop.upload_forecast(inputs.forecast_body)
         problem = prepare(event, inputs.vehicle, inputs.route, truth)
         deadline = time.time() + 600
         while loop.current() is None and time.time() < deadline:

@@ -243,7 +243,7 @@ def test_simulate_failures_are_messages(october, tmp_path):
     r = subprocess.run([*CLI, "simulate", "--event", str(event), "--truth", str(tmp_path / "missing.json"),
                         "--log", str(tmp_path / "x.mcap"), "--quiet"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "missing.json" in r.stderr
-    r = subprocess.run([*CLI, "simulate", "--event", str(event), "--url", "http://127.0.0.1:9", "--step-km", "6",
+    r = subprocess.run([*CLI, "simulate", "--event", str(event), "--url", "http://127.0.0.1:9",
                         "--log", str(tmp_path / "y.mcap"), "--quiet"], capture_output=True, text=True, timeout=300,
                        env={**os.environ, "STRATEGIST_WRITE_TOKEN": "x"})
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr

@@ -163,3 +163,79 @@ def test_simulate_rejects_bad_input(tmp_path):
                        text=True, timeout=120)
     assert r.returncode == 2 and "missing.json" in r.stderr and "Traceback" not in r.stderr
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def _speed_plan(km, speed_kmh, step_km):
+    from strategist.plan import Plan
+
+    return Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w",
+                timezone="Australia/Darwin", step_km=step_km, start={"km": float(km[0])},
+                nodes={"distance_km": list(map(float, km)), "speed_kmh": list(map(float, speed_kmh))},
+                segments={"start_km": list(km[:-1])}, control_stops=[], camps=[], totals={}, solver={})
+
+
+def test_a_service_plan_on_another_grid_is_followed_by_distance(defaults):
+    """A running service's plan (here on a 6 km grid, from km 100) drives the car's 3 km
+    grid at the speeds it plans at each km, not at the node with the same index."""
+    import numpy as np
+
+    from service.simulator import _grid_speeds
+    from strategist.config import PlannerSettings
+    from strategist.planner import prepare
+
+    car = prepare(*defaults, settings=PlannerSettings(step_km=3.0)).grid
+    service = prepare(*defaults, settings=PlannerSettings(step_km=6.0)).grid
+    km = service.node_m / 1000.0
+    km = km[km >= 100.0]
+    plan_kmh = 50.0 + 0.01 * km  # 51-80 km/h, rising with distance
+    v = _grid_speeds(_speed_plan(km, plan_kmh, 6.0), car, 0.0, np.random.default_rng(0))
+    car_km = car.node_m / 1000.0
+    ahead = car_km >= km[0]
+    expected = np.minimum(np.interp(car_km[ahead], km, plan_kmh) / 3.6, car.node_limit_ms[ahead])
+    assert v[ahead] == pytest.approx(expected, rel=1e-12)
+    # On the car's own grid (the in-process loop) the plan's node speeds, unchanged.
+    own = car_km[car_km >= 100.0]
+    v = _grid_speeds(_speed_plan(own, 50.0 + 0.01 * own, 3.0), car, 0.0, np.random.default_rng(0))
+    assert v[car_km >= 100.0] == pytest.approx(np.minimum((50.0 + 0.01 * own) / 3.6, car.node_limit_ms[car_km >= 100.0]))
+
+
+def test_simulate_against_a_service_refuses_what_it_cannot_apply(capsys):
+    """--replan daily/stops/adaptive and --step-km are the service's to choose: exit 2,
+    naming the option, before anything is sent."""
+    from strategist.cli import main
+
+    for extra, option in ((["--replan", "daily"], "--replan daily"), (["--step-km", "6"], "--step-km")):
+        assert main(["simulate", "--url", "http://127.0.0.1:9", "--quiet", *extra]) == 2
+        err = capsys.readouterr().err
+        assert option in err and "--url" in err and "cannot reach" not in err
+
+
+def test_simulate_against_a_service_uploads_the_forecast(defaults, monkeypatch):
+    """--forecast with --url: the service gets the forecast (and re-plans on it) before
+    the car takes its first plan."""
+    import service.simulator as sim
+    from service.runtime import RaceInputs
+    from strategist.errors import SolverError
+    from strategist.weather import ClearSkyWeather
+
+    calls = []
+
+    class FakeService:
+        def __init__(self, url, token, read_token):
+            pass
+
+        def upload_forecast(self, body):
+            calls.append(("forecast", body))
+
+        def current(self):
+            calls.append(("plan", None))
+            return "p1", _speed_plan([0.0, 3000.0], [float("nan")] * 2, 3.0)  # nothing to follow: stops here
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(sim, "_HttpLoop", FakeService)
+    body = {"hourly": {}}
+    with pytest.raises(SolverError, match="no usable speeds"):
+        sim.simulate_race(RaceInputs(*defaults, body), ClearSkyWeather(), replan="event", url="http://service")
+    assert calls[0] == ("forecast", body) and calls[1][0] == "plan"

@@ -28,7 +28,8 @@ def add_parser(sub) -> None:
     p.add_argument("--driver-noise", type=float, default=0.0, help="driver speed noise, fraction of the plan (e.g. 0.03)")
     p.add_argument("--telemetry-hz", type=float, default=1.0, help="telemetry rate while driving (default 1 Hz)")
     p.add_argument("--url", help="a running service to feed instead of the in-process loop "
-                                 "(tokens: STRATEGIST_WRITE_TOKEN, STRATEGIST_READ_TOKEN)")
+                                 "(tokens: STRATEGIST_WRITE_TOKEN, STRATEGIST_READ_TOKEN); --forecast is uploaded "
+                                 "to it; it plans on its own grid and [replan] schedule (--replan event or never)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -75,9 +76,13 @@ def _quiet_service_log() -> None:
 
 def _run(args) -> int:
     from service.runtime import RaceInputs
+    from strategist.errors import InputError
     from service.simulator import simulate_race
     from strategist.weather import PerturbedWeather
 
+    if args.url is not None and args.step_km is not None:
+        raise InputError("--step-km cannot apply to a running service (--url): it plans on its own grid "
+                         "(its step_km setting, STRATEGIST_STEP_KM)")
     inputs = load_inputs(args)
     if not os.environ.get("STRATEGIST_DEBUG"):
         _quiet_service_log()
