@@ -82,6 +82,8 @@ class Strategist:
         self._last: OCPSolution | None = None
         self._lock = threading.RLock()
         self.baseline = None
+        self._baseline_of: tuple[Weather, float] | None = None
+        """The forecast and start SoC ``baseline`` was found for."""
         self.last_infeasibility: str | None = None
 
     # ---------------------------------------------------------------- inputs
@@ -261,8 +263,12 @@ class Strategist:
     def _baseline(self, initial: InitialState):
         if initial.node != 0:
             return None
-        if self.baseline is None:
-            p = self.problem
+        p = self.problem
+        # The search (seconds of forward simulations) runs once per race to compare with:
+        # a new forecast or another SoC at the start is another race.
+        of = self._baseline_of
+        if of is None or of[0] is not p.weather or of[1] != initial.soc:
             self.baseline = constant_speed_baseline(p.route, p.grid, p.calendar, p.weather, p.vehicle,
                                                     start_soc=initial.soc, final_step_m=p.settings.forward_step_m)
+            self._baseline_of = (p.weather, initial.soc)
         return self.baseline
