@@ -243,7 +243,8 @@ class ServiceRuntime:
         """Measured minus planned SoC at the car's place, if it is beyond the schedule's
         threshold and no deviation re-plan came lately (driving only)."""
         sched = self.event.replan
-        if sched.soc_deviation is None or self.plan is None or self.plan.plan is None or self._running is not None:
+        rec = self.plan  # read once: the worker may replace it meanwhile
+        if sched.soc_deviation is None or rec is None or rec.plan is None or self._running is not None:
             return None
         est = self.estimator
         if est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
@@ -251,7 +252,7 @@ class ServiceRuntime:
         last = getattr(self, "_last_deviation_replan", None)
         if last is not None and (self.clock() - last).total_seconds() < 60.0 * sched.min_interval_min:
             return None
-        nodes = self.plan.plan["nodes"]
+        nodes = rec.plan["nodes"]
         km = est.distance_m / 1000.0
         if not nodes["distance_km"] or not nodes["distance_km"][0] <= km <= nodes["distance_km"][-1]:
             return None
@@ -377,12 +378,13 @@ class ServiceRuntime:
         """What the car should do now, from the current plan and state."""
         from strategist.plan import Plan
 
-        if self.plan is None or self.plan.plan is None:
+        rec = self.plan  # one plan throughout: the worker may replace it meanwhile
+        if rec is None or rec.plan is None:
             raise LookupError("no plan yet")
-        plan = Plan.from_dict(self.plan.plan)
+        plan = Plan.from_dict(rec.plan)
         st = self.state()
         km = st.distance_km if st.distance_km is not None else plan.start["km"]
-        out: dict[str, Any] = {"plan_id": self.plan.plan_id, "time": st.time, "distance_km": km,
+        out: dict[str, Any] = {"plan_id": rec.plan_id, "time": st.time, "distance_km": km,
                                "target_speed_kmh": plan.speed_at_km(km), "parked": st.parked,
                                "parked_reason": st.parked_reason}
         seg = plan.segments
@@ -395,7 +397,6 @@ class ServiceRuntime:
         camp = next((c for c in plan.camps if c.date == today), None)
         out["camp_today"] = None if camp is None else {"km": camp.km, "lat": camp.lat, "lon": camp.lon,
                                                         "soc": camp.soc, "soc_morning": camp.soc_morning}
-        created = self.plan.created_at
-        out["plan_age_s"] = (self.clock() - created).total_seconds()
+        out["plan_age_s"] = (self.clock() - rec.created_at).total_seconds()
         return out
 

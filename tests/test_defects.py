@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import datetime as dt
+from types import SimpleNamespace
+
+import pytest
 
 from strategist.ocp import InitialState
 
@@ -26,3 +30,61 @@ def test_the_baseline_is_searched_again_for_a_new_forecast_or_start_soc(defaults
     assert st._baseline(start) is not first and searched[-1] == (new_sky, 0.95)
     assert st._baseline(InitialState(clock_s=0.0, soc=0.6, node=0, from_rest=True)) is not st._baseline(start)
     assert [soc for _, soc in searched] == [0.95, 0.95, 0.6, 0.95]
+
+
+class _Swapped:
+    """``runtime.plan`` as the re-plan worker may leave it: another plan at every read."""
+
+    def __init__(self, *records):
+        self.records, self.reads = records, 0
+
+    def __get__(self, obj, objtype=None):
+        self.reads += 1
+        return self.records[(self.reads - 1) % len(self.records)]
+
+    def __set__(self, obj, value):  # the runtime's own writes: ignored here
+        pass
+
+
+def _plan_record(plan_id: str, speed_kmh: float, soc: float):
+    from strategist.plan import Plan
+    from telemetry import PlanRecord
+
+    km = [0.0, 1500.0, 3000.0]
+    plan = Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w",
+                timezone="Australia/Darwin", step_km=3.0, start={"km": 0.0},
+                nodes={"distance_km": km, "speed_kmh": [speed_kmh] * 3, "soc": [soc] * 3},
+                segments={"start_km": km[:-1], "mean_speed_kmh": [speed_kmh] * 2, "speed_limit_kmh": [110.0] * 2},
+                control_stops=[], camps=[], totals={}, solver={})
+    return PlanRecord(plan_id=plan_id, created_at=dt.datetime(2025, 8, 24, tzinfo=dt.timezone.utc), status="optimal",
+                      plan=plan.to_dict())
+
+
+def test_the_runtime_reads_the_current_plan_once(defaults, tmp_path, monkeypatch):
+    """Each method that needs the current plan takes it once: advice, the SoC deviation
+    check and GET /v1/plan never mix two plans (or a plan and None) the worker swapped."""
+    from service.routes.plan import get_plan
+    from service.runtime import RaceInputs, ServiceRuntime
+    from service.settings import ServiceSettings
+    from service.simulator import REPLAN_MODES
+
+    rt = ServiceRuntime(ServiceSettings(log_dir=tmp_path, step_km=6.0), inputs=RaceInputs(*defaults),
+                        require_tokens=False)
+    try:
+        a, b = _plan_record("a", 60.0, 0.9), _plan_record("b", 80.0, 0.5)
+        swapped = _Swapped(a, b)
+        monkeypatch.setattr(ServiceRuntime, "plan", swapped, raising=False)
+        advice = rt.advice()
+        assert (advice["plan_id"], advice["target_speed_kmh"]) in (("a", 60.0), ("b", 80.0))
+        assert swapped.reads == 1
+        # Driving at km 100 with SoC 0.5: 0.4 below plan a, on plan b.
+        rt.event = rt.event.model_copy(update={"replan": REPLAN_MODES["adaptive"]})
+        rt.estimator = SimpleNamespace(distance_m=100e3, soc=0.5, parked=False, parked_for_night=False)
+        swapped.reads = 0
+        assert rt._soc_deviation() == pytest.approx(-0.4) and swapped.reads == 1
+        swapped.records, swapped.reads = (a, None), 0
+        request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(runtime=rt)))
+        assert get_plan(request) is a and swapped.reads == 1
+    finally:
+        monkeypatch.undo()
+        rt.close()

@@ -19,10 +19,10 @@ def post_replan(request: Request, wait: bool = Query(False, description="wait fo
         return {"request_id": rid, "status": "queued"}
     if not job.done.wait(timeout=rt.settings.solve_time_limit_s * 3 + 60):
         raise HTTPException(status.HTTP_504_GATEWAY_TIMEOUT, "re-plan still running")
-    rec = job.result
+    rec, current = job.result, rt.plan  # rt.plan read once: the worker may replace it
     body = {"request_id": rid, "plan_id": rec.plan_id if rec else None, "status": rec.status if rec else "error",
             "message": rec.message if rec else (rt.last_failure or "re-plan failed"),
-            "current_plan_id": rt.plan.plan_id if rt.plan else None}
+            "current_plan_id": current.plan_id if current else None}
     return JSONResponse(body, status_code=status.HTTP_200_OK)
 
 
@@ -30,9 +30,10 @@ def post_replan(request: Request, wait: bool = Query(False, description="wait fo
             summary="The current plan (the CLI's plan JSON), with its id, start state, forecast and solver status")
 def get_plan(request: Request) -> PlanRecord:
     rt = request.app.state.runtime
-    if rt.plan is None:
+    rec = rt.plan  # read once: the worker may replace it
+    if rec is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, rt.last_failure or "no plan yet (one is being made)")
-    return rt.plan
+    return rec
 
 
 @router.get("/advice", dependencies=[Depends(require_read)],
