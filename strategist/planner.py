@@ -250,6 +250,9 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             "clock_error_pct": 100.0 * abs(fwd.finish_clock_s - race_clock) / elapsed,
             "max_soc_error": float(soc_err[worst]), "max_soc_error_km": float(km[sl][worst]),
             "min_soc": fwd.min_soc, "final_soc": float(fwd.soc[-1]), "curtailed_j": fwd.curtailed_j,
+            # Where the speeds asked more than the motor's peak power, or than the pack
+            # could deliver (the simulated car drove slower there), m.
+            "power_limit_exceeded_m": fwd.power_limit_exceeded_m, "battery_limited_m": fwd.battery_limited_m,
         }
         check["curtailed_by_day_j"] = _energy_by_date(problem, fwd.curtailed_clock_s, fwd.curtailed_event_j)
         check["curtailed_error_pct"] = (100.0 * abs(totals["energy_curtailed_j"] - fwd.curtailed_j) / fwd.curtailed_j

@@ -63,6 +63,14 @@ def test_plan_json_round_trip_and_summary(default_plan, tmp_path):
     assert "Katherine" in text and "forward check" in text and "baseline" in text
 
 
+def test_forward_check_reports_the_power_limits(default_plan):
+    """The forward simulation's distances over the motor's peak power and held back by
+    the pack reach the plan's JSON (the seed car on clear sky hits neither)."""
+    for check in (default_plan.forward_check, default_plan.summary_json()["forward_check"],
+                  json.loads(default_plan.to_json())["forward_check"]):
+        assert check["power_limit_exceeded_m"] == 0.0 and check["battery_limited_m"] == 0.0
+
+
 def test_plot_is_written(default_plan, tmp_path):
     from strategist.plot import plot_plan
 
