@@ -33,6 +33,10 @@ class ServiceSettings(BaseSettings):
     speed_limits: Path | None = None
     forecast: Path | None = None
     step_km: Annotated[float, Field(ge=0.5, le=20)] = 3.0
+    nowcast_window_h: Annotated[float, Field(ge=0, le=12)] = 2.0
+    """Driving hours of measured array power behind the sun nowcast; 0 turns it off."""
+    nowcast_decay_h: Annotated[float, Field(ge=0, le=48)] = 4.0
+    """Time constant of the nowcast's return to the forecast, h; 0 turns it off."""
     solve_time_limit_s: Annotated[float, Field(gt=0)] = 120.0
     max_body_bytes: Annotated[int, Field(gt=1024)] = 8 * 1024 * 1024
     max_future_s: Annotated[float, Field(ge=0)] = 300.0

@@ -321,8 +321,9 @@ class PlannerSettings(StrictModel):
     max_grade: Annotated[float, Field(gt=0, le=0.3)] = 0.12
     """Segment slopes beyond this are treated as elevation faults and clipped."""
     forward_step_m: Annotated[float, Field(ge=5, le=100)] = 100.0
-    nowcast_window_h: Annotated[float, Field(gt=0, le=12)] = 2.0
-    """Driving hours of measured array power behind the sun nowcast (strategist.nowcast)."""
+    nowcast_window_h: Annotated[float, Field(ge=0, le=12)] = 2.0
+    """Driving hours of measured array power behind the sun nowcast (strategist.nowcast);
+    0 turns the nowcast off (no measurement is kept)."""
     nowcast_decay_h: Annotated[float, Field(ge=0, le=48)] = 4.0
     """Time constant of the nowcast's return to the forecast, h; 0 turns the nowcast off."""
 

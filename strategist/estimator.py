@@ -168,7 +168,8 @@ class RaceEstimator:
     def _record_array(self, t: pd.Timestamp, rec) -> None:
         """Keep the array power of driving records (parked, the panel is tilted to the
         sun: not the driving model's geometry) over the nowcast window."""
-        if rec.array_power_w is None or self.distance_m is None or rec.speed_kmh < 5.0 or self.parked_for_night:
+        if rec.array_power_w is None or self.distance_m is None or rec.speed_kmh < 5.0 or self.parked_for_night \
+                or self._array_window_s <= 0:  # a window of 0: no nowcast
             return
         now = t.timestamp()
         self._array.append((now, self.distance_m, float(rec.array_power_w)))

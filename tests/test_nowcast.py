@@ -82,6 +82,45 @@ def test_no_array_power_means_no_nowcast(problem):
     assert f is None and isinstance(w, ClearSkyWeather)
 
 
+def test_a_window_of_zero_means_no_nowcast(defaults):
+    from strategist.config import PlannerSettings
+
+    off = prepare(*defaults, settings=PlannerSettings(nowcast_window_h=0.0))
+    est = RaceEstimator(off)
+    for rec in _drive(off, HazyWeather(0.6), hours=1.0):
+        est.ingest(rec)
+    state = est.race_state()
+    assert state.array_samples is None
+    w, f = nowcast_weather(ClearSkyWeather(), state.array_samples, off.route, off.vehicle, 4 * 3600, state.time)
+    assert f is None and isinstance(w, ClearSkyWeather)
+
+
+def test_the_nowcast_is_set_from_the_command_line_and_the_service_settings(defaults, tmp_path, monkeypatch, capsys):
+    """--nowcast-window-h/--nowcast-decay-h on simulate and serve, STRATEGIST_NOWCAST_*
+    for the service, down to the planner settings its MPC loop runs with."""
+    from service.runtime import RaceInputs, ServiceRuntime
+    from strategist.cli import build_parser, main
+    from strategist.cli._inputs import load_inputs
+    from strategist.cli._serve import settings_from_args
+
+    args = build_parser().parse_args(["simulate", "--nowcast-window-h", "0", "--nowcast-decay-h", "6"])
+    planner = load_inputs(args).settings
+    assert (planner.nowcast_window_h, planner.nowcast_decay_h) == (0.0, 6.0)
+    assert load_inputs(build_parser().parse_args(["simulate"])).settings.nowcast_window_h == 2.0
+    monkeypatch.setenv("STRATEGIST_NOWCAST_DECAY_H", "8")
+    served = settings_from_args(build_parser().parse_args(["serve", "--nowcast-window-h", "1.5",
+                                                           "--log-dir", str(tmp_path)]))
+    assert (served.nowcast_window_h, served.nowcast_decay_h) == (1.5, 8.0)
+    rt = ServiceRuntime(served, inputs=RaceInputs(*defaults), require_tokens=False)
+    try:
+        used = rt.strategist.problem.settings
+        assert (used.nowcast_window_h, used.nowcast_decay_h) == (1.5, 8.0)
+    finally:
+        rt.close()
+    assert main(["simulate", "--nowcast-window-h", "-1", "--quiet"]) == 2
+    assert "--nowcast-window-h" in capsys.readouterr().err
+
+
 def test_the_factor_relaxes_to_the_forecast():
     since = pd.Timestamp("2025-08-27T04:00Z")
     w = NowcastWeather(ClearSkyWeather(), 0.6, since, decay_s=4 * 3600)

@@ -29,6 +29,14 @@ def add_input_arguments(p) -> None:
     p.add_argument("--step-km", type=float, default=None, help="planning grid step in km (default 3)")
 
 
+def add_nowcast_arguments(p) -> None:
+    """The sun nowcast's settings, for the commands that run the MPC loop on telemetry."""
+    p.add_argument("--nowcast-window-h", type=float, default=None,
+                   help="driving hours of measured array power behind the sun nowcast (default 2; 0: no nowcast)")
+    p.add_argument("--nowcast-decay-h", type=float, default=None,
+                   help="time constant of the nowcast's return to the forecast, h (default 4; 0: no nowcast)")
+
+
 @dataclass
 class Inputs:
     event: "EventConfig"
@@ -58,8 +66,9 @@ def load_inputs(args) -> Inputs:
     from ..route import load_route
     from ..weather import ClearSkyWeather
 
-    overrides = {} if args.step_km is None else {"step_km": args.step_km}
-    settings = load_planner_settings(overrides, source="--step-km")
+    given = {name: getattr(args, name, None) for name in ("step_km", "nowcast_window_h", "nowcast_decay_h")}
+    overrides = {name: v for name, v in given.items() if v is not None}
+    settings = load_planner_settings(overrides, source=", ".join("--" + n.replace("_", "-") for n in overrides))
     event = load_event(args.event)
     vehicle = load_vehicle(args.vehicle)
     route = load_route(args.route)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ._inputs import add_nowcast_arguments
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("serve", help="run the strategist service (telemetry in, plans out) over HTTP",
@@ -13,6 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--config", type=Path, help="service TOML (settings; inputs: event, vehicle, route, forecast...)")
     p.add_argument("--log-dir", type=Path, help="flight-recorder directory (default: STRATEGIST_LOG_DIR or ./strategist-logs)")
+    add_nowcast_arguments(p)
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(run=run)
 
@@ -40,4 +43,5 @@ def settings_from_args(args):
     """The service settings: flags over ``STRATEGIST_*`` variables over ``--config`` over defaults."""
     from service import load_settings
 
-    return load_settings(args.config, log_dir=args.log_dir)
+    return load_settings(args.config, log_dir=args.log_dir, nowcast_window_h=args.nowcast_window_h,
+                         nowcast_decay_h=args.nowcast_decay_h)

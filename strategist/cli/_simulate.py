@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from ._inputs import add_input_arguments, load_inputs
+from ._inputs import add_input_arguments, add_nowcast_arguments, load_inputs
 
 
 def add_parser(sub) -> None:
@@ -17,6 +17,7 @@ def add_parser(sub) -> None:
                                    "its telemetry feeds the service's MPC loop (in process, or --url); re-plans "
                                    "happen as --replan says.")
     add_input_arguments(p)  # --forecast is what the planner believes
+    add_nowcast_arguments(p)
     p.add_argument("--truth", type=Path, help="the weather that really happens: a forecast file "
                                                "(default: the planning weather with seeded clouds and wind)")
     p.add_argument("--replan", choices=("event", "daily", "stops", "adaptive", "never"), default="event",
@@ -80,9 +81,12 @@ def _run(args) -> int:
     from service.simulator import simulate_race
     from strategist.weather import PerturbedWeather
 
-    if args.url is not None and args.step_km is not None:
-        raise InputError("--step-km cannot apply to a running service (--url): it plans on its own grid "
-                         "(its step_km setting, STRATEGIST_STEP_KM)")
+    if args.url is not None:
+        for flag, name in (("--step-km", "step_km"), ("--nowcast-window-h", "nowcast_window_h"),
+                           ("--nowcast-decay-h", "nowcast_decay_h")):
+            if getattr(args, name) is not None:
+                raise InputError(f"{flag} cannot apply to a running service (--url): it plans with its own "
+                                 f"{name} setting (STRATEGIST_{name.upper()})")
     inputs = load_inputs(args)
     if not os.environ.get("STRATEGIST_DEBUG"):
         _quiet_service_log()
@@ -109,7 +113,9 @@ def _run(args) -> int:
             print(f"  {t.tz_convert(inputs.event.timezone):%a %d %b %H:%M}", file=sys.stderr, flush=True)
 
     res = simulate_race(RaceInputs(inputs.event, inputs.vehicle, inputs.route, body), truth, replan=args.replan,
-                        log_path=args.log, step_km=inputs.settings.step_km, seed=args.seed,
+                        log_path=args.log, step_km=inputs.settings.step_km,
+                        nowcast_window_h=inputs.settings.nowcast_window_h,
+                        nowcast_decay_h=inputs.settings.nowcast_decay_h, seed=args.seed,
                         driver_noise=args.driver_noise, telemetry_period_s=1.0 / args.telemetry_hz, url=args.url,
                         token=os.environ.get("STRATEGIST_WRITE_TOKEN"), read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
                         progress=progress)
