@@ -43,6 +43,8 @@ class ReplanComparison:
     solve_time_s: float | None
     iterations: int | None
     predicted_driving_h: float | None
+    error: str | None = None
+    """Why the re-run made no plan (status_replayed 'error'), e.g. the car had finished."""
 
 
 @dataclass
@@ -204,9 +206,10 @@ def _replan(strategist, estimator, recorded: PlanRecord) -> ReplanComparison:
             raise ValueError(strategist.last_infeasibility)
         plan = res.plan.to_dict()
         status, warm, solve, iters = res.plan.status, res.warm, res.plan.solver.get("solve_time_s"), res.plan.solver.get("iterations")
+        error = None
     except ValueError as exc:  # e.g. the car had finished
         plan, status, warm, solve, iters = None, "error", False, None, None
-        del exc
+        error = str(exc)
     f_rec, c_rec = _finish(recorded.plan)
     f_rep, c_rep = _finish(plan)
     diff = abs(c_rec - c_rep) * 3600.0 if c_rec is not None and c_rep is not None else None
@@ -216,7 +219,7 @@ def _replan(strategist, estimator, recorded: PlanRecord) -> ReplanComparison:
         start_km=None if estimator.distance_m is None else estimator.distance_m / 1000.0,
         finish_recorded=f_rec, finish_replayed=f_rep, finish_diff_s=diff,
         max_speed_diff_kmh=_speed_diff(recorded.plan, plan), warm_start=warm, solve_time_s=solve, iterations=iters,
-        predicted_driving_h=None if not plan else plan["totals"].get("driving_time_h"))
+        predicted_driving_h=None if not plan else plan["totals"].get("driving_time_h"), error=error)
 
 
 def plot_replay(report: ReplayReport, plans: dict[str, dict], out_dir: str | Path) -> list[Path]:

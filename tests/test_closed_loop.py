@@ -239,3 +239,29 @@ def test_simulate_against_a_service_uploads_the_forecast(defaults, monkeypatch):
     with pytest.raises(SolverError, match="no usable speeds"):
         sim.simulate_race(RaceInputs(*defaults, body), ClearSkyWeather(), replan="event", url="http://service")
     assert calls[0] == ("forecast", body) and calls[1][0] == "plan"
+
+
+def test_a_replan_that_fails_in_replay_says_why(defaults, tmp_path, capsys):
+    """A log whose telemetry puts the car at the finish: the service's re-plan and its
+    replay both fail, and the replay's JSON and text say why."""
+    import datetime as dt
+
+    from service.runtime import RaceInputs, ServiceRuntime
+    from service.settings import ServiceSettings
+    from strategist.cli import main
+    from telemetry import TelemetryRecord
+
+    now = dt.datetime(2025, 8, 28, 3, 0, tzinfo=dt.timezone.utc)  # mid-race
+    rt = ServiceRuntime(ServiceSettings(log_dir=tmp_path, step_km=6.0, replan_on_start=False), clock=lambda: now,
+                        inputs=RaceInputs(*defaults), require_tokens=False)
+    try:
+        rt.start()
+        rt.ingest([TelemetryRecord(time=now, distance_km=defaults[2].length_m / 1000.0, speed_kmh=0.0, soc=0.5)])
+        rt.request_replan("api")[1].done.wait(60)
+    finally:
+        rt.close()
+    assert main(["replay", str(tmp_path), "--json", "--quiet"]) == 0
+    detail = json.loads(capsys.readouterr().out)["replan_details"][0]
+    assert detail["status_replayed"] == "error" and "finished" in detail["error"]
+    assert main(["replay", str(tmp_path), "--quiet"]) == 0
+    assert "the car has finished" in capsys.readouterr().out

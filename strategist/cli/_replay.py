@@ -45,7 +45,8 @@ def run(args) -> int:
             fd = "-" if r.finish_diff_s is None else f"{r.finish_diff_s:.1f} s"
             vd = "-" if r.max_speed_diff_kmh is None else f"{r.max_speed_diff_kmh:.2f} km/h"
             print(f"  {r.created_at}  km {r.start_km if r.start_km is not None else 0:7.1f}  {r.status_recorded:>10} "
-                  f"-> {r.status_replayed:<10} finish diff {fd:>9}, max speed diff {vd}")
+                  f"-> {r.status_replayed:<10} finish diff {fd:>9}, max speed diff {vd}"
+                  + (f" ({r.error})" if r.error else ""))
         print(f"max finish diff {report.max_finish_diff_s} s, max speed diff {report.max_speed_diff_kmh} km/h; "
               f"{report.wall_s:.1f} s ({report.solve_s:.1f} s solving)")
         for t in report.torn:
