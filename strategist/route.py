@@ -346,10 +346,12 @@ def load_route(path: str | Path | None = None) -> Route:
     if suffix == ".gpx":
         from .iotools.gpx import read_route_gpx
 
-        return read_route_gpx(path)
-    from .iotools.route_csv import read_route_csv  # .csv, .tsv, .txt, ...
+        pts = read_route_gpx(path)
+    else:
+        from .iotools.route_csv import read_route_csv  # .csv, .tsv, .txt, ...
 
-    return read_route_csv(path)
+        pts = read_route_csv(path)
+    return route_from_points(pts["lat"], pts["lon"], pts["alt"], pts["limit"], name=pts["name"], source=pts["source"])
 
 
 # ---------------------------------------------------------------------- planning grid

@@ -1,8 +1,10 @@
 """Readers of outside formats (routes, forecasts), one module per format.
 
-Each reader returns the strategist's own objects and reports a bad file as an
-:class:`~strategist.errors.InputError` naming the file, the row or field, and what was
-expected.
+Each reader returns data (arrays and metadata; forecasts as the neutral
+:class:`~strategist.iotools.forecast_data.ForecastData`), from which the core builds its
+own types (:func:`strategist.route.load_route`, :class:`strategist.forecast.ForecastWeather`),
+so no reader imports the core; a bad file is an :class:`~strategist.errors.InputError`
+naming the file, the row or field, and what was expected.
 """
 
 from pathlib import Path

@@ -74,13 +74,13 @@ def parse_gpx_points(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return lat, lon, ele, name or gpx.name or path.stem
 
 
-def read_route_gpx(path: str | Path, name: str | None = None):
-    """Read a GPX file into a cleaned :class:`~strategist.route.Route`."""
-    from ..route import route_from_points
-
+def read_route_gpx(path: str | Path, name: str | None = None) -> dict:
+    """A GPX file's track (or route) points as data: ``lat``, ``lon`` (degrees) and
+    ``alt`` (m) arrays, ``limit`` None, the ``name`` and the ``source``; the route is
+    built from them by :func:`strategist.route.load_route`."""
     path = Path(path)
     lat, lon, ele, gname = parse_gpx_points(path)
-    return route_from_points(lat, lon, ele, None, name=name or gname, source=str(path))
+    return {"lat": lat, "lon": lon, "alt": ele, "limit": None, "name": name or gname, "source": str(path)}
 
 
 def read_gpx_places(path: str | Path) -> list:

@@ -32,9 +32,9 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from ..forecast import ForecastData, ForecastSite, check_values
+from .forecast_data import ForecastData, ForecastSite, check_values
 
-__all__ = ["VARIABLE_MAP", "BLOCKS", "parse_openmeteo", "parse_openmeteo_location", "read_openmeteo"]
+__all__ = ["VARIABLE_MAP", "BLOCKS", "parse_openmeteo", "parse_openmeteo_location"]
 
 BLOCKS = {"minutely_15": 900.0, "hourly": 3600.0}
 """Blocks used and the length of their periods, s."""
@@ -291,13 +291,3 @@ def parse_openmeteo(obj, *, source: str = "forecast") -> ForecastData:
         sites = tuple(parse_openmeteo_location(loc, source=source, index=i) for i, loc in enumerate(obj))
         return ForecastData(sites, source=source, provider="Open-Meteo")
     raise InputError("expected an Open-Meteo response (object) or a non-empty list of them", source=source)
-
-
-def read_openmeteo(path) -> ForecastData:
-    """An Open-Meteo JSON file."""
-    from ..forecast import load_forecast_data
-
-    data = load_forecast_data(path)
-    if data.provider != "Open-Meteo":
-        raise InputError(f"not an Open-Meteo file (it reads as {data.provider})", source=str(path))
-    return data

@@ -195,12 +195,12 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     return out
 
 
-def read_route_csv(path: str | Path, name: str | None = None):
-    """Read a route CSV/TSV file into a cleaned :class:`~strategist.route.Route`."""
-    from ..route import route_from_points
-
+def read_route_csv(path: str | Path, name: str | None = None) -> dict:
+    """A route CSV/TSV file's points as data: ``lat``, ``lon`` (degrees), ``alt`` (m)
+    and ``limit`` (km/h, NaN: none; or None) arrays, the ``name`` and the ``source``; the
+    route is built from them by :func:`strategist.route.load_route`."""
     path = Path(path)
     text = read_text_file(path, "a CSV/TSV of lat, lon, altitude")
     cols = parse_route_table(text, str(path))
-    return route_from_points(cols["lat"], cols["lon"], cols["alt"], cols.get("limit"),
-                             name=name or path.stem, source=str(path))
+    return {"lat": cols["lat"], "lon": cols["lon"], "alt": cols["alt"], "limit": cols.get("limit"),
+            "name": name or path.stem, "source": str(path)}

@@ -32,9 +32,9 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from ..forecast import ForecastData, ForecastSite, check_values
+from .forecast_data import ForecastData, ForecastSite, check_values
 
-__all__ = ["VARIABLE_MAP", "read_solcast", "parse_solcast", "parse_solcast_records", "parse_solcast_csv",
+__all__ = ["VARIABLE_MAP", "parse_solcast", "parse_solcast_records", "parse_solcast_csv",
            "looks_like_solcast_csv"]
 
 
@@ -307,13 +307,3 @@ def parse_solcast_csv(text: str, *, source: str = "forecast", latitude: float | 
                                      site_label=f"site ({lat:g}, {lon:g})")
         sites.append(site)
     return ForecastData(tuple(sites), source=source, provider="Solcast")
-
-
-def read_solcast(path, *, latitude: float | None = None, longitude: float | None = None) -> ForecastData:
-    """A Solcast JSON or CSV file (detected from the content)."""
-    from ..forecast import load_forecast_data
-
-    data = load_forecast_data(path, latitude=latitude, longitude=longitude)
-    if data.provider != "Solcast":
-        raise InputError(f"not a Solcast file (it reads as {data.provider})", source=str(path))
-    return data
