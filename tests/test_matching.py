@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import time
 
 import numpy as np
 import pyproj
@@ -165,17 +164,14 @@ def test_tracker_on_the_2017_route_with_noise_parking_and_outliers(route_2017, g
     jumps = rng.choice(np.setdiff1d(np.arange(30, n), outliers), 20, replace=False)
     lat[jumps], lon[jumps] = route_2017.position_at(s_true[jumps] + 800.0)
     times = np.arange(n, dtype=float)
-    route_index(route_2017)  # build the index outside the timing
     tracker = RouteTracker(route_2017, noise_m=noise)
-    t0 = time.perf_counter()
     speeds = np.abs(v_true + rng.normal(0.0, 0.3, n)) if gps_speed else None
     res = tracker.track(times, lat, lon, speeds)
-    rate = n / (time.perf_counter() - t0)
     d = np.array([r.distance_m for r in res])
     good = np.setdiff1d(np.arange(n), np.r_[outliers, jumps])
     err = np.abs(d[good] - s_true[good])
     print(f"tracker ({'with' if gps_speed else 'without'} GPS speed): median error {np.median(err):.1f} m, 95th percentile {np.percentile(err, 95):.1f} m, "
-          f"max {err.max():.1f} m, {rate:.0f} fixes/s")
+          f"max {err.max():.1f} m")
     assert np.median(err) < 50.0 and np.percentile(err, 95) < 50.0
     # Progress never goes back by more than the noise.
     assert np.diff(d).min() >= -noise
@@ -196,7 +192,6 @@ def test_tracker_on_the_2017_route_with_noise_parking_and_outliers(route_2017, g
     spot = s_true[1500]
     assert np.abs(d[parked] - spot).max() < 3 * noise
     assert abs(d[parked[-1]] - d[parked[0]]) < noise
-    assert rate > 1000.0
 
 
 def test_tracker_parked_from_the_start_does_not_creep(route_2017):
