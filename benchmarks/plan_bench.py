@@ -39,7 +39,7 @@ def _weather(case: str, event, route):
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from forecast_fixtures import cloud_field_truth, event_window, route_sites, solcast_multisite, write_json
-    from strategist.forecast import read_forecast
+    from strategist.model.forecast import read_forecast
 
     first, last = str(event.start.date()), str(event.last_day)
     truth = cloud_field_truth(1, first, 8)
@@ -51,11 +51,11 @@ def _weather(case: str, event, route):
 
 def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
     from strategist.config import PlannerSettings, default_config, load_event, load_vehicle
-    from strategist.ocp import InitialState, RaceOCP
-    from strategist.planner import prepare
-    from strategist.route import load_route
-    from strategist.simulate import constant_speed_baseline
-    from strategist.tables import build_tables
+    from strategist.controller.pipeline import prepare
+    from strategist.model.route import load_route
+    from strategist.model.tables import build_tables
+    from strategist.nlp.ocp import InitialState, RaceOCP
+    from strategist.simulator.forward import constant_speed_baseline
 
     events = {"default": None, "aug": "bwsc-2025.toml", "oct": "bwsc-2023.toml"}
     name = events[case.split("-")[0]]

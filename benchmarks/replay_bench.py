@@ -33,8 +33,8 @@ def main(argv=None) -> int:
     from service.runtime import RaceInputs
     from service.simulator import simulate_race
     from strategist.config import load_event, load_vehicle
-    from strategist.route import load_route
-    from strategist.weather import PerturbedWeather
+    from strategist.model.route import load_route
+    from strategist.simulator.perturbed import PerturbedWeather
     from telemetry.replay import replay_logs
 
     tmp = Path(tempfile.mkdtemp())

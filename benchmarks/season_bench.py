@@ -39,16 +39,16 @@ def _case(args: tuple) -> dict:
     warnings.filterwarnings("ignore", category=RuntimeWarning)
     from forecast_fixtures import cloud_field_truth, event_window, route_sites, solcast_multisite, write_json
     from strategist.config import PlannerSettings, load_event, load_vehicle
-    from strategist.forecast import read_forecast
-    from strategist.planner import plan_race
-    from strategist.route import load_route
+    from strategist.controller.mpc import plan_race
+    from strategist.model.forecast import read_forecast
+    from strategist.model.route import load_route
 
     event, vehicle = load_event(), load_vehicle()
     if route_name == "embedded":
         route = load_route()
     else:
         from strategist.iotools.places import read_places
-        from strategist.matching import event_with_places
+        from strategist.model.matching import event_with_places
 
         route = load_route(SHARED / "bwsc-route-2017.csv")
         event = event_with_places(event, route, read_places(SHARED / "bwsc-control-stops-2017.csv"))

@@ -33,8 +33,9 @@ warnings.filterwarnings("ignore", category=RuntimeWarning)
 
 def warm_replan(repeats: int) -> dict:
     from strategist.config import load_event, load_vehicle
-    from strategist.mpc import RaceState, Strategist
-    from strategist.route import load_route
+    from strategist.controller.mpc import Strategist
+    from strategist.estimator.state import RaceState
+    from strategist.model.route import load_route
 
     s = Strategist(load_event(), load_vehicle(), load_route(), check=False)
     first = s.replan()
@@ -68,7 +69,7 @@ def warm_replan(repeats: int) -> dict:
 def ingestion(seconds: float, rate: float, solving: bool = True) -> dict:
     import httpx
 
-    from strategist.route import load_route
+    from strategist.model.route import load_route
     from telemetry import read_log
 
     tmp = Path(tempfile.mkdtemp())

@@ -20,11 +20,11 @@ from typing import Any, Callable
 import numpy as np
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config, load_event, load_vehicle
+from strategist.controller.mpc import Strategist
 from strategist.errors import StrategistError
-from strategist.estimator import RaceEstimator
-from strategist.mpc import Strategist
-from strategist.route import Route, load_route
-from strategist.weather import ClearSkyWeather
+from strategist.estimator.state import RaceEstimator
+from strategist.model.route import Route, load_route
+from strategist.model.weather import ClearSkyWeather
 from telemetry import FlightRecorder, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
 from telemetry.reader import LogReport
 from telemetry.session import session_info
@@ -86,19 +86,19 @@ class RaceInputs:
             route = apply_speed_limits(route, read_speed_limits(settings.speed_limits))
         if settings.stops:
             from strategist.iotools.places import read_places
-            from strategist.matching import event_with_places
+            from strategist.model.matching import event_with_places
 
             # A stops file's last place may be the timed finish (as for `strategist plan`).
             event = event_with_places(event, route, read_places(settings.stops), str(settings.stops))
         elif not is_default_config("route", settings.route):
-            from strategist.matching import event_on_route
+            from strategist.model.matching import event_on_route
 
             # The event's km belong to the embedded route; on a team's survey its stops go
             # where the route passes their coordinates.
             event = event_on_route(event, route, str(settings.event or "event"))
         body = None
         if settings.forecast:
-            from strategist.forecast import forecast_body
+            from strategist.model.forecast import forecast_body
 
             body = forecast_body(settings.forecast)
         return cls(event, load_vehicle(settings.vehicle), route, body)
@@ -268,7 +268,7 @@ class ServiceRuntime:
 
     # ------------------------------------------------------------------ forecasts
     def _apply_forecast(self, body: Any, forecast_id: str):
-        from strategist.forecast import read_forecast
+        from strategist.model.forecast import read_forecast
 
         weather = read_forecast(body)
         self.strategist.set_weather(weather)
@@ -277,7 +277,7 @@ class ServiceRuntime:
 
     def _record_forecast(self, body: Any) -> ForecastMessage:
         """Parse, record and use a forecast (raises StrategistError on a bad one)."""
-        from strategist.forecast import read_forecast
+        from strategist.model.forecast import read_forecast
 
         weather = read_forecast(body)
         fid = uuid.uuid4().hex[:12]
@@ -379,7 +379,7 @@ class ServiceRuntime:
     # ------------------------------------------------------------------ advice
     def advice(self) -> dict[str, Any]:
         """What the car should do now, from the current plan and state."""
-        from strategist.plan import Plan
+        from strategist.controller.plan import Plan
 
         rec = self.plan  # one plan throughout: the worker may replace it meanwhile
         if rec is None or rec.plan is None:

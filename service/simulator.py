@@ -21,12 +21,12 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import ReplanSchedule
+from strategist.controller.plan import Plan
 from strategist.errors import InfeasibleError, InputError, SolverError, StrategistError
-from strategist.ocp import InitialState
-from strategist.plan import Plan
-from strategist.simulate import ForwardResult, simulate_profile
-from strategist.solar import array_power_sun_facing, sky_at, stored_charge_energy
-from strategist.weather import Weather
+from strategist.model.solar import array_power_sun_facing, sky_at, stored_charge_energy
+from strategist.model.weather import Weather
+from strategist.nlp.ocp import InitialState
+from strategist.simulator.forward import ForwardResult, simulate_profile
 from telemetry import TelemetryRecord
 
 from .runtime import RaceInputs, ServiceRuntime
@@ -195,7 +195,6 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
     ``period_s`` of race clock while driving or at a control stop, every
     ``night_period_s`` overnight (parked at the camp, charging)."""
     s, clock, soc, v = fwd.distance_m, fwd.clock_s, fwd.soc, fwd.speed_ms
-    e_pack = vehicle.battery.energy_j
     # The SoC without the nights' jumps is continuous in race clock; add them back below.
     jumps = np.zeros(len(s))
     for c in fwd.camps:
@@ -331,7 +330,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
             job.done.wait()
         problem = runtime.strategist.problem
     else:
-        from strategist.planner import prepare
+        from strategist.controller.pipeline import prepare
 
         loop = _HttpLoop(url, token or "", read_token)
         if inputs.forecast_body is not None:

@@ -170,7 +170,7 @@ class EventConfig(StrictModel):
     """Finish line; default: the end of the route (or ``finish_lat``/``finish_lon``)."""
     finish_lat: Annotated[float, Field(ge=-90, le=90)] | None = None
     """Finish line by its coordinates (degrees WGS84, with ``finish_lon``; not with
-    ``finish_km``): :func:`strategist.planner.prepare` places it on whatever route is
+    ``finish_km``): :func:`strategist.controller.pipeline.prepare` places it on whatever route is
     planned on (within 3 km), e.g. the timing line on Adelaide's outskirts."""
     finish_lon: Annotated[float, Field(ge=-180, le=180)] | None = None
     control_stops: list[ControlStop] = []
@@ -322,7 +322,7 @@ class PlannerSettings(StrictModel):
     """Segment slopes beyond this are treated as elevation faults and clipped."""
     forward_step_m: Annotated[float, Field(ge=5, le=100)] = 100.0
     nowcast_window_h: Annotated[float, Field(ge=0, le=12)] = 2.0
-    """Driving hours of measured array power behind the sun nowcast (strategist.nowcast);
+    """Driving hours of measured array power behind the sun nowcast (strategist.estimator.nowcast);
     0 turns the nowcast off (no measurement is kept)."""
     nowcast_decay_h: Annotated[float, Field(ge=0, le=48)] = 4.0
     """Time constant of the nowcast's return to the forecast, h; 0 turns the nowcast off."""

@@ -111,9 +111,9 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     ``total(n)`` once with their count."""
     import time
 
-    from strategist.estimator import RaceEstimator
-    from strategist.forecast import read_forecast
-    from strategist.mpc import Strategist
+    from strategist.controller.mpc import Strategist
+    from strategist.estimator.state import RaceEstimator
+    from strategist.model.forecast import read_forecast
 
     t_start = time.perf_counter()
     files = log_files(paths)
@@ -166,7 +166,7 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
                 if fid in forecasts:
                     strategist.set_weather(read_forecast(forecasts[fid]))
                 elif fid is None:
-                    from strategist.weather import ClearSkyWeather
+                    from strategist.model.weather import ClearSkyWeather
 
                     strategist.set_weather(ClearSkyWeather())
                 weather_id[0] = fid

@@ -7,7 +7,7 @@ import datetime as dt
 import numpy as np
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
-from strategist.route import Route
+from strategist.model.route import Route
 
 from .schemas import RouteData, SessionInfo
 

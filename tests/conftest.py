@@ -38,7 +38,7 @@ def stops_2017_path() -> Path:
 def defaults():
     """The embedded default event, vehicle and route."""
     from strategist.config import load_event, load_vehicle
-    from strategist.route import load_route
+    from strategist.model.route import load_route
 
     return load_event(), load_vehicle(), load_route()
 
@@ -46,7 +46,7 @@ def defaults():
 @pytest.fixture(scope="session")
 def default_plan(defaults):
     """The full race plan on the embedded defaults (3 km grid)."""
-    from strategist.planner import plan_race
+    from strategist.controller.mpc import plan_race
 
     event, vehicle, route = defaults
     return plan_race(event, vehicle, route)

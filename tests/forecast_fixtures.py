@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 import pvlib
 
-from strategist.weather import ClearSkyWeather
+from strategist.model.weather import ClearSkyWeather
 
 SAMPLE_S = 60.0
 TZ = "Australia/Darwin"

@@ -16,10 +16,10 @@ import pytest
 
 from forecast_fixtures import DarkWeather
 from strategist.config import load_event, load_vehicle
-from strategist.racetime import RaceCalendar
-from strategist.route import build_grid, route_from_points
-from strategist.simulate import simulate_profile
-from strategist.vehicle import battery_internal_power, max_battery_output_w
+from strategist.model.racetime import RaceCalendar
+from strategist.model.route import build_grid, route_from_points
+from strategist.model.vehicle import battery_internal_power, max_battery_output_w
+from strategist.simulator.forward import simulate_profile
 
 CLI = [sys.executable, "-m", "strategist.cli"]
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -182,7 +182,7 @@ def october(tmp_path_factory):
     """Two October days to km 700 and a cloud field that is the truth (clearness 0.3-1
     by the half hour and by latitude band)."""
     from forecast_fixtures import cloud_field_truth, openmeteo_multi, route_sites, write_json
-    from strategist.route import load_route
+    from strategist.model.route import load_route
 
     tmp = tmp_path_factory.mktemp("october")
     event = tmp / "event.toml"

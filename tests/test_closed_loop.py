@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from strategist.config import load_vehicle
-from strategist.route import load_route
+from strategist.model.route import load_route
 from telemetry import read_log
 from telemetry.reader import LogReport
 
@@ -121,7 +121,7 @@ def test_replanning_within_the_day_survives_a_darker_day(races, tmp_path):
     """With a quarter less sun on the cloudy day, the morning plan is too late: the car
     runs flat that afternoon. Re-planning during the day gets it to Adelaide: at the
     control stops (``stops``: the measured array power tells the re-plan how dark the
-    day is, strategist.nowcast), or whenever the SoC strays from the plan (``adaptive``)."""
+    day is, strategist.estimator.nowcast), or whenever the SoC strays from the plan (``adaptive``)."""
     truth = tmp_path / "darker.json"
     write_json(truth, openmeteo_multi(halved_day_truth(day=CLOUDY_DAY, factor=0.75), route_sites(load_route()),
                                       "2025-08-23", 9))
@@ -166,7 +166,7 @@ def test_simulate_rejects_bad_input(tmp_path):
 
 
 def _speed_plan(km, speed_kmh, step_km):
-    from strategist.plan import Plan
+    from strategist.controller.plan import Plan
 
     return Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w",
                 timezone="Australia/Darwin", step_km=step_km, start={"km": float(km[0])},
@@ -181,7 +181,7 @@ def test_a_service_plan_on_another_grid_is_followed_by_distance(defaults):
 
     from service.simulator import _grid_speeds
     from strategist.config import PlannerSettings
-    from strategist.planner import prepare
+    from strategist.controller.pipeline import prepare
 
     car = prepare(*defaults, settings=PlannerSettings(step_km=3.0)).grid
     service = prepare(*defaults, settings=PlannerSettings(step_km=6.0)).grid
@@ -216,7 +216,7 @@ def test_simulate_against_a_service_uploads_the_forecast(defaults, monkeypatch):
     import service.simulator as sim
     from service.runtime import RaceInputs
     from strategist.errors import SolverError
-    from strategist.weather import ClearSkyWeather
+    from strategist.model.weather import ClearSkyWeather
 
     calls = []
 

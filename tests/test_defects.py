@@ -7,12 +7,12 @@ from types import SimpleNamespace
 
 import pytest
 
-from strategist.ocp import InitialState
+from strategist.nlp.ocp import InitialState
 
 
 def test_the_baseline_is_searched_again_for_a_new_forecast_or_start_soc(defaults, monkeypatch):
-    import strategist.mpc as mpc
-    from strategist.weather import ClearSkyWeather
+    import strategist.controller.mpc as mpc
+    from strategist.model.weather import ClearSkyWeather
 
     searched = []
 
@@ -47,7 +47,7 @@ class _Swapped:
 
 
 def _plan_record(plan_id: str, speed_kmh: float, soc: float):
-    from strategist.plan import Plan
+    from strategist.controller.plan import Plan
     from telemetry import PlanRecord
 
     km = [0.0, 1500.0, 3000.0]

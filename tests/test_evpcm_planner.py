@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from strategist.config import load_vehicle
-from strategist.vehicle import motor_loss_power
+from strategist.model.vehicle import motor_loss_power
 
 EVPCM_CAR = Path(__file__).resolve().parents[1] / "configs" / "vehicles" / "montalto-2026-evpcm.toml"
 
@@ -28,7 +28,7 @@ def lossy_car():
 
 @pytest.fixture(scope="module")
 def lossy_plan(defaults, lossy_car):
-    from strategist.planner import plan_race
+    from strategist.controller.mpc import plan_race
 
     event, _, route = defaults
     return plan_race(event, lossy_car, route)

@@ -17,8 +17,9 @@ import pytest
 from forecast_fixtures import (TZ, SyntheticWeather, event_window, halved_day_truth, headwind_stretch,
                                openmeteo_multi, realistic_truth, route_sites, set_site_wind, solcast_multisite,
                                write_json)
-from strategist.forecast import read_forecast
-from strategist.planner import FORWARD_SOC_TOL, plan_race
+from strategist.controller.mpc import plan_race
+from strategist.controller.pipeline import FORWARD_SOC_TOL
+from strategist.model.forecast import read_forecast
 
 pytestmark = pytest.mark.slow
 

@@ -13,7 +13,7 @@ import pytest
 from forecast_fixtures import (openmeteo_location, openmeteo_multi, realistic_truth, solcast_csv,
                                solcast_multisite, solcast_records, write_json)
 from strategist.errors import InputError
-from strategist.forecast import ForecastWeather, detect_format, forecast_body, load_forecast_data, read_forecast
+from strategist.model.forecast import ForecastWeather, detect_format, forecast_body, load_forecast_data, read_forecast
 
 DARWIN = (-12.4634, 130.8456)
 SITES = [("Darwin", -12.4634, 130.8456), ("Katherine", -14.465, 132.2635), ("Daly Waters", -16.2539, 133.3722)]

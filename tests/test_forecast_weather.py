@@ -12,8 +12,8 @@ import pytest
 
 from forecast_fixtures import (SyntheticWeather, event_window, openmeteo_location, route_sites, set_site_wind,
                                solcast_multisite, solcast_records)
-from strategist.forecast import ForecastData, ForecastSite, ForecastWeather, read_forecast
-from strategist.weather import ClearSkyWeather
+from strategist.model.forecast import ForecastData, ForecastSite, ForecastWeather, read_forecast
+from strategist.model.weather import ClearSkyWeather
 
 DARWIN = (-12.4634, 130.8456)
 CLEAR = ClearSkyWeather()
@@ -243,8 +243,8 @@ def test_along_track_wind_in_the_planner_tables(defaults):
     """The planner's own tables, from a uniform 8 m/s wind from the south-east (135 deg):
     the along-track component (tailwind positive) of every segment is
     ``-8 cos(heading - 135)``: -5.66 m/s driving south (a head wind), +8 driving north-west."""
-    from strategist.planner import prepare
-    from strategist.tables import build_tables
+    from strategist.controller.pipeline import prepare
+    from strategist.model.tables import build_tables
 
     event, vehicle, route = defaults
     event = event.model_copy(update={"last_day": dt.date(2025, 8, 25)})

@@ -10,9 +10,10 @@ import pytest
 
 from strategist.config import EventConfig
 from strategist.errors import InputError
+from strategist.estimator.tracker import RouteTracker
 from strategist.iotools.places import Place, read_places
-from strategist.matching import RouteTracker, match_places, place_on_route, route_index, stops_from_places
-from strategist.route import build_grid, load_route, route_from_points
+from strategist.model.matching import match_places, place_on_route, route_index, stops_from_places
+from strategist.model.route import build_grid, load_route, route_from_points
 
 GEOD = pyproj.Geod(ellps="WGS84")
 

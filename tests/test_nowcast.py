@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from strategist.estimator import RaceEstimator
-from strategist.nowcast import NowcastWeather, nowcast_weather, sun_factor
-from strategist.planner import prepare
-from strategist.simulate import simulate_profile
-from strategist.weather import ClearSkyWeather
+from strategist.controller.pipeline import prepare
+from strategist.estimator.nowcast import NowcastWeather, nowcast_weather, sun_factor
+from strategist.estimator.state import RaceEstimator
+from strategist.model.weather import ClearSkyWeather
+from strategist.simulator.forward import simulate_profile
 from telemetry import TelemetryRecord
 
 
@@ -152,7 +152,7 @@ def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
     overnight energy changes fast along the road: the test of ``night_ramp_s``)."""
     from dataclasses import replace
 
-    from strategist.mpc import Strategist
+    from strategist.controller.mpc import Strategist
 
     est = RaceEstimator(problem)
     for rec in _drive(problem, HazyWeather(0.6), hours=3.0):

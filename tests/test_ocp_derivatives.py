@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from strategist.config import PlannerSettings, load_event, load_vehicle
-from strategist.ocp import InitialState, RaceOCP
-from strategist.planner import prepare
-from strategist.route import load_route
-from strategist.tables import build_tables
+from strategist.controller.pipeline import prepare
+from strategist.model.route import load_route
+from strategist.model.tables import build_tables
+from strategist.nlp.ocp import InitialState, RaceOCP
 
 
 @pytest.fixture(scope="module")

@@ -9,12 +9,12 @@ import pytest
 
 from forecast_fixtures import DarkWeather
 from strategist.config import PlannerSettings, load_event, load_vehicle
-from strategist.ocp import InitialState, RaceOCP
-from strategist.racetime import RaceCalendar
-from strategist.route import build_grid, route_from_points
-from strategist.simulate import simulate_profile
-from strategist.tables import build_tables
-from strategist.vehicle import air_density, battery_internal_power, drag_force, grade_and_rolling_accel
+from strategist.model.racetime import RaceCalendar
+from strategist.model.route import build_grid, route_from_points
+from strategist.model.tables import build_tables
+from strategist.model.vehicle import air_density, battery_internal_power, drag_force, grade_and_rolling_accel
+from strategist.nlp.ocp import InitialState, RaceOCP
+from strategist.simulator.forward import simulate_profile
 
 
 @pytest.fixture(scope="module")
@@ -128,8 +128,8 @@ def test_overnight_impulse_delivers_the_night_energy(default_plan, defaults):
     """The NLP spreads each night's charge over a smoothed impulse (eq. 29-30); summed
     over the segments it must deliver the energy the sun-facing array stores at the camp,
     computed independently at the camp's exact place minute by minute (within 1 %)."""
-    from strategist.solar import parked_stored_energy
-    from strategist.weather import ClearSkyWeather
+    from strategist.model.solar import parked_stored_energy
+    from strategist.model.weather import ClearSkyWeather
 
     event, vehicle, route = defaults
     cal = RaceCalendar.from_event(event)
@@ -145,7 +145,7 @@ def test_overnight_impulse_delivers_the_night_energy(default_plan, defaults):
 
 def test_night_ramp_telescopes_to_the_full_energy(defaults):
     event, vehicle, route = defaults
-    from strategist.planner import prepare
+    from strategist.controller.pipeline import prepare
 
     problem = prepare(event, vehicle, route)
     tables = build_tables(problem.grid, problem.calendar, problem.weather, vehicle, problem.settings)

@@ -10,9 +10,10 @@ import pandas as pd
 import pytest
 
 from strategist.config import PlannerSettings
-from strategist.plan import Plan
-from strategist.planner import FORWARD_CLOCK_TOL_PCT, FORWARD_SOC_TOL, plan_race
-from strategist.route import load_route
+from strategist.controller.mpc import plan_race
+from strategist.controller.pipeline import FORWARD_CLOCK_TOL_PCT, FORWARD_SOC_TOL
+from strategist.controller.plan import Plan
+from strategist.model.route import load_route
 
 
 def _assert_good_plan(plan: Plan, vehicle):

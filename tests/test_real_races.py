@@ -17,9 +17,10 @@ import pytest
 
 from forecast_fixtures import cloud_field_truth, event_window, route_sites, solcast_multisite, write_json
 from strategist.config import PlannerSettings, default_config, load_event
-from strategist.forecast import read_forecast
-from strategist.planner import FORWARD_MIN_SOC_TOL, FORWARD_SOC_TOL, plan_race
-from strategist.route import load_route
+from strategist.controller.mpc import plan_race
+from strategist.controller.pipeline import FORWARD_MIN_SOC_TOL, FORWARD_SOC_TOL
+from strategist.model.forecast import read_forecast
+from strategist.model.route import load_route
 
 pytestmark = pytest.mark.slow
 
@@ -80,9 +81,9 @@ def test_the_minimum_at_a_camp_is_the_cars(defaults):
     little) and nothing optimistic. Measured against the simulation's SoC at the camp,
     less the offset the NLP's own SoC already has at the node before it (a constant speed
     is no optimum, and its SoC drifts a little with full packs by day)."""
-    from strategist.mpc import Strategist
-    from strategist.ocp import InitialState
-    from strategist.simulate import simulate_profile
+    from strategist.controller.mpc import Strategist
+    from strategist.nlp.ocp import InitialState
+    from strategist.simulator.forward import simulate_profile
 
     base, vehicle, route = defaults
     st = Strategist(late_october(base), vehicle, route, settings=PlannerSettings(step_km=3.0))
@@ -128,7 +129,7 @@ def test_october_2017_on_the_surveyed_route(defaults, route_2017_path, stops_201
     """BWSC 2017 dates on the real 2017 survey with its control stops (placed by
     coordinates; its last place, Adelaide, is the timed finish)."""
     from strategist.iotools.places import read_places
-    from strategist.matching import event_with_places
+    from strategist.model.matching import event_with_places
 
     _, vehicle, _ = defaults
     route = load_route(route_2017_path)
@@ -151,7 +152,7 @@ def test_august_uneven_weather(defaults, tmp_path, seed):
 def test_a_failed_forward_check_is_not_optimal(defaults, monkeypatch, tmp_path, capsys):
     """A plan whose forward check fails gets status check_failed and exit code 5 (here
     forced by a tolerance no plan can meet), with where and by how much."""
-    import strategist.planner as planner
+    import strategist.controller.pipeline as planner
     from strategist.cli import main
 
     monkeypatch.setattr(planner, "FORWARD_SOC_TOL", 1e-9)
@@ -171,8 +172,8 @@ def test_never_behind_the_constant_speed(defaults, monkeypatch):
     """Where the NLP's plan is slower than the best constant speed the project finds, the
     plan is that constant speed, labelled ``baseline`` and saying why. Forced here by an
     NLP whose speeds are capped at 60 km/h (a real, optimal answer to a narrower problem)."""
-    from strategist.mpc import Strategist
-    from strategist.ocp import E_SCALE, RaceOCP
+    from strategist.controller.mpc import Strategist
+    from strategist.nlp.ocp import E_SCALE, RaceOCP
 
     event, vehicle, route = defaults
     real = RaceOCP.bounds

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from strategist.errors import InputError
-from strategist.route import build_grid, geodesic_distance_m, load_route
+from strategist.model.route import build_grid, load_route
+from strategist.model.geodesy import geodesic_distance_m
 
 
 def test_embedded_default_route(defaults):

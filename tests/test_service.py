@@ -18,7 +18,7 @@ import httpx
 import numpy as np
 import pytest
 
-from strategist.route import load_route
+from strategist.model.route import load_route
 from telemetry import read_log
 from telemetry.reader import LogReport
 

@@ -1,3 +1,5 @@
+"""Forecasts in: ``POST /v1/forecast`` (Solcast or Open-Meteo; write token)."""
+
 from __future__ import annotations
 
 from typing import Any

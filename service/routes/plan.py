@@ -1,3 +1,5 @@
+"""Plans out and re-plans on demand: ``/v1/plan``, ``/v1/advice``, ``POST /v1/replan``."""
+
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status

@@ -1,3 +1,5 @@
+"""The race state out: ``/v1/state``, ``/healthz`` and ``/metrics``."""
+
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request

@@ -1,3 +1,5 @@
+"""Telemetry in: ``POST /v1/telemetry`` (one record or a batch; write token)."""
+
 from __future__ import annotations
 
 import time

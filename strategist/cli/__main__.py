@@ -1,3 +1,5 @@
+"""``python -m strategist.cli``: the command line, as the ``strategist`` script."""
+
 import sys
 
 from . import main

@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
     from ..config import EventConfig, PlannerSettings, VehicleConfig
-    from ..route import Route
-    from ..weather import Weather
+    from strategist.model.route import Route
+    from strategist.model.weather import Weather
 
 
 def add_input_arguments(p) -> None:
@@ -54,17 +54,17 @@ def load_inputs(args) -> Inputs:
     - ``--stops``: the stops file's places replace them, put on the route by coordinates
       (within 3 km); its last place is the finish (the event's ``finish_km``) when it lies
       within 50 km of the route's end or its name says so (see
-      :func:`strategist.matching.stops_and_finish_from_places`);
+      :func:`strategist.model.matching.stops_and_finish_from_places`);
     - ``--route`` other than the embedded default, and every stop of the event has
       ``lat``/``lon`` (the shipped ``configs/events/bwsc-*.toml``): each stop is moved to
       where that route passes its coordinates (within 3 km), keeping its duration and
-      closing time (:func:`strategist.matching.event_on_route`).
+      closing time (:func:`strategist.model.matching.event_on_route`).
 
     A ``finish_lat``/``finish_lon`` in the event is placed on the route by ``prepare``.
     """
     from ..config import is_default_config, load_event, load_planner_settings, load_vehicle
-    from ..route import load_route
-    from ..weather import ClearSkyWeather
+    from strategist.model.route import load_route
+    from strategist.model.weather import ClearSkyWeather
 
     given = {name: getattr(args, name, None) for name in ("step_km", "nowcast_window_h", "nowcast_decay_h")}
     overrides = {name: v for name, v in given.items() if v is not None}
@@ -78,17 +78,17 @@ def load_inputs(args) -> Inputs:
         route = apply_speed_limits(route, read_speed_limits(args.speed_limits))
     if args.stops:
         from ..iotools.places import read_places
-        from ..matching import event_with_places
+        from strategist.model.matching import event_with_places
 
         event = event_with_places(event, route, read_places(args.stops), source=str(args.stops))
     elif not is_default_config("route", args.route):
         from ..config import default_config
-        from ..matching import event_on_route
+        from strategist.model.matching import event_on_route
 
         event = event_on_route(event, route, source=str(args.event or default_config("event")))
     weather = ClearSkyWeather()
     if args.forecast:
-        from ..forecast import read_forecast
+        from strategist.model.forecast import read_forecast
 
         weather = read_forecast(args.forecast)
     return Inputs(event, vehicle, route, weather, settings)

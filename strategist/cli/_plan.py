@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from ..planner import plan_race
+    from strategist.controller.mpc import plan_race
     from ._inputs import load_inputs
 
     inputs = load_inputs(args)

@@ -79,7 +79,7 @@ def _run(args) -> int:
     from service.runtime import RaceInputs
     from strategist.errors import InputError
     from service.simulator import simulate_race
-    from strategist.weather import PerturbedWeather
+    from strategist.simulator.perturbed import PerturbedWeather
 
     if args.url is not None:
         for flag, name in (("--step-km", "step_km"), ("--nowcast-window-h", "nowcast_window_h"),
@@ -91,14 +91,14 @@ def _run(args) -> int:
     if not os.environ.get("STRATEGIST_DEBUG"):
         _quiet_service_log()
     if args.truth:
-        from ..forecast import read_forecast
+        from strategist.model.forecast import read_forecast
 
         truth = read_forecast(args.truth)
     else:
         truth = PerturbedWeather(inputs.weather, seed=args.seed)
     body = None
     if args.forecast:
-        from ..forecast import forecast_body
+        from strategist.model.forecast import forecast_body
 
         body = forecast_body(args.forecast)
     if args.log.exists() and args.url is None:

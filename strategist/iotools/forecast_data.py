@@ -3,19 +3,30 @@
 :class:`ForecastSite` (one place: period-mean irradiance, W/m2, and wind and air
 temperature at instants) and :class:`ForecastData` (the sites of one forecast), built by
 :mod:`strategist.iotools.solcast` and :mod:`strategist.iotools.openmeteo` and made into
-weather by :class:`strategist.forecast.ForecastWeather`.
+weather by :class:`strategist.model.forecast.ForecastWeather`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ..errors import InputError
 
-__all__ = ["ForecastSite", "ForecastData", "check_values"]
+__all__ = ["ForecastSite", "ForecastData", "check_values", "PLAUSIBLE"]
+
+_IRRADIANCE = (0.0, 1500.0, "W/m2")
+PLAUSIBLE = {
+    **{k: _IRRADIANCE for k in ("ghi", "dni", "dhi", "direct_horizontal", "ghi10", "ghi90", "dni10", "dni90")},
+    "wind_speed": (0.0, 80.0, "m/s"),
+    "wind_direction": (0.0, 360.0, "degrees"),
+    "temp_air": (-60.0, 60.0, "degC"),
+}
+"""Plausible range and unit of each forecast field (lo, hi, unit): beyond it the value is
+in the wrong units or wrong. The one table every reader and the checks below use."""
 
 
 def _utc_index(times) -> pd.DatetimeIndex:
@@ -204,7 +215,8 @@ def _check_site(s: ForecastSite, source: str) -> None:
             continue
         if len(v) != n:
             raise InputError(f"{label}: {k} has {len(v)} values for {n} periods", source=source, field=k)
-        check_values(v, k, source, where, lo=0.0, hi=1500.0, unit="W/m2", hint=hint)
+        lo, hi, unit = PLAUSIBLE[k]
+        check_values(v, k, source, where, lo=lo, hi=hi, unit=unit, hint=hint)
     if s.dni is None and s.dhi is None:
         raise InputError(f"{label}: neither dni nor dhi given; the direct/diffuse split needs one of them",
                          source=source, field="dni")
@@ -223,9 +235,9 @@ def _check_site(s: ForecastSite, source: str) -> None:
     if (s.wind_speed is None) != (s.wind_direction is None):
         raise InputError(f"{label}: wind needs both speed and direction", source=source,
                          field="wind_direction" if s.wind_direction is None else "wind_speed")
-    for k, lo, hi, unit, hint in (("wind_speed", 0.0, 80.0, "m/s", "wind speed must be in m/s"),
-                                  ("wind_direction", 0.0, 360.0, "degrees", "direction in degrees from north"),
-                                  ("temp_air", -60.0, 60.0, "degC", "air temperature must be in degC")):
+    for k, hint in (("wind_speed", "wind speed must be in m/s"), ("wind_direction", "direction in degrees from north"),
+                    ("temp_air", "air temperature must be in degC")):
+        lo, hi, unit = PLAUSIBLE[k]
         v = getattr(s, k)
         if v is None:
             continue

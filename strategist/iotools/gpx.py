@@ -77,7 +77,7 @@ def parse_gpx_points(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def read_route_gpx(path: str | Path, name: str | None = None) -> dict:
     """A GPX file's track (or route) points as data: ``lat``, ``lon`` (degrees) and
     ``alt`` (m) arrays, ``limit`` None, the ``name`` and the ``source``; the route is
-    built from them by :func:`strategist.route.load_route`."""
+    built from them by :func:`strategist.model.route.load_route`."""
     path = Path(path)
     lat, lon, ele, gname = parse_gpx_points(path)
     return {"lat": lat, "lon": lon, "alt": ele, "limit": None, "name": name or gname, "source": str(path)}

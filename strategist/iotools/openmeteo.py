@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from .forecast_data import ForecastData, ForecastSite, check_values
+from .forecast_data import PLAUSIBLE, ForecastData, ForecastSite, check_values
 
 __all__ = ["VARIABLE_MAP", "BLOCKS", "parse_openmeteo", "parse_openmeteo_location"]
 
@@ -59,9 +59,6 @@ _TEMPERATURE_UNITS = {"°c": "C", "c": "C", "degc": "C", "celsius": "C", "°f": 
 _DEFAULT_UNITS = {"radiation": "W/m²", "speed": "km/h", "direction": "°", "temperature": "°C"}
 _EXPECTED = {"radiation": "W/m²", "speed": "km/h, m/s, mph or kn", "direction": "°",
              "temperature": "°C or °F"}
-_RANGES = {"ghi": (0, 1500, "W/m2"), "dni": (0, 1500, "W/m2"), "dhi": (0, 1500, "W/m2"),
-           "direct_horizontal": (0, 1500, "W/m2"), "wind_speed": (0, 80, "m/s"),
-           "wind_direction": (0, 360, "degrees"), "temp_air": (-60, 60, "degC")}
 
 
 def _convert(values: np.ndarray, kind: str, unit: str | None, source: str, field: str) -> np.ndarray:
@@ -189,7 +186,7 @@ def _parse_block(loc: dict, block: str, source: str, where: str) -> dict | None:
     ok = np.nonzero(valid_rad)[0]
     first, last = int(ok[0]), int(ok[-1]) + 1
     for key, vals in out.items():
-        lo, hi, unit = _RANGES[key]
+        lo, hi, unit = PLAUSIBLE[key]
         field = f"{block}.{names_used[key]}"
         declared = units.get(names_used[key], _DEFAULT_UNITS[VARIABLE_MAP[key][1]])
         check_values(vals[first:last], field, source, lambda i: at(i + first), lo=lo, hi=hi, unit=unit,

@@ -12,19 +12,17 @@ header, padded with spaces, no trailing newline). Accepted here:
 - any whitespace around fields, blank lines and ``#`` comments.
 
 Each place is a :class:`Place` that keeps its file and row for error messages; pass them
-to :func:`strategist.matching.stops_from_places` to put them on a route.
+to :func:`strategist.model.matching.stops_from_places` to put them on a route.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
-from . import read_text_file
+from . import detect_delimiter, read_text_file, split_fields, table_lines
 
 __all__ = ["Place", "read_places", "parse_places"]
 
@@ -56,12 +54,10 @@ def _number(tok: str) -> float | None:
 
 
 def _rows(text: str) -> list[tuple[int, list[str]]]:
-    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines())
-             if ln.strip() and not ln.lstrip().startswith("#")]
+    lines = table_lines(text)
     if not lines:
         return []
-    sample = lines[0][1]
-    delim = next((d for d in ("\t", ";", ",") if d in sample), None)
+    delim = detect_delimiter(lines[0][1])
     out = []
     for lineno, ln in lines:
         if delim is None:
@@ -73,7 +69,7 @@ def _rows(text: str) -> list[tuple[int, list[str]]]:
                 elif _number(parts[-1]) is not None and _number(parts[-2]) is not None:
                     parts = [" ".join(parts[:-2])] + parts[-2:]
         else:
-            parts = next(csv.reader(io.StringIO(ln), delimiter=delim, skipinitialspace=True))
+            parts = split_fields(ln, delim)
         out.append((lineno, [p.strip() for p in parts]))
     return out
 

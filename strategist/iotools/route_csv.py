@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from . import read_text_file
+from . import detect_delimiter, read_text_file, split_fields, table_lines
 
 __all__ = ["read_route_csv", "parse_route_table"]
 
@@ -81,18 +81,10 @@ def _header_unit(token: str, name: str) -> str:
 
 
 def _split(line: str, delim: str | None, decimal_comma: bool = False) -> list[str]:
-    parts = line.split(delim) if delim else line.split()
-    parts = [p.strip().strip('"').strip("'") for p in parts]
+    parts = [p.strip("'") for p in split_fields(line, delim)]
     if decimal_comma:
         parts = [p.replace(",", ".") for p in parts]
     return parts
-
-
-def _detect_delimiter(line: str) -> str | None:
-    for d in ("\t", ";", ","):
-        if d in line:
-            return d
-    return None
 
 
 def _is_header(tokens: list[str]) -> bool:
@@ -113,14 +105,14 @@ def _is_number(token: str) -> bool:
 
 def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     """Columns ``lat``, ``lon``, ``alt`` (and ``limit`` if present) parsed from text."""
-    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+    lines = table_lines(text)
     if not lines:
         raise InputError(f"empty file ({_EXPECTED})", source=source)
     if lines[0][1].lstrip().startswith("<"):
         raise InputError("looks like XML (GPX?), not a CSV of lat, lon, altitude: name GPX files *.gpx",
                          source=source)
     scale = {"lat": 1.0, "lon": 1.0, "alt": 1.0, "limit": 1.0}
-    delim = _detect_delimiter(lines[0][1])
+    delim = detect_delimiter(lines[0][1])
     decimal_comma = delim == ";" and any("," in ln for _, ln in lines[:50])
     first = _split(lines[0][1], delim, decimal_comma)
     has_header = _is_header(first)
@@ -198,7 +190,7 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
 def read_route_csv(path: str | Path, name: str | None = None) -> dict:
     """A route CSV/TSV file's points as data: ``lat``, ``lon`` (degrees), ``alt`` (m)
     and ``limit`` (km/h, NaN: none; or None) arrays, the ``name`` and the ``source``; the
-    route is built from them by :func:`strategist.route.load_route`."""
+    route is built from them by :func:`strategist.model.route.load_route`."""
     path = Path(path)
     text = read_text_file(path, "a CSV/TSV of lat, lon, altitude")
     cols = parse_route_table(text, str(path))

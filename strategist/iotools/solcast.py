@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
-from .forecast_data import ForecastData, ForecastSite, check_values
+from .forecast_data import PLAUSIBLE, ForecastData, ForecastSite, check_values
 
 __all__ = ["VARIABLE_MAP", "parse_solcast", "parse_solcast_records", "parse_solcast_csv",
            "looks_like_solcast_csv"]
@@ -42,25 +42,29 @@ __all__ = ["VARIABLE_MAP", "parse_solcast", "parse_solcast_records", "parse_solc
 class ParameterMap:
     solcast_name: str
     name: str
-    """The name in :class:`~strategist.forecast.ForecastSite` (pvlib's where it has one)."""
-    unit: str
-    lo: float
-    hi: float
+    """The name in :class:`~strategist.iotools.forecast_data.ForecastSite` (pvlib's where it has one)."""
     conversion: Callable = lambda x: x
 
+    @property
+    def lo(self) -> float:
+        return PLAUSIBLE[self.name][0]
 
-# Solcast name -> strategist name, unit, plausible range (a value beyond it means wrong units).
+    @property
+    def hi(self) -> float:
+        return PLAUSIBLE[self.name][1]
+
+    @property
+    def unit(self) -> str:
+        return PLAUSIBLE[self.name][2]
+
+
+# Solcast name -> strategist name (its unit and plausible range: forecast_data.PLAUSIBLE).
 VARIABLE_MAP = [
-    ParameterMap("ghi", "ghi", "W/m2", 0.0, 1500.0),
-    ParameterMap("dni", "dni", "W/m2", 0.0, 1500.0),
-    ParameterMap("dhi", "dhi", "W/m2", 0.0, 1500.0),
-    ParameterMap("ghi10", "ghi10", "W/m2", 0.0, 1500.0),
-    ParameterMap("ghi90", "ghi90", "W/m2", 0.0, 1500.0),
-    ParameterMap("dni10", "dni10", "W/m2", 0.0, 1500.0),
-    ParameterMap("dni90", "dni90", "W/m2", 0.0, 1500.0),
-    ParameterMap("air_temp", "temp_air", "degC", -60.0, 60.0),
-    ParameterMap("wind_speed_10m", "wind_speed", "m/s", 0.0, 80.0),
-    ParameterMap("wind_direction_10m", "wind_direction", "degrees", 0.0, 360.0),
+    ParameterMap(n, n) for n in ("ghi", "dni", "dhi", "ghi10", "ghi90", "dni10", "dni90")
+] + [
+    ParameterMap("air_temp", "temp_air"),
+    ParameterMap("wind_speed_10m", "wind_speed"),
+    ParameterMap("wind_direction_10m", "wind_direction"),
 ]
 _BY_NAME = {p.solcast_name: p for p in VARIABLE_MAP}
 

@@ -2,7 +2,7 @@
 
 A team's survey often comes as a point file without limits plus a short table of signed
 limits by distance. This module reads such a table and writes it onto a
-:class:`~strategist.route.Route`'s ``speed_limit_ms``.
+:class:`~strategist.model.route.Route`'s ``speed_limit_ms``.
 
 The table may have a header (columns found by name: ``from_km``/``start_km``/``from``,
 ``to_km``/``end_km``/``to``, ``limit_kmh``/``speed_limit_kmh``/``limit``; a limit column
@@ -17,8 +17,6 @@ had (from its own column, or none), unless ``default_kmh`` is given.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from . import read_text_file
+from . import detect_delimiter, read_text_file, split_fields, table_lines
 
 __all__ = ["SpeedRange", "read_speed_limits", "parse_speed_limits", "apply_speed_limits"]
 
@@ -60,15 +58,13 @@ def _number(tok: str) -> float | None:
 
 def parse_speed_limits(text: str, source: str = "speed limits") -> list[SpeedRange]:
     """Speed-limit ranges from the text of a table (see the module doc)."""
-    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+    lines = table_lines(text)
     if not lines:
         raise InputError("empty file: expected rows of from_km, to_km, limit_kmh", source=source)
-    delim = next((d for d in ("\t", ";", ",") if d in lines[0][1]), None)
+    delim = detect_delimiter(lines[0][1])
 
     def split(ln: str) -> list[str]:
-        if delim is None:
-            return ln.split()
-        return [p.strip() for p in next(csv.reader(io.StringIO(ln), delimiter=delim, skipinitialspace=True))]
+        return split_fields(ln, delim)
 
     first = split(lines[0][1])
     if all(_number(t) is None for t in first[:3]):

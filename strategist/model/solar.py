@@ -14,9 +14,9 @@ import numpy as np
 import pandas as pd
 import pvlib
 
-from .config import VehicleConfig
-from .vehicle import battery_internal_power
-from .weather import Weather
+from strategist.config import VehicleConfig
+from strategist.model.vehicle import battery_internal_power
+from strategist.model.weather import Weather
 
 __all__ = ["Sky", "sky_at", "array_power_driving", "array_power_sun_facing", "stored_charge_energy",
            "parked_stored_energy"]

@@ -2,7 +2,7 @@
 
 The independent check of a plan (issue: "a plan must agree with it"): drive the planned
 speed profile in steps of ``step_m`` (100 m by default) through the same physics
-(:mod:`strategist.vehicle`, :mod:`strategist.solar`) but none of the NLP's devices: the
+(:mod:`strategist.model.vehicle`, :mod:`strategist.model.solar`) but none of the NLP's devices: the
 route's own elevation at every step, the sun from pvlib at every step's place and time
 (no tables), the car parked at the exact place where each driving day ends with the
 night's charge computed there, control-stop charge integrated minute by minute, the
@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .config import VehicleConfig
-from .racetime import RaceCalendar
-from .route import PlanningGrid, Route
-from .solar import array_power_driving, parked_stored_energy, sky_at
-from .vehicle import (
+from strategist.config import VehicleConfig
+from strategist.model.racetime import RaceCalendar
+from strategist.model.route import PlanningGrid, Route
+from strategist.model.solar import array_power_driving, parked_stored_energy, sky_at
+from strategist.model.vehicle import (
     air_density,
     battery_internal_power,
     drag_force,
@@ -29,7 +29,7 @@ from .vehicle import (
     motor_loss_power,
     propulsion_power,
 )
-from .weather import Weather
+from strategist.model.weather import Weather, tailwind, wind_components
 
 __all__ = ["ForwardResult", "simulate_profile", "constant_speed_baseline", "BaselineResult"]
 
@@ -85,7 +85,7 @@ class ForwardResult:
     """Distance over which the profile needed more than the motor's peak power, m."""
     battery_limited_m: float = 0.0
     """Distance driven slower than the profile because the pack could not deliver the
-    power it needed (:func:`strategist.vehicle.max_battery_output_w`), m."""
+    power it needed (:func:`strategist.model.vehicle.max_battery_output_w`), m."""
     battery_limited: np.ndarray | None = None
     """Per fine step (length n - 1): True where the pack limited the speed."""
     step_speed_ms: np.ndarray | None = None
@@ -152,9 +152,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     if w is None:
         wind_along = np.zeros(len(mid))
     else:
-        speed, frm = (np.asarray(a, dtype=float) for a in w)
-        hr, fr = np.radians(heading), np.radians(frm)
-        wind_along = -speed * (np.sin(fr) * np.sin(hr) + np.cos(fr) * np.cos(hr))
+        wind_along = tailwind(*wind_components(*w), heading)
     temp = weather.air_temperature(lat, lon, times)
     rho = None if temp is None else air_density(np.asarray(temp, dtype=float), route.altitude_at(mid))
     slope = np.diff(route.altitude_at(s)) / ds

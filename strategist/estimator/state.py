@@ -17,12 +17,30 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .matching import RouteTracker
-from .mpc import RaceState
-from .nowcast import ArraySamples
-from .planner import PlanningProblem
+from strategist.controller.pipeline import PlanningProblem
+from strategist.estimator.nowcast import ArraySamples
+from strategist.estimator.tracker import RouteTracker
 
 __all__ = ["RaceEstimator", "IngestResult"]
+
+
+@dataclass(frozen=True)
+class RaceState:
+    """The estimated state of the race at an instant."""
+
+    time: pd.Timestamp
+    """Wall-clock instant (timezone-aware)."""
+    distance_m: float
+    soc: float
+    speed_ms: float = 0.0
+    parked: bool = False
+    at_stop: int | None = None
+    """Index (event order) of the control stop the car is parked at, if any."""
+    stop_arrival: pd.Timestamp | None = None
+    stops_served: int = 0
+    """How many control stops, in route order, are behind the car."""
+    array_samples: ArraySamples | None = None
+    """Array power measured while driving lately (the sun nowcast's input)."""
 
 
 @dataclass

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import VehicleConfig
+from strategist.config import VehicleConfig
 
 __all__ = [
     "aero_drag_coefficient",

@@ -1,4 +1,4 @@
-"""Forecasts as weather: Solcast and Open-Meteo files made into a :class:`~strategist.weather.Weather`.
+"""Forecasts as weather: Solcast and Open-Meteo files made into a :class:`~strategist.model.weather.Weather`.
 
 Every reader (:mod:`strategist.iotools.solcast`, :mod:`strategist.iotools.openmeteo`)
 turns its format into one neutral representation, :class:`ForecastData`: sites with a
@@ -38,15 +38,15 @@ import numpy as np
 import pandas as pd
 import pvlib
 
-from .errors import InputError
-from .iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
-from .iotools.forecast_files import detect_format, forecast_body, load_forecast_data
-from .weather import ClearSkyWeather, Weather
+from strategist.errors import InputError
+from strategist.iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
+from strategist.iotools.forecast_files import detect_format, forecast_body, load_forecast_data
+from strategist.model.geodesy import geodesic_distance_m
+from strategist.model.weather import ClearSkyWeather, Weather, wind_components, wind_from_components
 
 __all__ = ["ForecastSite", "ForecastData", "ForecastWeather", "read_forecast", "load_forecast_data", "forecast_body",
-           "detect_format", "haversine_km"]
+           "detect_format"]
 
-EARTH_RADIUS_KM = 6371.0
 CLEAR_MIN_W_M2 = 25.0
 """Periods whose clear-sky mean GHI is below this carry no clear-sky index (night, the
 sun at the horizon): the index there is interpolated from the neighbouring periods."""
@@ -59,15 +59,6 @@ SUBSTEP_S = 300.0
 
 
 # ----------------------------------------------------------------------------- geometry
-def haversine_km(lat1, lon1, lat2, lon2) -> np.ndarray:
-    """Great-circle distance, km (broadcasting)."""
-    p1, p2 = np.radians(lat1), np.radians(lat2)
-    dphi = p2 - p1
-    dlmb = np.radians(np.asarray(lon2) - np.asarray(lon1))
-    a = np.sin(dphi / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dlmb / 2) ** 2
-    return 2.0 * EARTH_RADIUS_KM * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
-
-
 def _smoothstep(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -172,14 +163,14 @@ def _profile_at(profile: np.ndarray, t_s: np.ndarray) -> np.ndarray:
 
 
 class ForecastWeather:
-    """A :class:`~strategist.weather.Weather` from a forecast (see the module docstring).
+    """A :class:`~strategist.model.weather.Weather` from a forecast (see the module docstring).
 
     Parameters
     ----------
     data : ForecastData
     fallback : Weather, optional
         The clear-sky reference for the indices and the weather beyond the forecast;
-        default :class:`~strategist.weather.ClearSkyWeather`.
+        default :class:`~strategist.model.weather.ClearSkyWeather`.
     blend_hours : float
         Width of the smooth relaxation to the fallback beyond the horizon and in gaps.
     max_distance_km, distance_blend_km : float
@@ -277,8 +268,7 @@ class ForecastWeather:
         met_t = _epoch_s(s.met_time)
         u = v = temp = prof = None
         if s.has_wind:
-            frm = np.radians(s.wind_direction)
-            u, v = -s.wind_speed * np.sin(frm), -s.wind_speed * np.cos(frm)  # the air's velocity, east and north
+            u, v = wind_components(s.wind_speed, s.wind_direction)
         if s.has_temperature:
             temp = s.temp_air
             prof = _diurnal_profile(met_t, temp)
@@ -290,7 +280,7 @@ class ForecastWeather:
         pts = np.stack([lat, lon], axis=1)
         uniq, inv = np.unique(pts, axis=0, return_inverse=True)
         inv = inv.ravel()
-        d = haversine_km(uniq[:, :1], uniq[:, 1:2], self._lat[None, :], self._lon[None, :])
+        d = geodesic_distance_m(uniq[:, :1], uniq[:, 1:2], self._lat[None, :], self._lon[None, :]) / 1000.0
         lam = _site_weights(d)
         if self.max_distance_km is None:
             ws = np.ones(len(uniq))
@@ -366,13 +356,10 @@ class ForecastWeather:
         if fw is None:
             fu = fv = np.zeros(n)
         else:
-            sp, fr = (np.asarray(a, dtype=float) for a in fw)
-            fu, fv = -sp * np.sin(np.radians(fr)), -sp * np.cos(np.radians(fr))
+            fu, fv = wind_components(*fw)
         u = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.met_t, s.u), fu)
         v = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.met_t, s.v), fv)
-        speed = np.hypot(u, v)
-        frm = np.degrees(np.arctan2(-u, -v)) % 360.0
-        return speed, frm
+        return wind_from_components(u, v)
 
     def air_temperature(self, latitude, longitude, times):
         if not self.has_temperature:

@@ -2,29 +2,28 @@
 
 ``prepare`` assembles the grid and calendar; ``build_plan`` turns a solution and its
 checks into the Plan value object; ``plan_race`` is the whole race's first plan (made by
-the MPC loop of :mod:`strategist.mpc`, which builds the tables and the NLP, solves it,
+the MPC loop of :mod:`strategist.controller.mpc`, which builds the tables and the NLP, solves it,
 checks it by forward simulation and compares it with the best constant speed).
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from .config import EventConfig, PlannerSettings, VehicleConfig
-from .errors import InputError
-from .ocp import InitialState, OCPSolution, RaceOCP
-from .plan import CampPlan, ControlStopPlan, Plan
-from .racetime import RaceCalendar
-from .route import PlanningGrid, Route, build_grid
-from .simulate import BaselineResult, ForwardResult
-from .tables import EnvironmentTables
-from .weather import ClearSkyWeather, Weather
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig
+from strategist.controller.plan import CampPlan, ControlStopPlan, Plan
+from strategist.errors import InputError
+from strategist.model.racetime import RaceCalendar
+from strategist.model.route import PlanningGrid, Route, build_grid
+from strategist.model.tables import EnvironmentTables
+from strategist.model.weather import ClearSkyWeather, Weather
+from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
+from strategist.simulator.forward import BaselineResult, ForwardResult
 
-__all__ = ["PlanningProblem", "prepare", "plan_race", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
+__all__ = ["PlanningProblem", "prepare", "build_plan", "plan_without_solution", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
            "FORWARD_MIN_SOC_TOL"]
 
 FORWARD_CLOCK_TOL_PCT = 0.5
@@ -67,7 +66,7 @@ def prepare(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: W
     calendar = RaceCalendar.from_event(event)
     finish_m = route.length_m if event.finish_km is None else event.finish_km * 1000.0
     if event.finish_lat is not None and event.finish_lon is not None:
-        from .matching import place_on_route
+        from strategist.model.matching import place_on_route
 
         last_stop_m = max((s.km * 1000.0 for s in event.control_stops), default=None)
         try:
@@ -134,23 +133,6 @@ def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:
         if len(runs) > 4:
             parts.append(f"and {len(runs) - 4} more stretches")
     return "; ".join(parts) or "the SoC bounds (no single stretch stands out)"
-
-
-def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
-              settings: PlannerSettings | None = None, *, baseline: bool = True, check: bool = True,
-              progress: Progress | None = None) -> Plan:
-    """Plan the whole race from the start, on the given inputs: the first plan of the
-    MPC loop (:class:`strategist.mpc.Strategist`), with the constant-speed baseline."""
-    from .mpc import Strategist
-
-    say = progress or (lambda msg: None)
-    t0 = time.perf_counter()
-    strategist = Strategist(event, vehicle, route, weather, settings, check=check)
-    say(f"grid: {strategist.problem.grid.n_segments} segments of about {strategist.problem.settings.step_km:g} km")
-    res = strategist.replan(baseline=baseline, progress=say)
-    if res is None:
-        return _plan_without_solution(strategist.problem, strategist.last_infeasibility, time.perf_counter() - t0)
-    return res.plan
 
 
 def _status_message(problem: PlanningProblem, sol: OCPSolution) -> tuple[str, str]:
@@ -337,7 +319,7 @@ def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> l
     return out
 
 
-def _plan_without_solution(problem: PlanningProblem, message: str, wall_s: float) -> Plan:
+def plan_without_solution(problem: PlanningProblem, message: str, wall_s: float) -> Plan:
     """An infeasible plan with nothing solved: no nodes, the reason."""
     return Plan(status="infeasible", message=message, event=problem.event.name, vehicle=problem.vehicle.name,
                 route=problem.route.name, weather=problem.weather.name, timezone=problem.calendar.timezone,

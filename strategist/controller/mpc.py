@@ -18,40 +18,23 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from .config import EventConfig, PlannerSettings, VehicleConfig
-from .nowcast import ArraySamples, nowcast_weather
-from .ocp import InitialState, OCPSolution, RaceOCP
-from .plan import Plan
-from .planner import PlanningProblem, build_plan, prepare, time_infeasibility
-from .route import Route
-from .simulate import constant_speed_baseline, simulate_profile
-from .solar import parked_stored_energy
-from .tables import EnvironmentTables, build_tables
-from .weather import Weather
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig
+from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
+                                           time_infeasibility)
+from strategist.controller.plan import Plan
+from strategist.estimator.nowcast import nowcast_weather
+from strategist.estimator.state import RaceState
+from strategist.model.route import Route
+from strategist.model.solar import parked_stored_energy
+from strategist.model.tables import EnvironmentTables, build_tables
+from strategist.model.weather import Weather
+from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
+from strategist.simulator.forward import constant_speed_baseline, simulate_profile
 
-__all__ = ["RaceState", "ReplanResult", "Strategist", "SNAP_M"]
+__all__ = ["ReplanResult", "Strategist", "SNAP_M", "plan_race"]
 
 SNAP_M = 50.0
 """A car this close to a grid node plans from the node (no sliver of a segment)."""
-
-
-@dataclass(frozen=True)
-class RaceState:
-    """The estimated state of the race at an instant."""
-
-    time: pd.Timestamp
-    """Wall-clock instant (timezone-aware)."""
-    distance_m: float
-    soc: float
-    speed_ms: float = 0.0
-    parked: bool = False
-    at_stop: int | None = None
-    """Index (event order) of the control stop the car is parked at, if any."""
-    stop_arrival: pd.Timestamp | None = None
-    stops_served: int = 0
-    """How many control stops, in route order, are behind the car."""
-    array_samples: ArraySamples | None = None
-    """Array power measured while driving lately (the sun nowcast's input)."""
 
 
 @dataclass
@@ -272,3 +255,18 @@ class Strategist:
                                                     start_soc=initial.soc, final_step_m=p.settings.forward_step_m)
             self._baseline_of = (p.weather, initial.soc)
         return self.baseline
+
+
+def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
+              settings: PlannerSettings | None = None, *, baseline: bool = True, check: bool = True,
+              progress: Progress | None = None) -> Plan:
+    """Plan the whole race from the start, on the given inputs: the first plan of the
+    MPC loop (:class:`strategist.controller.mpc.Strategist`), with the constant-speed baseline."""
+    say = progress or (lambda msg: None)
+    t0 = time.perf_counter()
+    strategist = Strategist(event, vehicle, route, weather, settings, check=check)
+    say(f"grid: {strategist.problem.grid.n_segments} segments of about {strategist.problem.settings.step_km:g} km")
+    res = strategist.replan(baseline=baseline, progress=say)
+    if res is None:
+        return plan_without_solution(strategist.problem, strategist.last_infeasibility, time.perf_counter() - t0)
+    return res.plan

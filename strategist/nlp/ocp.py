@@ -23,7 +23,7 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
   plan's SoC 0.027 below the car's before an October spill, 0.08 at a cloudy finish). The
   equality also cut IPOPT's iterations (default 162 -> 92, October under clouds 261 -> 144);
 - charge (eq. 6, 15c): the solar energy ``Q(t_{k+1}) - Q(t_k + D_k)`` from the segment's
-  cumulative table (:mod:`strategist.tables`), the battery root on the segment's mean
+  cumulative table (:mod:`strategist.model.tables`), the battery root on the segment's mean
   power, and the overnight energy released by the smooth ramp (eq. 29-30) over the same
   clock interval;
 - control stops: ``SoC`` jumps by the stored energy of the sun-facing array over the stop
@@ -44,7 +44,7 @@ left at the finish: see :meth:`RaceOCP._build`).
 
 The NLP is an MX graph over one SX function per segment, mapped over all segments. IPOPT
 gets its derivatives from that segment function's own Jacobian and Hessian (generated once,
-compiled to machine code where a C compiler is found: :mod:`strategist.compiled`), with
+compiled to machine code where a C compiler is found: :mod:`strategist.nlp.compiled`), with
 the tables entering through their value, slope and curvature at the point: no AD through
 the mapped graph or the spline, so building takes about a second and an iteration's
 derivatives a few milliseconds.
@@ -59,11 +59,11 @@ import casadi as ca
 import numpy as np
 from scipy.interpolate import BSpline
 
-from .compiled import compiled
-from .config import PlannerSettings, VehicleConfig
-from .route import PlanningGrid
-from .tables import DEGREE, EnvironmentTables
-from .vehicle import (
+from strategist.config import PlannerSettings, VehicleConfig
+from strategist.model.route import PlanningGrid
+from strategist.model.tables import DEGREE, EnvironmentTables
+from strategist.nlp.compiled import compiled
+from strategist.model.vehicle import (
     aero_drag_coefficient,
     battery_internal_power,
     grade_and_rolling_accel,

@@ -47,12 +47,12 @@ import pandas as pd
 from scipy.interpolate import BSpline, CubicHermiteSpline
 from scipy.sparse.linalg import splu
 
-from .config import PlannerSettings, VehicleConfig
-from .racetime import RaceCalendar
-from .route import PlanningGrid
-from .solar import array_power_driving, array_power_sun_facing, parked_stored_energy, sky_at
-from .vehicle import air_density
-from .weather import Weather
+from strategist.config import PlannerSettings, VehicleConfig
+from strategist.model.racetime import RaceCalendar
+from strategist.model.route import PlanningGrid
+from strategist.model.solar import array_power_driving, array_power_sun_facing, parked_stored_energy, sky_at
+from strategist.model.vehicle import air_density
+from strategist.model.weather import Weather, tailwind, wind_components
 
 __all__ = ["EnvironmentTables", "build_tables", "night_ramp"]
 
@@ -281,10 +281,9 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         if (w is not None) != has_wind or (temp is not None) != has_temp:
             raise ValueError(f"weather {weather.name!r} gave wind or temperature for some days only")
         if has_wind:
-            speed, frm = (np.asarray(a, dtype=float) for a in w)
-            # East and north components of the air's velocity (it blows *from* frm).
-            u_days.append((-speed * np.sin(np.radians(frm))).reshape(n_places, n_t))
-            v_days.append((-speed * np.cos(np.radians(frm))).reshape(n_places, n_t))
+            u, v = wind_components(*w)
+            u_days.append(u.reshape(n_places, n_t))
+            v_days.append(v.reshape(n_places, n_t))
         if has_temp:
             rho_days.append(air_density(np.asarray(temp, dtype=float), np.repeat(alt_all, n_t)).reshape(n_places, n_t))
 
@@ -341,9 +340,8 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
 
     if has_wind:
         cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))
-        h = np.radians(np.concatenate([grid.seg_heading_deg, np.zeros(n_stop)]))
-        # Tailwind component: the air's velocity projected on the heading.
-        columns.append(cu * np.sin(h)[:, None] + cv * np.cos(h)[:, None])
+        heading = np.concatenate([grid.seg_heading_deg, np.zeros(n_stop)])[:, None]
+        columns.append(tailwind(cu, cv, heading))  # the air's velocity along the heading, integrated
         outputs.append("wind")
     if has_temp:
         columns.append(to_rows(_cumulative(coarse, rho_days, full)))

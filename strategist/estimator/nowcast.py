@@ -4,7 +4,7 @@ A forecast (clear sky by default) is most wrong about the next few hours when th
 has already turned out cloudier, or hazier, than forecast. The car measures that: its
 array power. Over the last driving hours the ratio of measured to modelled array power
 (the modelled power from the planning weather through the same panel model as the
-plan, :func:`strategist.solar.array_power_driving`) is the sun factor; the re-plan then
+plan, :func:`strategist.model.solar.array_power_driving`) is the sun factor; the re-plan then
 believes the forecast's irradiance times a factor that starts there and relaxes back to
 the forecast with a time constant of hours (clouds move on; tomorrow is the forecast's
 again). Array power is linear in irradiance, so one factor scales all three components.
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from .config import VehicleConfig
-from .solar import array_power_driving, sky_at
-from .weather import Weather
+from strategist.config import VehicleConfig
+from strategist.model.solar import array_power_driving, sky_at
+from strategist.model.weather import Weather
 
 __all__ = ["ArraySamples", "NowcastWeather", "sun_factor", "nowcast_weather"]
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from .config import EventConfig
+from strategist.config import EventConfig
 
 __all__ = ["RaceCalendar", "Night"]
 
@@ -58,7 +58,7 @@ class RaceCalendar:
                 closes.append(pd.Timestamp(c))
             day += dt.timedelta(days=1)
         if not opens:
-            from .errors import InputError
+            from strategist.errors import InputError
 
             raise InputError("the event has no driving time between its start and last_day", field="start")
         return cls(event.timezone, tuple(opens), tuple(closes))

@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from .config import RouteConfig
-from .errors import InputError
+from strategist.model.geodesy import geodesic_azimuth_deg, geodesic_distance_m, wgs84
+from strategist.config import RouteConfig
+from strategist.errors import InputError
 
 __all__ = [
     "Route",
@@ -27,29 +28,7 @@ __all__ = [
     "clean_elevation",
     "build_grid",
     "load_route",
-    "geodesic_distance_m",
 ]
-
-
-@lru_cache(maxsize=1)
-def _geod():
-    import pyproj
-
-    return pyproj.Geod(ellps="WGS84")
-
-
-def geodesic_distance_m(lat1, lon1, lat2, lon2) -> np.ndarray:
-    """WGS84 geodesic distance between points, metres (vectorised)."""
-    _, _, dist = _geod().inv(np.asarray(lon1, float), np.asarray(lat1, float),
-                             np.asarray(lon2, float), np.asarray(lat2, float))
-    return np.asarray(dist, dtype=float)
-
-
-def geodesic_azimuth_deg(lat1, lon1, lat2, lon2) -> np.ndarray:
-    """Forward azimuth from point 1 to point 2, degrees clockwise from north in [0, 360)."""
-    az, _, _ = _geod().inv(np.asarray(lon1, float), np.asarray(lat1, float),
-                           np.asarray(lon2, float), np.asarray(lat2, float))
-    return np.mod(np.asarray(az, dtype=float), 360.0)
 
 
 # ------------------------------------------------------------------------ elevation
@@ -276,7 +255,7 @@ def route_from_config(cfg: RouteConfig, source: str = "") -> Route:
     # Position: along the great circle between consecutive waypoints, by fraction of km.
     lat = np.empty_like(pts)
     lon = np.empty_like(pts)
-    geod = _geod()
+    geod = wgs84()
     seg = np.clip(np.searchsorted(km, pts, side="right") - 1, 0, len(wp) - 2)
     for i in range(len(wp) - 1):
         sel = seg == i
@@ -320,7 +299,7 @@ def route_from_config(cfg: RouteConfig, source: str = "") -> Route:
 @lru_cache(maxsize=8)
 def _route_from_toml(path: str, mtime_ns: int) -> Route:
     # Cached on (path, mtime): building a waypoint route samples pvlib's altitude grid.
-    from .config import load_route_config
+    from strategist.config import load_route_config
 
     return route_from_config(load_route_config(path), source=path)
 
@@ -335,7 +314,7 @@ def load_route(path: str | Path | None = None) -> Route:
     columns, as in published BWSC files); fields separated by commas, tabs, semicolons
     (then decimal commas are read) or whitespace.
     """
-    from .config import default_config
+    from strategist.config import default_config
 
     if path is None:
         path = default_config("route")
@@ -344,11 +323,11 @@ def load_route(path: str | Path | None = None) -> Route:
     if suffix == ".toml":
         return _route_from_toml(str(path.resolve()), path.stat().st_mtime_ns if path.exists() else 0)
     if suffix == ".gpx":
-        from .iotools.gpx import read_route_gpx
+        from strategist.iotools.gpx import read_route_gpx
 
         pts = read_route_gpx(path)
     else:
-        from .iotools.route_csv import read_route_csv  # .csv, .tsv, .txt, ...
+        from strategist.iotools.route_csv import read_route_csv  # .csv, .tsv, .txt, ...
 
         pts = read_route_csv(path)
     return route_from_points(pts["lat"], pts["lon"], pts["alt"], pts["limit"], name=pts["name"], source=pts["source"])
