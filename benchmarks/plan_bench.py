@@ -8,8 +8,8 @@ once, then solve it cold (from the constant-speed-baseline guess, no warm start)
 stages) and of the iterations, and the one-off times (tables, baseline search, NLP build).
 Then warm re-plans, as the MPC loop makes them: from the plan's own state at a quarter,
 half and three quarters of the race, the SoC 0.02 below the plan's (a measurement that
-disagrees), warm-started from the cold solution (and polished, as the loop does); their
-median iterations and IPOPT time.
+disagrees), warm-started from the cold solution as the MPC loop does (``RaceOCP.replan_warm``);
+their median iterations and IPOPT time.
 
     python benchmarks/plan_bench.py [--steps 3 1] [--cases aug-clear aug-cloud oct-clear oct-cloud] [--repeats 5]
 """
@@ -88,7 +88,7 @@ def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
         k = int(frac * problem.grid.n_segments)
         at = InitialState(clock_s=float(sol.rollout.clock_s[k]), soc=float(sol.rollout.soc[k]) - 0.02, node=k,
                           from_rest=False)
-        re = ocp.polish(at, ocp.solve(at, warm=sol, camp_step=1.0))
+        re = ocp.replan_warm(at, sol)
         assert re.status in ("optimal", "slack"), (case, frac, re.return_status)
         warm_s.append(re.solve_time_s)
         warm_it.append(re.iterations)

@@ -188,8 +188,7 @@ class Strategist:
             sol = None
             used_warm = False
             if warm and self._last is not None:
-                sol = ocp.polish(initial, ocp.solve(initial, warm=self._last, camp_step=1.0,
-                                                    max_wall_time_s=max_wall_time_s), max_wall_time_s=max_wall_time_s)
+                sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s)
                 used_warm = True
                 if sol.status not in ("optimal", "slack"):
                     sol = None

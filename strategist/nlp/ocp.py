@@ -179,6 +179,9 @@ class OCPSolution:
     violation_lo: np.ndarray | None = None
     """SoC below soc_min at each node (slacks left out); see RaceOCP.soc_violations."""
     violation_hi: np.ndarray | None = None
+    soc_reward: float = 0.0
+    """The reward for the SoC left at the finish it was solved with (a polish's: see
+    :meth:`RaceOCP.polish`), hours of race clock per unit of SoC."""
 
     @property
     def max_slack(self) -> float:
@@ -917,6 +920,16 @@ class RaceOCP:
         better.stats["stages"] = sol.stats.get("stages", []) + [("polish", better.stats.get("iter_count"))]
         return better
 
+    def replan_warm(self, initial: InitialState, last: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
+        """A re-plan from ``initial`` warm-started from the last solution, with the full
+        night (stage two's problem), then polished where it finishes with charge to spare.
+        Where the last solution was itself polished its reward is kept in the one solve:
+        a re-plan that drops it and polishes again spent about a third of its iterations
+        on the second solve (October under clouds: 17 + 9, 13 + 8)."""
+        sol = self.solve(initial, warm=last, camp_step=1.0, soc_reward=last.soc_reward,
+                         max_wall_time_s=max_wall_time_s)
+        return sol if last.soc_reward > 0 else self.polish(initial, sol, max_wall_time_s=max_wall_time_s)
+
     def soc_violations(self, x: np.ndarray, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
         """How far below soc_min (on arrival) and above soc_max (on leaving) the car's
         SoC is at each node of a point ``x``, slacks left out; shapes (N+1,). Nodes
@@ -976,6 +989,7 @@ class RaceOCP:
         )
         sol.status = self._classify(ret, sol)
         sol.violation_lo, sol.violation_hi = self.soc_violations(x, setup)
+        sol.soc_reward = float(soc_reward)
         return sol
 
     def _cold_guess(self, speed_ms, initial: InitialState) -> np.ndarray:
