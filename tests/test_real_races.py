@@ -149,6 +149,30 @@ def test_august_uneven_weather(defaults, tmp_path, seed):
     assert_checked(plan_race(base, vehicle, route, read_forecast(path)), vehicle)
 
 
+def test_a_warm_replan_keeps_the_polish(defaults, tmp_path):
+    """October under clouds the car finishes with charge to spare, so its plan is
+    polished (a small reward for the SoC left). A warm re-plan a third of the way in,
+    the SoC 0.02 below the plan's, keeps that reward in its one solve (no second,
+    polishing solve) and is checked like the first."""
+    from strategist.controller.mpc import Strategist
+    from strategist.estimator.state import RaceState
+
+    _, vehicle, route = defaults
+    truth = cloud_field_truth(1, "2023-10-22", 8)
+    start, end = event_window("2023-10-22", "2023-10-29")
+    path = write_json(tmp_path / "clouds.json", solcast_multisite(truth, route_sites(route, 150.0), start, end))
+    st = Strategist(event(2023), vehicle, route, read_forecast(path), PlannerSettings(step_km=3.0))
+    first = st.replan()
+    assert first.plan.status == "optimal" and first.solution.soc_reward > 0, first.plan.message
+    r, k = first.solution.rollout, st.problem.grid.n_segments // 3
+    state = RaceState(time=st.problem.calendar.wall_time(r.clock_s[k : k + 1])[0], distance_m=float(st.problem.grid.node_m[k]),
+                      soc=float(r.soc[k]) - 0.02, speed_ms=float(r.speed_ms[k]))
+    again = st.replan(state)
+    assert again.warm and again.solution.soc_reward == first.solution.soc_reward
+    assert again.solution.iterations == again.solution.stats["iter_count"]  # one solve
+    assert again.plan.status == "optimal" and again.plan.forward_check["passed"], again.plan.message
+
+
 def test_a_failed_forward_check_is_not_optimal(defaults, monkeypatch, tmp_path, capsys):
     """A plan whose forward check fails gets status check_failed and exit code 5 (here
     forced by a tolerance no plan can meet), with where and by how much."""
