@@ -141,9 +141,7 @@ class ServiceRuntime:
         inputs = inputs or RaceInputs.from_settings(settings)
         self.event = inputs.event
         self.strategist = Strategist(inputs.event, inputs.vehicle, inputs.route, ClearSkyWeather(),
-                                     PlannerSettings(step_km=settings.step_km,
-                                                     nowcast_window_h=settings.nowcast_window_h,
-                                                     nowcast_decay_h=settings.nowcast_decay_h),
+                                     PlannerSettings(step_km=settings.step_km, **settings.nowcast_settings()),
                                      check=settings.check_plans)
         self.estimator = RaceEstimator(self.strategist.problem, replan_times=inputs.event.replan.daily_times)
         self._lock = threading.Lock()

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 from pydantic import Field, SecretStr, ValidationError
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
-from strategist.config import read_toml, format_validation_error
+from strategist.config import NowcastDecayH, NowcastWindowH, format_validation_error, read_toml
 from strategist.errors import InputError
 
 __all__ = ["ServiceSettings", "load_settings"]
@@ -33,10 +33,10 @@ class ServiceSettings(BaseSettings):
     speed_limits: Path | None = None
     forecast: Path | None = None
     step_km: Annotated[float, Field(ge=0.5, le=20)] = 3.0
-    nowcast_window_h: Annotated[float, Field(ge=0, le=12)] = 2.0
-    """Driving hours of measured array power behind the sun nowcast; 0 turns it off."""
-    nowcast_decay_h: Annotated[float, Field(ge=0, le=48)] = 4.0
-    """Time constant of the nowcast's return to the forecast, h; 0 turns it off."""
+    nowcast_window_h: NowcastWindowH | None = None
+    """The sun nowcast's window, h (PlannerSettings; None: its default, 0: no nowcast)."""
+    nowcast_decay_h: NowcastDecayH | None = None
+    """The nowcast's return to the forecast, h (PlannerSettings; None: its default)."""
     solve_time_limit_s: Annotated[float, Field(gt=0)] = 120.0
     max_body_bytes: Annotated[int, Field(gt=1024)] = 8 * 1024 * 1024
     max_future_s: Annotated[float, Field(ge=0)] = 300.0
@@ -52,6 +52,10 @@ class ServiceSettings(BaseSettings):
         # Explicit values (a command-line flag, the simulator's own choices) beat the
         # environment; load_settings puts the environment over the file itself.
         return init_settings, env_settings
+
+    def nowcast_settings(self) -> dict[str, float]:
+        """The nowcast's PlannerSettings that are set (the rest keep the planner's defaults)."""
+        return {k: v for k in ("nowcast_window_h", "nowcast_decay_h") if (v := getattr(self, k)) is not None}
 
     def configured_tokens(self) -> None:
         missing = [n for n in ("write_token", "read_token") if getattr(self, n) is None]

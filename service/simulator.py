@@ -296,12 +296,13 @@ def _grid_speeds(plan: Plan, grid, noise: float, rng) -> np.ndarray:
 
 
 def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", log_path: str | Path | None = None,
-                  step_km: float = 3.0, nowcast_window_h: float = 2.0, nowcast_decay_h: float = 4.0, seed: int = 0, driver_noise: float = 0.0, telemetry_period_s: float = 1.0,
+                  step_km: float = 3.0, nowcast_window_h: float | None = None, nowcast_decay_h: float | None = None,
+                  seed: int = 0, driver_noise: float = 0.0, telemetry_period_s: float = 1.0,
                   night_period_s: float = 300.0, batch_s: float = 60.0, url: str | None = None,
                   token: str | None = None, read_token: str | None = None, progress=None) -> SimulationResult:
     """Race the whole event in closed loop; see the module docstring. ``step_km`` and the
-    nowcast's hours (PlannerSettings) apply to the in-process loop: a service at ``url``
-    plans with its own."""
+    nowcast's hours (PlannerSettings; None: its defaults) apply to the in-process loop: a
+    service at ``url`` plans with its own."""
     if replan != "event" and replan not in REPLAN_MODES:
         raise ValueError(f"replan must be 'event' or one of {sorted(REPLAN_MODES)}")
     if url is not None and replan not in ("event", "never"):

@@ -287,6 +287,12 @@ class RouteConfig(StrictModel):
 
 
 # --------------------------------------------------------------------------- planner
+NowcastWindowH = Annotated[float, Field(ge=0, le=12)]
+"""Driving hours of measured array power behind the sun nowcast (0: no nowcast)."""
+NowcastDecayH = Annotated[float, Field(ge=0, le=48)]
+"""Time constant of the nowcast's return to the forecast, h (0: no nowcast)."""
+
+
 class PlannerSettings(StrictModel):
     """How the NLP is discretised and solved (MODEL.md sections 1, 4, 7)."""
 
@@ -321,10 +327,10 @@ class PlannerSettings(StrictModel):
     max_grade: Annotated[float, Field(gt=0, le=0.3)] = 0.12
     """Segment slopes beyond this are treated as elevation faults and clipped."""
     forward_step_m: Annotated[float, Field(ge=5, le=100)] = 100.0
-    nowcast_window_h: Annotated[float, Field(ge=0, le=12)] = 2.0
+    nowcast_window_h: NowcastWindowH = 2.0
     """Driving hours of measured array power behind the sun nowcast (strategist.estimator.nowcast);
     0 turns the nowcast off (no measurement is kept)."""
-    nowcast_decay_h: Annotated[float, Field(ge=0, le=48)] = 4.0
+    nowcast_decay_h: NowcastDecayH = 4.0
     """Time constant of the nowcast's return to the forecast, h; 0 turns the nowcast off."""
 
 

@@ -11,13 +11,13 @@ import pytest
 
 from strategist.cli._inputs import add_input_arguments, load_inputs
 from strategist.config import EventConfig, default_config, load_event, load_vehicle
+from strategist.controller.pipeline import prepare
 from strategist.errors import InputError
 from strategist.iotools.places import Place, read_places
-from strategist.model.matching import (event_on_route, event_with_places, is_finish_name, match_places, place_on_route,
-                                 stops_and_finish_from_places)
-from strategist.controller.pipeline import prepare
-from strategist.model.route import load_route, route_from_points
 from strategist.model.geodesy import geodesic_distance_m
+from strategist.model.matching import (event_on_route, event_with_places, is_finish_name, match_places, place_on_route,
+                                       stops_and_finish_from_places)
+from strategist.model.route import load_route, route_from_points
 
 EVENTS = Path(__file__).resolve().parents[1] / "configs" / "events"
 COMMON = ["Katherine", "Tennant Creek", "Barrow Creek", "Alice Springs", "Coober Pedy", "Glendambo", "Port Augusta"]

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from strategist.errors import InputError
-from strategist.model.route import build_grid, load_route
 from strategist.model.geodesy import geodesic_distance_m
+from strategist.model.route import build_grid, load_route
 
 
 def test_embedded_default_route(defaults):

@@ -8,8 +8,8 @@ import pytest
 from strategist.errors import InputError
 from strategist.iotools.places import read_places
 from strategist.iotools.speed_limits import SpeedRange, apply_speed_limits, read_speed_limits
-from strategist.model.route import load_route
 from strategist.model.geodesy import geodesic_distance_m
+from strategist.model.route import load_route
 
 gpxpy = pytest.importorskip("gpxpy")
 import gpxpy.gpx  # noqa: E402

@@ -11,7 +11,7 @@ import argparse
 import sys
 import warnings
 
-from ..errors import StrategistError
+from strategist.errors import StrategistError
 from . import _evpcm, _plan, _replay, _serve, _simulate
 
 __all__ = ["main"]

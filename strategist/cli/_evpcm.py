@@ -48,7 +48,7 @@ def _common(p) -> None:
 def run(args) -> int:
     import sys
 
-    from ..evpcm import load_evpcm_vehicle, solve_range, solve_time
+    from strategist.evpcm import load_evpcm_vehicle, solve_range, solve_time
 
     vehicle = load_evpcm_vehicle(args.vehicle)
     if args.problem == "range":

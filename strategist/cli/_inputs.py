@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
-    from ..config import EventConfig, PlannerSettings, VehicleConfig
+    from strategist.config import EventConfig, PlannerSettings, VehicleConfig
     from strategist.model.route import Route
     from strategist.model.weather import Weather
 
@@ -62,7 +62,7 @@ def load_inputs(args) -> Inputs:
 
     A ``finish_lat``/``finish_lon`` in the event is placed on the route by ``prepare``.
     """
-    from ..config import is_default_config, load_event, load_planner_settings, load_vehicle
+    from strategist.config import is_default_config, load_event, load_planner_settings, load_vehicle
     from strategist.model.route import load_route
     from strategist.model.weather import ClearSkyWeather
 
@@ -73,16 +73,16 @@ def load_inputs(args) -> Inputs:
     vehicle = load_vehicle(args.vehicle)
     route = load_route(args.route)
     if args.speed_limits:
-        from ..iotools.speed_limits import apply_speed_limits, read_speed_limits
+        from strategist.iotools.speed_limits import apply_speed_limits, read_speed_limits
 
         route = apply_speed_limits(route, read_speed_limits(args.speed_limits))
     if args.stops:
-        from ..iotools.places import read_places
+        from strategist.iotools.places import read_places
         from strategist.model.matching import event_with_places
 
         event = event_with_places(event, route, read_places(args.stops), source=str(args.stops))
     elif not is_default_config("route", args.route):
-        from ..config import default_config
+        from strategist.config import default_config
         from strategist.model.matching import event_on_route
 
         event = event_on_route(event, route, source=str(args.event or default_config("event")))

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..errors import InputError
+from strategist.errors import InputError
 from ._inputs import add_input_arguments
 
 EXIT_FOR_STATUS = {"optimal": 0, "baseline": 0, "infeasible": 3, "iteration_limit": 4, "error": 4, "check_failed": 5}
@@ -45,7 +45,7 @@ def run(args) -> int:
         progress(f"plan written to {args.out}")
     if args.plot and len(plan.nodes.get("speed_kmh", ())):
         _writable(args.plot, "--plot")
-        from ..plot import plot_plan
+        from strategist.plot import plot_plan
 
         plot_plan(plan, args.plot)
         progress(f"plot written to {args.plot}")

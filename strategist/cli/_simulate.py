@@ -40,7 +40,7 @@ def run(args) -> int:
     """Every failure ends as a message and an exit code, never a traceback: bad input 2,
     no plan to start from 3 or 4 (as ``plan``), a race not finished 3, anything else 1
     (``STRATEGIST_DEBUG=1`` shows the traceback)."""
-    from ..errors import InputError, StrategistError
+    from strategist.errors import InputError, StrategistError
 
     try:
         return _run(args)
@@ -77,8 +77,8 @@ def _quiet_service_log() -> None:
 
 def _run(args) -> int:
     from service.runtime import RaceInputs
-    from strategist.errors import InputError
     from service.simulator import simulate_race
+    from strategist.errors import InputError
     from strategist.simulator.perturbed import PerturbedWeather
 
     if args.url is not None:

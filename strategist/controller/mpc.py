@@ -20,7 +20,7 @@ import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
-                                           time_infeasibility)
+                                            time_infeasibility)
 from strategist.controller.plan import Plan
 from strategist.estimator.nowcast import nowcast_weather
 from strategist.estimator.state import RaceState

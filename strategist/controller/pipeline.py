@@ -1,9 +1,9 @@
 """From configs, route and weather to a checked Plan: the planning pipeline.
 
 ``prepare`` assembles the grid and calendar; ``build_plan`` turns a solution and its
-checks into the Plan value object; ``plan_race`` is the whole race's first plan (made by
-the MPC loop of :mod:`strategist.controller.mpc`, which builds the tables and the NLP, solves it,
-checks it by forward simulation and compares it with the best constant speed).
+checks into the Plan value object. The MPC loop of :mod:`strategist.controller.mpc`
+(and its ``plan_race``, the whole race's first plan) builds the tables and the NLP,
+solves it, checks it by forward simulation and compares it with the best constant speed.
 """
 
 from __future__ import annotations

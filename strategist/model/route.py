@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from strategist.model.geodesy import geodesic_azimuth_deg, geodesic_distance_m, wgs84
 from strategist.config import RouteConfig
 from strategist.errors import InputError
+from strategist.model.geodesy import geodesic_azimuth_deg, geodesic_distance_m, wgs84
 
 __all__ = [
     "Route",

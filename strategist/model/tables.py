@@ -178,9 +178,9 @@ def _with_breakpoints(coarse, full, calendar: RaceCalendar, weather: Weather, st
     for d, (kc, kf) in enumerate(zip(coarse, full)):
         t_open = (calendar.opens[d] - pd.Timestamp(0, tz="UTC")) / pd.Timedelta(seconds=1)
         clock = calendar.day_starts_s[d] + (wall - t_open)
-        inside = clock[(clock > kc[0]) & (clock < kc[-1])]
-        near = np.abs(inside[:, None] - kc[None, :]).min(axis=1) < step_s / 10.0 if inside.size else inside
-        extra = inside[~near] if inside.size else inside
+        extra = clock[(clock > kc[0]) & (clock < kc[-1])]
+        if extra.size:
+            extra = extra[np.abs(extra[:, None] - kc[None, :]).min(axis=1) >= step_s / 10.0]
         out_c.append(np.union1d(kc, extra))
         out_f.append(np.union1d(kf, extra))
     return out_c, out_f
@@ -287,14 +287,14 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         if has_temp:
             rho_days.append(air_density(np.asarray(temp, dtype=float), np.repeat(alt_all, n_t)).reshape(n_places, n_t))
 
-    s_st, s_seg = grid.seg_mid_m[st], grid.seg_mid_m
-
-    def to_rows(per_place: np.ndarray) -> np.ndarray:
-        # Stations to every segment row (linear in distance); stop rows stay as they are.
+    def to_rows(per_place: np.ndarray, stations: np.ndarray = st) -> np.ndarray:
+        # Stations (segment indices; their places first, then the stops') to every segment
+        # row, linear in distance; stop rows stay as they are.
+        s_st, n = grid.seg_mid_m[stations], len(stations)
         seg = np.zeros((n_seg, per_place.shape[1]))
         for j in range(per_place.shape[1]):
-            seg[:, j] = np.interp(s_seg, s_st, per_place[:n_st, j])
-        return np.concatenate([seg, per_place[n_st:]], axis=0)
+            seg[:, j] = np.interp(grid.seg_mid_m, s_st, per_place[:n, j])
+        return np.concatenate([seg, per_place[n:]], axis=0)
 
     outputs, columns = ["solar"], [to_rows(_cumulative(coarse, solar_days, full))]
 
@@ -310,8 +310,7 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     e_n = np.zeros((len(lat_n), len(nights)))
     for j, n in enumerate(nights):
         e_n[:, j] = parked_stored_energy(weather, vehicle, lat_n, lon_n, n.start, n.end, step_s=300.0)
-    e_rows = np.concatenate([np.stack([np.interp(s_seg, grid.seg_mid_m[st_night], e_n[: len(st_night), j])
-                                       for j in range(len(nights))], axis=1), e_n[len(st_night):]], axis=0)
+    e_rows = to_rows(e_n, st_night)
     # A night that falls inside a control stop charges, in the NLP, at the row of the
     # segment leaving the stop (its node's place, 1-2 km on): the ramp then runs on one
     # row through the stop and on, and the correction below stays a segment-to-segment one.

@@ -21,7 +21,7 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
   charge a full pack will spill, or that is left at a finish the car cannot reach
   sooner, is not: there IPOPT let the plan burn it on a drag the car does not have (the
   plan's SoC 0.027 below the car's before an October spill, 0.08 at a cloudy finish). The
-  equality also cut IPOPT's iterations (default 162 -> 92, October under clouds 261 -> 144);
+  equality also cut IPOPT's iterations (the default's from 162 to under a hundred);
 - charge (eq. 6, 15c): the solar energy ``Q(t_{k+1}) - Q(t_k + D_k)`` from the segment's
   cumulative table (:mod:`strategist.model.tables`), the battery root on the segment's mean
   power, and the overnight energy released by the smooth ramp (eq. 29-30) over the same
@@ -37,7 +37,9 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
   iterations' large mu, bleeding the pack: 1000 iterations without convergence.)
 - SoC bounds (eq. 13) on the charge the car has: the dynamics' SoC plus the overnight
   energy already at the camp but still in the ramp (near-steps of ``night_step_s`` just
-  after the camp for the minimum and just before it for the maximum).
+  after the camp for the minimum on arrival and just before it for the maximum); at a
+  camp inside a segment the minimum, like the spill there, sees the night on a step a
+  minute wide centred on the camp's clock.
 
 Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps) - mu_q SoC_N`` (a small reward for the SoC
 left at the finish: see :meth:`RaceOCP._build`).
@@ -62,7 +64,6 @@ from scipy.interpolate import BSpline
 from strategist.config import PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
 from strategist.model.tables import DEGREE, EnvironmentTables
-from strategist.nlp.compiled import compiled
 from strategist.model.vehicle import (
     aero_drag_coefficient,
     battery_internal_power,
@@ -70,6 +71,7 @@ from strategist.model.vehicle import (
     motor_loss_power,
     propulsion_power,
 )
+from strategist.nlp.compiled import compiled
 
 __all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
 
@@ -329,7 +331,8 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     ]
     return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
                            p_batt=p_batt, d_soc=d_soc, d_night=d_night, q_dep=q_dep, soc_arr=soc_arr,
-                           soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, lead_dep=lead_dep,
+                           soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, spill_arr=spill_arr,
+                           lead_dep=lead_dep,
                            arrival_lead=camp_step * lag_camp_arr + after * drain, after_drain=after * drain,
                            drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
                            night1=y1[io["night"]])
@@ -770,8 +773,7 @@ class RaceOCP:
         # On arrival, the spill as the car makes it: at the camp itself (the NLP's spill
         # sees the night on the centred step, a node just before the camp would otherwise
         # show a spill the car has not made yet, and one just after it part of one).
-        spill_arr = aux["spill"] - aux["spill_dep"]
-        before = soc[1:] + spill_arr + lag_arr
+        before = soc[1:] + aux["spill_arr"] + lag_arr
         width = self.settings.spill_smoothing_soc
         arrival = before - softplus(before + aux["after_drain"] - self.vehicle.battery.soc_max, width, np)
         v = np.concatenate([aux["v0"], aux["v1"][-1:]])
