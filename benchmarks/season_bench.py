@@ -68,9 +68,9 @@ def _case(args: tuple) -> dict:
     return {"start": str(begin.date()), "route": route_name, "weather": weather, "status": plan.status,
             "message": plan.message[:160], "iterations": plan.solver.get("iterations"),
             "solve_time_s": plan.solver.get("solve_time_s"), "wall_s": time.perf_counter() - t0,
-            "driving_time_h": plan.totals.get("driving_time_h"), "baseline_h": plan.baseline.get("driving_time_h"),
+            "driving_time_h": plan.driving_time_h, "baseline_h": plan.baseline and plan.baseline.driving_time_h,
             "max_soc_error": fc.get("max_soc_error"), "fwd_min_soc": fc.get("min_soc"),
-            "curtailed_plan_j": plan.totals.get("energy_curtailed_j"), "curtailed_fwd_j": fc.get("curtailed_j"),
+            "curtailed_plan_j": plan.totals and plan.totals.energy_curtailed_j, "curtailed_fwd_j": fc.get("curtailed_j"),
             "check_passed": fc.get("passed")}
 
 

@@ -41,11 +41,11 @@ def warm_replan(repeats: int) -> dict:
     first = s.replan()
     cal = s.problem.calendar
     plan = first.plan
-    clock = plan.node_array("race_clock_h") * 3600
+    clock = plan.nodes.race_clock_h * 3600
     i = int(np.searchsorted(clock, cal.day_starts_s[1] + 900))  # day 2, a quarter of an hour in
-    km = plan.node_array("distance_km")[i]
-    state = RaceState(time=cal.wall_time(clock[i])[0], distance_m=km * 1000, soc=plan.node_array("soc")[i] - 0.05,
-                      speed_ms=plan.node_array("speed_kmh")[i] / 3.6,
+    km = plan.nodes.distance_km[i]
+    state = RaceState(time=cal.wall_time(clock[i])[0], distance_m=km * 1000, soc=plan.nodes.soc[i] - 0.05,
+                      speed_ms=plan.nodes.speed_kmh[i] / 3.6,
                       stops_served=sum(1 for st in plan.control_stops if st.km < km - 0.01))
     times, iters = [], []
     for _ in range(repeats):

@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .limits import BodySizeLimit
-from .routes import forecast, plan, state, telemetry
+from .routes import dashboard, forecast, plan, state, telemetry
 from .runtime import BadRecord, ServiceRuntime
 from .settings import ServiceSettings
 
@@ -28,7 +28,7 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
     app = FastAPI(title="solar-strategist", version="1", lifespan=lifespan,
                   description="Race strategist service: telemetry in, forecasts in, re-planned speed plan out.")
     app.state.runtime = runtime
-    for r in (telemetry.router, forecast.router, plan.router, state.router):
+    for r in (telemetry.router, forecast.router, plan.router, state.router, dashboard.router):
         app.include_router(r)
 
     @app.exception_handler(BadRecord)

@@ -1,6 +1,8 @@
-"""The service's engine room: inputs, recorder, estimator, MPC and the re-plan worker.
+"""The service's engine room: the library's MPC loop with a flight recorder, a lock and a
+re-plan worker thread.
 
-Everything the HTTP layer does goes through :class:`ServiceRuntime`. Ingestion holds a
+Everything the HTTP layer does goes through :class:`ServiceRuntime`; when to re-plan and
+which plan to follow is the library's :class:`~strategist.controller.loop.MPCLoop`. Ingestion holds a
 short lock (validate, update the estimator, append to the flight log, fsync); the solver
 runs on its own thread and never holds that lock, so telemetry keeps flowing while a
 re-plan runs. On start the runtime replays its log directory, so a restart loses nothing
@@ -17,12 +19,12 @@ import uuid
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import numpy as np
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config, load_event, load_vehicle
+from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
+from strategist.controller.plan import Plan
 from strategist.errors import StrategistError
-from strategist.estimator.state import RaceEstimator
 from strategist.model.route import Route, load_route
 from strategist.model.weather import ClearSkyWeather
 from telemetry import FlightRecorder, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
@@ -141,11 +143,12 @@ class ServiceRuntime:
         inputs = inputs or RaceInputs.from_settings(settings)
         self.event = inputs.event
         self.strategist = Strategist(inputs.event, inputs.vehicle, inputs.route, ClearSkyWeather(),
-                                     PlannerSettings(step_km=settings.step_km, **settings.nowcast_settings()),
+                                     PlannerSettings(step_km=settings.step_km, **settings.planner_overrides()),
                                      check=settings.check_plans)
-        self.estimator = RaceEstimator(self.strategist.problem, replan_times=inputs.event.replan.daily_times)
+        self.loop = MPCLoop(self.strategist, inputs.event.replan)
+        self.estimator = self.loop.estimator
         self._lock = threading.Lock()
-        self.plan: PlanRecord | None = None
+        self._served: tuple[PlanRecord, Plan] | None = None
         self.forecast_id: str | None = None
         self.last_failure: str | None = None
         self.log_report = LogReport()
@@ -163,6 +166,16 @@ class ServiceRuntime:
         self._running: _Job | None = None
         self._stop = False
         self._thread = threading.Thread(target=self._work, name="replan-worker", daemon=True)
+
+    @property
+    def plan(self) -> PlanRecord | None:
+        """The plan served (its record); one read gives one plan, the worker may replace it."""
+        served = self._served
+        return None if served is None else served[0]
+
+    def _serve(self, rec: PlanRecord, plan: Plan) -> None:
+        self._served = (rec, plan)
+        self.loop.plan = plan
 
     # ------------------------------------------------------------------ lifecycle
     def start(self):
@@ -184,6 +197,7 @@ class ServiceRuntime:
         """Rebuild the state from the flight log: telemetry through the estimator, the
         newest forecast, the newest good plan."""
         n = 0
+        served = None
         for m in read_log(self.settings.log_dir, report=self.log_report):
             n += 1
             if m.topic == "/telemetry":
@@ -191,9 +205,11 @@ class ServiceRuntime:
             elif m.topic == "/forecast":
                 self._apply_forecast(m.message.body, m.message.forecast_id)
             elif m.topic == "/plan" and m.message.plan is not None and m.message.plan.get("totals"):
-                self.plan = m.message
+                served = m.message
             elif m.topic == "/plan":
                 self.last_failure = f"{m.message.status}: {m.message.message}"
+        if served is not None:
+            self._serve(served, Plan.from_dict(served.plan))
         if n:
             log.info("restored %d messages from %s (%s)", n, self.settings.log_dir, self.log_report.counts)
 
@@ -212,53 +228,15 @@ class ServiceRuntime:
                 errors.append(([i, bad[0]], bad[1]))
         if errors:
             raise BadRecord(errors)
-        triggers = []
         with self._lock:
-            fresh = []
-            for rec in records:
-                res = self.estimator.ingest(rec)
-                if res.duplicate:
-                    continue
-                fresh.append(rec)
-                triggers.extend(res.events)
-            items = [("/telemetry", r, now) for r in fresh]
-            items += [("/gps", LocationFix.from_record(r), now) for r in fresh if r.lat is not None]
+            seen = self.loop.observe(records, now)
+            items = [("/telemetry", r, now) for r in seen.fresh]
+            items += [("/gps", LocationFix.from_record(r), now) for r in seen.fresh if r.lat is not None]
             self.recorder.append_many(items)
-        self.metrics.telemetry_accepted.inc(len(fresh))
-        self.metrics.telemetry_duplicates.inc(len(records) - len(fresh))
-        deviation = self._soc_deviation()
-        if deviation is not None:
-            triggers.append(("deviation", f"{deviation:+.3f}"))
-        jobs = []
-        for kind, detail in triggers:
-            if kind == "control-stop" and self.event.replan.on_control_stop_arrival:
-                jobs.append(self.request_replan(f"control-stop:{detail}")[1])
-            elif kind == "schedule":
-                jobs.append(self.request_replan(f"schedule:{detail}")[1])
-            elif kind == "deviation":
-                self._last_deviation_replan = self.clock()
-                jobs.append(self.request_replan(f"soc-deviation:{detail}")[1])
-        return IngestOutcome(len(fresh), len(records) - len(fresh), self.estimator.count, jobs)
-
-    def _soc_deviation(self) -> float | None:
-        """Measured minus planned SoC at the car's place, if it is beyond the schedule's
-        threshold and no deviation re-plan came lately (driving only)."""
-        sched = self.event.replan
-        rec = self.plan  # read once: the worker may replace it meanwhile
-        if sched.soc_deviation is None or rec is None or rec.plan is None or self._running is not None:
-            return None
-        est = self.estimator
-        if est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
-            return None
-        last = getattr(self, "_last_deviation_replan", None)
-        if last is not None and (self.clock() - last).total_seconds() < 60.0 * sched.min_interval_min:
-            return None
-        nodes = rec.plan["nodes"]
-        km = est.distance_m / 1000.0
-        if not nodes["distance_km"] or not nodes["distance_km"][0] <= km <= nodes["distance_km"][-1]:
-            return None
-        dev = est.soc - float(np.interp(km, nodes["distance_km"], nodes["soc"]))
-        return dev if abs(dev) > sched.soc_deviation else None
+        self.metrics.telemetry_accepted.inc(len(seen.fresh))
+        self.metrics.telemetry_duplicates.inc(seen.duplicates)
+        jobs = [self.request_replan(reason)[1] for reason in seen.reasons]
+        return IngestOutcome(len(seen.fresh), seen.duplicates, self.estimator.count, jobs)
 
     def state(self) -> StateRecord:
         with self._lock:
@@ -268,7 +246,7 @@ class ServiceRuntime:
     def _apply_forecast(self, body: Any, forecast_id: str):
         from strategist.model.forecast import read_forecast
 
-        weather = read_forecast(body)
+        weather = read_forecast(body, scenario=self.settings.forecast_scenario)
         self.strategist.set_weather(weather)
         self.forecast_id = forecast_id
         return weather
@@ -277,7 +255,7 @@ class ServiceRuntime:
         """Parse, record and use a forecast (raises StrategistError on a bad one)."""
         from strategist.model.forecast import read_forecast
 
-        weather = read_forecast(body)
+        weather = read_forecast(body, scenario=self.settings.forecast_scenario)
         fid = uuid.uuid4().hex[:12]
         data = getattr(weather, "data", None)
         msg = ForecastMessage(forecast_id=fid, received_at=self.clock(), format=getattr(data, "provider", "forecast"),
@@ -339,14 +317,12 @@ class ServiceRuntime:
         with self._lock:
             state = self.estimator.race_state()
             started = StateRecord(**self.estimator.snapshot())
-        try:
-            res = self.strategist.replan(state, max_wall_time_s=self.settings.solve_time_limit_s)
-            if res is None:
-                raise ValueError(f"no feasible plan: {self.strategist.last_infeasibility}")
-        except ValueError as exc:  # e.g. the car has finished, or cannot reach a stop in time
-            self.last_failure = str(exc)
+        out = self.loop.replan(state, max_wall_time_s=self.settings.solve_time_limit_s)
+        res = out.result
+        if res is None:  # e.g. the car has finished, or cannot reach a stop in time
+            self.last_failure = out.failure
             rec = PlanRecord(plan_id=uuid.uuid4().hex[:12], created_at=self.clock(), request_id=job.request_ids[-1],
-                             status="error", message=str(exc), started_from=started, forecast_id=self.forecast_id)
+                             status="error", message=out.failure, started_from=started, forecast_id=self.forecast_id)
             with self._lock:
                 self.recorder.append("/plan", rec, self.clock())
             return rec
@@ -360,44 +336,26 @@ class ServiceRuntime:
         self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
         if plan.solver.get("solve_time_s") is not None:
             self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])
-        # A plan that failed its forward check is a failed solve: the last good plan stays.
-        # With none yet it is served (better than no plan at all), its status and
-        # last_failure saying so.
-        first_checked = plan.status == "check_failed" and self.plan is None
-        if plan.status in ("optimal", "baseline") or res.solution.status == "slack" or first_checked:
-            # A plan that must break the SoC bounds (the car is already below its minimum,
-            # the sun failed) is still the least bad one to follow; its status says so.
-            self.plan = rec
-            self.last_failure = None if plan.status in ("optimal", "baseline") else f"{plan.status}: {plan.message}"
-            self.metrics.plan_driving_h.set(plan.totals["driving_time_h"])
-        else:
-            self.last_failure = f"{plan.status}: {plan.message}"
+        # Which plan to serve is the loop's rule (MPCLoop.replan): a plan that failed its
+        # checks never replaces a good one.
+        if out.accepted:
+            self._serve(rec, plan)
+            self.metrics.plan_driving_h.set(plan.driving_time_h)
+        self.last_failure = out.failure
         return rec
 
     # ------------------------------------------------------------------ advice
     def advice(self) -> dict[str, Any]:
         """What the car should do now, from the current plan and state."""
-        from strategist.controller.plan import Plan
-
-        rec = self.plan  # one plan throughout: the worker may replace it meanwhile
-        if rec is None or rec.plan is None:
+        served = self._served  # one plan throughout: the worker may replace it meanwhile
+        if served is None:
             raise LookupError("no plan yet")
-        plan = Plan.from_dict(rec.plan)
+        rec, plan = served
         st = self.state()
-        km = st.distance_km if st.distance_km is not None else plan.start["km"]
-        out: dict[str, Any] = {"plan_id": rec.plan_id, "time": st.time, "distance_km": km,
-                               "target_speed_kmh": plan.speed_at_km(km), "parked": st.parked,
-                               "parked_reason": st.parked_reason}
-        seg = plan.segments
-        i = max(0, min(len(seg["start_km"]) - 1, sum(1 for s in seg["start_km"] if s <= km) - 1))
-        out["speed_limit_kmh"] = seg["speed_limit_kmh"][i]
-        nxt = next((s for s in plan.control_stops if s.km >= km - 0.5), None)
-        out["next_stop"] = None if nxt is None else {"name": nxt.name, "km": nxt.km, "eta": nxt.arrival,
-                                                      "soc_arrival": nxt.soc_arrival}
         today = (st.time or self.clock()).astimezone(self.strategist.problem.calendar.opens[0].tzinfo).date().isoformat()
-        camp = next((c for c in plan.camps if c.date == today), None)
-        out["camp_today"] = None if camp is None else {"km": camp.km, "lat": camp.lat, "lon": camp.lon,
-                                                        "soc": camp.soc, "soc_morning": camp.soc_morning}
+        out: dict[str, Any] = {"plan_id": rec.plan_id, "time": st.time, "parked": st.parked,
+                               "parked_reason": st.parked_reason}
+        out.update(plan.advice(st.distance_km, today))
         out["plan_age_s"] = (self.clock() - rec.created_at).total_seconds()
         return out
 

@@ -7,7 +7,7 @@ flags over both. Unknown keys in the file are errors naming the key.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, SecretStr, ValidationError
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
@@ -37,6 +37,13 @@ class ServiceSettings(BaseSettings):
     """The sun nowcast's window, h (PlannerSettings; None: its default, 0: no nowcast)."""
     nowcast_decay_h: NowcastDecayH | None = None
     """The nowcast's return to the forecast, h (PlannerSettings; None: its default)."""
+    risk_confidence: Annotated[float, Field(ge=0, lt=1)] = 0.9
+    """Confidence with which the closed loop's plans keep the SoC floor under the error of
+    sun and wind (PlannerSettings.risk_confidence; 0: the nominal plan). A race re-plans
+    from what the car measures: it needs the floor held until then, not the fastest plan
+    on paper (README: closed loop)."""
+    forecast_scenario: Literal["p50", "p10", "p90"] = "p50"
+    """Which sun of an uploaded forecast to plan on (p10/p90 need the forecast's quantiles)."""
     solve_time_limit_s: Annotated[float, Field(gt=0)] = 120.0
     max_body_bytes: Annotated[int, Field(gt=1024)] = 8 * 1024 * 1024
     max_future_s: Annotated[float, Field(ge=0)] = 300.0
@@ -53,9 +60,10 @@ class ServiceSettings(BaseSettings):
         # environment; load_settings puts the environment over the file itself.
         return init_settings, env_settings
 
-    def nowcast_settings(self) -> dict[str, float]:
-        """The nowcast's PlannerSettings that are set (the rest keep the planner's defaults)."""
-        return {k: v for k in ("nowcast_window_h", "nowcast_decay_h") if (v := getattr(self, k)) is not None}
+    def planner_overrides(self) -> dict[str, float]:
+        """The PlannerSettings this service sets (the rest keep the planner's defaults)."""
+        return {k: v for k in ("nowcast_window_h", "nowcast_decay_h", "risk_confidence")
+                if (v := getattr(self, k)) is not None}
 
     def configured_tokens(self) -> None:
         missing = [n for n in ("write_token", "read_token") if getattr(self, n) is None]

@@ -22,10 +22,16 @@ _EXPORTS = {
     "plan_race": "strategist.controller.mpc",
     "Strategist": "strategist.controller.mpc",
     "Plan": "strategist.controller.plan",
+    "MPCLoop": "strategist.controller.loop",
+    "SCHEDULES": "strategist.controller.loop",
     "RaceEstimator": "strategist.estimator.state",
     "RaceState": "strategist.estimator.state",
     "simulate_profile": "strategist.simulator.forward",
     "PerturbedWeather": "strategist.simulator.perturbed",
+    "SimulatedCar": "strategist.simulator.car",
+    "run_closed_loop": "strategist.simulator.closed_loop",
+    "InProcessController": "strategist.simulator.closed_loop",
+    "Measurement": "strategist.estimator.state",
 }
 
 __all__ = sorted(_EXPORTS)

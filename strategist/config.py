@@ -332,6 +332,27 @@ class PlannerSettings(StrictModel):
     0 turns the nowcast off (no measurement is kept)."""
     nowcast_decay_h: NowcastDecayH = 4.0
     """Time constant of the nowcast's return to the forecast, h; 0 turns the nowcast off."""
+    risk_confidence: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    """Probability with which the plan keeps the SoC floor under the sun's error: the floor
+    is raised at each node by the back-off that holds it so (strategist.controller.risk);
+    0: the nominal plan (the floor as it is), its risk reported all the same."""
+    risk_max_backoff_soc: Annotated[float, Field(ge=0, le=0.8)] = 0.5
+    """The back-off of the floor is at most this, SoC."""
+    risk_horizon_h: Annotated[float, Field(gt=0, le=240)] = 9.0
+    """The back-off guards against the sun's error of this much race clock before each
+    node (the race clock runs only while the car may drive): what came before, the closed
+    loop's next re-plan has made up (9 h: a driving day, for a re-plan each morning;
+    shorter for a loop that re-plans more often)."""
+    sun_error_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.05
+    """The error model's relative 1-sigma error of the sun at zero lead (a forecast without
+    quantiles: clear sky, Open-Meteo, a Solcast file without ghi10)."""
+    sun_error_rel_per_day: Annotated[float, Field(ge=0, le=0.5)] = 0.02
+    """... and its growth per day of lead time."""
+    wind_error_ms: Annotated[float, Field(ge=0, le=10)] = 1.5
+    """1-sigma error of the wind along the road where the weather has no wind (clear sky,
+    a forecast without it), m/s: the drag the plan does not know."""
+    wind_error_forecast_ms: Annotated[float, Field(ge=0, le=10)] = 1.0
+    """... and where the forecast gives the wind."""
 
 
 # ----------------------------------------------------------------------------- loading

@@ -23,35 +23,35 @@ def plot_plan(plan: Plan, path: str | Path, *, soc_bounds: tuple[float, float] |
     import matplotlib.dates as mdates
     import matplotlib.pyplot as plt
 
-    km = plan.node_array("distance_km")
+    km = plan.nodes.distance_km
     seg = plan.segments
-    s0, s1 = np.asarray(seg["start_km"]), np.asarray(seg["end_km"])
-    steps = lambda v: np.repeat(np.asarray(v, dtype=float), 2)  # noqa: E731
-    x_steps = np.column_stack([s0, s1]).ravel()
-    wall = pd.to_datetime(plan.nodes["wall_time"], format="ISO8601", utc=True).tz_convert(plan.timezone).tz_localize(None)
+    steps = lambda v: np.repeat(v, 2)  # noqa: E731
+    x_steps = np.column_stack([seg.start_km, seg.end_km]).ravel()
+    wall = pd.to_datetime(plan.nodes.wall_time, format="ISO8601", utc=True).tz_convert(plan.timezone).tz_localize(None)
 
     fig, ax = plt.subplots(4, 1, figsize=(13, 13), constrained_layout=True)
     fig.suptitle(f"{plan.event}: {plan.vehicle}\n{plan.route}; {plan.weather}; "
-                 f"{plan.totals.get('driving_time_h', float('nan')):.2f} h driving, status {plan.status}", fontsize=11)
+                 f"{plan.driving_time_h or float('nan'):.2f} h driving, status {plan.status}", fontsize=11)
 
     a = ax[0]
-    a.plot(x_steps, steps(seg["speed_limit_kmh"]), color="0.6", lw=1, label="speed limit")
-    a.plot(x_steps, steps(seg["mean_speed_kmh"]), color="C0", lw=1.2, label="planned (segment mean)")
-    if plan.baseline.get("cruise_speed_kmh"):
-        a.axhline(plan.baseline["cruise_speed_kmh"], color="C3", ls="--", lw=1,
-                  label=f"best constant speed ({plan.baseline['driving_time_h']:.2f} h)")
+    a.plot(x_steps, steps(seg.speed_limit_kmh), color="0.6", lw=1, label="speed limit")
+    a.plot(x_steps, steps(seg.mean_speed_kmh), color="C0", lw=1.2, label="planned (segment mean)")
+    base = plan.baseline
+    if base is not None and base.cruise_speed_kmh is not None:
+        a.axhline(base.cruise_speed_kmh, color="C3", ls="--", lw=1,
+                  label=f"best constant speed ({base.driving_time_h:.2f} h)")
     a.set_ylabel("speed, km/h")
     a.set_xlabel("distance, km")
-    a.set_ylim(0, max(np.nanmax(seg["speed_limit_kmh"]), np.nanmax(seg["mean_speed_kmh"])) * 1.1)
+    a.set_ylim(0, max(np.nanmax(seg.speed_limit_kmh), np.nanmax(seg.mean_speed_kmh)) * 1.1)
 
     b = ax[1]
-    b.plot(km, plan.node_array("soc"), color="C2", lw=1.2, label="SoC")
+    b.plot(km, plan.nodes.soc, color="C2", lw=1.2, label="SoC")
     b.set_ylabel("state of charge")
     b.set_xlabel("distance, km")
 
     c = ax[2]
     # Nights leave gaps: plot each driving day on its own.
-    soc = plan.node_array("soc")
+    soc = plan.nodes.soc
     day = wall.normalize()
     for d in np.unique(day):
         sel = day == d
@@ -65,8 +65,8 @@ def plot_plan(plan: Plan, path: str | Path, *, soc_bounds: tuple[float, float] |
     c.xaxis.set_major_formatter(mdates.DateFormatter("%a %d %H:%M"))
 
     d = ax[3]
-    d.plot(x_steps, steps(seg["solar_power_w"]), color="C1", lw=1, label="array power while driving")
-    d.plot(x_steps, steps(seg["battery_power_w"]), color="C4", lw=0.8, alpha=0.8, label="battery power (+ discharge)")
+    d.plot(x_steps, steps(seg.solar_power_w), color="C1", lw=1, label="array power while driving")
+    d.plot(x_steps, steps(seg.battery_power_w), color="C4", lw=0.8, alpha=0.8, label="battery power (+ discharge)")
     d.axhline(0, color="0.5", lw=0.5)
     d.set_ylabel("power, W")
     d.set_xlabel("distance, km")
@@ -80,8 +80,9 @@ def plot_plan(plan: Plan, path: str | Path, *, soc_bounds: tuple[float, float] |
         a.text(st.km, a.get_ylim()[1] * 0.98, st.name, rotation=90, va="top", ha="right", fontsize=7, color="0.3")
     for camp in plan.camps:
         b.text(camp.km, 0.02, f"day {camp.day}", rotation=90, va="bottom", ha="right", fontsize=7, color="C1")
-    soc_bounds = soc_bounds or (plan.totals.get("soc_min_bound"), plan.totals.get("soc_max_bound"))
-    if all(v is not None for v in soc_bounds):
+    if soc_bounds is None and plan.totals is not None:
+        soc_bounds = (plan.totals.soc_min_bound, plan.totals.soc_max_bound)
+    if soc_bounds is not None:
         for axis in (b, c):
             for bound in soc_bounds:
                 axis.axhline(bound, color="C3", lw=0.7, ls="--")

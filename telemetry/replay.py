@@ -7,7 +7,9 @@ plan with the state it started from (``started_from.telemetry_count`` says how m
 records the service had taken when it snapshot the state). Replay feeds the same records
 to the same estimator, re-plans at the same points with the forecast the plan names, and
 warm-starts each solve from the previous one as the service did (cold again after each
-restart), so the same log gives the same report.
+restart), so the same log gives the same report. The loop is the library's
+:class:`~strategist.controller.loop.MPCLoop`, as in the service; the nowcast's settings
+may be overridden to see what another window or decay would have planned.
 """
 
 from __future__ import annotations
@@ -60,6 +62,8 @@ class ReplayReport:
     """IPOPT time of the re-plans."""
     replan_s: float = 0.0
     """Whole re-plans: tables and NLP builds after a new forecast, solves, forward checks."""
+    planner: dict[str, Any] = field(default_factory=dict)
+    """The planner settings the replay ran with (the logged ones, with any overrides)."""
 
     @property
     def max_finish_diff_s(self) -> float | None:
@@ -82,37 +86,37 @@ class ReplayReport:
             "wall_s": self.wall_s,
             "solve_s": self.solve_s,
             "replan_s": self.replan_s,
+            "planner": self.planner,
             "replan_details": [r.__dict__ for r in self.replans],
         }
 
 
 def _finish(plan) -> tuple[str | None, float | None]:
-    if plan is None or not plan.get("totals"):
+    if plan is None or plan.totals is None:
         return None, None
-    t = plan["totals"]
-    return t.get("finish_time"), t.get("race_clock_h")
+    return plan.totals.finish_time, plan.totals.race_clock_h
 
 
-def _speed_diff(recorded: dict | None, replayed: dict | None) -> float | None:
-    if not recorded or not replayed or not recorded.get("nodes", {}).get("speed_kmh"):
+def _speed_diff(recorded, replayed) -> float | None:
+    if recorded is None or replayed is None or not recorded.has_speeds or not replayed.has_speeds:
         return None
-    a, b = recorded["nodes"], replayed["nodes"]
-    if not b.get("speed_kmh"):
-        return None
+    a, b = recorded.nodes, replayed.nodes
     # Compare on the recorded plan's nodes (the grids are the same; interpolate anyway).
-    vb = np.interp(a["distance_km"], b["distance_km"], b["speed_kmh"])
-    return float(np.max(np.abs(np.asarray(a["speed_kmh"]) - vb)))
+    return float(np.max(np.abs(a.speed_kmh - np.interp(a.distance_km, b.distance_km, b.speed_kmh))))
 
 
 def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[[int], None] | None = None,
-                total: Callable[[int], None] | None = None) -> ReplayReport:
+                total: Callable[[int], None] | None = None, nowcast_window_h: float | None = None,
+                nowcast_decay_h: float | None = None) -> ReplayReport:
     """Replay one or several flight logs (rotated files in order, torn files up to their
     last complete record). ``progress(n)`` is called as telemetry records are taken;
-    ``total(n)`` once with their count."""
+    ``total(n)`` once with their count. ``nowcast_window_h`` / ``nowcast_decay_h``
+    replace the logged planner's (None: as logged; 0: no nowcast)."""
     import time
 
+    from strategist.config import load_planner_settings
+    from strategist.controller.loop import MPCLoop
     from strategist.controller.mpc import Strategist
-    from strategist.estimator.state import RaceEstimator
     from strategist.model.forecast import read_forecast
 
     t_start = time.perf_counter()
@@ -143,8 +147,16 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
 
         raise InputError("the log has no /session record (not written by the strategist service?)", source=str(files[0]))
     event, vehicle, route, planner = configs_from_session(sessions[0])
+    overrides = {k: v for k, v in (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h))
+                 if v is not None}
+    if overrides:
+        planner = load_planner_settings({**planner.model_dump(), **overrides},
+                                        source=", ".join("--" + k.replace("_", "-") for k in overrides))
+    report.planner = planner.model_dump(mode="json")
     strategist = Strategist(event, vehicle, route, settings=planner, check=True)
-    estimator = RaceEstimator(strategist.problem, replan_times=event.replan.daily_times)
+    # The service's loop; replay re-plans where the log says it did, not on its own.
+    loop = MPCLoop(strategist, event.replan)
+    estimator = loop.estimator
     if total:
         total(n_tel)
     # Re-plans and session starts, keyed by how many records were in by then.
@@ -171,7 +183,7 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
                     strategist.set_weather(ClearSkyWeather())
                 weather_id[0] = fid
             t0 = time.perf_counter()
-            report.replans.append(_replan(strategist, estimator, item))
+            report.replans.append(_replan(loop, item))
             report.replan_s += time.perf_counter() - t0
             report.solve_s += report.replans[-1].solve_time_s or 0.0
 
@@ -198,19 +210,20 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     return report
 
 
-def _replan(strategist, estimator, recorded: PlanRecord) -> ReplanComparison:
-    state = estimator.race_state()
-    try:
-        res = strategist.replan(state)
-        if res is None:
-            raise ValueError(strategist.last_infeasibility)
-        plan = res.plan.to_dict()
-        status, warm, solve, iters = res.plan.status, res.warm, res.plan.solver.get("solve_time_s"), res.plan.solver.get("iterations")
+def _replan(loop, recorded: PlanRecord) -> ReplanComparison:
+    from strategist.controller.plan import Plan
+
+    estimator = loop.estimator
+    out = loop.replan()
+    if out.result is not None:
+        plan = out.result.plan
+        status, warm, solve, iters = plan.status, out.result.warm, plan.solver.get("solve_time_s"), plan.solver.get("iterations")
         error = None
-    except ValueError as exc:  # e.g. the car had finished
+    else:  # e.g. the car had finished
         plan, status, warm, solve, iters = None, "error", False, None, None
-        error = str(exc)
-    f_rec, c_rec = _finish(recorded.plan)
+        error = out.failure
+    recorded_plan = Plan.from_dict(recorded.plan) if recorded.plan else None
+    f_rec, c_rec = _finish(recorded_plan)
     f_rep, c_rep = _finish(plan)
     diff = abs(c_rec - c_rep) * 3600.0 if c_rec is not None and c_rep is not None else None
     return ReplanComparison(
@@ -218,11 +231,11 @@ def _replan(strategist, estimator, recorded: PlanRecord) -> ReplanComparison:
         status_replayed=status, telemetry_count=estimator.count,
         start_km=None if estimator.distance_m is None else estimator.distance_m / 1000.0,
         finish_recorded=f_rec, finish_replayed=f_rep, finish_diff_s=diff,
-        max_speed_diff_kmh=_speed_diff(recorded.plan, plan), warm_start=warm, solve_time_s=solve, iterations=iters,
-        predicted_driving_h=None if not plan else plan["totals"].get("driving_time_h"), error=error)
+        max_speed_diff_kmh=_speed_diff(recorded_plan, plan), warm_start=warm, solve_time_s=solve, iterations=iters,
+        predicted_driving_h=None if plan is None else plan.driving_time_h, error=error)
 
 
-def plot_replay(report: ReplayReport, plans: dict[str, dict], out_dir: str | Path) -> list[Path]:
+def plot_replay(report: ReplayReport, plans: dict, out_dir: str | Path) -> list[Path]:
     """PNG plots: planned vs driven speed and SoC along the route, predicted finish over time."""
     import matplotlib
 
@@ -237,11 +250,11 @@ def plot_replay(report: ReplayReport, plans: dict[str, dict], out_dir: str | Pat
     cmap = plt.get_cmap("viridis")
     fig, ax = plt.subplots(2, 1, figsize=(13, 8), constrained_layout=True)
     for i, (pid, plan) in enumerate(plans.items()):
-        if not plan or not plan.get("nodes", {}).get("speed_kmh"):
+        if plan is None or not plan.has_speeds:
             continue
         c = cmap(i / max(1, len(plans) - 1))
-        ax[0].plot(plan["nodes"]["distance_km"], plan["nodes"]["speed_kmh"], color=c, lw=0.8, alpha=0.7)
-        ax[1].plot(plan["nodes"]["distance_km"], plan["nodes"]["soc"], color=c, lw=0.8, alpha=0.7)
+        ax[0].plot(plan.nodes.distance_km, plan.nodes.speed_kmh, color=c, lw=0.8, alpha=0.7)
+        ax[1].plot(plan.nodes.distance_km, plan.nodes.soc, color=c, lw=0.8, alpha=0.7)
     if d["distance_km"]:
         ax[0].plot(d["distance_km"], d["speed_kmh"], color="k", lw=0.6, alpha=0.6, label="driven (telemetry)")
         ax[1].plot(d["distance_km"], d["soc"], color="k", lw=1.2, label="driven (telemetry)")
@@ -275,6 +288,9 @@ def plot_replay(report: ReplayReport, plans: dict[str, dict], out_dir: str | Pat
     return paths
 
 
-def recorded_plans(paths) -> dict[str, dict]:
-    """plan_id -> plan dict of every recorded plan (for plots)."""
-    return {m.message.plan_id: m.message.plan for m in read_log(paths, topics=["/plan"])}
+def recorded_plans(paths) -> dict:
+    """plan_id -> Plan (None: nothing was solved) of every recorded plan (for plots)."""
+    from strategist.controller.plan import Plan
+
+    return {m.message.plan_id: Plan.from_dict(m.message.plan) if m.message.plan else None
+            for m in read_log(paths, topics=["/plan"])}

@@ -21,10 +21,12 @@ CLI = [sys.executable, "-m", "strategist.cli"]
 CLOUDY_DAY = 3  # 27 Aug, the race's fourth day (0-based from 24 Aug)
 
 
-def _simulate(tmp, truth, mode, *extra):
-    log = tmp / f"{mode}.mcap"
+def _simulate(tmp, truth, mode, *extra, log=True):
+    log = tmp / f"{mode}.mcap" if log else None
+    # The nominal loop (no back-off of the floor): what re-planning alone does.
     r = subprocess.run([*CLI, "simulate", "--truth", str(truth), "--replan", mode, "--step-km", "6",
-                        "--telemetry-hz", "0.1", "--log", str(log), "--json", "--quiet", *extra],
+                        "--telemetry-hz", "0.1", *(["--log", str(log)] if log else ["--no-log"]), "--json", "--quiet",
+                        "--risk-confidence", "0", "--no-clairvoyant", *extra],
                        capture_output=True, text=True, timeout=900)
     assert r.returncode in (0, 3), r.stderr
     out = json.loads(r.stdout)
@@ -61,6 +63,35 @@ def test_daily_replanning_beats_the_open_loop_plan(races):
     assert daily["plans_followed"] >= 5 and daily["replans"] >= 5
     cloudy = [d for d in daily["days"] if d["date"] == "2025-08-27"][0]
     assert cloudy["soc_end"] < [d for d in races["never"]["days"] if d["date"] == "2025-08-26"][0]["soc_end"]
+
+
+def test_the_library_loop_is_the_services_loop(races):
+    """The library's MPCLoop alone (``--no-log``) and the service's runtime around it
+    (the recorded race) make the same re-plans and drive the same race."""
+    alone, _ = _simulate(races["tmp"], races["truth"], "daily", log=False)
+    served = races["daily"]
+    assert alone["log"] is None and served["log"]
+    for key in ("finished", "replans", "plans_followed", "reason"):
+        assert alone[key] == served[key], key
+    assert alone["driving_time_h"] == pytest.approx(served["driving_time_h"], rel=1e-9)
+    assert alone["min_soc"] == pytest.approx(served["min_soc"], abs=1e-9)
+    assert [d["soc_end"] for d in alone["days"]] == pytest.approx([d["soc_end"] for d in served["days"]], abs=1e-9)
+
+
+def test_replay_takes_other_nowcast_settings(races):
+    """``replay --nowcast-window-h 0`` re-plans the log without the nowcast (the log's
+    planner had one); a bad value is exit 2 naming the flag."""
+    r = subprocess.run([*CLI, "replay", str(races["daily_log"]), "--json", "--quiet", "--nowcast-window-h", "0",
+                        "--nowcast-decay-h", "1.5"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["planner"]["nowcast_window_h"] == 0 and rep["planner"]["nowcast_decay_h"] == 1.5
+    session = next(m.message for m in read_log(races["daily_log"], topics=["/session"]))
+    assert session.planner["nowcast_window_h"] > 0
+    assert rep["replans"] == races["daily"]["replans"]
+    bad = subprocess.run([*CLI, "replay", str(races["daily_log"]), "--json", "--quiet", "--nowcast-decay-h", "-1"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--nowcast-decay-h" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_replay_reproduces_the_recorded_plans(races, tmp_path):
@@ -142,20 +173,30 @@ def test_replanning_within_the_day_survives_a_darker_day(races, tmp_path):
 
 @pytest.mark.slow
 def test_the_event_schedule_survives_the_default_truth(tmp_path):
-    """The default truth (seeded clouds and wind the clear-sky plan does not know) with
-    the event config's own re-plan schedule, as the service runs it: the car gets to
-    Adelaide, while a plan made each morning alone runs the battery flat."""
+    """The default truth (seeded clouds and wind the clear-sky plan does not know). The
+    nominal loop (no back-off of the floor): the event config's own re-plan schedule, as
+    the service runs it, gets the car to Adelaide, while a plan made each morning alone
+    runs the battery flat. The robust loop (the default: the floor held with 90 %
+    confidence against the error of sun and wind) re-planned each morning alone holds the
+    floor, within 3 % of the plan made knowing the truth."""
+    soc_min = load_vehicle().battery.soc_min
+
     def race(*mode):
-        r = subprocess.run([*CLI, "simulate", *mode, "--step-km", "6", "--telemetry-hz", "0.1", "--log",
-                            str(tmp_path / "default.mcap"), "--json", "--quiet"], capture_output=True, text=True,
-                           timeout=900)
+        r = subprocess.run([*CLI, "simulate", *mode, "--step-km", "6", "--telemetry-hz", "0.1", "--no-log", "--json",
+                            "--quiet"], capture_output=True, text=True, timeout=900)
         assert r.returncode in (0, 3), r.stderr
         return json.loads(r.stdout)
 
-    event, daily = race(), race("--replan", "daily")
+    event, daily = race("--risk-confidence", "0", "--no-clairvoyant"), race("--replan", "daily", "--risk-confidence", "0",
+                                                                             "--no-clairvoyant")
     assert event["finished"], event["reason"]
     assert event["min_soc"] > 0.05
     assert not daily["finished"] or daily["min_soc"] < event["min_soc"]
+    robust = race("--replan", "daily")
+    assert robust["finished"], robust["reason"]
+    assert robust["min_soc"] >= soc_min - 0.005
+    # Knowing the truth can only help (up to the grid's and the check's few seconds).
+    assert -0.1 < robust["regret_pct"] <= 3.0
 
 
 def test_simulate_rejects_bad_input(tmp_path):
@@ -168,10 +209,12 @@ def test_simulate_rejects_bad_input(tmp_path):
 def _speed_plan(km, speed_kmh, step_km):
     from strategist.controller.plan import Plan
 
-    return Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w",
-                timezone="Australia/Darwin", step_km=step_km, start={"km": float(km[0])},
-                nodes={"distance_km": list(map(float, km)), "speed_kmh": list(map(float, speed_kmh))},
-                segments={"start_km": list(km[:-1])}, control_stops=[], camps=[], totals={}, solver={})
+    return Plan.from_dict({"status": "optimal", "message": "", "event": "e", "vehicle": "v", "route": "r",
+                           "weather": "w", "timezone": "Australia/Darwin", "step_km": step_km,
+                           "start": {"km": float(km[0]), "race_clock_h": 0.0, "soc": 1.0},
+                           "nodes": {"distance_km": list(map(float, km)), "speed_kmh": list(map(float, speed_kmh))},
+                           "segments": {"start_km": list(km[:-1])}, "control_stops": [], "camps": [], "totals": {},
+                           "solver": {}})
 
 
 def test_a_service_plan_on_another_grid_is_followed_by_distance(defaults):
@@ -179,7 +222,7 @@ def test_a_service_plan_on_another_grid_is_followed_by_distance(defaults):
     grid at the speeds it plans at each km, not at the node with the same index."""
     import numpy as np
 
-    from service.simulator import _grid_speeds
+    from strategist.simulator.car import grid_speeds
     from strategist.config import PlannerSettings
     from strategist.controller.pipeline import prepare
 
@@ -188,14 +231,14 @@ def test_a_service_plan_on_another_grid_is_followed_by_distance(defaults):
     km = service.node_m / 1000.0
     km = km[km >= 100.0]
     plan_kmh = 50.0 + 0.01 * km  # 51-80 km/h, rising with distance
-    v = _grid_speeds(_speed_plan(km, plan_kmh, 6.0), car, 0.0, np.random.default_rng(0))
+    v = grid_speeds(_speed_plan(km, plan_kmh, 6.0), car, 0.0, np.random.default_rng(0))
     car_km = car.node_m / 1000.0
     ahead = car_km >= km[0]
     expected = np.minimum(np.interp(car_km[ahead], km, plan_kmh) / 3.6, car.node_limit_ms[ahead])
     assert v[ahead] == pytest.approx(expected, rel=1e-12)
     # On the car's own grid (the in-process loop) the plan's node speeds, unchanged.
     own = car_km[car_km >= 100.0]
-    v = _grid_speeds(_speed_plan(own, 50.0 + 0.01 * own, 3.0), car, 0.0, np.random.default_rng(0))
+    v = grid_speeds(_speed_plan(own, 50.0 + 0.01 * own, 3.0), car, 0.0, np.random.default_rng(0))
     assert v[car_km >= 100.0] == pytest.approx(np.minimum((50.0 + 0.01 * own) / 3.6, car.node_limit_ms[car_km >= 100.0]))
 
 

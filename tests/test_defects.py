@@ -33,31 +33,34 @@ def test_the_baseline_is_searched_again_for_a_new_forecast_or_start_soc(defaults
 
 
 class _Swapped:
-    """``runtime.plan`` as the re-plan worker may leave it: another plan at every read."""
+    """A plan slot as the re-plan worker may leave it: another plan at every read."""
 
-    def __init__(self, *records):
-        self.records, self.reads = records, 0
+    def __init__(self, *values):
+        self.values, self.reads = values, 0
 
     def __get__(self, obj, objtype=None):
         self.reads += 1
-        return self.records[(self.reads - 1) % len(self.records)]
+        return self.values[(self.reads - 1) % len(self.values)]
 
     def __set__(self, obj, value):  # the runtime's own writes: ignored here
         pass
 
 
-def _plan_record(plan_id: str, speed_kmh: float, soc: float):
+def _served(plan_id: str, speed_kmh: float, soc: float):
     from strategist.controller.plan import Plan
     from telemetry import PlanRecord
 
     km = [0.0, 1500.0, 3000.0]
-    plan = Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w",
-                timezone="Australia/Darwin", step_km=3.0, start={"km": 0.0},
-                nodes={"distance_km": km, "speed_kmh": [speed_kmh] * 3, "soc": [soc] * 3},
-                segments={"start_km": km[:-1], "mean_speed_kmh": [speed_kmh] * 2, "speed_limit_kmh": [110.0] * 2},
-                control_stops=[], camps=[], totals={}, solver={})
-    return PlanRecord(plan_id=plan_id, created_at=dt.datetime(2025, 8, 24, tzinfo=dt.timezone.utc), status="optimal",
-                      plan=plan.to_dict())
+    plan = Plan.from_dict({"status": "optimal", "message": "", "event": "e", "vehicle": "v", "route": "r",
+                           "weather": "w", "timezone": "Australia/Darwin", "step_km": 3.0,
+                           "start": {"km": 0.0, "race_clock_h": 0.0, "soc": soc},
+                           "nodes": {"distance_km": km, "speed_kmh": [speed_kmh] * 3, "soc": [soc] * 3},
+                           "segments": {"start_km": km[:-1], "mean_speed_kmh": [speed_kmh] * 2,
+                                        "speed_limit_kmh": [110.0] * 2},
+                           "control_stops": [], "camps": [], "totals": {}, "solver": {}})
+    rec = PlanRecord(plan_id=plan_id, created_at=dt.datetime(2025, 8, 24, tzinfo=dt.timezone.utc), status="optimal",
+                     plan=plan.to_dict())
+    return rec, plan
 
 
 def test_the_runtime_reads_the_current_plan_once(defaults, tmp_path, monkeypatch):
@@ -66,25 +69,27 @@ def test_the_runtime_reads_the_current_plan_once(defaults, tmp_path, monkeypatch
     from service.routes.plan import get_plan
     from service.runtime import RaceInputs, ServiceRuntime
     from service.settings import ServiceSettings
-    from service.simulator import REPLAN_MODES
+    from strategist.controller.loop import SCHEDULES, MPCLoop
 
     rt = ServiceRuntime(ServiceSettings(log_dir=tmp_path, step_km=6.0), inputs=RaceInputs(*defaults),
                         require_tokens=False)
     try:
-        a, b = _plan_record("a", 60.0, 0.9), _plan_record("b", 80.0, 0.5)
+        a, b = _served("a", 60.0, 0.9), _served("b", 80.0, 0.5)
         swapped = _Swapped(a, b)
-        monkeypatch.setattr(ServiceRuntime, "plan", swapped, raising=False)
+        monkeypatch.setattr(ServiceRuntime, "_served", swapped, raising=False)
         advice = rt.advice()
         assert (advice["plan_id"], advice["target_speed_kmh"]) in (("a", 60.0), ("b", 80.0))
         assert swapped.reads == 1
         # Driving at km 100 with SoC 0.5: 0.4 below plan a, on plan b.
-        rt.event = rt.event.model_copy(update={"replan": REPLAN_MODES["adaptive"]})
-        rt.estimator = SimpleNamespace(distance_m=100e3, soc=0.5, parked=False, parked_for_night=False)
-        swapped.reads = 0
-        assert rt._soc_deviation() == pytest.approx(-0.4) and swapped.reads == 1
-        swapped.records, swapped.reads = (a, None), 0
+        plans = _Swapped(a[1], b[1])
+        monkeypatch.setattr(MPCLoop, "plan", plans, raising=False)
+        rt.loop.schedule = SCHEDULES["adaptive"]
+        rt.loop.estimator = SimpleNamespace(distance_m=100e3, soc=0.5, parked=False, parked_for_night=False,
+                                            time=dt.datetime(2025, 8, 24, 1, tzinfo=dt.timezone.utc))
+        assert rt.loop.soc_deviation() == pytest.approx(-0.4) and plans.reads == 1
+        swapped.values, swapped.reads = (a, None), 0
         request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(runtime=rt)))
-        assert get_plan(request) is a and swapped.reads == 1
+        assert get_plan(request) is a[0] and swapped.reads == 1
     finally:
         monkeypatch.undo()
         rt.close()

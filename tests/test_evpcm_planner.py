@@ -53,12 +53,12 @@ def test_losses_slow_the_plan_down(default_plan, lossy_plan):
     assert plain.forward_check["passed"] and lossy.forward_check["passed"]
     # Longer driving time, lower average and top speeds ...
     assert lossy.driving_time_h > plain.driving_time_h
-    assert lossy.totals["average_speed_kmh"] < plain.totals["average_speed_kmh"]
-    speed_plain, speed_lossy = (np.asarray(p.segments["mean_speed_kmh"]) for p in (plain, lossy))
+    assert lossy.totals.average_speed_kmh < plain.totals.average_speed_kmh
+    speed_plain, speed_lossy = (p.segments.mean_speed_kmh for p in (plain, lossy))
     assert speed_lossy.max() < speed_plain.max()
     assert np.percentile(speed_lossy, 95) < np.percentile(speed_plain, 95)
     # ... and more energy through the motor for the same distance (the losses), ...
-    assert lossy.totals["energy_motor_j"] > plain.totals["energy_motor_j"]
+    assert lossy.totals.energy_motor_j > plain.totals.energy_motor_j
     # ... but only a little: copper losses of about 1 % at cruise.
     assert lossy.driving_time_h < 1.03 * plain.driving_time_h
-    assert lossy.totals["energy_motor_j"] < 1.03 * plain.totals["energy_motor_j"]
+    assert lossy.totals.energy_motor_j < 1.03 * plain.totals.energy_motor_j

@@ -29,18 +29,18 @@ WIND_FROM_KM, WIND_TO_KM = 1500.0, 1800.0
 
 def day_speeds(plan) -> dict[str, float]:
     """Mean planned speed (km/h) of each local driving day: distance over driving time."""
-    wall = pd.to_datetime(pd.Series(plan.nodes["wall_time"][:-1]), format="ISO8601", utc=True).dt.tz_convert(TZ)
+    wall = pd.to_datetime(pd.Series(plan.nodes.wall_time[:-1]), format="ISO8601", utc=True).dt.tz_convert(TZ)
     dates = wall.dt.date.astype(str).to_numpy()
-    length = np.asarray(plan.segments["end_km"]) - np.asarray(plan.segments["start_km"])
-    hours = length / np.asarray(plan.segments["mean_speed_kmh"])
+    length = plan.segments.end_km - plan.segments.start_km
+    hours = length / plan.segments.mean_speed_kmh
     return {d: float(length[dates == d].sum() / hours[dates == d].sum()) for d in np.unique(dates)}
 
 
 def stretch_speed(plan, a_km: float, b_km: float) -> float:
-    start = np.asarray(plan.segments["start_km"])
-    length = np.asarray(plan.segments["end_km"]) - start
+    start = plan.segments.start_km
+    length = plan.segments.end_km - start
     sel = (start >= a_km) & (start + length <= b_km)
-    return float(length[sel].sum() / (length[sel] / np.asarray(plan.segments["mean_speed_kmh"])[sel]).sum())
+    return float(length[sel].sum() / (length[sel] / plan.segments.mean_speed_kmh[sel]).sum())
 
 
 @pytest.fixture(scope="module")
@@ -97,8 +97,8 @@ def test_same_weather_same_plan(solcast_plan, openmeteo_plan, default_plan):
     # Not trivially equal: the forecast's clouds, winds and temperatures move the plan
     # far more than the 1 % the two formats may differ by.
     assert abs(t_sc - t_clear) / t_clear > 0.03
-    v_sc = np.asarray(solcast_plan.segments["mean_speed_kmh"])
-    v_om = np.asarray(openmeteo_plan.segments["mean_speed_kmh"])
+    v_sc = solcast_plan.segments.mean_speed_kmh
+    v_om = openmeteo_plan.segments.mean_speed_kmh
     assert np.mean(np.abs(v_sc - v_om)) < 0.01 * np.mean(v_om)
     assert solcast_plan.weather.startswith("Solcast") and openmeteo_plan.weather.startswith("Open-Meteo")
 
@@ -117,8 +117,8 @@ def test_halved_sun_slows_the_car_before_and_during_that_day(halved_plan, defaul
     assert np.mean([v_half[d] for d in before]) < np.mean([v_clear[d] for d in before])
     assert halved_plan.driving_time_h > default_plan.driving_time_h
     # ... and still finishes above the SoC minimum.
-    assert halved_plan.totals["min_soc"] >= vehicle.battery.soc_min - 1e-3
-    assert halved_plan.totals["distance_km"] == pytest.approx(default_plan.totals["distance_km"])
+    assert halved_plan.totals.min_soc >= vehicle.battery.soc_min - 1e-3
+    assert halved_plan.totals.distance_km == pytest.approx(default_plan.totals.distance_km)
 
 
 def test_halved_sun_plan_passes_forward_check(halved_plan, defaults):
@@ -134,8 +134,8 @@ def test_head_wind_on_a_stretch_lowers_speed_there(headwind_plan, default_plan):
     assert headwind_plan.status == "optimal", headwind_plan.message
     assert headwind_plan.forward_check["passed"], headwind_plan.forward_check
     a, b = WIND_FROM_KM + 20.0, WIND_TO_KM - 20.0
-    start = np.asarray(headwind_plan.segments["start_km"])
-    wind = np.asarray(headwind_plan.segments["wind_along_ms"])
+    start = headwind_plan.segments.start_km
+    wind = headwind_plan.segments.wind_along_ms
     on = (start >= a) & (start < b)
     # The planner sees a head wind (negative along-track) of about the forecast's 10 m/s
     # there (less only by the angle between the road and the sites' headings), and none

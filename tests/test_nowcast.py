@@ -41,7 +41,7 @@ def problem(defaults):
 def _drive(problem, truth, hours: float, period_s: float = 10.0):
     """Telemetry of the first ``hours`` of the race at 70 km/h under ``truth``, with the
     array power the forward simulation (fine steps, its own geometry) says it delivers."""
-    from service.simulator import truth_samples
+    from strategist.simulator.car import truth_samples
 
     p = problem
     speeds = np.minimum(p.grid.node_limit_ms, 70 / 3.6)
@@ -163,9 +163,9 @@ def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
     seen = s.replan(state)
     assert blind.sun_factor is None and seen.sun_factor == pytest.approx(0.6, abs=0.01)
     assert "nowcast" in seen.plan.weather and seen.plan.status == "optimal"
-    today = lambda r: [n for n, c in zip(r.plan.node_array("speed_kmh"), r.plan.node_array("race_clock_h"))  # noqa: E731
+    today = lambda r: [n for n, c in zip(r.plan.nodes.speed_kmh, r.plan.nodes.race_clock_h)  # noqa: E731
                        if c < problem.calendar.day_lengths_s[0] / 3600]
     assert np.mean(today(seen)) < np.mean(today(blind)) - 2.0
-    assert seen.plan.totals["driving_time_h"] > blind.plan.totals["driving_time_h"]
+    assert seen.plan.driving_time_h > blind.plan.driving_time_h
     assert seen.plan.forward_check["clock_error_pct"] < 0.5
     assert seen.plan.forward_check["max_soc_error"] < 0.02

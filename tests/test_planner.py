@@ -26,11 +26,11 @@ def _assert_good_plan(plan: Plan, vehicle):
     # The independent simulation keeps the pack inside its bounds too (within the tolerance).
     assert f["min_soc"] >= vehicle.battery.soc_min - FORWARD_SOC_TOL
     # At least 1 % faster than the best constant cruise speed under the same constraints.
-    assert plan.driving_time_h <= 0.99 * plan.baseline["driving_time_h"]
-    soc = plan.node_array("soc")
+    assert plan.driving_time_h <= 0.99 * plan.baseline.driving_time_h
+    soc = plan.nodes.soc
     assert soc.min() >= vehicle.battery.soc_min - 1e-6 and soc.max() <= vehicle.battery.soc_max + 1e-6
-    speed = plan.node_array("speed_kmh")
-    assert np.all(speed <= plan.node_array("speed_limit_kmh") + 1e-6)
+    speed = plan.nodes.speed_kmh
+    assert np.all(speed <= plan.nodes.speed_limit_kmh + 1e-6)
 
 
 def test_default_plan(default_plan, defaults):
@@ -47,11 +47,11 @@ def test_default_plan(default_plan, defaults):
     assert [c.day for c in camps] == list(range(1, len(camps) + 1))
     assert all(c.soc_morning > c.soc for c in camps)
     # Times are ISO 8601 with the event's offset.
-    assert default_plan.totals["finish_time"].endswith("+09:30")
+    assert default_plan.totals.finish_time.endswith("+09:30")
     # The race clock counts control stops; driving time does not (MODEL.md 7a).
     t = default_plan.totals
-    assert t["race_clock_h"] - t["driving_time_h"] == pytest.approx(9 * 0.5, abs=1e-6)
-    assert t["average_speed_kmh"] == pytest.approx(3000.0 / t["driving_time_h"], rel=1e-9)
+    assert t.race_clock_h - t.driving_time_h == pytest.approx(9 * 0.5, abs=1e-6)
+    assert t.average_speed_kmh == pytest.approx(3000.0 / t.driving_time_h, rel=1e-9)
 
 
 def test_plan_json_round_trip_and_summary(default_plan, tmp_path):
@@ -62,6 +62,52 @@ def test_plan_json_round_trip_and_summary(default_plan, tmp_path):
     assert back.speed_at_km(1000.0) == default_plan.speed_at_km(1000.0)
     text = default_plan.summary()
     assert "Katherine" in text and "forward check" in text and "baseline" in text
+
+
+def test_the_plan_is_typed_and_its_json_versioned(default_plan, tmp_path):
+    """The plan's parts are typed (arrays by name, totals and stops as fields), its JSON
+    carries a schema version: fields a newer writer added are ignored, a newer version is
+    refused naming the field, and a file that is no plan is an InputError naming it."""
+    from strategist.controller.plan import PLAN_SCHEMA_VERSION, PlanNodes, PlanTotals
+    from strategist.errors import InputError
+
+    plan = default_plan
+    assert isinstance(plan.nodes, PlanNodes) and isinstance(plan.totals, PlanTotals)
+    assert len(plan.nodes.speed_kmh) == len(plan.nodes) == len(plan.segments) + 1
+    d = plan.to_dict()
+    assert d["schema_version"] == PLAN_SCHEMA_VERSION
+    assert set(d["nodes"]) >= {"distance_km", "speed_kmh", "soc", "wall_time"}
+    d["totals"]["added_by_a_newer_writer"] = 1.0
+    d["nodes"]["another_column"] = [0.0] * len(plan.nodes)
+    d["something_new"] = {"x": 1}
+    back = Plan.from_dict(d)
+    assert back.totals.driving_time_h == plan.totals.driving_time_h
+    assert back.nodes.soc == pytest.approx(plan.nodes.soc, abs=0)
+    newer = dict(d, schema_version=PLAN_SCHEMA_VERSION + 1)
+    with pytest.raises(InputError, match="schema_version"):
+        Plan.from_dict(newer)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"status": "optimal"}))
+    with pytest.raises(InputError, match="bad.json"):
+        Plan.load(bad)
+
+
+def test_advice_reads_the_plan_at_the_cars_place(default_plan):
+    """advice(km): the speed and limit of the segment there, the plan's SoC there
+    (between its nodes), the first control stop not yet behind, the camp of that date."""
+    plan = default_plan
+    seg, nodes = plan.segments, plan.nodes
+    i = len(seg) // 3
+    km = 0.5 * (seg.start_km[i] + seg.end_km[i])
+    a = plan.advice(km, plan.camps[1].date)
+    assert a["target_speed_kmh"] == seg.mean_speed_kmh[i] and a["speed_limit_kmh"] == seg.speed_limit_kmh[i]
+    lo, hi = sorted((nodes.soc[i], nodes.soc[i + 1]))
+    assert lo <= a["planned_soc"] <= hi
+    ahead = [s for s in plan.control_stops if s.km >= km]
+    assert a["next_stop"]["name"] == ahead[0].name and a["next_stop"]["km"] >= km
+    assert a["camp_today"]["km"] == plan.camps[1].km
+    assert plan.advice(km, "1999-01-01")["camp_today"] is None
+    assert plan.advice()["distance_km"] == plan.start.km
 
 
 def test_forward_check_reports_the_power_limits(default_plan):
@@ -86,7 +132,7 @@ def test_real_2017_route(route_2017_path, defaults):
     plan = plan_race(event, vehicle, route)
     _assert_good_plan(plan, vehicle)
     # The finish is the route's end (the event sets none).
-    assert plan.totals["distance_km"] == pytest.approx(route.length_m / 1000.0)
+    assert plan.totals.distance_km == pytest.approx(route.length_m / 1000.0)
 
 
 @pytest.mark.slow

@@ -59,12 +59,12 @@ def test_full_pack_curtails_as_the_car_does(october_clear):
     """The NLP spills what a full pack cannot take; the forward simulation (which caps the
     pack step by step) spills the same within 5 %."""
     plan, _ = october_clear
-    spilled = plan.totals["energy_curtailed_j"]
+    spilled = plan.totals.energy_curtailed_j
     simulated = plan.forward_check["curtailed_j"]
     assert simulated > 3e5, "October clear sky should fill the pack overnight"
     assert abs(spilled - simulated) <= 0.05 * simulated
     # Per day: where the plan spills, the simulated car spills on the same date.
-    assert set(plan.totals["curtailed_by_day_j"]) & set(plan.forward_check["curtailed_by_day_j"])
+    assert set(plan.totals.curtailed_by_day_j) & set(plan.forward_check["curtailed_by_day_j"])
 
 
 def late_october(base, start: str = "2025-10-26"):
@@ -213,10 +213,10 @@ def test_never_behind_the_constant_speed(defaults, monkeypatch):
     base = st.baseline
     assert plan.status == "baseline", plan.message
     assert plan.solver["nlp_status"] in ("optimal", "check_failed")
-    assert plan.solver["nlp_driving_time_h"] > plan.totals["driving_time_h"]
-    assert plan.totals["driving_time_h"] == pytest.approx(base.driving_time_s / 3600.0, rel=5e-3)
+    assert plan.solver["nlp_driving_time_h"] > plan.totals.driving_time_h
+    assert plan.totals.driving_time_h == pytest.approx(base.driving_time_s / 3600.0, rel=5e-3)
     assert "constant speed" in plan.message
-    speeds, limits = plan.node_array("speed_kmh"), plan.node_array("speed_limit_kmh")
+    speeds, limits = plan.nodes.speed_kmh, plan.nodes.speed_limit_kmh
     assert speeds[1:] == pytest.approx(np.minimum(base.cruise_speed_ms * 3.6, limits[1:]), abs=1e-6)
 
 

@@ -27,6 +27,13 @@ def add_input_arguments(p) -> None:
                         "named finish, Adelaide, timing line or end)")
     p.add_argument("--forecast", type=Path, help="weather forecast: Solcast or Open-Meteo JSON/CSV (default: clear sky)")
     p.add_argument("--step-km", type=float, default=None, help="planning grid step in km (default 3)")
+    p.add_argument("--scenario", choices=("p50", "p10", "p90"), default="p50",
+                   help="which sun of the forecast to plan on: its median (default) or Solcast's 10th/90th "
+                        "percentile (ghi10/ghi90)")
+    p.add_argument("--risk-confidence", type=float, default=None,
+                   help="probability with which the plan keeps the SoC floor under the sun's error: the floor is "
+                        "raised by the back-off that holds it so (default: 0, the nominal plan, for plan; 0.9 for "
+                        "simulate, as the service)")
 
 
 def add_nowcast_arguments(p) -> None:
@@ -66,7 +73,8 @@ def load_inputs(args) -> Inputs:
     from strategist.model.route import load_route
     from strategist.model.weather import ClearSkyWeather
 
-    given = {name: getattr(args, name, None) for name in ("step_km", "nowcast_window_h", "nowcast_decay_h")}
+    given = {name: getattr(args, name, None) for name in ("step_km", "nowcast_window_h", "nowcast_decay_h",
+                                                         "risk_confidence")}
     overrides = {name: v for name, v in given.items() if v is not None}
     settings = load_planner_settings(overrides, source=", ".join("--" + n.replace("_", "-") for n in overrides))
     event = load_event(args.event)
@@ -87,8 +95,14 @@ def load_inputs(args) -> Inputs:
 
         event = event_on_route(event, route, source=str(args.event or default_config("event")))
     weather = ClearSkyWeather()
+    scenario = getattr(args, "scenario", "p50")
     if args.forecast:
         from strategist.model.forecast import read_forecast
 
-        weather = read_forecast(args.forecast)
+        weather = read_forecast(args.forecast, scenario=scenario)
+    elif scenario != "p50":
+        from strategist.errors import InputError
+
+        raise InputError(f"--scenario {scenario} needs a forecast with quantiles (--forecast, Solcast's ghi10/ghi90); "
+                         "the clear sky has none", field="--scenario")
     return Inputs(event, vehicle, route, weather, settings)

@@ -43,7 +43,7 @@ def run(args) -> int:
         _writable(args.out, "--out")
         plan.save(args.out)
         progress(f"plan written to {args.out}")
-    if args.plot and len(plan.nodes.get("speed_kmh", ())):
+    if args.plot and plan.has_speeds:
         _writable(args.plot, "--plot")
         from strategist.plot import plot_plan
 

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ._inputs import add_nowcast_arguments
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("replay", help="replay recorded race logs: re-plan as the service did and compare",
@@ -15,6 +17,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", type=Path, help="write report.json and PNG plots here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_nowcast_arguments(p)  # default: the logged planner's
     p.set_defaults(run=run)
 
 
@@ -29,7 +32,8 @@ def run(args) -> int:
         bar.total = n
         bar.refresh()
 
-    report = replay_logs(args.logs, progress=bar.update, total=total)
+    report = replay_logs(args.logs, progress=bar.update, total=total, nowcast_window_h=args.nowcast_window_h,
+                         nowcast_decay_h=args.nowcast_decay_h)
     bar.close()
     out = report.to_json()
     if args.out:

@@ -16,6 +16,10 @@ def add_parser(sub) -> None:
     p.add_argument("--config", type=Path, help="service TOML (settings; inputs: event, vehicle, route, forecast...)")
     p.add_argument("--log-dir", type=Path, help="flight-recorder directory (default: STRATEGIST_LOG_DIR or ./strategist-logs)")
     add_nowcast_arguments(p)
+    p.add_argument("--risk-confidence", type=float, default=None,
+                   help="probability with which plans keep the SoC floor under the sun's error (default 0: nominal)")
+    p.add_argument("--scenario", choices=("p50", "p10", "p90"), default=None,
+                   help="which sun of uploaded forecasts to plan on (default p50)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(run=run)
 
@@ -44,4 +48,5 @@ def settings_from_args(args):
     from service import load_settings
 
     return load_settings(args.config, log_dir=args.log_dir, nowcast_window_h=args.nowcast_window_h,
-                         nowcast_decay_h=args.nowcast_decay_h)
+                         nowcast_decay_h=args.nowcast_decay_h, risk_confidence=args.risk_confidence,
+                         forecast_scenario=args.scenario)

@@ -24,13 +24,18 @@ def add_parser(sub) -> None:
                    help="event (default): the event config's [replan] schedule, as the service runs it; daily: "
                         "07:30 each morning; stops: also on arriving at each control stop; adaptive: also "
                         "whenever the SoC strays 4 %% from the plan; never: open loop")
-    p.add_argument("--log", type=Path, default=Path("simulation.mcap"), help="MCAP flight log to write")
+    log = p.add_mutually_exclusive_group()
+    log.add_argument("--log", type=Path, default=Path("simulation.mcap"), help="MCAP flight log to write")
+    log.add_argument("--no-log", action="store_true", help="no flight log: the library's MPC loop without the "
+                                                           "service's runtime and recorder (faster)")
     p.add_argument("--seed", type=int, default=0, help="seed of the truth perturbation and driver noise")
     p.add_argument("--driver-noise", type=float, default=0.0, help="driver speed noise, fraction of the plan (e.g. 0.03)")
     p.add_argument("--telemetry-hz", type=float, default=1.0, help="telemetry rate while driving (default 1 Hz)")
     p.add_argument("--url", help="a running service to feed instead of the in-process loop "
                                  "(tokens: STRATEGIST_WRITE_TOKEN, STRATEGIST_READ_TOKEN); --forecast is uploaded "
                                  "to it; it plans on its own grid and [replan] schedule (--replan event or never)")
+    p.add_argument("--no-clairvoyant", action="store_true",
+                   help="skip the comparison with the plan made knowing the truth (regret_pct)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=run)
@@ -83,7 +88,7 @@ def _run(args) -> int:
 
     if args.url is not None:
         for flag, name in (("--step-km", "step_km"), ("--nowcast-window-h", "nowcast_window_h"),
-                           ("--nowcast-decay-h", "nowcast_decay_h")):
+                           ("--nowcast-decay-h", "nowcast_decay_h"), ("--risk-confidence", "risk_confidence")):
             if getattr(args, name) is not None:
                 raise InputError(f"{flag} cannot apply to a running service (--url): it plans with its own "
                                  f"{name} setting (STRATEGIST_{name.upper()})")
@@ -101,8 +106,9 @@ def _run(args) -> int:
         from strategist.model.forecast import forecast_body
 
         body = forecast_body(args.forecast)
-    if args.log.exists() and args.url is None:
-        args.log.unlink()  # a new race, a new log
+    log = None if args.no_log else args.log
+    if log is not None and log.exists() and args.url is None:
+        log.unlink()  # a new race, a new log
 
     shown = [None]
 
@@ -113,9 +119,11 @@ def _run(args) -> int:
             print(f"  {t.tz_convert(inputs.event.timezone):%a %d %b %H:%M}", file=sys.stderr, flush=True)
 
     res = simulate_race(RaceInputs(inputs.event, inputs.vehicle, inputs.route, body), truth, replan=args.replan,
-                        log_path=args.log, step_km=inputs.settings.step_km,
+                        log_path=log, step_km=inputs.settings.step_km,
                         nowcast_window_h=inputs.settings.nowcast_window_h,
-                        nowcast_decay_h=inputs.settings.nowcast_decay_h, seed=args.seed,
+                        nowcast_decay_h=inputs.settings.nowcast_decay_h,
+                        risk_confidence=args.risk_confidence, scenario=args.scenario,
+                        clairvoyant=not args.no_clairvoyant, seed=args.seed,
                         driver_noise=args.driver_noise, telemetry_period_s=1.0 / args.telemetry_hz, url=args.url,
                         token=os.environ.get("STRATEGIST_WRITE_TOKEN"), read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
                         progress=progress)
@@ -124,9 +132,11 @@ def _run(args) -> int:
     else:
         print(f"{'finished' if res.finished else 'did not finish'}: {res.reason}")
         if res.finished:
-            print(f"driving time {res.driving_time_h:.2f} h, finish {res.finish_time}")
+            print(f"driving time {res.driving_time_h:.2f} h, finish {res.finish_time}"
+                  + (f"; knowing the truth {res.clairvoyant_driving_time_h:.2f} h (regret {res.regret_pct:.2f} %)"
+                     if res.regret_pct is not None else ""))
         print(f"min SoC {res.min_soc:.3f} at km {res.min_soc_km:.0f}; {res.replans} plans made, "
-              f"{res.plans_followed} followed; log {res.log}")
+              f"{res.plans_followed} followed" + (f"; log {res.log}" if res.log else ""))
         if res.battery_limited_km > 0:
             print(f"the pack could not deliver the power asked over {res.battery_limited_km:.1f} km: "
                   "driven slower there")

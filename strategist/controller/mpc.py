@@ -21,7 +21,8 @@ import pandas as pd
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
                                             time_infeasibility)
-from strategist.controller.plan import Plan
+from strategist.controller.plan import Plan, RiskSummary
+from strategist.controller.risk import assess, backoff, held_with
 from strategist.estimator.nowcast import nowcast_weather
 from strategist.estimator.state import RaceState
 from strategist.model.route import Route
@@ -68,6 +69,8 @@ class Strategist:
         self._baseline_of: tuple[Weather, float] | None = None
         """The forecast and start SoC ``baseline`` was found for."""
         self.last_infeasibility: str | None = None
+        self._risk = None
+        """The risk of the last checked plan (a robust re-plan's back-off is cut from it)."""
 
     # ---------------------------------------------------------------- inputs
     @property
@@ -87,6 +90,8 @@ class Strategist:
         after a service restart)."""
         with self._lock:
             self._last = solution
+            if solution is None:
+                self._risk = None
 
     def _build(self, weather: Weather) -> tuple[EnvironmentTables, RaceOCP]:
         p = self.problem
@@ -188,7 +193,12 @@ class Strategist:
             sol = None
             used_warm = False
             if warm and self._last is not None:
-                sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s)
+                # A robust loop re-plans with the floor backed off at once, the back-off cut
+                # from the last plan's errors (the next check finds this plan's own).
+                b = self._warm_backoff(initial)
+                sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s, floor_backoff=b)
+                if b is not None and sol.status != "optimal":
+                    sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s)
                 used_warm = True
                 if sol.status not in ("optimal", "slack"):
                     sol = None
@@ -200,27 +210,92 @@ class Strategist:
                     if base is not None and base.result is not None:
                         guess = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
                 say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
-                sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
+                b = self._cold_backoff(ocp, guess, initial, state)
+                sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s, floor_backoff=b)
+                if b is not None and sol.status != "optimal":  # the raised floor cannot be held: the nominal
+                    sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
                 used_warm = False
+            fwd = risk = None
+            if self.check and sol.status in ("optimal", "slack"):
+                say("check: forward simulation of the plan; its risk under the P10 sun")
+                issued = pd.Timestamp(state.time) if state is not None else p.calendar.start
+                sol, fwd, risk, self._risk = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say)
             if sol.status in ("optimal", "slack"):
                 self._last = sol
-            fwd = None
-            if self.check and sol.status in ("optimal", "slack"):
-                say("check: forward simulation of the plan")
-                fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, sol.rollout.speed_ms,
-                                       start_node=initial.node, start_clock_s=initial.clock_s, start_soc=initial.soc,
-                                       from_rest=initial.from_rest, step_m=p.settings.forward_step_m,
-                                       start_distance_m=initial.distance_m, stop_done=initial.stop_done)
             base = self._baseline(initial) if baseline else None
             plan = build_plan(p, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0)
+            plan.risk = risk
+            # A robust plan (the floor backed off) is not compared: the constant speed holds
+            # the floor itself only, with no confidence.
+            robust = risk is not None and risk.confidence > 0
             if base is not None and base.result is not None and plan.status in ("optimal", "check_failed") \
-                    and base.driving_time_s < plan.totals["driving_time_h"] * 3600.0 - 1.0:
+                    and not robust and base.driving_time_s < plan.totals.driving_time_h * 3600.0 - 1.0:
                 # Never behind what a team gets with one speed: follow the constant speed,
                 # labelled, and say why (the NLP's plan is kept in the solver block).
                 plan = self._baseline_plan(p, tables, ocp, sol, initial, base, plan, time.perf_counter() - t0)
             plan.solver["warm_start"] = used_warm
             plan.solver["sun_factor"] = factor
             return ReplanResult(plan, sol, initial, used_warm, rebuilt, factor)
+
+    def _drive(self, p: PlanningProblem, sol: OCPSolution, initial: InitialState, weather: Weather):
+        """The solution's speeds driven forward under ``weather`` (the plan's check)."""
+        return simulate_profile(p.route, p.grid, p.calendar, weather, p.vehicle, sol.rollout.speed_ms,
+                                start_node=initial.node, start_clock_s=initial.clock_s, start_soc=initial.soc,
+                                from_rest=initial.from_rest, step_m=p.settings.forward_step_m,
+                                start_distance_m=initial.distance_m, stop_done=initial.stop_done)
+
+    def _checked(self, p: PlanningProblem, ocp: RaceOCP, sol: OCPSolution, initial: InitialState,
+                 issued: pd.Timestamp, max_wall_time_s, say):
+        """The solution's forward check and risk; with ``risk_confidence`` set, the
+        solution re-solved with the floor backed off to hold with that confidence (half
+        the back-off where the whole cannot be held; the nominal where neither can)."""
+        s = p.settings
+        found = assess(p, sol.rollout, initial, issued)
+        summary = dict(confidence=0.0, max_backoff_soc=0.0, nominal_driving_time_h=None)
+        if sol.floor_backoff is not None:  # solved with the back-off already (a warm re-plan)
+            summary = dict(confidence=s.risk_confidence, max_backoff_soc=float(np.max(sol.floor_backoff)),
+                           nominal_driving_time_h=None)
+        elif s.risk_confidence > 0 and sol.status == "optimal":
+            b = backoff(found, p.grid.n_segments + 1, s)
+            nominal_h = self._driving_h(ocp, sol, initial)
+            for scale in (1.0, 0.5):
+                say(f"risk: the floor raised by up to {scale * b.max():.3f} for {s.risk_confidence:.0%} confidence")
+                tight = ocp.tighten(initial, sol, scale * b, max_wall_time_s=max_wall_time_s)
+                if tight.status == "optimal":
+                    sol, found = tight, assess(p, tight.rollout, initial, issued)
+                    summary = dict(confidence=held_with(scale, s.risk_confidence), max_backoff_soc=float(scale * b.max()),
+                                   nominal_driving_time_h=nominal_h)
+                    break
+        fwd = self._drive(p, sol, initial, p.weather)
+        risk = RiskSummary(method=found.method, p10_min_soc=found.p10_min_soc, p10_margin_soc=found.p10_margin_soc,
+                           p10_margin_km=found.p10_margin_km, probability_below_floor=found.probability_below_floor,
+                           **summary)
+        return sol, fwd, risk, found
+
+    def _cold_backoff(self, ocp: RaceOCP, guess, initial: InitialState, state) -> np.ndarray | None:
+        """The back-off for a cold solve, cut from the errors of its guess (the speeds it
+        starts from drive through the same sun and wind as the plan it finds); None: no
+        robust loop."""
+        p = self.problem
+        if p.settings.risk_confidence <= 0:
+            return None
+        speeds = np.minimum(p.grid.node_limit_ms, 60 / 3.6) if guess is None else guess
+        issued = pd.Timestamp(state.time) if state is not None else p.calendar.start
+        return backoff(assess(p, ocp.rollout_speeds(speeds, initial), initial, issued), p.grid.n_segments + 1,
+                       p.settings)
+
+    def _warm_backoff(self, initial: InitialState) -> np.ndarray | None:
+        """The back-off for a warm re-plan from ``initial``, from the last plan's risk
+        (None: no robust loop, or no risk to cut it from)."""
+        s, last = self.problem.settings, self._risk
+        if s.risk_confidence <= 0 or last is None or not last.node0 <= initial.node < last.node0 + len(last.clock_s):
+            return None
+        return backoff(last, self.problem.grid.n_segments + 1, s, start_node=initial.node)
+
+    @staticmethod
+    def _driving_h(ocp: RaceOCP, sol: OCPSolution, initial: InitialState) -> float:
+        r = sol.rollout
+        return float(r.clock_s[-1] - r.clock_s[initial.node] - ocp.setup(initial).dur[initial.node:].sum()) / 3600.0
 
     def _baseline_plan(self, p, tables, ocp, sol: OCPSolution, initial: InitialState, base, nlp_plan: Plan,
                        wall_s: float) -> Plan:
@@ -236,9 +311,9 @@ class Strategist:
         plan.status = "baseline"
         plan.message = (f"following the best constant speed, {base.cruise_speed_ms * 3.6:.1f} km/h "
                         f"({base.driving_time_s / 3600:.2f} h of driving): the NLP's plan took "
-                        f"{nlp_plan.totals['driving_time_h']:.2f} h ({why}"
+                        f"{nlp_plan.totals.driving_time_h:.2f} h ({why}"
                         + (f": {nlp_plan.message}" if nlp_plan.message else "") + ")")
-        plan.solver["nlp_driving_time_h"] = nlp_plan.totals["driving_time_h"]
+        plan.solver["nlp_driving_time_h"] = nlp_plan.totals.driving_time_h
         plan.solver["nlp_status"] = nlp_plan.status
         return plan
 

@@ -14,7 +14,8 @@ from typing import Callable
 import numpy as np
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
-from strategist.controller.plan import CampPlan, ControlStopPlan, Plan
+from strategist.controller.plan import (BaselineSummary, CampPlan, ControlStopPlan, Plan, PlanNodes, PlanSegments,
+                                       PlanStart, PlanTotals)
 from strategist.errors import InputError
 from strategist.model.racetime import RaceCalendar
 from strategist.model.route import PlanningGrid, Route, build_grid
@@ -170,20 +171,18 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
     status, message = _status_message(problem, sol)
     wall = cal.wall_time(r.clock_s, arrival=True)
     seg_p = lambda a: np.concatenate([a, a[-1:]])  # noqa: E731 (segment value at its start node)
-    nodes = {
-        "distance_km": km[sl], "lat": node_lat[sl], "lon": node_lon[sl], "speed_kmh": r.speed_ms[sl] * 3.6,
-        "speed_limit_kmh": g.node_limit_ms[sl] * 3.6, "soc": r.soc[sl], "race_clock_h": r.clock_s[sl] / 3600.0,
-        "wall_time": [_iso(w) for w in wall[sl]], "solar_power_w": seg_p(r.solar_power_w)[sl],
-        "battery_power_w": seg_p(r.battery_power_w)[sl],
-    }
+    nodes = PlanNodes(
+        distance_km=km[sl], lat=node_lat[sl], lon=node_lon[sl], speed_kmh=r.speed_ms[sl] * 3.6,
+        speed_limit_kmh=g.node_limit_ms[sl] * 3.6, soc=r.soc[sl], race_clock_h=r.clock_s[sl] / 3600.0,
+        wall_time=[_iso(w) for w in wall[sl]], solar_power_w=seg_p(r.solar_power_w)[sl],
+        battery_power_w=seg_p(r.battery_power_w)[sl])
     vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])
     ss = slice(k0, None)
-    segments = {
-        "start_km": km[:-1][ss], "end_km": km[1:][ss], "mean_speed_kmh": vbar[ss] * 3.6,
-        "speed_limit_kmh": g.seg_limit_ms[ss] * 3.6, "slope_pct": g.seg_slope[ss] * 100.0,
-        "solar_power_w": r.solar_power_w[ss], "battery_power_w": r.battery_power_w[ss],
-        "motor_power_w": r.motor_power_w[ss], "wind_along_ms": r.wind_along_ms[ss],
-    }
+    segments = PlanSegments(
+        start_km=km[:-1][ss], end_km=km[1:][ss], mean_speed_kmh=vbar[ss] * 3.6,
+        speed_limit_kmh=g.seg_limit_ms[ss] * 3.6, slope_pct=g.seg_slope[ss] * 100.0,
+        solar_power_w=r.solar_power_w[ss], battery_power_w=r.battery_power_w[ss],
+        motor_power_w=r.motor_power_w[ss], wind_along_ms=r.wind_along_ms[ss])
     stops = []
     for j, node in enumerate(g.stop_nodes):
         if node < k0 or (node == k0 and initial.stop_done):
@@ -202,22 +201,21 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
     driving = race_clock - r.clock_s[k0] - stop_time
     dist = km[-1] - km[k0]
     i_min = k0 + int(np.argmin(r.soc[sl]))
-    totals = {
-        "distance_km": dist, "driving_time_h": driving / 3600.0, "race_clock_h": race_clock / 3600.0,
-        "finish_time": _iso(cal.wall_time(race_clock, arrival=True)[0]),
-        "average_speed_kmh": dist / (driving / 3600.0) if driving > 0 else None,
-        "min_soc": float(r.soc[i_min]), "min_soc_km": float(km[i_min]), "final_soc": float(r.soc[-1]),
-        "max_soc": float(max(r.soc[sl].max(), r.soc_departure[k0:].max(initial=0.0))),
-        "soc_min_bound": veh.battery.soc_min, "soc_max_bound": veh.battery.soc_max,
-        "energy_solar_driving_j": float(np.sum(r.solar_power_w[ss] * dt[ss])),
-        "energy_solar_stops_j": float(sum(r.stop_energy_j[j] for j, n in enumerate(g.stop_nodes) if n >= k0)),
-        "energy_solar_nights_j": float(sum(c.energy_kwh for c in camps) * 3.6e6),
-        "energy_motor_j": float(np.sum(r.motor_power_w[ss] * dt[ss])),
-        "energy_battery_out_j": float(np.sum(np.maximum(r.battery_power_w[ss], 0.0) * dt[ss])),
-        "energy_battery_in_j": float(np.sum(np.maximum(-r.battery_power_w[ss], 0.0) * dt[ss])),
-        "energy_curtailed_j": float(np.sum(r.spill[k0:]) * veh.battery.energy_j),
-        "curtailed_by_day_j": _spill_by_day(problem, r, k0),
-    }
+    totals = PlanTotals(
+        distance_km=float(dist), driving_time_h=driving / 3600.0, race_clock_h=race_clock / 3600.0,
+        finish_time=_iso(cal.wall_time(race_clock, arrival=True)[0]),
+        average_speed_kmh=float(dist / (driving / 3600.0)) if driving > 0 else None,
+        min_soc=float(r.soc[i_min]), min_soc_km=float(km[i_min]), final_soc=float(r.soc[-1]),
+        max_soc=float(max(r.soc[sl].max(), r.soc_departure[k0:].max(initial=0.0))),
+        soc_min_bound=veh.battery.soc_min, soc_max_bound=veh.battery.soc_max,
+        energy_solar_driving_j=float(np.sum(r.solar_power_w[ss] * dt[ss])),
+        energy_solar_stops_j=float(sum(r.stop_energy_j[j] for j, n in enumerate(g.stop_nodes) if n >= k0)),
+        energy_solar_nights_j=float(sum(c.energy_kwh for c in camps) * 3.6e6),
+        energy_motor_j=float(np.sum(r.motor_power_w[ss] * dt[ss])),
+        energy_battery_out_j=float(np.sum(np.maximum(r.battery_power_w[ss], 0.0) * dt[ss])),
+        energy_battery_in_j=float(np.sum(np.maximum(-r.battery_power_w[ss], 0.0) * dt[ss])),
+        energy_curtailed_j=float(np.sum(r.spill[k0:]) * veh.battery.energy_j),
+        curtailed_by_day_j=_spill_by_day(problem, r, k0))
     solver = {"iterations": sol.iterations, "solve_time_s": sol.solve_time_s, "build_time_s": ocp.build_time_s,
               "return_status": sol.return_status, "max_slack": sol.max_slack, "objective": sol.objective,
               "planning_time_s": wall_s, "variables": ocp.n_x, "constraints": ocp.n_g}
@@ -237,7 +235,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             "power_limit_exceeded_m": fwd.power_limit_exceeded_m, "battery_limited_m": fwd.battery_limited_m,
         }
         check["curtailed_by_day_j"] = _energy_by_date(problem, fwd.curtailed_clock_s, fwd.curtailed_event_j)
-        check["curtailed_error_pct"] = (100.0 * abs(totals["energy_curtailed_j"] - fwd.curtailed_j) / fwd.curtailed_j
+        check["curtailed_error_pct"] = (100.0 * abs(totals.energy_curtailed_j - fwd.curtailed_j) / fwd.curtailed_j
                                         if fwd.curtailed_j > 1e4 else None)
         failures = []
         if check["clock_error_pct"] > FORWARD_CLOCK_TOL_PCT:
@@ -255,14 +253,15 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             # The solver's optimum is not what the car would do: never report it as optimal.
             status = "check_failed"
             message = "the forward simulation disagrees with the plan: " + "; ".join(failures)
-    bl = {}
+    bl = None
     if base is not None:
-        bl = {"cruise_speed_kmh": base.cruise_speed_ms * 3.6 if base.result is not None else None,
-              "driving_time_h": base.driving_time_s / 3600.0 if base.result is not None else None,
-              "min_soc": base.result.min_soc if base.result is not None else None}
-    start = {"race_clock_h": r.clock_s[k0] / 3600.0, "soc": float(r.soc[k0]), "km": float(km[k0]),
-             "speed_kmh": None if initial.speed_ms is None else initial.speed_ms * 3.6,
-             "time": _iso(cal.wall_time(r.clock_s[k0])[0])}
+        found = base.result is not None
+        bl = BaselineSummary(cruise_speed_kmh=base.cruise_speed_ms * 3.6 if found else None,
+                             driving_time_h=base.driving_time_s / 3600.0 if found else None,
+                             min_soc=base.result.min_soc if found else None)
+    start = PlanStart(race_clock_h=float(r.clock_s[k0]) / 3600.0, soc=float(r.soc[k0]), km=float(km[k0]),
+                      speed_kmh=None if initial.speed_ms is None else initial.speed_ms * 3.6,
+                      time=_iso(cal.wall_time(r.clock_s[k0])[0]))
     return Plan(status=status, message=message, event=problem.event.name, vehicle=veh.name, route=problem.route.name,
                 weather=problem.weather.name, timezone=cal.timezone, step_km=problem.settings.step_km, start=start,
                 nodes=nodes, segments=segments, control_stops=stops, camps=camps, totals=totals, solver=solver,
@@ -323,6 +322,6 @@ def plan_without_solution(problem: PlanningProblem, message: str, wall_s: float)
     """An infeasible plan with nothing solved: no nodes, the reason."""
     return Plan(status="infeasible", message=message, event=problem.event.name, vehicle=problem.vehicle.name,
                 route=problem.route.name, weather=problem.weather.name, timezone=problem.calendar.timezone,
-                step_km=problem.settings.step_km, start={"race_clock_h": 0.0, "soc": problem.start_soc, "km": 0.0},
-                nodes={"distance_km": []}, segments={"start_km": []}, control_stops=[], camps=[], totals={},
+                step_km=problem.settings.step_km, start=PlanStart(race_clock_h=0.0, soc=problem.start_soc, km=0.0),
+                nodes=PlanNodes.empty(), segments=PlanSegments.empty(), control_stops=[], camps=[], totals=None,
                 solver={"planning_time_s": wall_s})

@@ -1,28 +1,186 @@
-"""The Plan: one value type for the CLI's JSON, the service's ``GET /v1/plan``, the
+"""The Plan: one typed value for the CLI's JSON, the service's ``GET /v1/plan``, the
 flight recorder's ``/plan`` channel and replay.
 
 Units: the plan speaks the strategist's language at its edges, km, km/h and event-local
 ISO 8601 times (with offset); energies in J, powers in W.
+
+The JSON is the contract (``schema_version``): within a version fields are only added
+(readers ignore fields they do not know); a field removed or changed in meaning bumps
+the version, and a reader refuses a plan newer than it knows.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Plan", "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION"]
+from strategist.errors import InputError
+
+__all__ = ["Plan", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
+           "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION"]
 
 PLAN_SCHEMA_VERSION = 1
 
-NODE_COLUMNS = ("distance_km", "lat", "lon", "speed_kmh", "speed_limit_kmh", "soc", "race_clock_h", "wall_time",
-                "solar_power_w", "battery_power_w")
-SEGMENT_COLUMNS = ("start_km", "end_km", "mean_speed_kmh", "speed_limit_kmh", "slope_pct", "solar_power_w",
-                   "battery_power_w", "motor_power_w", "wind_along_ms")
+
+def _floats(values) -> np.ndarray:
+    """A JSON list (None for a missing value) as a float array (NaN)."""
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
+def _known(cls, data: dict[str, Any]) -> dict[str, Any]:
+    """The entries of ``data`` that are fields of the dataclass ``cls`` (a newer writer's
+    additions are ignored)."""
+    names = {f.name for f in fields(cls)}
+    return {k: v for k, v in data.items() if k in names}
+
+
+@dataclass
+class PlanStart:
+    """The state the plan starts from."""
+
+    race_clock_h: float
+    soc: float
+    km: float
+    speed_kmh: float | None = None
+    """None: from rest."""
+    time: str | None = None
+    """Event-local ISO 8601."""
+
+
+@dataclass
+class PlanNodes:
+    """Per grid node, from the plan's start to the finish (the power columns: the segment
+    that starts at the node)."""
+
+    distance_km: np.ndarray
+    lat: np.ndarray
+    lon: np.ndarray
+    speed_kmh: np.ndarray
+    speed_limit_kmh: np.ndarray
+    soc: np.ndarray
+    race_clock_h: np.ndarray
+    wall_time: list[str]
+    """Event-local ISO 8601 arrival time at each node."""
+    solar_power_w: np.ndarray
+    battery_power_w: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.distance_km)
+
+    @classmethod
+    def empty(cls) -> "PlanNodes":
+        return cls(**{f.name: ([] if f.name == "wall_time" else np.zeros(0)) for f in fields(cls)})
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PlanNodes":
+        n = len(data.get("distance_km", []))
+        return cls(**{f.name: (list(data.get(f.name, [None] * n)) if f.name == "wall_time"
+                               else _floats(data.get(f.name, [None] * n))) for f in fields(cls)})
+
+    def soc_at_km(self, km: float) -> float:
+        """The planned SoC at a distance (linear between nodes; NaN off the plan)."""
+        if not len(self) or not self.distance_km[0] <= km <= self.distance_km[-1]:
+            return math.nan
+        return float(np.interp(km, self.distance_km, self.soc))
+
+
+@dataclass
+class PlanSegments:
+    """Per segment between two nodes, from the plan's start."""
+
+    start_km: np.ndarray
+    end_km: np.ndarray
+    mean_speed_kmh: np.ndarray
+    speed_limit_kmh: np.ndarray
+    slope_pct: np.ndarray
+    solar_power_w: np.ndarray
+    """What the array delivers while driving the segment."""
+    battery_power_w: np.ndarray
+    """Positive: discharge."""
+    motor_power_w: np.ndarray
+    wind_along_ms: np.ndarray
+    """Tailwind component (positive: pushes the car)."""
+
+    def __len__(self) -> int:
+        return len(self.start_km)
+
+    @classmethod
+    def empty(cls) -> "PlanSegments":
+        return cls(**{f.name: np.zeros(0) for f in fields(cls)})
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PlanSegments":
+        n = len(data.get("start_km", []))
+        return cls(**{f.name: _floats(data.get(f.name, [None] * n)) for f in fields(cls)})
+
+    def index_at_km(self, km: float) -> int:
+        """The segment a distance falls in (the first or last one beyond the plan)."""
+        i = int(np.searchsorted(self.start_km, km, side="right")) - 1
+        return int(np.clip(i, 0, len(self) - 1))
+
+
+@dataclass
+class PlanTotals:
+    """Headline figures of a solved plan, from its start to the finish."""
+
+    distance_km: float
+    driving_time_h: float
+    race_clock_h: float
+    finish_time: str
+    """Event-local ISO 8601."""
+    average_speed_kmh: float | None
+    min_soc: float
+    min_soc_km: float
+    final_soc: float
+    max_soc: float
+    soc_min_bound: float
+    soc_max_bound: float
+    energy_solar_driving_j: float
+    energy_solar_stops_j: float
+    energy_solar_nights_j: float
+    energy_motor_j: float
+    energy_battery_out_j: float
+    energy_battery_in_j: float
+    energy_curtailed_j: float
+    """What a full pack could not take (spilled), J."""
+    curtailed_by_day_j: dict[str, float] = field(default_factory=dict)
+    """The curtailed energy per local date, J."""
+
+
+@dataclass
+class RiskSummary:
+    """How near the SoC floor the plan runs if the sun is worse than forecast
+    (strategist.controller.risk says how it is found)."""
+
+    method: str
+    """Where the P10 sun came from: 'forecast P10' (the forecast's quantiles) or 'error model'."""
+    p10_min_soc: float
+    """The lowest SoC of the plan under the P10 sun."""
+    p10_margin_soc: float
+    """... less the floor, at the tightest point (negative: below the floor)."""
+    p10_margin_km: float
+    probability_below_floor: float
+    """Of going below the floor somewhere, from the forecast's spread (an upper estimate)."""
+    confidence: float = 0.0
+    """The confidence the plan's floor was raised for (0: the nominal plan)."""
+    max_backoff_soc: float = 0.0
+    """The largest raise of the floor in the plan, SoC."""
+    nominal_driving_time_h: float | None = None
+    """The nominal plan's driving time (what the back-off costs), when one was raised."""
+
+
+@dataclass
+class BaselineSummary:
+    """The best constant speed the plan was compared with (None: none finishes)."""
+
+    cruise_speed_kmh: float | None
+    driving_time_h: float | None
+    min_soc: float | None = None
 
 
 @dataclass
@@ -54,6 +212,7 @@ class CampPlan:
 
 
 def _clean(v):
+    """JSON-ready: arrays as lists, NaN and infinities as None."""
     if isinstance(v, (np.floating, float)):
         return None if not math.isfinite(float(v)) else float(v)
     if isinstance(v, np.integer):
@@ -72,7 +231,7 @@ class Plan:
     """A speed plan from the car's state to the finish."""
 
     status: str
-    """'optimal', or why not: 'infeasible', 'iteration_limit', 'error'."""
+    """'optimal', or why not: 'infeasible', 'iteration_limit', 'check_failed', 'baseline', 'error'."""
     message: str
     event: str
     vehicle: str
@@ -80,57 +239,83 @@ class Plan:
     weather: str
     timezone: str
     step_km: float
-    start: dict[str, Any]
-    """The state the plan starts from: race_clock_h, soc, km, speed_kmh (or None), time."""
-    nodes: dict[str, list]
-    """Per node: NODE_COLUMNS (power columns: the segment starting at the node)."""
-    segments: dict[str, list]
+    start: PlanStart
+    nodes: PlanNodes
+    segments: PlanSegments
     control_stops: list[ControlStopPlan]
     camps: list[CampPlan]
-    totals: dict[str, Any]
+    totals: PlanTotals | None
+    """None: nothing was solved (the message says why)."""
     solver: dict[str, Any]
+    """IPOPT's figures: iterations, solve_time_s, build_time_s, return_status, ..."""
     forward_check: dict[str, Any] = field(default_factory=dict)
-    baseline: dict[str, Any] = field(default_factory=dict)
+    """The forward simulation of the plan against its own SoC and clock (empty: not checked)."""
+    baseline: BaselineSummary | None = None
+    risk: RiskSummary | None = None
+    """The plan's risk under the sun's error (None: not assessed, e.g. no forward check)."""
     schema_version: int = PLAN_SCHEMA_VERSION
 
     # ----------------------------------------------------------------- views
     @property
-    def driving_time_h(self) -> float:
-        return self.totals["driving_time_h"]
+    def driving_time_h(self) -> float | None:
+        return None if self.totals is None else self.totals.driving_time_h
 
-    def node_array(self, column: str) -> np.ndarray:
-        return np.asarray(self.nodes[column], dtype=float if column != "wall_time" else object)
+    @property
+    def has_speeds(self) -> bool:
+        """A plan a car can follow: a finite speed at every node."""
+        return len(self.nodes) > 0 and bool(np.all(np.isfinite(self.nodes.speed_kmh)))
 
     def speed_at_km(self, km: float) -> float:
         """Planned speed (km/h) at a distance: the mean speed of the segment there."""
-        start = np.asarray(self.segments["start_km"])
-        i = int(np.clip(np.searchsorted(start, km, side="right") - 1, 0, len(start) - 1))
-        return float(self.segments["mean_speed_kmh"][i])
+        return float(self.segments.mean_speed_kmh[self.segments.index_at_km(km)])
+
+    def advice(self, km: float | None = None, date: str | None = None) -> dict[str, Any]:
+        """What the car should do at ``km`` (default: where the plan starts): the target
+        speed and limit there, the planned SoC, the next control stop (name, km, ETA,
+        arrival SoC) and the camp planned for local date ``date`` (YYYY-MM-DD)."""
+        km = self.start.km if km is None else km
+        if not len(self.segments):
+            raise LookupError(f"the plan has no speeds ({self.status}: {self.message})")
+        nxt = next((s for s in self.control_stops if s.km >= km - 0.5), None)
+        camp = next((c for c in self.camps if c.date == date), None)
+        return {
+            "distance_km": km,
+            "target_speed_kmh": self.speed_at_km(km),
+            "speed_limit_kmh": float(self.segments.speed_limit_kmh[self.segments.index_at_km(km)]),
+            "planned_soc": _clean(self.nodes.soc_at_km(km)),
+            "next_stop": None if nxt is None else {"name": nxt.name, "km": nxt.km, "eta": nxt.arrival,
+                                                   "soc_arrival": nxt.soc_arrival},
+            "camp_today": None if camp is None else {"km": camp.km, "lat": camp.lat, "lon": camp.lon, "soc": camp.soc,
+                                                     "soc_morning": camp.soc_morning},
+            "status": self.status,
+            "risk": None if self.risk is None else _clean(asdict(self.risk)),
+        }
 
     def summary_json(self) -> dict[str, Any]:
         """The CLI's ``--json`` object: headline figures, stops, camps, checks."""
-        t, s = self.totals, self.solver
+        t, s, b = self.totals, self.solver, self.baseline
         return _clean({
             "status": self.status,
             "message": self.message,
-            "driving_time_h": t.get("driving_time_h"),
-            "race_clock_h": t.get("race_clock_h"),
-            "finish_time": t.get("finish_time"),
-            "average_speed_kmh": t.get("average_speed_kmh"),
-            "min_soc": t.get("min_soc"),
-            "min_soc_km": t.get("min_soc_km"),
-            "final_soc": t.get("final_soc"),
+            "driving_time_h": t and t.driving_time_h,
+            "race_clock_h": t and t.race_clock_h,
+            "finish_time": t and t.finish_time,
+            "average_speed_kmh": t and t.average_speed_kmh,
+            "min_soc": t and t.min_soc,
+            "min_soc_km": t and t.min_soc_km,
+            "final_soc": t and t.final_soc,
             "solve_time_s": s.get("solve_time_s"),
             "iterations": s.get("iterations"),
             "step_km": self.step_km,
-            "segments": len(self.segments["start_km"]),
+            "segments": len(self.segments),
             "control_stops": [{"name": c.name, "km": c.km, "arrival": c.arrival, "departure": c.departure,
                                "soc_arrival": c.soc_arrival, "soc_departure": c.soc_departure} for c in self.control_stops],
             "camps": [{"day": c.day, "km": c.km, "lat": c.lat, "lon": c.lon, "soc": c.soc, "soc_morning": c.soc_morning}
                       for c in self.camps],
-            "constant_speed_baseline_h": self.baseline.get("driving_time_h"),
-            "constant_speed_baseline_kmh": self.baseline.get("cruise_speed_kmh"),
+            "constant_speed_baseline_h": b and b.driving_time_h,
+            "constant_speed_baseline_kmh": b and b.cruise_speed_kmh,
             "forward_check": self.forward_check,
+            "risk": asdict(self.risk) if self.risk is not None else None,
             "event": self.event,
             "vehicle": self.vehicle,
             "route": self.route,
@@ -139,7 +324,11 @@ class Plan:
 
     # ----------------------------------------------------------------- I/O
     def to_dict(self) -> dict[str, Any]:
-        return _clean(asdict(self))
+        """The plan's JSON object (no totals or baseline: ``{}``, as version 1 wrote them)."""
+        d = asdict(self)
+        d["totals"] = d["totals"] or {}
+        d["baseline"] = d["baseline"] or {}
+        return _clean(d)
 
     def to_json(self, indent: int | None = None) -> str:
         return json.dumps(self.to_dict(), indent=indent)
@@ -151,14 +340,33 @@ class Plan:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Plan":
-        d = dict(data)
-        d["control_stops"] = [ControlStopPlan(**c) for c in d.get("control_stops", [])]
-        d["camps"] = [CampPlan(**c) for c in d.get("camps", [])]
-        return cls(**d)
+        """A plan from its JSON object (refused, naming the field, if it is not one)."""
+        try:
+            version = int(data.get("schema_version", 1))
+            if version > PLAN_SCHEMA_VERSION:
+                raise InputError(f"plan schema version {version} is newer than this strategist reads "
+                                 f"({PLAN_SCHEMA_VERSION}): upgrade solar-strategist", field="schema_version")
+            d = _known(cls, data)
+            d["start"] = PlanStart(**_known(PlanStart, d["start"]))
+            d["nodes"] = PlanNodes.from_dict(d.get("nodes") or {})
+            d["segments"] = PlanSegments.from_dict(d.get("segments") or {})
+            d["control_stops"] = [ControlStopPlan(**_known(ControlStopPlan, c)) for c in d.get("control_stops", [])]
+            d["camps"] = [CampPlan(**_known(CampPlan, c)) for c in d.get("camps", [])]
+            d["totals"] = PlanTotals(**_known(PlanTotals, d["totals"])) if d.get("totals") else None
+            d["baseline"] = BaselineSummary(**_known(BaselineSummary, d["baseline"])) if d.get("baseline") else None
+            d["risk"] = RiskSummary(**_known(RiskSummary, d["risk"])) if d.get("risk") else None
+            return cls(**d)
+        except InputError:
+            raise
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(f"not a plan: {type(exc).__name__}: {exc}") from None
 
     @classmethod
     def load(cls, path: str | Path) -> "Plan":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except InputError as exc:
+            raise InputError(exc.reason, source=str(path), field=exc.field) from None
 
     # ----------------------------------------------------------------- text
     def summary(self) -> str:
@@ -166,11 +374,11 @@ class Plan:
         t, s = self.totals, self.solver
         out = [f"{self.event}: {self.vehicle}", f"route {self.route}; weather {self.weather}; grid {self.step_km:g} km",
                f"status {self.status}" + (f" ({self.message})" if self.message else "")]
-        if t.get("driving_time_h") is not None:
+        if t is not None:
             out.append(
-                f"driving time {t['driving_time_h']:.2f} h (race clock {t['race_clock_h']:.2f} h), "
-                f"average {t['average_speed_kmh']:.1f} km/h, finish {_short_time(t['finish_time'])}")
-            out.append(f"SoC: min {t['min_soc']:.3f} at km {t['min_soc_km']:.0f}, final {t['final_soc']:.3f}")
+                f"driving time {t.driving_time_h:.2f} h (race clock {t.race_clock_h:.2f} h), "
+                f"average {t.average_speed_kmh:.1f} km/h, finish {_short_time(t.finish_time)}")
+            out.append(f"SoC: min {t.min_soc:.3f} at km {t.min_soc_km:.0f}, final {t.final_soc:.3f}")
         out.append(f"solver: {s.get('iterations')} IPOPT iterations, {s.get('solve_time_s', float('nan')):.2f} s "
                    f"(build {s.get('build_time_s', float('nan')):.2f} s)")
         if self.control_stops:
@@ -184,12 +392,20 @@ class Plan:
                 out.append(f"  day {c.day} ({c.date})  km {c.km:7.1f}  ({c.lat:.3f}, {c.lon:.3f})  "
                            f"SoC {c.soc:.2f} -> {c.soc_morning:.2f} overnight")
         b = self.baseline
-        if b.get("driving_time_h") is not None and t.get("driving_time_h") is not None:
-            gain = 100.0 * (b["driving_time_h"] - t["driving_time_h"]) / b["driving_time_h"]
-            out.append(f"constant-speed baseline: {b['cruise_speed_kmh']:.1f} km/h, {b['driving_time_h']:.2f} h "
+        if b is not None and b.driving_time_h is not None and t is not None:
+            gain = 100.0 * (b.driving_time_h - t.driving_time_h) / b.driving_time_h
+            out.append(f"constant-speed baseline: {b.cruise_speed_kmh:.1f} km/h, {b.driving_time_h:.2f} h "
                        f"(this plan is {gain:.1f} % faster)")
-        elif b:
+        elif b is not None:
             out.append("constant-speed baseline: no constant speed finishes within the SoC bounds")
+        r = self.risk
+        if r is not None:
+            out.append(f"risk ({r.method}): under the P10 sun the lowest SoC is {r.p10_min_soc:.3f} at km "
+                       f"{r.p10_margin_km:.0f} (margin {r.p10_margin_soc:+.3f}); P(below the floor) "
+                       f"{r.probability_below_floor:.1%}" + (f"; floor raised by up to {r.max_backoff_soc:.3f} for "
+                                                              f"{r.confidence:.0%} confidence (nominal "
+                                                              f"{r.nominal_driving_time_h:.2f} h)"
+                                                              if r.confidence and r.nominal_driving_time_h else ""))
         f = self.forward_check
         if f:
             out.append(f"forward check ({f.get('step_m', 0):g} m steps): clock error {f['clock_error_pct']:.3f} %, "

@@ -21,7 +21,29 @@ from strategist.controller.pipeline import PlanningProblem
 from strategist.estimator.nowcast import ArraySamples
 from strategist.estimator.tracker import RouteTracker
 
-__all__ = ["RaceEstimator", "IngestResult"]
+__all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult"]
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One measurement from the car, as the estimator takes it (the service's
+    ``telemetry.TelemetryRecord`` is the same record, validated at the HTTP boundary)."""
+
+    time: dt.datetime
+    """When the car measured it (timezone-aware)."""
+    speed_kmh: float
+    soc: float
+    """State of charge, 0..1."""
+    lat: float | None = None
+    lon: float | None = None
+    distance_km: float | None = None
+    """Distance along the route, if the car knows it (else matched from lat/lon)."""
+    battery_power_w: float | None = None
+    array_power_w: float | None = None
+
+    def key(self) -> tuple:
+        """Identity for de-duplication: a retried record is the same record."""
+        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc)
 
 
 @dataclass(frozen=True)

@@ -54,6 +54,7 @@ derivatives a few milliseconds.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field, replace
 
@@ -184,6 +185,8 @@ class OCPSolution:
     soc_reward: float = 0.0
     """The reward for the SoC left at the finish it was solved with (a polish's: see
     :meth:`RaceOCP.polish`), hours of race clock per unit of SoC."""
+    floor_backoff: np.ndarray | None = None
+    """The raise of the SoC floor per node it was solved with (None: the floor itself)."""
 
     @property
     def max_slack(self) -> float:
@@ -678,10 +681,16 @@ class RaceOCP:
         x[ix["soc"]] = self.start_soc_state(initial)
         return x
 
-    def constraint_bounds(self, setup: Setup, start_soc: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def constraint_bounds(self, setup: Setup, start_soc: float | None = None,
+                          floor_backoff: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Constraint bounds; the segments behind the start are switched off, and a
-        measured SoC above soc_max at the start is allowed (the pack is what it is)."""
+        measured SoC above soc_max at the start is allowed (the pack is what it is).
+        ``floor_backoff`` (SoC, per node) raises the minimum of eq. 13 at each node
+        (constraint tightening, strategist.controller.risk)."""
         lbg, ubg = self._lbg.copy(), self._ubg.copy()
+        if floor_backoff is not None:
+            rows = N_SEG_G * np.arange(self.n) + 6  # eq. 13's minimum on arrival at node k + 1
+            lbg[rows] += np.asarray(floor_backoff, dtype=float)[1:]
         off = np.arange(N_SEG_G * setup.k0)
         lbg[off], ubg[off] = -np.inf, np.inf
         if start_soc is not None:
@@ -831,7 +840,8 @@ class RaceOCP:
         guess = None if guess_speed_ms is None else np.asarray(guess_speed_ms, dtype=float)[nodes]
         return ocp.solve_race(replace(initial, node=k, distance_m=distance), guess, max_wall_time_s=max_wall_time_s)
 
-    def solve_race(self, initial: InitialState, guess_speed_ms=None, *, max_wall_time_s: float | None = None) -> OCPSolution:
+    def solve_race(self, initial: InitialState, guess_speed_ms=None, *, max_wall_time_s: float | None = None,
+                   floor_backoff: np.ndarray | None = None) -> OCPSolution:
         """A cold solve in two stages.
 
         First with hard SoC bounds (no slack) and the overnight charge smoothed in the
@@ -845,19 +855,21 @@ class RaceOCP:
         On a fine grid the guess is first improved by the same solve on the coarse grid
         (its optimal speeds, interpolated): from the cruise guess IPOPT spends most of
         its iterations finding the shape of the plan, which costs a third as much there.
-        Its iterations and time are counted in the totals too.
+        Its iterations and time are counted in the totals too. ``floor_backoff`` raises
+        the SoC floor in every stage but the coarse guess (see :meth:`solve`).
         """
+        solve = functools.partial(self.solve, floor_backoff=floor_backoff)
         coarse = self._coarse_solution(initial, guess_speed_ms, max_wall_time_s)
         if coarse is not None and coarse.status == "optimal":
             v = np.interp(self.grid.node_m, self._coarse[0].grid.node_m, coarse.rollout.speed_ms)
             guess_speed_ms = np.minimum(v, self.grid.node_limit_ms)
-        first = self.solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True, max_wall_time_s=max_wall_time_s)
+        first = solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True, max_wall_time_s=max_wall_time_s)
         if first.status != "optimal":
             # Not solved, or no plan within the SoC bounds: the slack version (eq. 12-14)
             # finds the least violating plan, which says where the bounds break and is
             # still the best the car can do. Its iterations are capped: if it does not
             # settle, the hard solve's answer stands.
-            fallback = self.solve(initial, guess_speed_ms, camp_step=0.0, max_wall_time_s=max_wall_time_s,
+            fallback = solve(initial, guess_speed_ms, camp_step=0.0, max_wall_time_s=max_wall_time_s,
                                   max_iter=SLACK_FALLBACK_MAX_ITER)
             fallback.iterations += first.iterations
             fallback.solve_time_s += first.solve_time_s
@@ -866,18 +878,18 @@ class RaceOCP:
             first = fallback
         if first.status == "optimal" and self._camp_dips(first.x, initial):
             # The middle stage: the minimum held at the camps too, the night still smooth.
-            middle = self.solve(initial, warm=first, camp_step=0.0, hard_soc=True, camp_min=1.0,
+            middle = solve(initial, warm=first, camp_step=0.0, hard_soc=True, camp_min=1.0,
                                 max_wall_time_s=max_wall_time_s)
             if middle.status == "optimal":
                 middle.iterations += first.iterations
                 middle.solve_time_s += first.solve_time_s
                 first = middle
-        second = self.solve(initial, warm=first, camp_step=1.0, max_wall_time_s=max_wall_time_s)
+        second = solve(initial, warm=first, camp_step=1.0, max_wall_time_s=max_wall_time_s)
         if second.status == "slack" and first.status == "optimal":
             # Warm from the smoothed night, IPOPT can stall in a corner where the camp's
             # minimum and the spill of the night's charge meet (October, a full pack): the
             # same stage started cold from stage one's speeds finds the feasible plan.
-            retry = self.solve(initial, first.rollout.speed_ms, camp_step=1.0, max_wall_time_s=max_wall_time_s)
+            retry = solve(initial, first.rollout.speed_ms, camp_step=1.0, max_wall_time_s=max_wall_time_s)
             retry.iterations += second.iterations
             retry.solve_time_s += second.solve_time_s
             if retry.status == "optimal":
@@ -891,7 +903,7 @@ class RaceOCP:
             second.stats["coarse"] = (coarse.status, coarse.iterations)
             second.iterations += coarse.iterations
             second.solve_time_s += coarse.solve_time_s
-        return self.polish(initial, second, max_wall_time_s=max_wall_time_s)
+        return self.polish(initial, second, max_wall_time_s=max_wall_time_s, floor_backoff=floor_backoff)
 
     def _camp_dips(self, x: np.ndarray, initial: InitialState) -> bool:
         """Whether a point (stage one's) goes below the SoC minimum at a camp inside a
@@ -901,7 +913,8 @@ class RaceOCP:
         eps = x[self._ix["eps_lo"]][1:]
         return bool(np.any(res[6][setup.k0:] + eps[setup.k0:] < self.vehicle.battery.soc_min - 1e-6))
 
-    def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
+    def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None,
+               floor_backoff: np.ndarray | None = None) -> OCPSolution:
         """Where the plan finishes with charge to spare (its SoC has no use there: a short
         last day at the speed limits), re-solve it warm with a small reward for the SoC
         left (``final_soc_reward_h``): simultaneous drive and brake would otherwise burn
@@ -910,11 +923,12 @@ class RaceOCP:
         relaxed). Not done where the SoC binds at the finish, where it would only cost
         iterations. Counts its iterations and time into the result."""
         bat, reward = self.vehicle.battery, self.settings.final_soc_reward_h
-        surplus = sol.rollout.soc[-1] >= bat.soc_min + 0.01
+        floor = bat.soc_min + (0.0 if floor_backoff is None else float(floor_backoff[-1]))
+        surplus = sol.rollout.soc[-1] >= floor + 0.01
         if reward <= 0 or sol.status not in ("optimal", "slack") or not surplus:
             return sol
         better = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=reward,
-                            max_wall_time_s=max_wall_time_s)
+                            max_wall_time_s=max_wall_time_s, floor_backoff=floor_backoff)
         if better.status != sol.status:
             return sol
         better.iterations += sol.iterations
@@ -922,15 +936,28 @@ class RaceOCP:
         better.stats["stages"] = sol.stats.get("stages", []) + [("polish", better.stats.get("iter_count"))]
         return better
 
-    def replan_warm(self, initial: InitialState, last: OCPSolution, *, max_wall_time_s: float | None = None) -> OCPSolution:
+    def tighten(self, initial: InitialState, sol: OCPSolution, floor_backoff: np.ndarray, *,
+                max_wall_time_s: float | None = None) -> OCPSolution:
+        """``sol`` re-solved (warm) with the SoC floor raised by ``floor_backoff`` at each
+        node (SoC, shape (N+1,)), its finish reward kept."""
+        out = self.solve(initial, warm=sol, camp_step=1.0, soc_reward=sol.soc_reward, max_wall_time_s=max_wall_time_s,
+                         floor_backoff=floor_backoff)
+        out.iterations += sol.iterations
+        out.solve_time_s += sol.solve_time_s
+        return out
+
+    def replan_warm(self, initial: InitialState, last: OCPSolution, *, max_wall_time_s: float | None = None,
+                    floor_backoff: np.ndarray | None = None) -> OCPSolution:
         """A re-plan from ``initial`` warm-started from the last solution, with the full
         night (stage two's problem), then polished where it finishes with charge to spare.
         Where the last solution was itself polished its reward is kept in the one solve:
         a re-plan that drops it and polishes again spent about a third of its iterations
         on the second solve (October under clouds: 17 + 9, 13 + 8)."""
         sol = self.solve(initial, warm=last, camp_step=1.0, soc_reward=last.soc_reward,
-                         max_wall_time_s=max_wall_time_s)
-        return sol if last.soc_reward > 0 else self.polish(initial, sol, max_wall_time_s=max_wall_time_s)
+                         max_wall_time_s=max_wall_time_s, floor_backoff=floor_backoff)
+        if last.soc_reward > 0 or floor_backoff is not None:
+            return sol
+        return self.polish(initial, sol, max_wall_time_s=max_wall_time_s)
 
     def soc_violations(self, x: np.ndarray, setup: Setup) -> tuple[np.ndarray, np.ndarray]:
         """How far below soc_min (on arrival) and above soc_max (on leaving) the car's
@@ -949,8 +976,8 @@ class RaceOCP:
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
               camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None, soc_reward: float = 0.0,
-              camp_min: float = 0.0,
-              max_iter: int | None = None) -> OCPSolution:
+              camp_min: float = 0.0, max_iter: int | None = None,
+              floor_backoff: np.ndarray | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node
         speeds). ``hard_soc`` fixes the slacks at zero (the SoC bounds are then
@@ -967,7 +994,7 @@ class RaceOCP:
         lbx, ubx = self.bounds(initial, x_ref)
         if hard_soc:
             ubx[self._ix["eps_lo"]] = ubx[self._ix["eps_hi"]] = 0.0
-        lbg, ubg = self.constraint_bounds(setup, initial.soc)
+        lbg, ubg = self.constraint_bounds(setup, initial.soc, floor_backoff)
         args = dict(x0=np.clip(x_ref, lbx, ubx), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=self.parameters(setup))
         if warm is not None:
             solver = self._warm_solver()
@@ -992,6 +1019,7 @@ class RaceOCP:
         sol.status = self._classify(ret, sol)
         sol.violation_lo, sol.violation_hi = self.soc_violations(x, setup)
         sol.soc_reward = float(soc_reward)
+        sol.floor_backoff = floor_backoff
         return sol
 
     def _cold_guess(self, speed_ms, initial: InitialState) -> np.ndarray:

@@ -1,0 +1,167 @@
+"""Benchmark of ``strategist sweep`` on Dask: prints one JSON object.
+
+The same 6-case plan study (three pack sizes x two start dates on the default event,
+``--step-km`` grid) is run:
+
+- in one process, the cases one after another (``run_case``, inputs built once), in a
+  fresh Python process so that its wall time includes the imports a worker also pays;
+- by ``run_study`` on a LocalCluster of 1 worker and of 2 workers (cluster start-up,
+  workers' imports and all included: what a user waits for).
+
+Reports each wall time, the ratio 2 workers / 1 worker (goal <= 0.75 on 2 cores), the
+Dask overhead per case against the one-process run ((1-worker wall - one-process wall) /
+cases), the LocalCluster's start-up alone, and whether the three runs agree (statuses,
+driving times within 1e-6 relative). ``other_processes_cores``: the CPU the rest of the
+machine took during each run (cores of 2): a shared machine's figures are only fair where
+it is near 0.
+
+    python benchmarks/sweep_bench.py [--step-km 6] [--repeats 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+
+STUDY = """\
+mode = "plan"
+[base]
+step_km = {step_km}
+[vary]
+"vehicle.battery.energy_j" = [9.0e6, 1.08e7, 1.44e7]
+"event.start" = [2025-08-24T08:30:00, 2025-08-26T08:30:00]
+"""
+
+SERIAL = """\
+import json, sys, time, warnings
+t0 = time.perf_counter()
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+from strategist.studies import load_study
+from strategist.studies.cases import run_case
+study = load_study(sys.argv[1])
+rows = [run_case(c) for c in study.cases]
+print(json.dumps({"wall_s": time.perf_counter() - t0,
+                  "rows": [[c.case_id, r["status"], r["driving_time_h"]] for c, r in zip(study.cases, rows)]}))
+"""
+
+
+class _OtherLoad:
+    """The CPU the rest of the machine used while a phase ran, in cores (Linux): the busy
+    time in /proc/stat less this process's and its children's (the workers')."""
+
+    def __enter__(self):
+        self.t0, self.busy0, self.own0 = time.perf_counter(), self._busy_s(), self._own_s()
+        return self
+
+    def __exit__(self, *exc):
+        wall = time.perf_counter() - self.t0
+        self.cores = max(0.0, (self._busy_s() - self.busy0) - (self._own_s() - self.own0)) / wall if wall else 0.0
+
+    @staticmethod
+    def _busy_s() -> float:
+        try:
+            with open("/proc/stat") as f:
+                v = [float(x) for x in f.readline().split()[1:]]
+        except OSError:
+            return 0.0
+        return (sum(v[:8]) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")
+
+    @staticmethod
+    def _own_s() -> float:
+        t = os.times()
+        return t.user + t.system + t.children_user + t.children_system
+
+
+def _serial(study_path: Path) -> dict:
+    out = subprocess.run([sys.executable, "-c", SERIAL, str(study_path)], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def _dask(study_path: Path, workers: int) -> dict:
+    from strategist.studies import load_study, run_study
+
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        report = run_study(load_study(study_path), Path(d) / "out", workers=workers, progress=False, plot=False)
+        wall = time.perf_counter() - t0
+        import pyarrow.parquet as pq
+
+        rows = [[r["case_id"], r["status"], r["driving_time_h"]] for r in pq.read_table(report.results).to_pylist()]
+    return {"wall_s": wall, "rows": rows, "failed": report.failed}
+
+
+def _cluster_start_s(workers: int) -> float:
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    t0 = time.perf_counter()
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        client.wait_for_workers(workers)
+        return time.perf_counter() - t0
+
+
+def _agree(a: list, b: list) -> bool:
+    return len(a) == len(b) and all(x[0] == y[0] and x[1] == y[1] and (
+        x[2] is None and y[2] is None or abs(x[2] - y[2]) <= 1e-6 * abs(x[2])) for x, y in zip(a, b))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--step-km", type=float, default=6.0)
+    ap.add_argument("--repeats", type=int, default=1)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as d:
+        study = Path(d) / "study.toml"
+        study.write_text(STUDY.format(step_km=args.step_km))
+        serial, one, two = [], [], []
+        others = {"one_process": [], "one_worker": [], "two_workers": []}
+        for _ in range(args.repeats):
+            for name, runs, fn in (("one_process", serial, lambda: _serial(study)),
+                                   ("one_worker", one, lambda: _dask(study, 1)),
+                                   ("two_workers", two, lambda: _dask(study, 2))):
+                with _OtherLoad() as load:
+                    runs.append(fn())
+                others[name].append(load.cores)
+        start = _cluster_start_s(2)
+    cases = len(serial[0]["rows"])
+    s, w1, w2 = (statistics.median(r["wall_s"] for r in runs) for runs in (serial, one, two))
+    out = {
+        "benchmark": "sweep_bench",
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
+                    "load_average_1min_at_end": os.getloadavg()[0]},
+        "step_km": args.step_km,
+        "cases": cases,
+        "repeats": args.repeats,
+        "one_process_wall_s": s,
+        "one_worker_wall_s": w1,
+        "two_workers_wall_s": w2,
+        "two_over_one": w2 / w1,
+        "goal_two_over_one": 0.75,
+        "overhead_per_case_s": (w1 - s) / cases,
+        "local_cluster_start_s": start,
+        "per_case_s_one_process": s / cases,
+        "other_processes_cores": {k: round(statistics.median(v), 2) for k, v in others.items()},
+        "failed": sum(r["failed"] for r in one + two),
+        "results_agree": all(_agree(serial[0]["rows"], r["rows"]) for r in one + two),
+        "driving_time_h": [r[2] for r in serial[0]["rows"]],
+    }
+    json.dump(out, sys.stdout, indent=1)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

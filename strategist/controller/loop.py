@@ -1,0 +1,194 @@
+"""The MPC loop: measurements in through the estimator, re-plans out of the controller
+when the schedule says so (MODEL.md section 10).
+
+:class:`MPCLoop` is the one place that decides *when* to re-plan (the daily times, a
+control-stop arrival, the SoC straying from the plan) and *which* plan to follow (a plan
+that failed its checks never replaces a good one). It is used as is by the closed-loop
+simulator and by replay, and wrapped by the service (threads, HTTP, the flight log)::
+
+    loop = MPCLoop.for_race(event, vehicle, route, forecast)
+    plan = loop.replan().plan
+    for batch in telemetry:               # e.g. a SimulatedCar following ``plan``
+        if loop.observe(batch).reasons:
+            plan = loop.replan().plan or plan
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import threading
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import pandas as pd
+
+from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
+from strategist.controller.mpc import ReplanResult, Strategist
+from strategist.controller.plan import Plan
+from strategist.estimator.state import RaceEstimator, RaceState
+from strategist.model.route import Route
+from strategist.model.weather import Weather
+
+__all__ = ["MPCLoop", "Observation", "ReplanOutcome", "SCHEDULES"]
+
+SCHEDULES = {
+    "never": ReplanSchedule(daily_times=[], on_control_stop_arrival=False, on_forecast=False),
+    "daily": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=False, on_forecast=False),
+    "stops": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False),
+    # Closing the loop tighter: also whenever the SoC strays 4 % from the plan.
+    "adaptive": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False,
+                               soc_deviation=0.04, min_interval_min=20.0),
+}
+"""Named re-plan schedules (``--replan``); "event" means the event config's own."""
+
+_NOW = object()
+
+
+@dataclass
+class Observation:
+    """What a batch of measurements did."""
+
+    fresh: list = field(default_factory=list)
+    """The records that were new (duplicates of records already taken left out)."""
+    duplicates: int = 0
+    reasons: list[str] = field(default_factory=list)
+    """Why a re-plan is due now ('schedule:07:30', 'control-stop:Katherine',
+    'soc-deviation:-0.052'); empty: none."""
+
+
+@dataclass
+class ReplanOutcome:
+    result: ReplanResult | None
+    """None: nothing was solved (``failure`` says why)."""
+    accepted: bool
+    """The loop follows this plan from now on."""
+    failure: str | None = None
+    """Why the plan is not a clean one (None: optimal, or the constant-speed baseline)."""
+
+    @property
+    def plan(self) -> Plan | None:
+        """The plan to follow now, if this re-plan gave one."""
+        return self.result.plan if self.accepted and self.result is not None else None
+
+
+class MPCLoop:
+    """Estimator -> controller, on a re-plan schedule.
+
+    Parameters
+    ----------
+    strategist : Strategist
+        The controller (the NLP, warm-started across re-plans).
+    schedule : ReplanSchedule
+        When to re-plan by itself (the event config's ``[replan]``).
+    estimator : RaceEstimator, optional
+        Default: a new one on the strategist's problem, with the schedule's daily times.
+
+    Thread safety: :meth:`observe` and :meth:`replan` may run on different threads (the
+    service ingests while its worker solves); the caller serialises calls of each.
+    """
+
+    def __init__(self, strategist: Strategist, schedule: ReplanSchedule, *, estimator: RaceEstimator | None = None):
+        self.strategist = strategist
+        self.schedule = schedule
+        self.estimator = estimator or RaceEstimator(strategist.problem, replan_times=schedule.daily_times)
+        self.plan: Plan | None = None
+        """The plan the car follows (None: none yet)."""
+        self.last_failure: str | None = None
+        self.replans = 0
+        """Re-plans solved (accepted or not)."""
+        self._solving = threading.Event()
+        self._last_deviation: pd.Timestamp | None = None
+
+    @classmethod
+    def for_race(cls, event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
+                 settings: PlannerSettings | None = None, *, schedule: ReplanSchedule | None = None,
+                 check: bool = True) -> "MPCLoop":
+        """A loop on the given inputs, re-planning on ``schedule`` (default: the event's)."""
+        return cls(Strategist(event, vehicle, route, weather, settings, check=check), schedule or event.replan)
+
+    @property
+    def problem(self):
+        return self.strategist.problem
+
+    # ---------------------------------------------------------------- estimator
+    def observe(self, records: Iterable, now: dt.datetime | None = None) -> Observation:
+        """Take a batch of (validated) measurements; say whether a re-plan is due.
+
+        ``now``: the current time (default: the newest record's), for the deviation
+        re-plans' minimum interval.
+        """
+        out = Observation()
+        for rec in records:
+            res = self.estimator.ingest(rec)
+            if res.duplicate:
+                out.duplicates += 1
+                continue
+            out.fresh.append(rec)
+            for kind, detail in res.events:
+                if kind == "schedule" or (kind == "control-stop" and self.schedule.on_control_stop_arrival):
+                    out.reasons.append(f"{kind}:{detail}")
+        if out.fresh:
+            deviation = self.soc_deviation(now)
+            if deviation is not None:
+                self._last_deviation = pd.Timestamp(now or self.estimator.time)
+                out.reasons.append(f"soc-deviation:{deviation:+.3f}")
+        return out
+
+    def soc_deviation(self, now: dt.datetime | None = None) -> float | None:
+        """Measured minus planned SoC at the car's place, if beyond the schedule's
+        threshold while driving and no deviation re-plan came lately (else None)."""
+        sched, plan, est = self.schedule, self.plan, self.estimator  # one plan throughout
+        if sched.soc_deviation is None or plan is None or self._solving.is_set():
+            return None
+        if est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
+            return None
+        now = pd.Timestamp(now or est.time)
+        if self._last_deviation is not None and (now - self._last_deviation).total_seconds() < 60.0 * sched.min_interval_min:
+            return None
+        dev = est.soc - plan.nodes.soc_at_km(est.distance_m / 1000.0)
+        return dev if abs(dev) > sched.soc_deviation else None  # NaN (off the plan) compares False
+
+    # ---------------------------------------------------------------- controller
+    def replan(self, state: RaceState | None = _NOW, *, max_wall_time_s: float | None = None,  # type: ignore[assignment]
+               baseline: bool = False, progress=None) -> ReplanOutcome:
+        """Plan from ``state`` (default: the estimator's state now; None: the race start)
+        and decide whether to follow the new plan.
+
+        Followed: an optimal plan or the constant-speed baseline; a plan that must break
+        the SoC bounds (the car already below its minimum, the sun failed: the least bad
+        one to follow, its status saying so); a plan that failed its forward check only
+        while there is no plan at all.
+        """
+        if state is _NOW:
+            state = self.estimator.race_state()
+        self._solving.set()
+        try:
+            res = self.strategist.replan(state, max_wall_time_s=max_wall_time_s, baseline=baseline, progress=progress)
+        except ValueError as exc:  # e.g. the car has finished
+            self.last_failure = str(exc)
+            return ReplanOutcome(None, False, str(exc))
+        finally:
+            self._solving.clear()
+        self.replans += 1
+        if res is None:
+            self.last_failure = f"no feasible plan: {self.strategist.last_infeasibility}"
+            return ReplanOutcome(None, False, self.last_failure)
+        plan = res.plan
+        clean = plan.status in ("optimal", "baseline")
+        accepted = clean or res.solution.status == "slack" or (plan.status == "check_failed" and self.plan is None)
+        failure = None if clean else f"{plan.status}: {plan.message}"
+        if accepted:
+            self.plan = plan
+        self.last_failure = failure
+        return ReplanOutcome(res, accepted, failure)
+
+    # ---------------------------------------------------------------- advice
+    def advice(self) -> dict:
+        """What the car should do now: the followed plan's advice at the car's place."""
+        plan = self.plan
+        if plan is None:
+            raise LookupError("no plan yet")
+        est = self.estimator
+        km = None if est.distance_m is None else est.distance_m / 1000.0
+        today = None if est.time is None else est.time.tz_convert(self.problem.calendar.timezone).date().isoformat()
+        return plan.advice(km, today)

@@ -1,0 +1,277 @@
+"""The simulated car of the closed loop: it follows a plan through the forward
+simulation's physics under a TRUTH weather and says what its telemetry would.
+
+:class:`SimulatedCar` is the plant of the loop (do-mpc's ``simulator``): give it a plan
+(:meth:`~SimulatedCar.follow`), take its measurements a batch at a time
+(:meth:`~SimulatedCar.drive`); a new plan is followed from where the car is. It drives
+the whole remaining race through :func:`simulate_profile` at each new plan and reads its
+telemetry off that trace, so a measurement costs an interpolation, not a time step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+import pandas as pd
+
+from strategist.controller.pipeline import PlanningProblem
+from strategist.controller.plan import Plan
+from strategist.errors import StrategistError
+from strategist.estimator.state import Measurement
+from strategist.model.solar import array_power_sun_facing, sky_at, stored_charge_energy
+from strategist.model.weather import Weather
+from strategist.nlp.ocp import InitialState
+from strategist.simulator.forward import ForwardResult, simulate_profile
+
+__all__ = ["SimulatedCar", "Sample", "truth_samples", "grid_speeds"]
+
+
+@dataclass
+class Sample:
+    time: pd.Timestamp
+    distance_m: float
+    speed_ms: float
+    soc: float
+    phase: str
+    """'drive', 'stop' (parked at a control stop) or 'night'."""
+    ref: int
+    """Index of the stop visit or camp for 'stop'/'night', of the fine point for 'drive'."""
+    array_power_w: float | None = None
+    """What the array delivers while driving, W (None when parked)."""
+
+
+
+def _night_fractions(truth: Weather, vehicle, lat: float, lon: float, start: pd.Timestamp, end: pd.Timestamp,
+                     times: pd.DatetimeIndex) -> np.ndarray:
+    """Share of the night's charge collected by each of ``times`` (0 at start, 1 at end)."""
+    step = 60.0
+    grid = pd.DatetimeIndex(start + pd.to_timedelta(np.arange(0.0, (end - start).total_seconds() + step, step), unit="s"))
+    p = array_power_sun_facing(sky_at(truth, np.full(len(grid), lat), np.full(len(grid), lon), grid), vehicle)
+    e = np.concatenate([[0.0], np.cumsum(stored_charge_energy(p[:-1, None], step, vehicle, axis=1))])
+    total = e[-1]
+    if total <= 0:
+        return np.zeros(len(times))
+    x = (times - start).total_seconds().to_numpy()
+    return np.interp(x, (grid - start).total_seconds().to_numpy(), e / total)
+
+
+def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, *, period_s: float,
+                  night_period_s: float, start_clock_s: float) -> Iterator[Sample]:
+    """The car's telemetry along a forward simulation, in time order: every
+    ``period_s`` of race clock while driving or at a control stop, every
+    ``night_period_s`` overnight (parked at the camp, charging)."""
+    s, clock, soc, v = fwd.distance_m, fwd.clock_s, fwd.soc, fwd.speed_ms
+    # The SoC without the nights' jumps is continuous in race clock; add them back below.
+    jumps = np.zeros(len(s))
+    for c in fwd.camps:
+        jumps[c.point + (1 if c.in_stop else 0):] += c.soc_morning - c.soc_evening
+    base = soc - jumps
+    # A control stop holds the car at its point for the stop's time.
+    tl_c, tl_s, tl_q, tl_v = list(clock), list(s), list(base), list(v)
+    for st in fwd.stops:
+        tl_c.append(st.departure_clock_s)
+        tl_s.append(st.distance_m)
+        tl_q.append(st.soc_departure - jumps[st.point])
+        tl_v.append(0.0)
+        tl_v[st.point] = 0.0
+    order = np.argsort(np.asarray(tl_c), kind="stable")
+    tc, ts, tq, tv = (np.asarray(a, dtype=float)[order] for a in (tl_c, tl_s, tl_q, tl_v))
+    camp_of_night = {c.day: (k, c) for k, c in enumerate(fwd.camps)}
+    nights = {n.day: n for n in calendar.nights()}
+    finish = float(tc[-1])
+    starts, lengths = calendar.day_starts_s, calendar.day_lengths_s
+    for d in range(calendar.n_days):
+        lo, hi = max(starts[d], start_clock_s), min(starts[d] + lengths[d], finish)
+        if hi > lo:
+            grid = np.arange(lo, hi, period_s)
+            if hi == finish:
+                grid = np.append(grid, finish)
+            walls = calendar.wall_time_in_day(d, grid)
+            dist, speed = np.interp(grid, tc, ts), np.interp(grid, tc, tv)
+            q = np.interp(grid, tc, tq)
+            for c in fwd.camps:  # the nights' charge behind each sample
+                q = q + (grid >= nights[c.day].clock_s) * (c.soc_morning - c.soc_evening)
+            phase = np.full(len(grid), -1)
+            for j, st in enumerate(fwd.stops):
+                phase[(grid >= st.arrival_clock_s) & (grid < st.departure_clock_s)] = j
+            speed[phase >= 0] = 0.0
+            point = np.searchsorted(s, dist)
+            solar = fwd.solar_power_w[np.clip(point - 1, 0, len(fwd.solar_power_w) - 1)] if len(fwd.solar_power_w) else \
+                np.zeros(len(grid))
+            for k in range(len(grid)):
+                if phase[k] >= 0:
+                    yield Sample(walls[k], float(dist[k]), 0.0, float(q[k]), "stop", int(phase[k]))
+                else:
+                    yield Sample(walls[k], float(dist[k]), float(speed[k]), float(q[k]), "drive", int(point[k]),
+                                 max(float(solar[k]), 0.0))
+        # The night after day d, if the car camps before the finish.
+        night = nights.get(d)
+        if night is None or d not in camp_of_night or night.clock_s >= finish:
+            continue
+        k, camp = camp_of_night[d]
+        times = pd.DatetimeIndex(night.start + pd.to_timedelta(np.arange(0.0, (night.end - night.start).total_seconds(),
+                                                                         night_period_s), unit="s"))[1:]
+        frac = _night_fractions(truth, vehicle, camp.lat, camp.lon, night.start, night.end, times)
+        for t, f in zip(times, frac):
+            yield Sample(t, camp.distance_m, 0.0, camp.soc_evening + f * (camp.soc_morning - camp.soc_evening), "night", k)
+
+
+def _state_after(sample: Sample, fwd: ForwardResult, grid, calendar) -> InitialState:
+    """Where the truth car continues after a re-plan made at ``sample``."""
+    node_of = lambda m: int(np.clip(np.searchsorted(grid.node_m, m, side="right") - 1, 0, grid.n_segments - 1))  # noqa: E731
+    if sample.phase == "stop":
+        st = fwd.stops[sample.ref]
+        k = int(np.argmin(np.abs(grid.node_m - st.distance_m)))
+        return InitialState(clock_s=st.arrival_clock_s, soc=st.soc_arrival, node=k, from_rest=True)
+    if sample.phase == "night":
+        c = fwd.camps[sample.ref]
+        if c.in_stop:
+            st = next(v for v in fwd.stops if v.point == c.point)
+            k = int(np.argmin(np.abs(grid.node_m - st.distance_m)))
+            return InitialState(clock_s=st.departure_clock_s, soc=c.soc_morning, node=k, from_rest=True, stop_done=True)
+        k = node_of(c.distance_m)
+        dist = None if c.distance_m - grid.node_m[k] < 1.0 else c.distance_m
+        night_clock = calendar.nights()[c.day].clock_s
+        return InitialState(clock_s=night_clock, soc=c.soc_morning, node=k, distance_m=dist, from_rest=True)
+    i = min(sample.ref, len(fwd.distance_m) - 1)
+    k = node_of(fwd.distance_m[i])
+    dist = None if fwd.distance_m[i] - grid.node_m[k] < 1.0 else float(fwd.distance_m[i])
+    return InitialState(clock_s=float(fwd.clock_s[i]), soc=float(fwd.soc[i]), node=k, distance_m=dist,
+                        speed_ms=max(float(fwd.speed_ms[i]), 1.0), from_rest=False)
+
+
+def grid_speeds(plan: Plan, grid, noise: float, rng) -> np.ndarray:
+    """The plan's speeds at the car's grid nodes, m/s, interpolated by distance: a running
+    service plans on its own grid (its step, its route's snaps), not the car's. Nodes
+    behind the node at or before the plan's start are unused."""
+    v = np.full(len(grid.node_m), 15.0)
+    km, sp = plan.nodes.distance_km, plan.nodes.speed_kmh / 3.6
+    node_km = grid.node_m / 1000.0
+    k0 = max(int(np.searchsorted(node_km, km[0], side="right")) - 1, 0)
+    v[k0:] = np.interp(node_km[k0:], km, sp)
+    if noise > 0:
+        v[k0:] *= 1.0 + noise * rng.standard_normal(len(v) - k0)
+    return np.clip(v, 1.0, grid.node_limit_ms)
+
+
+
+
+class SimulatedCar:
+    """The car under the TRUTH weather, following one plan after another.
+
+    Parameters
+    ----------
+    problem : PlanningProblem
+        The race (route, grid, calendar, car); its weather is not used: ``truth`` is.
+    truth : Weather
+        The weather that really happens.
+    telemetry_period_s, night_period_s : float
+        A measurement every this many seconds while driving or at a control stop, and
+        overnight (parked at the camp, charging).
+    driver_noise : float
+        Relative speed noise of the driver (0.03: 3 % rms about the plan), seeded.
+    """
+
+    def __init__(self, problem: PlanningProblem, truth: Weather, *, telemetry_period_s: float = 1.0,
+                 night_period_s: float = 300.0, driver_noise: float = 0.0, seed: int = 0):
+        self.problem, self.truth = problem, truth
+        self.telemetry_period_s, self.night_period_s = telemetry_period_s, night_period_s
+        self.driver_noise = driver_noise
+        self.rng = np.random.default_rng(seed)
+        self.state = InitialState(clock_s=0.0, soc=problem.start_soc, node=0, from_rest=True)
+        """Where the car drives the current plan from."""
+        self.plans_followed = 0
+        self.done = False
+        self.finished = False
+        self.reason = ""
+        self.ran_flat_km: float | None = None
+        """Where the pack ran empty and the car stopped (None if it never did)."""
+        self.battery_limited_m = 0.0
+        """Distance driven slower than planned because the pack could not deliver the power."""
+        self.times: list[pd.Timestamp] = []
+        self.km: list[float] = []
+        self.soc: list[float] = []
+        self.trace: ForwardResult | None = None
+        """The drive of the current plan to the finish (or where the pack runs flat)."""
+        self._samples: Iterator[Sample] | None = None
+        self._last: Sample | None = None
+
+    def follow(self, plan: Plan) -> None:
+        """Drive ``plan`` from where the car is now."""
+        if not plan.has_speeds:
+            raise ValueError(f"the plan has no usable speeds ({plan.status}: {plan.message})")
+        p = self.problem
+        if self.trace is not None and self._last is not None:
+            self._count_limited(upto_m=self._last.distance_m)
+            self.state = _state_after(self._last, self.trace, p.grid, p.calendar)
+        s = self.state
+        speeds = grid_speeds(plan, p.grid, self.driver_noise, self.rng)
+        self.trace = simulate_profile(p.route, p.grid, p.calendar, self.truth, p.vehicle, speeds, start_node=s.node,
+                                      start_clock_s=s.clock_s, start_soc=s.soc, from_rest=s.from_rest,
+                                      start_distance_m=s.distance_m, stop_done=s.stop_done)
+        self._samples = truth_samples(self.trace, p.route, p.calendar, self.truth, p.vehicle,
+                                      period_s=self.telemetry_period_s, night_period_s=self.night_period_s,
+                                      start_clock_s=s.clock_s)
+        self._last = None
+        self.plans_followed += 1
+
+    def drive(self, seconds: float) -> list[Measurement]:
+        """The car's measurements over the next ``seconds`` of its clock (fewer at the
+        finish or where the pack runs flat: then :attr:`done` is set)."""
+        if self._samples is None:
+            raise RuntimeError("give the car a plan to follow first")
+        out: list[Measurement] = []
+        end = None
+        route = self.problem.route
+        for smp in self._samples:
+            if not (np.isfinite(smp.soc) and np.isfinite(smp.distance_m) and np.isfinite(smp.speed_ms)):
+                # Never reported: the simulated car's state is broken, not the car's battery.
+                raise StrategistError(f"the simulated car's state is not finite at km {smp.distance_m / 1000:.0f} "
+                                      f"({smp.time.isoformat()}: SoC {smp.soc}, speed {smp.speed_ms} m/s)")
+            if smp.soc < 0.0:
+                # The pack is empty: the car stops where it ran flat (SoC 0), and is out.
+                flat_m = self.trace.ran_flat_m if self.trace.ran_flat_m is not None else smp.distance_m
+                self.ran_flat_km = min(flat_m, smp.distance_m) / 1000.0
+                self._log(smp.time, self.ran_flat_km, 0.0)
+                self._end(f"ran flat: battery empty at km {self.ran_flat_km:.0f} ({smp.time.isoformat()})",
+                          upto_m=self.ran_flat_km * 1000.0)
+                return out
+            self._log(smp.time, smp.distance_m / 1000.0, smp.soc)
+            self._last = smp
+            lat, lon = route.position_at(smp.distance_m)
+            out.append(Measurement(time=smp.time.round("us").to_pydatetime(), lat=float(lat), lon=float(lon),
+                                   speed_kmh=float(np.clip(smp.speed_ms * 3.6, 0.0, 250.0)),
+                                   soc=float(np.clip(smp.soc, 0.0, 1.0)),
+                                   array_power_w=None if smp.array_power_w is None
+                                   else float(np.clip(smp.array_power_w, 0.0, 10000.0))))
+            end = end or smp.time + pd.Timedelta(seconds=seconds)
+            if smp.time >= end:
+                return out
+        # The trace is driven to its end: the finish, the last day's close, or empty.
+        tr = self.trace
+        if tr.ran_flat_m is not None:  # empty between two samples
+            self.ran_flat_km = tr.ran_flat_m / 1000.0
+            self._end(f"ran flat: battery empty at km {self.ran_flat_km:.0f}", upto_m=tr.ran_flat_m)
+        else:
+            self.finished = tr.finished
+            self._end("finished" if tr.finished else "out of driving days before the finish", upto_m=np.inf)
+        return out
+
+    def _log(self, time: pd.Timestamp, km: float, soc: float) -> None:
+        self.times.append(time)
+        self.km.append(km)
+        self.soc.append(soc)
+
+    def _end(self, reason: str, upto_m: float) -> None:
+        self.done, self.reason = True, reason
+        self._count_limited(upto_m)
+
+    def _count_limited(self, upto_m: float) -> None:
+        """Add the distance of the current trace, up to ``upto_m``, that the pack held
+        the car back on."""
+        tr = self.trace
+        if tr is not None and tr.battery_limited is not None and tr.battery_limited.any():
+            steps = tr.battery_limited & (tr.distance_m[:-1] < upto_m)
+            self.battery_limited_m += float(np.sum(np.diff(tr.distance_m)[steps]))

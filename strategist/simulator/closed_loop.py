@@ -1,0 +1,195 @@
+"""The closed loop: a simulated car under a TRUTH weather, its measurements into an MPC
+loop, the loop's new plans back to the car (do-mpc's ``make_step`` loop)::
+
+    loop = MPCLoop.for_race(event, vehicle, route, forecast, schedule=SCHEDULES["daily"])
+    car = SimulatedCar(loop.problem, truth)
+    result = run_closed_loop(InProcessController(loop), car)
+
+:func:`run_closed_loop` drives any controller with the small interface of
+:class:`InProcessController` (``current``, ``post``, ``replans``, ``close``): the
+library's own loop, the service's runtime (which records the flight log) or a service
+over HTTP.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+import pandas as pd
+
+from strategist.controller.loop import MPCLoop
+from strategist.controller.plan import Plan
+from strategist.errors import InfeasibleError, SolverError
+from strategist.simulator.car import SimulatedCar
+
+__all__ = ["run_closed_loop", "clairvoyant_driving_time_h", "InProcessController", "Controller", "SimulationResult"]
+
+
+@dataclass
+class SimulationResult:
+    finished: bool
+    reason: str
+    driving_time_h: float | None
+    finish_time: str | None
+    min_soc: float
+    min_soc_km: float
+    replans: int
+    plans_followed: int
+    days: list[dict] = field(default_factory=list)
+    log: str | None = None
+    wall_s: float = 0.0
+    battery_limited_km: float = 0.0
+    """Distance the car drove slower than its plan because the pack could not deliver
+    the power (the motor controller's limit, see ``simulate_profile``)."""
+    ran_flat_km: float | None = None
+    """Where the pack ran empty and the car stopped (None if it never did)."""
+    clairvoyant_driving_time_h: float | None = None
+    """The driving time of the plan made knowing the truth from the start (None: not made,
+    or no such plan)."""
+    regret_pct: float | None = None
+    """How much longer the closed loop drove than the clairvoyant plan, % of it."""
+
+    def add_clairvoyant(self, driving_time_h: float | None) -> None:
+        """Compare with the clairvoyant plan's driving time."""
+        self.clairvoyant_driving_time_h = driving_time_h
+        if driving_time_h and self.finished and self.driving_time_h is not None:
+            self.regret_pct = 100.0 * (self.driving_time_h - driving_time_h) / driving_time_h
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+class Controller(Protocol):
+    """What the closed loop needs of an MPC loop."""
+
+    def current(self) -> tuple[str, Plan] | None:
+        """The plan to follow now, with an id that changes with the plan (None: none)."""
+
+    def post(self, measurements: list) -> tuple[str, Plan] | None:
+        """Take a batch of measurements; the plan to follow from now on if they set off
+        a re-plan that gave one (None: keep the current)."""
+
+    def replans(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
+class InProcessController:
+    """The library's :class:`MPCLoop` as the closed loop's controller: a re-plan that a
+    batch sets off is solved at once, in the loop's thread."""
+
+    def __init__(self, loop: MPCLoop, *, max_wall_time_s: float | None = None):
+        self.loop = loop
+        self.max_wall_time_s = max_wall_time_s
+        self._id = 0
+
+    def start(self) -> tuple[str, Plan] | None:
+        """The first plan, from the race start."""
+        self._made(self.loop.replan(None, max_wall_time_s=self.max_wall_time_s))
+        return self.current()
+
+    def _made(self, outcome) -> None:
+        if outcome.accepted:
+            self._id += 1
+
+    def current(self) -> tuple[str, Plan] | None:
+        plan = self.loop.plan
+        return None if plan is None else (str(self._id), plan)
+
+    def post(self, measurements: list) -> tuple[str, Plan] | None:
+        if not self.loop.observe(measurements).reasons:
+            return None
+        outcome = self.loop.replan(max_wall_time_s=self.max_wall_time_s)
+        self._made(outcome)
+        return self.current() if outcome.accepted else None
+
+    def replans(self) -> int:
+        return self.loop.replans
+
+    @property
+    def last_failure(self) -> str | None:
+        return self.loop.last_failure
+
+    def close(self) -> None:
+        pass
+
+
+def run_closed_loop(controller: Controller, car: SimulatedCar, *, batch_s: float = 60.0, follow_replans: bool = True,
+                    progress: Callable[[pd.Timestamp], None] | None = None) -> SimulationResult:
+    """Race to the end: the car follows the controller's current plan, reports every
+    ``batch_s`` of its clock, and takes each new plan from where it is then
+    (``follow_replans=False``: keeps the first one, the open loop).
+
+    Raises InfeasibleError / SolverError when the controller has no plan to start from.
+    """
+    t_wall = time.perf_counter()
+    try:
+        current = controller.current()
+        if current is None:
+            why = getattr(controller, "last_failure", None) or "no answer from the MPC loop"
+            raise (InfeasibleError if "feasib" in why.lower() else SolverError)(
+                f"the MPC loop made no plan to start from: {why}")
+        plan_id, plan = current
+        if not plan.has_speeds:
+            raise SolverError(f"the MPC loop's first plan has no usable speeds ({plan.status}: {plan.message})")
+        car.follow(plan)
+        while not car.done:
+            batch = car.drive(batch_s)
+            if not batch:
+                continue
+            new = controller.post(batch)
+            if car.done or not follow_replans:
+                continue
+            if new is not None and new[0] != plan_id and new[1].has_speeds:
+                plan_id, plan = new
+                car.follow(plan)
+            if progress:
+                progress(pd.Timestamp(batch[-1].time))
+        replans = controller.replans()
+    finally:
+        controller.close()
+    return _result(car, replans, time.perf_counter() - t_wall)
+
+
+def clairvoyant_driving_time_h(problem, truth) -> float | None:
+    """The driving time of the plan made at the start knowing ``truth`` (the nominal
+    plan: nothing is uncertain), None if it finds none."""
+    from strategist.controller.mpc import Strategist
+
+    p = problem
+    settings = p.settings.model_copy(update={"risk_confidence": 0.0})
+    res = Strategist(p.event, p.vehicle, p.route, truth, settings, check=False).replan(None)
+    if res is None or res.plan.status not in ("optimal", "baseline"):
+        return None
+    return res.plan.driving_time_h
+
+
+def _result(car: SimulatedCar, replans: int, wall_s: float) -> SimulationResult:
+    p = car.problem
+    cal = p.calendar
+    soc = np.asarray(car.soc) if car.soc else np.array([car.state.soc])
+    i_min = int(np.argmin(soc))
+    finish_clock = car.trace.finish_clock_s if car.finished else None
+    return SimulationResult(
+        finished=car.finished, reason=car.reason,
+        driving_time_h=(finish_clock - sum(p.grid.stop_duration_s)) / 3600.0 if car.finished else None,
+        finish_time=cal.wall_time(finish_clock, arrival=True)[0].round("s").isoformat() if car.finished else None,
+        min_soc=float(soc[i_min]), min_soc_km=float(car.km[i_min]) if car.km else 0.0, replans=replans,
+        plans_followed=car.plans_followed, days=_day_summary(car.times, car.km, car.soc, cal), wall_s=wall_s,
+        battery_limited_km=car.battery_limited_m / 1000.0, ran_flat_km=car.ran_flat_km)
+
+
+def _day_summary(times, km, soc, cal) -> list[dict]:
+    if not times:
+        return []
+    df = pd.DataFrame({"time": pd.DatetimeIndex(times).tz_convert(cal.timezone), "km": km, "soc": soc})
+    df = df[[cal.opens[0] <= t for t in df["time"]]]
+    out = []
+    for date, g in df.groupby(df["time"].dt.date):
+        out.append({"date": date.isoformat(), "km_start": float(g["km"].iloc[0]), "km_end": float(g["km"].iloc[-1]),
+                    "soc_start": float(g["soc"].iloc[0]), "soc_end": float(g["soc"].iloc[-1]),
+                    "soc_min": float(g["soc"].min())})
+    return out
