@@ -348,6 +348,10 @@ class PlannerSettings(StrictModel):
     quantiles: clear sky, Open-Meteo, a Solcast file without ghi10)."""
     sun_error_rel_per_day: Annotated[float, Field(ge=0, le=0.5)] = 0.02
     """... and its growth per day of lead time."""
+    sun_error_correlation_h: Annotated[float, Field(gt=0)] = 3.0
+    """Correlation time of the sun's error, h: errors of two hours are correlated
+    exp(-|dt| / this) (a cloud deck that the forecast misplaces lasts hours, not days);
+    a very large value: every hour at its P10 together."""
     wind_error_ms: Annotated[float, Field(ge=0, le=10)] = 1.5
     """1-sigma error of the wind along the road where the weather has no wind (clear sky,
     a forecast without it), m/s: the drag the plan does not know."""

@@ -93,3 +93,29 @@ def test_the_runtime_reads_the_current_plan_once(defaults, tmp_path, monkeypatch
     finally:
         monkeypatch.undo()
         rt.close()
+
+
+def test_a_night_just_past_a_served_control_stop_is_not_counted_twice(defaults):
+    """A car camped 800 m past a control stop it has served (found in a closed loop: the
+    camp 0.8 km past Port Augusta's node) plans from inside the stop's segment: the stop
+    is behind it. Its time and charge (the night's too, had the night fallen in it) must
+    not come into the plan again: the plan starts with the state's SoC (0.22 more and
+    'infeasible, above the maximum' before), and the stop is not in the plan."""
+    import pandas as pd
+
+    from strategist.config import PlannerSettings
+    from strategist.controller.mpc import Strategist
+    from strategist.estimator.state import RaceState
+
+    st = Strategist(*defaults, settings=PlannerSettings(step_km=6.0), check=False)
+    g, cal = st.problem.grid, st.problem.calendar
+    j = len(g.stop_nodes) - 1
+    camp_m = g.node_m[g.stop_nodes[j]] + 800.0
+    night = cal.nights()[4]
+    state = RaceState(time=night.end - pd.Timedelta(minutes=25), distance_m=camp_m, soc=0.5, parked=True,
+                      stops_served=j + 1)
+    initial = st.initial_state(state)
+    assert initial.node == g.stop_nodes[j] and initial.distance_m == camp_m and initial.stop_done
+    plan = st.replan(state).plan
+    assert plan.start.soc == pytest.approx(initial.soc, abs=1e-9)
+    assert g.stop_names[j] not in [s.name for s in plan.control_stops]

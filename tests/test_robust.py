@@ -54,7 +54,9 @@ def test_the_risk_model_is_the_p10_forward_simulation(defaults, plans):
 
     model = assess(p, res.solution.rollout, res.initial, p.calendar.start)
     # The sun's part alone (the forward simulation has the forecast's wind, no error in it).
-    wind_free = PlannerSettings(step_km=STEP_KM, wind_error_ms=0.0, wind_error_forecast_ms=0.0)
+    # Every hour at its P10 together, as the forecast's P10 weather is.
+    wind_free = PlannerSettings(step_km=STEP_KM, wind_error_ms=0.0, wind_error_forecast_ms=0.0,
+                                sun_error_correlation_h=1e9)
     sun_only = assess(replace(p, settings=wind_free), res.solution.rollout, res.initial, p.calendar.start)
     predicted = plan.nodes.soc - Z10 * sun_only.sigma_soc
     sim = fwd.node_soc
@@ -64,8 +66,11 @@ def test_the_risk_model_is_the_p10_forward_simulation(defaults, plans):
     day1 = slice(1, min(n, 80))
     assert np.max(drop[day1]) > 0.1  # the P10 sun matters
     assert np.abs(predicted[day1] - sim[day1]) == pytest.approx(0.0, abs=0.25 * np.max(drop[day1]))
-    # The figures reported are the model's.
+    # The figures reported are the model's; hours apart partly cancel: a smaller sigma.
     assert plan.risk.p10_min_soc == pytest.approx(float(np.min(plan.nodes.soc - Z10 * model.sigma_soc)))
+    full = assess(replace(p, settings=PlannerSettings(step_km=STEP_KM, sun_error_correlation_h=1e9)),
+                  res.solution.rollout, res.initial, p.calendar.start)
+    assert np.all(model.sigma_soc <= full.sigma_soc + 1e-12) and model.sigma_soc[-1] < 0.8 * full.sigma_soc[-1]
     assert 0.0 <= plan.risk.probability_below_floor <= 1.0
 
 

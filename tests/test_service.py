@@ -213,6 +213,13 @@ def test_scripted_race_morning(server, route):
         assert advice["plan_id"] == plan["plan_id"]
         assert 10.0 < advice["target_speed_kmh"] <= advice["speed_limit_kmh"] + 1e-6
         assert advice["next_stop"]["name"] == "Katherine" and advice["camp_today"] is not None
+        # Every plan states its risk, and the advice carries it with the plan's status: the
+        # service's plans hold the floor with its confidence (0.9 by default).
+        risk = plan["plan"]["risk"]
+        assert advice["status"] == "optimal" and advice["risk"] == risk
+        assert risk["confidence"] == pytest.approx(0.9) and risk["method"] == "error model"
+        assert plan["plan"]["totals"]["min_soc"] >= plan["plan"]["totals"]["soc_min_bound"] - 1e-3
+        assert 0.0 <= risk["probability_below_floor"] <= 1.0
         # Queued re-plans answer at once.
         r = c.post("/v1/replan")
         assert r.status_code == 202 and r.json()["status"] == "queued"

@@ -140,7 +140,10 @@ class Strategist:
         elif g.node_m[k0 + 1] - s < SNAP_M:
             k0, distance = k0 + 1, None
         served = {k for k in g.stop_nodes[: state.stops_served]}
-        stop_done = k0 in served and distance is None
+        # Inside segment k0 the car is past node k0: a control stop there is behind it
+        # (else the plan would stop there again, its time and its charge, a night's if the
+        # night fell in it, counted twice).
+        stop_done = k0 in served or distance is not None
         day = cal.day_index(clock)
         in_window = cal.opens[day] <= t < cal.closes[day]
         if not in_window:

@@ -165,7 +165,8 @@ class RiskSummary:
     """... less the floor, at the tightest point (negative: below the floor)."""
     p10_margin_km: float
     probability_below_floor: float
-    """Of going below the floor somewhere, from the forecast's spread (an upper estimate)."""
+    """Of going below the floor somewhere if the plan is followed with no re-plan, from
+    the forecast's spread."""
     confidence: float = 0.0
     """The confidence the plan's floor was raised for (0: the nominal plan)."""
     max_backoff_soc: float = 0.0

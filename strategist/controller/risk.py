@@ -6,11 +6,12 @@ one (Solcast's ``ghi10``), else an error model whose relative error grows with t
 time (a forecast without quantiles, clear sky included, is only a median). Each of the
 plan's segments brings energy in (the array while driving, a control stop's charge, the
 night's); under the P10 sun it brings ``1 - P10/P50`` of it less, which is Z10 = 1.28
-sigma of a Gaussian error. Summed along the plan (errors of one sky taken as fully
-correlated: an upper estimate, every hour at its P10 together), less what a full pack
-would have spilled anyway, that is the SoC error the sun can make by node k. The wind
-the forecast gets wrong (``wind_error_ms``) changes the drag by ``2 F / v_air`` per m/s:
-summed the same way, and independent of the sun's, the two give sigma_k:
+sigma of a Gaussian error. Summed along the plan, less what a full pack would have
+spilled anyway, with the errors of two segments correlated ``exp(-|dt| / tau)`` in wall
+time (``sun_error_correlation_h``), that is the SoC error the sun can make by node k. The
+wind the forecast gets wrong (``wind_error_ms``) changes the drag by ``2 F / v_air`` per
+m/s: summed fully correlated (a wind the forecast lacks blows for days), and independent
+of the sun's, the two give sigma_k:
 
 - the margin: the lowest of ``soc_k - Z10 * sigma_k`` (the plan's SoC under the P10 sun)
   less the floor;
@@ -103,10 +104,12 @@ class PlanRisk:
     """The grid node the arrays start at (the plan's start)."""
     clock_s: np.ndarray | None = None
     """Race clock at each node of the plan, s."""
-    recent_sun_soc: np.ndarray | None = None
+    recent_sun_cov: np.ndarray | None = None
+    """The sun's SoC error covariance summed over the plan's first i and j segments
+    (shape (M+1, M+1)), with the error of a forecast at most ``risk_horizon_h`` old."""
     recent_wind_soc: np.ndarray | None = None
-    """The sun's and the wind's 1-sigma SoC error summed from the start, each with the
-    error of a forecast at most ``risk_horizon_h`` old: what the back-offs are cut from."""
+    """The wind's 1-sigma SoC error summed from the start (fully correlated). With the
+    sun's, what the back-offs are cut from."""
 
 
 def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
@@ -131,16 +134,22 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     drag = 2.0 * np.maximum(r.drag_n, 0.0) / v_air * wind_sigma * np.diff(g.node_m) / problem.vehicle.motor.efficiency
     drag = np.concatenate([[0.0], np.cumsum(drag[seg] / bat.energy_j)])
 
-    def shortfall(ratio):
-        """The 1-sigma SoC error per node, from the start: the sun's (a full pack spills
-        it first) and the drag's, each fully correlated along the plan, independent of
-        each other."""
-        short = (1.0 - ratio) * np.maximum(e_in[seg], 0.0) / bat.energy_j / Z10
-        sun = np.concatenate([[0.0], np.cumsum(np.maximum(short - r.spill[seg] / Z10, 0.0))])
-        return sun, drag
+    # The sun's errors of hours apart partly cancel: correlation exp(-|dt| / tau) in wall time.
+    wall_s = (times - times[0]).total_seconds().to_numpy() if len(times) else np.zeros(0)
+    tau = s.sun_error_correlation_h * 3600.0
+
+    def sun_cov(ratio):
+        """The sun's SoC error covariance summed over the first i and j segments (a full
+        pack spills the shortfall first), shape (M+1, M+1)."""
+        x = np.maximum((1.0 - ratio) * np.maximum(e_in[seg], 0.0) / bat.energy_j / Z10 - r.spill[seg] / Z10, 0.0)
+        c = np.outer(x, x) * np.exp(-np.abs(wall_s[:, None] - wall_s[None, :]) / tau)
+        out = np.zeros((len(x) + 1, len(x) + 1))
+        out[1:, 1:] = c.cumsum(axis=0).cumsum(axis=1)
+        return out
 
     ratio, method = sun_ratio_p10(problem.weather, lat, lon, times, issued, s)
-    cum = np.hypot(*shortfall(ratio))  # per node k0 .. N
+    cov = sun_cov(ratio)
+    cum = np.hypot(np.sqrt(np.maximum(np.diag(cov), 0.0)), drag)  # per node k0 .. N; the two independent
     soc = np.asarray(r.soc[k0:], dtype=float)
     low = soc - Z10 * cum
     i = int(np.argmin(low))
@@ -149,12 +158,11 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     # The error of a forecast at most risk_horizon_h old: the one the re-plan then will
     # have (the forecast's own quantiles are what they are).
     if method == "error model":
-        ratio = sun_ratio_p10(problem.weather, lat, lon, times, issued, s, max_lead_h=s.risk_horizon_h)[0]
-    recent_sun, recent_wind = shortfall(ratio)
+        cov = sun_cov(sun_ratio_p10(problem.weather, lat, lon, times, issued, s, max_lead_h=s.risk_horizon_h)[0])
     return PlanRisk(method=method, p10_min_soc=float(low[i]), p10_margin_soc=float(low[i] - bat.soc_min),
                     p10_margin_km=float(g.node_m[k0 + i] / 1000.0), probability_below_floor=float(np.max(_phi(-z))),
-                    sigma_soc=cum, node0=k0, clock_s=np.asarray(r.clock_s[k0:], dtype=float),
-                    recent_sun_soc=recent_sun, recent_wind_soc=recent_wind)
+                    sigma_soc=cum, node0=k0, clock_s=np.asarray(r.clock_s[k0:], dtype=float), recent_sun_cov=cov,
+                    recent_wind_soc=drag)
 
 
 def held_with(scale: float, confidence: float) -> float:
@@ -174,8 +182,10 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
         raise ValueError(f"node {k0} is not on the plan the risk was found for (from node {risk.node0})")
     clock = risk.clock_s[i0:]
     first = i0 + np.searchsorted(clock, clock - settings.risk_horizon_h * 3600.0, side="left")
-    sun, wind = risk.recent_sun_soc, risk.recent_wind_soc
-    sigma = np.hypot(sun[i0:] - sun[first], wind[i0:] - wind[first])
+    cov, wind = risk.recent_sun_cov, risk.recent_wind_soc
+    k = np.arange(i0, len(clock) + i0)
+    sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
+    sigma = np.hypot(np.sqrt(np.maximum(sun_var, 0.0)), wind[i0:] - wind[first])
     out = np.zeros(n_nodes)
     out[k0:k0 + len(sigma)] = np.minimum(normal_quantile(settings.risk_confidence) * sigma, settings.risk_max_backoff_soc)
     return out
