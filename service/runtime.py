@@ -146,7 +146,6 @@ class ServiceRuntime:
                                      PlannerSettings(step_km=settings.step_km, **settings.planner_overrides()),
                                      check=settings.check_plans)
         self.loop = MPCLoop(self.strategist, inputs.event.replan)
-        self.estimator = self.loop.estimator
         self._lock = threading.Lock()
         self._served: tuple[PlanRecord, Plan] | None = None
         self.forecast_id: str | None = None
@@ -166,6 +165,11 @@ class ServiceRuntime:
         self._running: _Job | None = None
         self._stop = False
         self._thread = threading.Thread(target=self._work, name="replan-worker", daemon=True)
+
+    @property
+    def estimator(self):
+        """The loop's estimator (the race state the service reports and plans from)."""
+        return self.loop.estimator
 
     @property
     def plan(self) -> PlanRecord | None:

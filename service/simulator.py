@@ -27,10 +27,7 @@ from telemetry import TelemetryRecord
 from .runtime import RaceInputs, ServiceRuntime
 from .settings import ServiceSettings
 
-__all__ = ["simulate_race", "SimulationResult", "REPLAN_MODES"]
-
-REPLAN_MODES = SCHEDULES
-"""``--replan`` names (besides "event": the event config's own schedule)."""
+__all__ = ["simulate_race", "SimulationResult"]
 
 
 def _record(m: Measurement) -> TelemetryRecord:
@@ -152,8 +149,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     apply to the in-process loops. ``clairvoyant``: compare with the plan made knowing
     the truth (``regret_pct``).
     """
-    if replan != "event" and replan not in REPLAN_MODES:
-        raise ValueError(f"replan must be 'event' or one of {sorted(REPLAN_MODES)}")
+    if replan != "event" and replan not in SCHEDULES:
+        raise ValueError(f"replan must be 'event' or one of {sorted(SCHEDULES)}")
     if url is not None and replan not in ("event", "never"):
         # A running service re-plans on its own event config's schedule: the car can follow
         # its plans or keep the first one, nothing in between.
@@ -163,7 +160,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     if risk_confidence is None:  # the service's default: a closed loop guards its floor
         risk_confidence = ServiceSettings.model_fields["risk_confidence"].default
     # "event": the event config's own [replan] schedule, as the service would run it.
-    event = inputs.event if replan == "event" else inputs.event.model_copy(update={"replan": REPLAN_MODES[replan]})
+    event = inputs.event if replan == "event" else inputs.event.model_copy(update={"replan": SCHEDULES[replan]})
     inputs = RaceInputs(event, inputs.vehicle, inputs.route, inputs.forecast_body)
     log_path = Path(log_path) if log_path else None
     if url is not None:

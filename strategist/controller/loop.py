@@ -181,14 +181,3 @@ class MPCLoop:
             self.plan = plan
         self.last_failure = failure
         return ReplanOutcome(res, accepted, failure)
-
-    # ---------------------------------------------------------------- advice
-    def advice(self) -> dict:
-        """What the car should do now: the followed plan's advice at the car's place."""
-        plan = self.plan
-        if plan is None:
-            raise LookupError("no plan yet")
-        est = self.estimator
-        km = None if est.distance_m is None else est.distance_m / 1000.0
-        today = None if est.time is None else est.time.tz_convert(self.problem.calendar.timezone).date().isoformat()
-        return plan.advice(km, today)

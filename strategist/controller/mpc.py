@@ -20,7 +20,7 @@ import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
-                                            time_infeasibility)
+                                            remaining_driving_s, time_infeasibility)
 from strategist.controller.plan import Plan, RiskSummary
 from strategist.controller.risk import assess, backoff, held_with
 from strategist.estimator.nowcast import nowcast_weather
@@ -179,6 +179,7 @@ class Strategist:
             self.last_infeasibility = time_infeasibility(p, initial)
             if self.last_infeasibility is not None:
                 return None
+            issued = pd.Timestamp(state.time) if state is not None else p.calendar.start  # the plan's time
             # The sun the car measured lately overrides the forecast for the next hours:
             # that needs tables and an NLP of its own (the forecast's are kept).
             weather, factor = (p.weather, None) if state is None else nowcast_weather(
@@ -213,7 +214,7 @@ class Strategist:
                     if base is not None and base.result is not None:
                         guess = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
                 say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
-                b = self._cold_backoff(ocp, guess, initial, state)
+                b = self._cold_backoff(p, ocp, guess, initial, issued)
                 sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s, floor_backoff=b)
                 if b is not None and sol.status != "optimal":  # the raised floor cannot be held: the nominal
                     sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
@@ -221,7 +222,6 @@ class Strategist:
             fwd = risk = None
             if self.check and sol.status in ("optimal", "slack"):
                 say("check: forward simulation of the plan; its risk under the P10 sun")
-                issued = pd.Timestamp(state.time) if state is not None else p.calendar.start
                 sol, fwd, risk, self._risk = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say)
             if sol.status in ("optimal", "slack"):
                 self._last = sol
@@ -260,7 +260,7 @@ class Strategist:
                            nominal_driving_time_h=None)
         elif s.risk_confidence > 0 and sol.status == "optimal":
             b = backoff(found, p.grid.n_segments + 1, s)
-            nominal_h = self._driving_h(ocp, sol, initial)
+            nominal_h = remaining_driving_s(ocp, sol.rollout, initial) / 3600.0
             for scale in (1.0, 0.5):
                 say(f"risk: the floor raised by up to {scale * b.max():.3f} for {s.risk_confidence:.0%} confidence")
                 tight = ocp.tighten(initial, sol, scale * b, max_wall_time_s=max_wall_time_s)
@@ -275,15 +275,15 @@ class Strategist:
                            **summary)
         return sol, fwd, risk, found
 
-    def _cold_backoff(self, ocp: RaceOCP, guess, initial: InitialState, state) -> np.ndarray | None:
-        """The back-off for a cold solve, cut from the errors of its guess (the speeds it
-        starts from drive through the same sun and wind as the plan it finds); None: no
-        robust loop."""
-        p = self.problem
+    @staticmethod
+    def _cold_backoff(p: PlanningProblem, ocp: RaceOCP, guess, initial: InitialState,
+                      issued: pd.Timestamp) -> np.ndarray | None:
+        """The back-off for a cold solve on ``p`` (its weather the solve's, a nowcast's
+        included), cut from the errors of its guess (the speeds it starts from drive
+        through the same sun and wind as the plan it finds); None: no robust loop."""
         if p.settings.risk_confidence <= 0:
             return None
         speeds = np.minimum(p.grid.node_limit_ms, 60 / 3.6) if guess is None else guess
-        issued = pd.Timestamp(state.time) if state is not None else p.calendar.start
         return backoff(assess(p, ocp.rollout_speeds(speeds, initial), initial, issued), p.grid.n_segments + 1,
                        p.settings)
 
@@ -294,11 +294,6 @@ class Strategist:
         if s.risk_confidence <= 0 or last is None or not last.node0 <= initial.node < last.node0 + len(last.clock_s):
             return None
         return backoff(last, self.problem.grid.n_segments + 1, s, start_node=initial.node)
-
-    @staticmethod
-    def _driving_h(ocp: RaceOCP, sol: OCPSolution, initial: InitialState) -> float:
-        r = sol.rollout
-        return float(r.clock_s[-1] - r.clock_s[initial.node] - ocp.setup(initial).dur[initial.node:].sum()) / 3600.0
 
     def _baseline_plan(self, p, tables, ocp, sol: OCPSolution, initial: InitialState, base, nlp_plan: Plan,
                        wall_s: float) -> Plan:

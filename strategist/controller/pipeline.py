@@ -154,6 +154,13 @@ def _iso(ts) -> str:
     return ts.round("s").isoformat()
 
 
+def remaining_driving_s(ocp: RaceOCP, rollout, initial: InitialState) -> float:
+    """Driving time of a rollout from ``initial`` to the finish, s: its race clock less
+    the control-stop time still ahead."""
+    k0 = initial.node
+    return float(rollout.clock_s[-1] - rollout.clock_s[k0] - ocp.setup(initial).dur[k0:].sum())
+
+
 def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP, sol: OCPSolution,
                initial: InitialState, fwd: ForwardResult | None, base: BaselineResult | None,
                wall_s: float) -> Plan:
@@ -196,9 +203,8 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             closes=_iso(cal.wall_time(close, arrival=True)[0]) if np.isfinite(close) else None))
     camps = _camps(problem, tables, r, k0)
     dt = np.diff(km) * 1000.0 / np.maximum(vbar, 1e-9)
-    stop_time = float(ocp.setup(initial).dur[k0:].sum())  # control-stop time still ahead
     race_clock = float(r.clock_s[-1])
-    driving = race_clock - r.clock_s[k0] - stop_time
+    driving = remaining_driving_s(ocp, r, initial)
     dist = km[-1] - km[k0]
     i_min = k0 + int(np.argmin(r.soc[sl]))
     totals = PlanTotals(
