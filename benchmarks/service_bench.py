@@ -6,7 +6,9 @@
    iterations.
 2. Ingestion: a real uvicorn server takes 200 telemetry records/s for ``--seconds`` while
    re-plans run back to back. Goals: p99 latency under 25 ms, zero records lost (all in
-   the state and in the flight log).
+   the state and in the flight log). Beside it, a forecast is posted every
+   ``--forecast-every`` seconds while a solve runs: its latency (p50/max; goal under
+   1 s: a forecast never waits for the solve, it is applied after it).
 
     python benchmarks/service_bench.py [--repeats 5] [--seconds 60]
 """
@@ -66,7 +68,35 @@ def warm_replan(repeats: int) -> dict:
             "iteration_ratio": statistics.median(iters) / cold.iterations, "goal_s": 1.0, "goal_ratio": 0.4}
 
 
-def ingestion(seconds: float, rate: float, solving: bool = True) -> dict:
+def _forecast(route, sun: float) -> list[dict]:
+    """An Open-Meteo-shaped forecast at 7 places along the route (hourly, a clear sky
+    dimmed to ``sun``)."""
+    import math
+
+    times = [f"2025-08-{d:02d}T{h:02d}:00" for d in range(23, 32) for h in range(24)]
+    sw = [sun * max(0.0, 900 * math.sin(math.pi * (h - 6.5) / 12)) for d in range(23, 32) for h in range(24)]
+    sites = []
+    for km in range(0, 3001, 500):
+        lat, lon = route.position_at(km * 1000.0)
+        sites.append({"latitude": float(lat), "longitude": float(lon), "utc_offset_seconds": 34200,
+                      "timezone": "Australia/Darwin",
+                      "hourly_units": {"time": "iso8601", "shortwave_radiation": "W/m²",
+                                       "direct_normal_irradiance": "W/m²", "diffuse_radiation": "W/m²",
+                                       "temperature_2m": "°C", "wind_speed_10m": "km/h", "wind_direction_10m": "°"},
+                      "hourly": {"time": times, "shortwave_radiation": sw, "direct_normal_irradiance": [1.1 * x for x in sw],
+                                 "diffuse_radiation": [0.2 * x for x in sw], "temperature_2m": [25.0] * len(times),
+                                 "wind_speed_10m": [10.0] * len(times), "wind_direction_10m": [135.0] * len(times)}})
+    return sites
+
+
+def _solving(client) -> bool:
+    for line in client.get("/metrics").text.splitlines():
+        if line.startswith("strategist_replan_running "):
+            return float(line.split()[1]) == 1.0
+    return False
+
+
+def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_s: float = 3.0) -> dict:
     import httpx
 
     from strategist.model.route import load_route
@@ -104,8 +134,29 @@ def ingestion(seconds: float, rate: float, solving: bool = True) -> dict:
                 c.post("/v1/replan", params={"wait": "true"})
                 solves.append(time.perf_counter() - t0)
 
+        forecast_ms: list[float] = []
+        forecast_codes: list[int] = []
+
+        def post_forecasts():  # a forecast now and then, timed only when a solve runs throughout
+            w = httpx.Client(base_url=url, headers={"Authorization": "Bearer " + "w" * 32}, timeout=120)
+            r = httpx.Client(base_url=url, headers=reader, timeout=30)
+            k = 0
+            while not stop.wait(forecast_every_s):
+                if not _solving(r):
+                    continue
+                body = _forecast(route, 0.6 + 0.1 * (k % 4))
+                a = time.perf_counter()
+                resp = w.post("/v1/forecast", json=body)
+                took = (time.perf_counter() - a) * 1e3
+                if _solving(r):
+                    forecast_ms.append(took)
+                    forecast_codes.append(resp.status_code)
+                k += 1
+
         if solving:
             threading.Thread(target=keep_solving, daemon=True).start()
+            if forecast_every_s > 0:
+                threading.Thread(target=post_forecasts, daemon=True).start()
         t_start = dt.datetime(2025, 8, 23, 23, 0, tzinfo=dt.timezone.utc)
         n = int(seconds * rate)
         lat_ms, codes = [0.0] * n, [0] * n
@@ -138,7 +189,12 @@ def ingestion(seconds: float, rate: float, solving: bool = True) -> dict:
         proc.wait(timeout=60)
     logged = sum(1 for _ in read_log(tmp / "logs", topics=["/telemetry"]))
     lat = np.array(lat_ms)
-    return {"records_sent": n, "rate_per_s": n / elapsed, "ok_responses": int(sum(c == 200 for c in codes)),
+    fc = np.array(forecast_ms) if forecast_ms else None
+    forecasts = {"forecast_posts_during_solve": len(forecast_ms),
+                 "forecast_ok": int(sum(c == 200 for c in forecast_codes)),
+                 "forecast_post_ms_p50": None if fc is None else float(np.percentile(fc, 50)),
+                 "forecast_post_ms_max": None if fc is None else float(fc.max()), "goal_forecast_ms": 1000.0}
+    return {**forecasts, "records_sent": n, "rate_per_s": n / elapsed, "ok_responses": int(sum(c == 200 for c in codes)),
             "in_state": state["telemetry_count"], "in_log": logged, "lost": n - logged,
             "latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99)),
             "latency_ms_max": float(lat.max()), "replans_during": len(solves),
@@ -153,12 +209,15 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-ingestion", action="store_true")
     ap.add_argument("--skip-warm", action="store_true")
     ap.add_argument("--no-solves", action="store_true", help="ingestion alone, no re-plans running (a baseline)")
+    ap.add_argument("--forecast-every", type=float, default=3.0,
+                    help="post a forecast every this many seconds while a solve runs (0: none)")
     args = ap.parse_args(argv)
     out = {"benchmark": "service_bench", "cpus": os.cpu_count()}
     if not args.skip_warm:
         out["warm_replan"] = warm_replan(args.repeats)
     if not args.skip_ingestion:
-        out["ingestion"] = ingestion(args.seconds, args.rate, solving=not args.no_solves)
+        out["ingestion"] = ingestion(args.seconds, args.rate, solving=not args.no_solves,
+                                     forecast_every_s=args.forecast_every)
     json.dump(out, sys.stdout, indent=1)
     print()
     return 0

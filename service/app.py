@@ -8,7 +8,9 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from .access_log import install_access_log_redaction
 from .limits import BodySizeLimit
+from .openapi import install_openapi
 from .routes import dashboard, forecast, plan, state, telemetry
 from .runtime import BadRecord, ServiceRuntime
 from .settings import ServiceSettings
@@ -21,6 +23,9 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # Here, not at import: uvicorn configures its loggers before the app starts.
+        tokens = [t.get_secret_value() for t in (runtime.settings.write_token, runtime.settings.read_token) if t]
+        install_access_log_redaction(tokens)
         runtime.start()
         yield
         runtime.close()
@@ -30,11 +35,13 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
     app.state.runtime = runtime
     for r in (telemetry.router, forecast.router, plan.router, state.router, dashboard.router):
         app.include_router(r)
+    install_openapi(app)
 
     @app.exception_handler(BadRecord)
     async def bad_record(request: Request, exc: BadRecord):
         runtime.metrics.requests_rejected.labels(endpoint=request.url.path).inc()
-        detail = [{"loc": ["body", *loc], "msg": msg, "type": "value_error"} for loc, msg in exc.errors]
+        detail = [{"loc": ["body", *loc] if not loc or loc[0] != "body" else loc, "msg": msg, "type": "value_error"}
+                  for loc, msg in exc.errors]
         return JSONResponse({"detail": detail}, status_code=422)
 
     @app.exception_handler(RequestValidationError)

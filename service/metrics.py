@@ -23,6 +23,7 @@ class Metrics:
         self.plan_driving_h = Gauge("strategist_plan_driving_time_hours", "Driving time of the current plan",
                                     registry=r)
         self.replan_pending = Gauge("strategist_replan_pending", "Re-plan requests waiting", registry=r)
+        self.replan_running = Gauge("strategist_replan_running", "1 while a re-plan is solving", registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

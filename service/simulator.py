@@ -111,8 +111,13 @@ class _HttpLoop:
         rec = r.json()
         return rec["plan_id"], Plan.from_dict(rec["plan"])
 
+    def _last_replan(self) -> str | None:
+        r = self._call("GET /v1/plan", lambda: self.r.get("/v1/plan"))
+        last = r.json().get("last_replan") if r.status_code == 200 else None
+        return None if last is None else last["plan_id"]
+
     def post(self, measurements):
-        before = self.current()
+        before, before_replan = self.current(), self._last_replan()
         r = self._post("/v1/telemetry", json=[_record(m).model_dump(mode="json") for m in measurements])
         if not r.json().get("replans_triggered", 0):
             return None
@@ -122,6 +127,8 @@ class _HttpLoop:
             if now is not None and (before is None or now[0] != before[0]):
                 self.n += 1
                 return now
+            if before is not None and self._last_replan() not in (None, before_replan):
+                return None  # re-planned, and refused the plan (it keeps serving ``before``)
             time.sleep(0.5)
         return None
 

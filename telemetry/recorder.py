@@ -25,9 +25,14 @@ from pydantic import BaseModel
 
 from .schemas import TOPICS
 
-__all__ = ["FlightRecorder", "LOG_PATTERN"]
+__all__ = ["FlightRecorder", "LOG_PATTERN", "RecorderClosed"]
 
 LOG_PATTERN = "strategist-*.mcap"
+
+
+class RecorderClosed(RuntimeError):
+    """An append after :meth:`FlightRecorder.close` (e.g. a re-plan abandoned at shutdown
+    finishing late): refused, so a closed log is never reopened as a new file."""
 
 
 def _ns(t: dt.datetime) -> int:
@@ -64,6 +69,7 @@ class FlightRecorder:
         self._channels: dict[str, int] = {}
         self.path: Path | None = None
         self.appended = 0
+        self.closed = False
 
     # -------------------------------------------------------------- files
     def _open(self, day: dt.date) -> None:
@@ -105,25 +111,30 @@ class FlightRecorder:
 
     def append_many(self, items: Iterable[tuple[str, BaseModel, dt.datetime]]) -> int:
         """Append messages (one fsync for all of them); returns how many."""
-        items = list(items)
-        if not items:
+        # Serialise everything before writing anything: a message that cannot be written
+        # (raises here) leaves the log as it was, never half a batch.
+        encoded = [(topic, message.model_dump_json().encode(), log_time) for topic, message, log_time in items]
+        if not encoded:
             return 0
         with self._lock:
-            for topic, message, log_time in items:
+            if self.closed:
+                raise RecorderClosed(f"flight recorder in {self.log_dir} is closed")
+            for topic, data, log_time in encoded:
                 day = log_time.astimezone(dt.timezone.utc).date()
                 if self._writer is None or (self.file_name is None and (day != self._day
                                                                         or self._fh.tell() > self.max_bytes)):
                     self._open(day)
-                data = message.model_dump_json().encode()
                 t = _ns(log_time)
                 self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
             self._sync()
-            self.appended += len(items)
-        return len(items)
+            self.appended += len(encoded)
+        return len(encoded)
 
     def close(self) -> None:
-        """Finish the current file (writes its summary and footer)."""
+        """Finish the current file (writes its summary and footer); later appends raise
+        :class:`RecorderClosed`."""
         with self._lock:
+            self.closed = True
             self._close_file()
 
     def files(self) -> list[Path]:

@@ -25,12 +25,26 @@ __all__ = [
 ]
 
 
+_EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
+
+
 class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+# What the position rule of TelemetryRecord says, as JSON Schema (so the contract and a
+# fuzzer know a record needs lat+lon or distance_km; the validator below enforces it).
+_POSITION_SCHEMA = {"anyOf": [
+    {"required": ["lat", "lon"], "properties": {"lat": {"type": "number"}, "lon": {"type": "number"}}},
+    {"required": ["distance_km"], "properties": {"distance_km": {"type": "number"},
+                                                 "lat": {"type": "null"}, "lon": {"type": "null"}}},
+]}
+
+
 class TelemetryRecord(_Message):
     """One measurement from the car (posted by the chase vehicle)."""
+
+    model_config = ConfigDict(json_schema_extra=_POSITION_SCHEMA)
 
     time: AwareDatetime
     """When the car measured it (ISO 8601 with offset; stored in UTC)."""
@@ -47,7 +61,15 @@ class TelemetryRecord(_Message):
     @field_validator("time")
     @classmethod
     def _utc(cls, v: dt.datetime) -> dt.datetime:
-        return v.astimezone(dt.timezone.utc)
+        # Year 1 or 9999 with an offset has no UTC equivalent a datetime can hold (and a
+        # record before 1970 has no Unix time for the log): a bad-input error, not a crash.
+        try:
+            utc = v.astimezone(dt.timezone.utc)
+        except OverflowError:
+            raise ValueError(f"{v.isoformat()} cannot be converted to UTC (out of range)") from None
+        if utc < _EPOCH:
+            raise ValueError(f"{v.isoformat()} is before 1970-01-01 UTC")
+        return utc
 
     @model_validator(mode="after")
     def _position(self):
@@ -58,8 +80,10 @@ class TelemetryRecord(_Message):
         return self
 
     def key(self) -> tuple:
-        """Identity for de-duplication: a retried record is the same record."""
-        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc)
+        """Identity for de-duplication: a retried record is the same record (one differing
+        only in its power readings is another measurement, and is kept)."""
+        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc,
+                self.battery_power_w, self.array_power_w)
 
 
 class ForecastMessage(_Message):
@@ -112,6 +136,9 @@ class PlanRecord(_Message):
     started_from: StateRecord | None = None
     forecast_id: str | None = None
     plan: dict[str, Any] | None = None
+    served: bool | None = None
+    """Whether the service served this plan from its making on (False: made and refused,
+    the previous plan kept; None: a log written before this field, see ServiceRuntime)."""
 
 
 class RouteData(_Message):

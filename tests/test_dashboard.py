@@ -13,8 +13,6 @@ import datetime as dt
 import os
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,7 +21,7 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
-from test_service import READ, START_UTC, WRITE, Server, _free_port, drive
+from service_helpers import READ, START_UTC, WRITE, Server, drive
 
 CHROMIUM = os.environ.get("STRATEGIST_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -33,28 +31,12 @@ _has_a_segment = re.compile(r"M[-\d.]+ [-\d.]+L")  # an SVG path with at least o
 
 
 class DashboardServer(Server):
-    """test_service's server, without a plan at start (the page must cope), with
-    unbuffered output so its log holds every access line."""
+    """test_service's server, without a plan at start (the page must cope); its output is
+    unbuffered, so its log holds every access line."""
 
     def __init__(self, tmp: Path, log_dir: Path):
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        cfg = tmp / "dashboard.toml"
-        cfg.write_text("[service]\nstep_km = 6.0\nsolve_time_limit_s = 60\nreplan_on_start = false\n")
-        env = {**os.environ, "STRATEGIST_WRITE_TOKEN": WRITE, "STRATEGIST_READ_TOKEN": READ, "PYTHONUNBUFFERED": "1"}
-        self.log_path = tmp / f"server-{self.port}.log"
-        self.stderr = open(self.log_path, "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "strategist.cli", "serve", "--port", str(self.port),
-                                      "--config", str(cfg), "--log-dir", str(log_dir)],
-                                     stdout=self.stderr, stderr=subprocess.STDOUT, env=env)
-        deadline = time.time() + 90
-        while time.time() < deadline:
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        raise RuntimeError("server did not start: " + self.log_path.read_text()[-2000:])
+        super().__init__(tmp, log_dir, {"step_km": 6.0, "solve_time_limit_s": 60, "replan_on_start": False},
+                         name="dashboard")
 
 
 @pytest.fixture(scope="module")

@@ -89,7 +89,8 @@ def test_the_runtime_reads_the_current_plan_once(defaults, tmp_path, monkeypatch
         assert rt.loop.soc_deviation() == pytest.approx(-0.4) and plans.reads == 1
         swapped.values, swapped.reads = (a, None), 0
         request = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(runtime=rt)))
-        assert get_plan(request) is a[0] and swapped.reads == 1
+        served = get_plan(request)
+        assert served.plan_id == "a" and served.plan == a[0].plan and swapped.reads == 1
     finally:
         monkeypatch.undo()
         rt.close()

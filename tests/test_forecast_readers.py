@@ -306,3 +306,19 @@ def test_a_forecast_file_as_the_service_receives_it(tmp_path, multisite, darwin_
     bad.write_text('{"sites": [')
     with pytest.raises(InputError, match="not valid JSON"):
         forecast_body(bad)
+
+
+@pytest.mark.parametrize("first", ["0001-01-01T00:00", "9999-12-31T22:00"])
+def test_openmeteo_times_outside_unix_years_name_the_field(first):
+    """Year 1 or 9999 local times (shifted by the UTC offset they overflow pandas) are an
+    input error naming the time field, not an OverflowError (issue 12, found by fuzzing)."""
+    from strategist.errors import InputError
+    from strategist.iotools.openmeteo import parse_openmeteo
+
+    second = first[:11] + "23:00"
+    obj = {"latitude": -12.4, "longitude": 130.8, "utc_offset_seconds": 34200,
+           "hourly_units": {"shortwave_radiation": "W/m²"},
+           "hourly": {"time": [first, second], "shortwave_radiation": [0, 10]}}
+    with pytest.raises(InputError) as exc:
+        parse_openmeteo(obj)
+    assert exc.value.field == "hourly.time" and first in str(exc.value)

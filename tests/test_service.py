@@ -5,118 +5,20 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import math
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 
+from service_helpers import READ, START_UTC, WRITE, Server, _free_port, drive, open_meteo_forecast  # noqa: F401
 from strategist.model.route import load_route
 from telemetry import read_log
 from telemetry.reader import LogReport
-
-WRITE, READ = "w-" + "x" * 30, "r-" + "y" * 30
-START_UTC = dt.datetime(2025, 8, 23, 23, 0, tzinfo=dt.timezone.utc)  # 08:30 ACST, the race start
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    def __init__(self, tmp: Path, log_dir: Path):
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        cfg = tmp / "service.toml"
-        cfg.write_text("[service]\nstep_km = 6.0\nsolve_time_limit_s = 120\nmax_body_bytes = 200000\n")
-        env = {**os.environ, "STRATEGIST_WRITE_TOKEN": WRITE, "STRATEGIST_READ_TOKEN": READ}
-        self.stderr = open(tmp / f"server-{self.port}.log", "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "strategist.cli", "serve", "--port", str(self.port),
-                                      "--config", str(cfg), "--log-dir", str(log_dir)],
-                                     stdout=self.stderr, stderr=subprocess.STDOUT, env=env)
-        deadline = time.time() + 90
-        while time.time() < deadline:
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        raise RuntimeError("server did not start: " + (tmp / f"server-{self.port}.log").read_text()[-2000:])
-
-    def client(self, token: str | None = WRITE) -> httpx.Client:
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        return httpx.Client(base_url=self.url, headers=headers, timeout=300)
-
-    def wait_plan(self, timeout=240):
-        with self.client(READ) as c:
-            deadline = time.time() + timeout
-            while time.time() < deadline:
-                r = c.get("/v1/plan")
-                if r.status_code == 200:
-                    return r.json()
-                time.sleep(0.5)
-        raise AssertionError("no plan")
-
-    def kill9(self):
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        self.stderr.close()
 
 
 @pytest.fixture(scope="module")
 def route():
     return load_route()
-
-
-def drive(route, start_s: float, seconds: int, speed_kmh: float = 60.0, t0=START_UTC, soc0=0.95, every_s=5):
-    """Telemetry of the car driving at constant speed from start_s (route metres)."""
-    out = []
-    v = speed_kmh / 3.6
-    for k in range(0, seconds, every_s):
-        s = start_s + v * k
-        lat, lon = route.position_at(s)
-        out.append({"time": (t0 + dt.timedelta(seconds=k)).isoformat(), "lat": round(float(lat), 6),
-                    "lon": round(float(lon), 6), "speed_kmh": speed_kmh, "soc": round(soc0 - 2e-5 * k, 5),
-                    "battery_power_w": 900.0, "array_power_w": 700.0})
-    return out
-
-
-def open_meteo_forecast(route):
-    """An Open-Meteo-shaped multi-location forecast along the route: hourly, local time,
-    a clear morning sky dimmed by half (what a cloudy day would send)."""
-    sites = []
-    for km in (0, 500, 1000, 1500, 2000, 2500, 3000):
-        lat, lon = route.position_at(km * 1000.0)
-        times = [f"2025-08-{d:02d}T{h:02d}:00" for d in range(23, 32) for h in range(24)]
-        sw = [0.5 * max(0.0, 900 * math.sin(math.pi * (h - 6.5) / 12)) for d in range(23, 32) for h in range(24)]
-        sites.append({
-            "latitude": float(lat), "longitude": float(lon), "utc_offset_seconds": 34200,
-            "timezone": "Australia/Darwin", "timezone_abbreviation": "ACST",
-            "hourly_units": {"time": "iso8601", "shortwave_radiation": "W/m²", "direct_normal_irradiance": "W/m²",
-                             "diffuse_radiation": "W/m²", "temperature_2m": "°C", "wind_speed_10m": "km/h",
-                             "wind_direction_10m": "°"},
-            "hourly": {"time": times, "shortwave_radiation": sw, "direct_normal_irradiance": [1.1 * x for x in sw],
-                       "diffuse_radiation": [0.2 * x for x in sw], "temperature_2m": [25.0] * len(times),
-                       "wind_speed_10m": [10.0] * len(times), "wind_direction_10m": [135.0] * len(times)},
-        })
-    return sites
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 
 from ..auth import require_read
+from ..openapi import AUTH, errors
 from ..dashboard import ASSETS, STATIC_DIR, MeasuredTrace, RouteGeometry, dashboard_for, event_stream
 
 router = APIRouter(tags=["dashboard"])
@@ -36,13 +37,13 @@ def asset(name: str) -> FileResponse:
     return FileResponse(STATIC_DIR / name, media_type=ASSETS[name], headers=_PAGE_HEADERS)
 
 
-@router.get("/v1/route", dependencies=[Depends(require_read)], response_model=RouteGeometry,
+@router.get("/v1/route", dependencies=[Depends(require_read)], response_model=RouteGeometry, responses=errors(*AUTH),
             summary="The route's geometry (thinned lat/lon/km) and its control stops, for drawing")
 def get_route(request: Request) -> RouteGeometry:
     return dashboard_for(request.app).geometry()
 
 
-@router.get("/v1/trace", dependencies=[Depends(require_read)], response_model=MeasuredTrace,
+@router.get("/v1/trace", dependencies=[Depends(require_read)], response_model=MeasuredTrace, responses=errors(*AUTH),
             summary="The recently measured trace: distance, speed and SoC over the last hours")
 def get_trace(request: Request) -> MeasuredTrace:
     return dashboard_for(request.app).trace.trace()
@@ -51,7 +52,9 @@ def get_trace(request: Request) -> MeasuredTrace:
 @router.get("/v1/stream", dependencies=[Depends(require_read)],
             summary="Server-sent events (text/event-stream): 'plan' when the plan changes, 'state' when "
                     "telemetry arrives; ends after a minute (reconnect)",
-            response_class=StreamingResponse)
+            response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {"schema": {"type": "string"}}},
+                             "description": "Server-sent events"}, **errors(*AUTH)})
 def get_stream(request: Request) -> StreamingResponse:
     rt = request.app.state.runtime
     dashboard_for(request.app)  # the trace starts sampling with the first viewer, if not before

@@ -2,42 +2,48 @@
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Any
 
-from fastapi import APIRouter, Body, Depends, Request
-from pydantic import TypeAdapter, ValidationError
+from fastapi import APIRouter, Depends, Request
+from pydantic import ValidationError
 
 from telemetry import TelemetryRecord
 
 from ..auth import require_write
+from ..body import json_body
+from ..openapi import AUTH, BODY, TELEMETRY_BODY, errors
+from ..responses import IngestAnswer
 from ..runtime import BadRecord
 
 router = APIRouter(prefix="/v1", tags=["telemetry"])
 
-_SCHEMA = TypeAdapter(TelemetryRecord | list[TelemetryRecord]).json_schema(ref_template="#/components/schemas/{model}")
-
 
 def parse_records(body: Any) -> list[TelemetryRecord]:
-    """One record or a list; errors name the record index and the field."""
+    """One record or a list; errors name the record index and the field.
+
+    Records are validated as the JSON they came as, strictly: ``"12.5"`` is not a number
+    and ``1724454000`` not a time (the schema says so, and the service holds to it)."""
     items = body if isinstance(body, list) else [body]
-    records, errors = [], []
+    records, errors_ = [], []
     for i, item in enumerate(items):
         try:
-            records.append(TelemetryRecord.model_validate(item))
+            records.append(TelemetryRecord.model_validate_json(json.dumps(item), strict=True))
         except ValidationError as exc:
             for e in exc.errors():
                 loc = [i, *e["loc"]] if isinstance(body, list) else list(e["loc"])
-                errors.append((loc, f"{'.'.join(map(str, e['loc'])) or 'record'}: {e['msg']}"))
-    if errors:
-        raise BadRecord(errors)
+                errors_.append((loc, f"{'.'.join(map(str, e['loc'])) or 'record'}: {e['msg']}"))
+    if errors_:
+        raise BadRecord(errors_)
     return records
 
 
-@router.post("/telemetry", dependencies=[Depends(require_write)],
+@router.post("/telemetry", dependencies=[Depends(require_write)], response_model=IngestAnswer,
+             responses=errors(*AUTH, *BODY),
              summary="Post one telemetry record or a list of them (idempotent; all or nothing)",
-             openapi_extra={"requestBody": {"required": True, "content": {"application/json": {"schema": _SCHEMA}}}})
-def post_telemetry(request: Request, body: Any = Body(..., include_in_schema=False)) -> dict:
+             openapi_extra=TELEMETRY_BODY)
+def post_telemetry(request: Request, body: Any = Depends(json_body)) -> dict:
     """A 200 answer means every record is in the flight log on disk. Repeated records
     (retries) are counted as duplicates and change nothing."""
     rt = request.app.state.runtime

@@ -42,8 +42,10 @@ class Measurement:
     array_power_w: float | None = None
 
     def key(self) -> tuple:
-        """Identity for de-duplication: a retried record is the same record."""
-        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc)
+        """Identity for de-duplication: a retried record is the same record (a record
+        differing only in its power readings is another measurement, not a retry)."""
+        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc,
+                self.battery_power_w, self.array_power_w)
 
 
 @dataclass(frozen=True)

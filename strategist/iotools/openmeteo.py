@@ -76,6 +76,10 @@ def _convert(values: np.ndarray, kind: str, unit: str | None, source: str, field
     raise InputError(f"unit {declared!r} not understood; expected {_EXPECTED[kind]}", source=source, field=field)
 
 
+YEARS = (1970, 2200)
+"""Years a forecast's times may lie in."""
+
+
 def _local_times(raw: list, loc: dict, block: str, unit: str | None, source: str, where: str) -> pd.DatetimeIndex:
     if not raw:
         raise InputError(f"{where}: {block}.time is empty", source=source, field=f"{block}.time")
@@ -90,6 +94,13 @@ def _local_times(raw: list, loc: dict, block: str, unit: str | None, source: str
         bad = next((i for i, x in enumerate(raw) if _bad_time(x)), 0)
         raise InputError(f"{where}: {block}.time[{bad}] = {raw[bad]!r} is not an ISO 8601 time such as "
                          "'2025-08-24T10:00'", source=source, field=f"{block}.time") from None
+    # pandas parses year 1 or 9999 at a coarse unit; shifting it to UTC overflows. A
+    # forecast lies in the years of Unix time the rest of the project counts in.
+    years = naive.year
+    if len(years) and (years.min() < YEARS[0] or years.max() > YEARS[1]):
+        bad = int(np.argmax((years < YEARS[0]) | (years > YEARS[1])))
+        raise InputError(f"{where}: {block}.time[{bad}] = {raw[bad]!r} is outside the years {YEARS[0]}-{YEARS[1]}",
+                         source=source, field=f"{block}.time")
     if naive.tz is not None:
         return naive.tz_convert("UTC")
     zone = loc.get("timezone")
