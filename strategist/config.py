@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from .errors import InputError
@@ -44,6 +44,33 @@ class StrictModel(BaseModel):
 
 
 # --------------------------------------------------------------------------- vehicle
+class TableData(StrictModel):
+    """A measured table of the car (README "Vehicle tables"): its columns in canonical
+    units (:data:`strategist.iotools.vehicle_tables.QUANTITIES`), as :func:`load_vehicle`
+    reads them from the CSV the vehicle TOML names. Kept as data in the config, so a
+    config dumped and validated again (studies, the flight log) is the same car; the
+    smooth functions fitted to it (:mod:`strategist.model.vehicle_tables`) are cached on
+    the instance."""
+
+    source: str
+    """The file it was read from (for messages)."""
+    columns: dict[str, tuple[float, ...]]
+    _cache: dict = PrivateAttr(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _not_a_file_name(cls, value):
+        if isinstance(value, str):  # a TOML read without load_vehicle (which reads the file)
+            raise ValueError(f"table file {value!r} was not read: vehicle files with tables are loaded by "
+                             "strategist.config.load_vehicle (relative to the vehicle TOML)")
+        return value
+
+    def column(self, name: str):
+        import numpy as np
+
+        return np.asarray(self.columns[name], dtype=float)
+
+
 class BodyConfig(StrictModel):
     mass_kg: Positive
     drag_coefficient: Positive
@@ -54,6 +81,30 @@ class BodyConfig(StrictModel):
     air_density_kg_m3: Annotated[float, Field(gt=0.5, lt=1.6)] = 1.225
     wind_altitude_coefficient: Annotated[float, Field(ge=0, le=1.5)] = 0.75
     """alpha_w of eq. 5: the fraction of the 10 m wind felt at the car's height."""
+    rolling_resistance_per_kmh: Annotated[float, Field(ge=0, lt=1e-3)] = 0.0
+    """c1 of ``C_r = rolling_resistance + c1 * v[km/h]`` (tyre makers' form); 0: constant."""
+    rolling_table: TableData | None = None
+    """C_r by speed (CSV ``speed_kmh, crr``); replaces the scalar C_r."""
+    tyre_table: TableData | None = None
+    """c0 and c1 by tyre pressure (CSV ``pressure_bar, c0, c1_per_kmh``), picked at
+    ``tyre_pressure_bar`` (linear between rows); replaces the scalar C_r."""
+    tyre_pressure_bar: Annotated[float, Field(gt=0.5, lt=20)] | None = None
+    yaw_table: TableData | None = None
+    """Drag area by wind yaw angle (CSV ``yaw_deg, cda_m2``); replaces c_D A_f."""
+    yaw_reference: Literal["apparent", "along"] = "apparent"
+    """What the yaw table's drag area multiplies: the dynamic pressure of the apparent
+    wind (CFD's convention, ``(v - a w_t)^2 + (a w_c)^2``) or of the head-on part only."""
+
+    @model_validator(mode="after")
+    def _one_rolling_model(self):
+        given = [n for n in ("rolling_table", "tyre_table") if getattr(self, n) is not None]
+        if len(given) > 1:
+            raise _field_error("tyre_table", "give rolling_table or tyre_table, not both")
+        if given and self.rolling_resistance_per_kmh > 0:
+            raise _field_error("rolling_resistance_per_kmh", f"{given[0]} already gives C_r by speed")
+        if (self.tyre_table is None) != (self.tyre_pressure_bar is None):
+            raise _field_error("tyre_pressure_bar", "tyre_table and tyre_pressure_bar go together")
+        return self
 
 
 class ArrayConfig(StrictModel):
@@ -64,6 +115,10 @@ class ArrayConfig(StrictModel):
     albedo: Fraction = 0.2
     sun_tracking_at_stops: bool = True
     """Tilt the array to face the sun at stops and overnight (section 5 of the paper)."""
+    table: TableData | None = None
+    """The direct beam's factor by sun elevation x azimuth relative to the heading (CSV
+    ``elevation_deg, rel_azimuth_deg, factor``: shading, curvature, cover glass), on the
+    array at ``tilt_deg`` while driving and parked without tracking."""
 
 
 class BatteryConfig(StrictModel):
@@ -74,6 +129,9 @@ class BatteryConfig(StrictModel):
     resistance_charge_ohm: Annotated[float, Field(ge=0)]
     soc_min: Fraction = 0.15
     soc_max: Fraction = 0.95
+    table: TableData | None = None
+    """R_dis, R_chg (or one R) and V_oc by SoC (CSV ``soc, resistance_discharge_ohm,
+    resistance_charge_ohm, ocv_v``, any of them); each replaces its scalar."""
 
     @model_validator(mode="after")
     def _soc_order(self):
@@ -100,7 +158,17 @@ class MotorConfig(StrictModel):
     max_deceleration_m_s2: Positive = 0.8
     peak_power_w: Positive = 5000.0
     auxiliary_power_w: Annotated[float, Field(ge=0)] = 0.0
+    """Standing electrical load (telemetry, cooling, driver's fan), drawn while driving."""
     losses: MotorLossConfig = MotorLossConfig()
+    map: TableData | None = None
+    """Drive efficiency by force (or torque) and speed (CSV ``speed_kmh, force_n,
+    efficiency``); replaces ``efficiency`` while driving (starts and stops keep it)."""
+    wheel_radius_m: Annotated[float, Field(gt=0.05, lt=1.0)] | None = None
+    """Converts a map's torque_nm and speed_rpm."""
+    regen_table: TableData | None = None
+    """Regen efficiency by speed (CSV ``speed_kmh, efficiency``); replaces ``regen_efficiency``."""
+    regen_max_power_w: Positive | None = None
+    """Most electrical power regen returns; braking beyond it is lost to the friction brakes."""
 
 
 class VehicleConfig(StrictModel):
@@ -343,6 +411,13 @@ class PlannerSettings(StrictModel):
     node (the race clock runs only while the car may drive): what came before, the closed
     loop's next re-plan has made up (9 h: a driving day, for a re-plan each morning;
     shorter for a loop that re-plans more often)."""
+    risk_calibration_prior_n: Annotated[float, Field(ge=0)] | None = None
+    """With a number: a closed loop scales the back-off by how large the forecast's error
+    has turned out against the size it stated (the root mean square of its normalised SoC
+    innovations, shrunk to 1 by this many pseudo-observations, e.g. 3;
+    strategist.controller.risk.ErrorCalibration). None (the default): the stated spread as
+    it is (calibrated, the stops-only loop went below the floor on 2 of 6 benchmark races:
+    docs/ROBUST.md)."""
     sun_error_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.05
     """The error model's relative 1-sigma error of the sun at zero lead (a forecast without
     quantiles: clear sky, Open-Meteo, a Solcast file without ghi10)."""
@@ -434,10 +509,51 @@ def validate_model(model: type[BaseModel], data: dict[str, Any], source: str):
         raise InputError(reason + extra, source=source, field=field) from None
 
 
+VEHICLE_TABLES = {("array", "table"): "array", ("body", "rolling_table"): "rolling", ("body", "tyre_table"): "tyres",
+                  ("body", "yaw_table"): "yaw", ("motor", "map"): "motor", ("motor", "regen_table"): "regen",
+                  ("battery", "table"): "battery"}
+"""(section, key) of a vehicle TOML that names a table file -> its kind (iotools.vehicle_tables)."""
+
+
+def resolve_vehicle_tables(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    """The vehicle TOML's table file names replaced by the tables' data (TableData)."""
+    from .iotools.vehicle_tables import read_vehicle_table
+
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for (section, key), kind in VEHICLE_TABLES.items():
+        sec = out.get(section)
+        if not isinstance(sec, dict) or not isinstance(sec.get(key), str):
+            continue  # absent, or not a file name (validation says what is wrong)
+        path = Path(sec[key])
+        path = path if path.is_absolute() else base / path
+        table = read_vehicle_table(path, kind)
+        cols = dict(table.columns)
+        radius = (out.get("motor") or {}).get("wheel_radius_m")
+        rpm_to_ms = 2.0 * 3.141592653589793 / 60.0  # rev/min to rad/s; times the radius: m/s
+        for name, convert in (("torque_nm", lambda r: ("force_n", cols["torque_nm"] / r)),
+                              ("speed_rpm", lambda r: ("speed_ms", cols["speed_rpm"] * rpm_to_ms * r))):
+            if name in cols:
+                if not isinstance(radius, (int, float)) or radius <= 0:
+                    raise InputError(f"a {name} column needs motor.wheel_radius_m (m) in the vehicle file",
+                                     source=str(path), field=table.header[name])
+                new, values = convert(float(radius))
+                cols[new] = values
+                del cols[name]
+        sec[key] = {"source": str(path), "columns": {k: [float(x) for x in v] for k, v in cols.items()}}
+    return out
+
+
 def load_vehicle(path: str | Path | None = None) -> VehicleConfig:
-    """Load a vehicle TOML file (default: the seed paper's car, Table 1)."""
+    """Load a vehicle TOML file (default: the seed paper's car, Table 1). Table files it
+    names (relative to its own directory) are read and checked here; the smooth
+    functions fitted to them are checked too (a table no smooth fit follows is an error
+    naming the file and column)."""
     path = Path(path) if path is not None else default_config("vehicle")
-    return validate_model(VehicleConfig, read_toml(path), str(path))
+    vehicle = validate_model(VehicleConfig, resolve_vehicle_tables(read_toml(path), path.resolve().parent), str(path))
+    from .model.vehicle_tables import check_fits
+
+    check_fits(vehicle)
+    return vehicle
 
 
 def load_event(path: str | Path | None = None) -> EventConfig:

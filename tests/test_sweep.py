@@ -45,6 +45,21 @@ def _rows(out: Path) -> list[dict]:
 
 
 # ------------------------------------------------------------------ study files
+def test_a_vehicle_with_tables_is_a_study_base(tmp_path):
+    """A vehicle TOML naming table files (CSV next to it) is read with its tables: each
+    case's car carries them, and a varied scalar leaves them in place."""
+    from strategist.config import load_vehicle
+
+    car = Path(__file__).resolve().parents[1] / "configs" / "vehicles" / "challenger-4m2.toml"
+    study = load_study(_write(tmp_path, f'mode = "plan"\n[base]\nvehicle = "{car}"\nstep_km = 10.0\n[vary]\n'
+                                        '"vehicle.battery.energy_j" = [1.8e7, 2.0e7]\n'))
+    want = load_vehicle(car)
+    assert want.array.table is not None
+    for case, energy in zip(study.cases, (1.8e7, 2.0e7)):
+        assert case.vehicle.battery.energy_j == energy
+        assert case.vehicle.array.table.columns == want.array.table.columns
+
+
 def test_cases_are_every_combination_with_toml_types(tmp_path):
     study = load_study(_write(tmp_path, STUDY))
     assert study.mode == "plan" and study.keys == ("vehicle.battery.energy_j", "event.start")

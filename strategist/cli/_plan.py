@@ -22,6 +22,9 @@ def add_parser(sub) -> None:
     add_input_arguments(p)
     p.add_argument("--out", type=Path, help="write the full plan as JSON here")
     p.add_argument("--plot", type=Path, help="draw the plan as a PNG here")
+    p.add_argument("--export-power", type=Path, metavar="CSV",
+                   help="write the plan's power balance per 100 m step (aero, rolling, gravity, kinetic, array, motor "
+                        "and battery losses, standing load, curtailed) from its forward simulation, as CSV")
     p.add_argument("--json", action="store_true", help="print one JSON object (the headline figures) instead of text")
     p.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
     p.set_defaults(run=run)
@@ -43,6 +46,13 @@ def run(args) -> int:
         _writable(args.out, "--out")
         plan.save(args.out)
         progress(f"plan written to {args.out}")
+    if getattr(args, "export_power", None):
+        _writable(args.export_power, "--export-power")
+        if plan.has_speeds:
+            _export_power(inputs, plan, args.export_power)
+            progress(f"power balance written to {args.export_power}")
+        else:
+            progress(f"no power balance written: the plan has no speeds ({plan.status})")
     if args.plot and plan.has_speeds:
         _writable(args.plot, "--plot")
         from strategist.plot import plot_plan
@@ -57,6 +67,23 @@ def run(args) -> int:
     if code:
         print(f"strategist plan: {plan.status}: {plan.message}", file=sys.stderr)
     return code
+
+
+def _export_power(inputs, plan, path: Path) -> None:
+    """The plan's speeds driven forward (the check's simulation, from the start) and
+    its power balance per step written to ``path``."""
+    from strategist.controller.pipeline import prepare
+    from strategist.simulator.car import grid_speeds
+    from strategist.simulator.forward import power_frame, simulate_profile
+
+    problem = prepare(inputs.event, inputs.vehicle, inputs.route, inputs.weather, inputs.settings)
+    speeds = grid_speeds(plan, problem.grid, 0.0, None)
+    fwd = simulate_profile(problem.route, problem.grid, problem.calendar, problem.weather, problem.vehicle, speeds,
+                           start_soc=problem.start_soc, step_m=problem.settings.forward_step_m)
+    try:
+        power_frame(fwd, problem.calendar).to_csv(path, index=False, float_format="%.9g")
+    except OSError as exc:
+        raise InputError(f"cannot write {path} ({exc.strerror})", field="--export-power") from None
 
 
 def _writable(path: Path, flag: str) -> None:

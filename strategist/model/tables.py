@@ -26,6 +26,8 @@ as functions of the race clock ``t``:
   and the minimum there, both seen where the camp is);
 - ``wind``: ``int_0^t w_eff dt'`` along the segment's heading, m (only if the weather
   has wind);
+- ``crosswind``: the same across the heading, m (only if the weather has wind and the
+  car a yaw table: the drag area by the apparent wind's yaw);
 - ``density``: ``int_0^t rho dt'``, kg s/m3 (only if the weather has temperatures).
 
 A segment's mean of any of them is the difference of its row at the two node times over
@@ -52,12 +54,12 @@ from strategist.model.racetime import RaceCalendar
 from strategist.model.route import PlanningGrid
 from strategist.model.solar import array_power_driving, array_power_sun_facing, parked_stored_energy, sky_at
 from strategist.model.vehicle import air_density
-from strategist.model.weather import Weather, tailwind, wind_components
+from strategist.model.weather import Weather, crosswind, tailwind, wind_components
 
 __all__ = ["EnvironmentTables", "build_tables", "night_ramp"]
 
 DEGREE = 3
-INTERPOLATED = ("solar", "wind", "density")
+INTERPOLATED = ("solar", "wind", "crosswind", "density")
 """Outputs whose spline passes through their values at the knots. Schoenberg's spline
 (the others: the night family's steps must stay monotone and flat where they are flat)
 is off a cumulative by about ``h^2/6`` times its second derivative, the power's slope:
@@ -342,6 +344,9 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         heading = np.concatenate([grid.seg_heading_deg, np.zeros(n_stop)])[:, None]
         columns.append(tailwind(cu, cv, heading))  # the air's velocity along the heading, integrated
         outputs.append("wind")
+        if vehicle.body.yaw_table is not None:
+            columns.append(crosswind(cu, cv, heading))
+            outputs.append("crosswind")
     if has_temp:
         columns.append(to_rows(_cumulative(coarse, rho_days, full)))
         outputs.append("density")

@@ -3,6 +3,12 @@
 One physics for the NLP and the forward simulation: each function takes NumPy arrays or
 CasADi expressions and returns the same kind, so the independent check tests the
 discretisation, not a second copy of the equations.
+
+A car's measured tables (README "Vehicle tables") enter here and only here, through the
+smooth fits of :mod:`strategist.model.vehicle_tables`: C_r by speed, drag area by yaw,
+the drive-loss map, regen efficiency by speed with its cap, R and V_oc by SoC. Without a
+table every function is exactly the scalar model (the same expression, not a constant
+table), so a car without tables plans as before.
 """
 
 from __future__ import annotations
@@ -10,11 +16,21 @@ from __future__ import annotations
 import numpy as np
 
 from strategist.config import VehicleConfig
+from strategist.model import vehicle_tables as vt
 
 __all__ = [
     "aero_drag_coefficient",
+    "drag_area_m2",
+    "max_drag_area_m2",
+    "yaw_angle_rad",
     "drag_force",
+    "rolling_coefficient",
+    "grade_accel",
+    "rolling_accel",
     "grade_and_rolling_accel",
+    "has_motor_tables",
+    "battery_parameters",
+    "reference_soc",
     "propulsion_power",
     "motor_loss_power",
     "battery_internal_power",
@@ -44,41 +60,155 @@ def _tanh(x):
     return np.tanh(x)
 
 
-def aero_drag_coefficient(vehicle: VehicleConfig, air_density_kg_m3=None):
-    """``0.5 rho c_D A_f`` of eq. 4, N/(m/s)^2."""
+def _smooth_min(x, cap: float, width: float):
+    """``min(x, cap)``; ``width > 0``: smoothed over about ``width`` (a softplus, for the NLP)."""
+    if width <= 0:
+        if _is_symbolic(x):
+            import casadi
+
+            return casadi.fmin(x, cap)
+        return np.minimum(x, cap)
+    y = x - cap
+    if _is_symbolic(x):
+        import casadi
+
+        return x - (casadi.fmax(y, 0.0) + width * casadi.log(1.0 + casadi.exp(-casadi.fabs(y) / width)))
+    return x - (np.maximum(y, 0.0) + width * np.log1p(np.exp(-np.abs(y) / width)))
+
+
+# ------------------------------------------------------------------------------- aero
+def drag_area_m2(vehicle: VehicleConfig, yaw_rad=None):
+    """``c_D A_f``, m2: the yaw table's fit at ``yaw_rad`` (0 if None), else the scalars."""
+    curve = vt.drag_area_curve(vehicle)
+    if curve is None:
+        return vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
+    return curve(0.0 if yaw_rad is None else yaw_rad)
+
+
+def max_drag_area_m2(vehicle: VehicleConfig) -> float:
+    """The largest drag area at any yaw (for bounds), m2."""
+    curve = vt.drag_area_curve(vehicle)
+    if curve is None:
+        return vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
+    return float(np.max(curve(np.linspace(0.0, curve.hi, 91))))
+
+
+def aero_drag_coefficient(vehicle: VehicleConfig, air_density_kg_m3=None, yaw_rad=None):
+    """``0.5 rho c_D A_f`` of eq. 4, N/(m/s)^2 (with a yaw table: at ``yaw_rad``)."""
     rho = vehicle.body.air_density_kg_m3 if air_density_kg_m3 is None else air_density_kg_m3
-    return 0.5 * rho * vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
+    if vehicle.body.yaw_table is None:
+        return 0.5 * rho * vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
+    return 0.5 * rho * drag_area_m2(vehicle, yaw_rad)
 
 
-def drag_force(speed_ms, wind_along_ms, vehicle: VehicleConfig, air_density_kg_m3=None):
+def yaw_angle_rad(speed_ms, wind_along_ms, wind_cross_ms, vehicle: VehicleConfig):
+    """Yaw of the apparent wind, rad: ``atan2(a w_c, v - a w_t)`` (``a`` = alpha_w of
+    eq. 5; signed, the drag-area fit is even in it)."""
+    a = vehicle.body.wind_altitude_coefficient
+    if _is_symbolic(speed_ms) or _is_symbolic(wind_cross_ms) or _is_symbolic(wind_along_ms):
+        import casadi
+
+        return casadi.atan2(a * wind_cross_ms, speed_ms - a * wind_along_ms)
+    return np.arctan2(a * np.asarray(wind_cross_ms), np.asarray(speed_ms) - a * np.asarray(wind_along_ms))
+
+
+def crosswind_share(vehicle: VehicleConfig) -> float:
+    """1 where the yaw table's drag area multiplies the apparent wind's dynamic pressure
+    (crosswind included), 0 where it multiplies the head-on part only (and without a table)."""
+    return 1.0 if vehicle.body.yaw_table is not None and vehicle.body.yaw_reference == "apparent" else 0.0
+
+
+def drag_force(speed_ms, wind_along_ms, vehicle: VehicleConfig, air_density_kg_m3=None, wind_cross_ms=None):
     """Signed aerodynamic drag along the track, eq. 4-5, N.
 
     ``v_rel = v - alpha_w * w_eff`` with ``w_eff`` the along-track wind (positive:
     tailwind). Positive drag opposes motion. NumPy only: the NLP uses eq. 8's square
     (``v_rel^2``, the same wherever the car is faster than the tailwind at its height)
-    instead of the absolute value.
+    instead of the absolute value. With a yaw table the drag area is the fit's at the
+    apparent wind's yaw (``wind_cross_ms``, the wind across the road; None: none), and
+    with ``yaw_reference = "apparent"`` the crosswind's dynamic pressure adds.
     """
-    c = aero_drag_coefficient(vehicle, air_density_kg_m3)
     v_rel = np.asarray(speed_ms) - vehicle.body.wind_altitude_coefficient * np.asarray(wind_along_ms)
-    return c * v_rel * np.abs(v_rel)
+    if vehicle.body.yaw_table is None:
+        c = aero_drag_coefficient(vehicle, air_density_kg_m3)
+        return c * v_rel * np.abs(v_rel)
+    cross = 0.0 if wind_cross_ms is None else np.asarray(wind_cross_ms)
+    yaw = yaw_angle_rad(speed_ms, wind_along_ms, cross, vehicle)
+    c = aero_drag_coefficient(vehicle, air_density_kg_m3, yaw)
+    aw_c = vehicle.body.wind_altitude_coefficient * cross
+    return c * (v_rel * np.abs(v_rel) + crosswind_share(vehicle) * aw_c * aw_c * np.sign(v_rel))
 
 
-def grade_and_rolling_accel(slope, vehicle: VehicleConfig):
-    """``g sin(theta) + C_r g cos(theta)`` of eq. 15b for a slope (rise/run), m/s2."""
+# ---------------------------------------------------------------------------- rolling
+def rolling_coefficient(vehicle: VehicleConfig, speed_ms=None):
+    """C_r: ``rolling_resistance``, or by speed (``c0 + c1 v``, the tyre table at its
+    pressure, or the speed table's fit), which needs ``speed_ms``."""
+    curve = vt.rolling_curve(vehicle)
+    if curve is None:
+        return vehicle.body.rolling_resistance
+    if speed_ms is None:
+        raise ValueError(f"vehicle {vehicle.name!r} has a speed-dependent rolling resistance: give the speed")
+    return curve(speed_ms)
+
+
+def _cos_slope(slope):
+    return 1.0 / _sqrt(1.0 + slope * slope)
+
+
+def grade_accel(slope, vehicle: VehicleConfig):
+    """``g sin(theta)`` for a slope (rise/run), m/s2."""
+    return vehicle.body.gravity_m_s2 * slope * _cos_slope(slope)
+
+
+def rolling_accel(slope, vehicle: VehicleConfig, speed_ms=None):
+    """``C_r(v) g cos(theta)``, m/s2."""
+    return rolling_coefficient(vehicle, speed_ms) * vehicle.body.gravity_m_s2 * _cos_slope(slope)
+
+
+def grade_and_rolling_accel(slope, vehicle: VehicleConfig, speed_ms=None):
+    """``g sin(theta) + C_r g cos(theta)`` of eq. 15b for a slope (rise/run), m/s2
+    (``speed_ms`` for a speed-dependent C_r; for the NLP's segment the mean speed over
+    its distance, exact for ``c0 + c1 v``)."""
     g = vehicle.body.gravity_m_s2
-    cos_t = 1.0 / _sqrt(1.0 + slope * slope)
-    return g * slope * cos_t + vehicle.body.rolling_resistance * g * cos_t
+    cos_t = _cos_slope(slope)
+    return g * slope * cos_t + rolling_coefficient(vehicle, speed_ms) * g * cos_t
 
 
-def propulsion_power(speed_ms, accel_plus, accel_minus, vehicle: VehicleConfig):
+# ------------------------------------------------------------------------------ motor
+def has_motor_tables(vehicle: VehicleConfig) -> bool:
+    """Whether the drive map, the regen table or the regen cap is given."""
+    mot = vehicle.motor
+    return mot.map is not None or mot.regen_table is not None or mot.regen_max_power_w is not None
+
+
+REGEN_CAP_SMOOTHING_W = 20.0
+"""Width over which the NLP's regen cap is smoothed (the forward simulation's is exact)."""
+
+
+def propulsion_power(speed_ms, accel_plus, accel_minus, vehicle: VehicleConfig, cap_smoothing_w: float = 0.0):
     """Electrical power of the motor, eq. 6 with Table 1's mu_e, mu_r, W.
 
     ``accel_plus >= 0`` is traction and ``accel_minus <= 0`` braking, both as force per
-    unit mass (m/s2): ``P = m v (a+ / mu_e + a- * mu_r)``.
+    unit mass (m/s2): ``P = m v (a+ / mu_e + a- * mu_r)``. With tables: drive
+    ``F v + P_loss(F, v)`` (the map's loss fit, its no-load part drawn whenever the car
+    moves), regen ``mu_r(v)`` (the regen table's fit) times the braking power, capped at
+    ``regen_max_power_w`` (smoothed over ``cap_smoothing_w`` for the NLP, exact at 0).
     """
     m = vehicle.body.mass_kg
     mot = vehicle.motor
-    return m * speed_ms * (accel_plus / mot.efficiency + accel_minus * mot.regen_efficiency)
+    if not has_motor_tables(vehicle):
+        return m * speed_ms * (accel_plus / mot.efficiency + accel_minus * mot.regen_efficiency)
+    fit, regen = vt.motor_loss_fit(vehicle), vt.regen_curve(vehicle)
+    if fit is None:
+        drive = m * speed_ms * accel_plus / mot.efficiency
+    else:
+        force = m * accel_plus
+        drive = force * speed_ms + fit.load_dependent(force, speed_ms) + fit.no_load(speed_ms)
+    eta_r = mot.regen_efficiency if regen is None else regen(speed_ms)
+    back = -m * accel_minus * speed_ms * eta_r
+    if mot.regen_max_power_w is not None:
+        back = _smooth_min(back, mot.regen_max_power_w, cap_smoothing_w)
+    return drive - back
 
 
 def motor_loss_power(accel_plus, accel_minus, vehicle: VehicleConfig):
@@ -108,12 +238,42 @@ def max_battery_output_w(vehicle: VehicleConfig, margin: float = BATTERY_OUTPUT_
     Infinite for a pack without discharge resistance.
     """
     bat = vehicle.battery
+    if bat.table is not None:  # by SoC: the least over the usable range
+        soc = np.linspace(bat.soc_min, bat.soc_max, 81)
+        r_dis, _, v_oc = battery_parameters(vehicle, soc)
+        r_dis = np.broadcast_to(r_dis, soc.shape)
+        if np.all(r_dis <= 0):
+            return float("inf")
+        with np.errstate(divide="ignore"):
+            return float(np.min((1.0 - margin) * np.broadcast_to(v_oc, soc.shape) ** 2 / (4.0 * r_dis)))
     if bat.resistance_discharge_ohm <= 0:
         return float("inf")
     return (1.0 - margin) * bat.open_circuit_voltage_v**2 / (4.0 * bat.resistance_discharge_ohm)
 
 
-def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float = 0.0):
+def reference_soc(vehicle: VehicleConfig) -> float:
+    """The SoC at which SoC-dependent battery curves are read where the SoC is not
+    followed (the parked array's charge in the NLP's tables and the forward
+    simulation alike): the middle of the usable range."""
+    return 0.5 * (vehicle.battery.soc_min + vehicle.battery.soc_max)
+
+
+def battery_parameters(vehicle: VehicleConfig, soc=None):
+    """(R_dis, R_chg, V_oc) at ``soc`` (None: :func:`reference_soc`): the battery
+    table's fits where it has them, else the scalars."""
+    bat = vehicle.battery
+    if bat.table is None:
+        return bat.resistance_discharge_ohm, bat.resistance_charge_ohm, bat.open_circuit_voltage_v
+    s = reference_soc(vehicle) if soc is None else soc
+    out = []
+    for name, scalar in (("resistance_discharge_ohm", bat.resistance_discharge_ohm),
+                         ("resistance_charge_ohm", bat.resistance_charge_ohm), ("ocv_v", bat.open_circuit_voltage_v)):
+        curve = vt.battery_curve(vehicle, name)
+        out.append(scalar if curve is None else curve(s))
+    return tuple(out)
+
+
+def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float = 0.0, soc=None):
     """Battery internal (chemical) power ``P_b`` for a terminal demand, W (eq. 6).
 
     Solves ``P_b = P_net + R (P_b / V_oc)^2`` for the root through the origin,
@@ -126,10 +286,12 @@ def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float 
     ``2 P_net`` (continuous and increasing at the maximum, never NaN for finite input;
     the forward simulation never asks for it, it limits the car first). CasADi
     expressions are guarded instead (the NLP's own domain).
+
+    With a battery table R and V_oc are its fits at ``soc`` (the SoC at the start of the
+    step or segment; None: :func:`reference_soc`).
     """
-    bat = vehicle.battery
-    r_dis, r_chg = bat.resistance_discharge_ohm, bat.resistance_charge_ohm
-    v2 = bat.open_circuit_voltage_v**2
+    r_dis, r_chg, v_oc = battery_parameters(vehicle, soc)
+    v2 = v_oc**2
     symbolic = _is_symbolic(net_power_w)
     if not symbolic:
         net_power_w = np.asarray(net_power_w, dtype=float)

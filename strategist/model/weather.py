@@ -141,3 +141,10 @@ def tailwind(u_east, v_north, heading_deg):
     north): positive behind the car."""
     h = np.radians(np.asarray(heading_deg, dtype=float))
     return u_east * np.sin(h) + v_north * np.cos(h)
+
+
+def crosswind(u_east, v_north, heading_deg):
+    """The air's velocity (or its integral) across a heading, positive from the car's
+    left to its right (only its size matters: a car's drag is symmetric in yaw)."""
+    h = np.radians(np.asarray(heading_deg, dtype=float))
+    return u_east * np.cos(h) - v_north * np.sin(h)

@@ -41,6 +41,15 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
   camp inside a segment the minimum, like the spill there, sees the night on a step a
   minute wide centred on the camp's clock.
 
+A car's measured tables (README "Vehicle tables") enter through the physics functions of
+:mod:`strategist.model.vehicle`, as smooth SX expressions (least-squares polynomials on
+physical bases, :mod:`strategist.model.vehicle_tables`): C_r at the segment's
+distance-mean speed in eq. 15b, the drag area at the yaw of the segment's apparent wind
+in eq. 8 (the ``crosswind`` table column), the drive-loss map and regen by speed with its
+cap (smoothed over :data:`~strategist.model.vehicle.REGEN_CAP_SMOOTHING_W`) in the motor
+power, and R and V_oc at the SoC on leaving the node in eq. 6. The array table is not
+here: it is in the sun's tables, evaluated numerically.
+
 Objective (eq. 14, 34a): ``t_N + mu_eps * sum(eps) - mu_q SoC_N`` (a small reward for the SoC
 left at the finish: see :meth:`RaceOCP._build`).
 
@@ -66,11 +75,16 @@ from strategist.config import PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
 from strategist.model.tables import DEGREE, EnvironmentTables
 from strategist.model.vehicle import (
+    REGEN_CAP_SMOOTHING_W,
     aero_drag_coefficient,
     battery_internal_power,
+    crosswind_share,
     grade_and_rolling_accel,
+    has_motor_tables,
+    max_drag_area_m2,
     motor_loss_power,
     propulsion_power,
+    yaw_angle_rad,
 )
 from strategist.nlp.compiled import compiled
 
@@ -193,9 +207,10 @@ class OCPSolution:
         return float(max(self.slack_lo.max(initial=0.0), self.slack_hi.max(initial=0.0)))
 
 
-def _battery(p_net, vehicle: VehicleConfig):
-    """Battery root of eq. 6 with the smooth R_dis/R_chg switch the NLP needs."""
-    return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W)
+def _battery(p_net, vehicle: VehicleConfig, soc=None):
+    """Battery root of eq. 6 with the smooth R_dis/R_chg switch the NLP needs (R and V_oc
+    at ``soc`` where the car has a battery table; None: at its reference SoC)."""
+    return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W, soc=soc)
 
 
 # Three-point rule (exact to the fourth moment of a normal law) for the slope spread
@@ -243,11 +258,22 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     wind = d("wind") / dt if "wind" in io else 0.0 * dt
     rho = d("density") / dt if "density" in io else veh.body.air_density_kg_m3 + 0.0 * dt
     p_solar = d("solar") / dt
-    p_motor = propulsion_power(vbar, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w
+    e_pack = veh.battery.energy_j
+    # Overnight energy the car has but the ramp has not released (near-step minus ramp):
+    # counted late for the minimum and early for the maximum, so both bounds are safe.
+    # On arrival at node k+1 the lag is that of row k+1 (the correction's telescoping).
+    lag_dep = (y0[io["night_early"]] - y0[io["night"]]) / e_pack
+    lead_dep = camp_step * lag_dep
+    # Curtailment: a full pack spills what it cannot take (the SoC it has on leaving, with
+    # the overnight charge it holds, above the cap: soc_max, or a higher measured start).
+    spill_dep = softplus(q0 + jump + lead_dep - cap, spill_width, lib)
+    q_dep = q0 + jump - spill_dep
+    p_motor = (propulsion_power(vbar, ap, am, veh, REGEN_CAP_SMOOTHING_W) + motor_loss_power(ap, am, veh)
+               + veh.motor.auxiliary_power_w)
     p_batt = 0.0
     a_net = ap + am
     traction = lambda a: softplus(a, TRACTION_SPLIT_M_S2, lib)  # noqa: E731 (a smooth max(a, 0))
-    lossless = veh.motor.efficiency == 1.0 and veh.motor.regen_efficiency == 1.0
+    lossless = veh.motor.efficiency == 1.0 and veh.motor.regen_efficiency == 1.0 and not has_motor_tables(veh)
     for z, w in zip(GRADE_NODES, GRADE_WEIGHTS):
         # The hills a segment's mean slope hides: at each grade point the net force is
         # driven through the motor while it pulls and regenerated once it brakes (a
@@ -259,23 +285,14 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
             scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
             swing = z * scale * (veh.body.mass_kg * veh.body.gravity_m_s2 * vbar * grade_std)
         else:
-            swing = (propulsion_power(vbar, traction(a_z), a_z - traction(a_z), veh)
-                     - propulsion_power(vbar, traction(a_net), a_net - traction(a_net), veh))
-        p_batt = p_batt + w * _battery(p_motor - p_solar + swing, veh)
-    e_pack = veh.battery.energy_j
+            swing = (propulsion_power(vbar, traction(a_z), a_z - traction(a_z), veh, REGEN_CAP_SMOOTHING_W)
+                     - propulsion_power(vbar, traction(a_net), a_net - traction(a_net), veh, REGEN_CAP_SMOOTHING_W))
+        # A battery table reads R and V_oc at the SoC on leaving the node (eq. 6 by SoC).
+        p_batt = p_batt + w * _battery(p_motor - p_solar + swing, veh, q_dep)
     # The ramp's overnight energy, made the camp's own by the next-row correction
     # (tables.night_next; with the bounds' near-steps, camp_step 1).
     d_night = d("night") + camp_step * y1[io["night_next"]]
     d_soc = (-p_batt * dt + d_night) / e_pack
-    # Overnight energy the car has but the ramp has not released (near-step minus ramp):
-    # counted late for the minimum and early for the maximum, so both bounds are safe.
-    # On arrival at node k+1 the lag is that of row k+1 (the correction's telescoping).
-    lag_dep = (y0[io["night_early"]] - y0[io["night"]]) / e_pack
-    lead_dep = camp_step * lag_dep
-    # Curtailment: a full pack spills what it cannot take (the SoC it has on leaving, with
-    # the overnight charge it holds, above the cap: soc_max, or a higher measured start).
-    spill_dep = softplus(q0 + jump + lead_dep - cap, spill_width, lib)
-    q_dep = q0 + jump - spill_dep
     lag_arr = (y1[io["night_late"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
     # ... and on arrival, where a camp inside the segment filled it: the pack spills at the
     # camp, so the drive after the camp (share ``after`` of the segment) comes out of a
@@ -320,11 +337,21 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     aw = veh.body.wind_altitude_coefficient * wind
     mean_v2 = 0.5 * (v0 * v0 + v1 * v1)
     mean_v = (2.0 / 3.0) * (v0 * v0 + v0 * v1 + v1 * v1) / (v0 + v1)
-    drag_sq = aero_drag_coefficient(veh, rho) * (mean_v2 - 2.0 * aw * mean_v + aw * aw) / F_SCALE
+    if veh.body.yaw_table is None:
+        drag_sq = aero_drag_coefficient(veh, rho) * (mean_v2 - 2.0 * aw * mean_v + aw * aw) / F_SCALE
+    else:
+        # Drag area by the apparent wind's yaw (at the segment's mean speed), and with
+        # yaw_reference "apparent" the crosswind's dynamic pressure (vehicle.drag_force).
+        cross = d("crosswind") / dt if "crosswind" in io else 0.0 * dt
+        yaw = yaw_angle_rad(vbar, wind, cross, veh)
+        awc = veh.body.wind_altitude_coefficient * cross
+        drag_sq = aero_drag_coefficient(veh, rho, yaw) * (mean_v2 - 2.0 * aw * mean_v + aw * aw
+                                                          + crosswind_share(veh) * awc * awc) / F_SCALE
     m = veh.body.mass_kg
     residuals = [
         (T_SCALE * t1 - t_dep) * V_REF / h - V_REF / vbar,  # eq. 15a, O(1)
-        10.0 * ((e1 - e0) * E_SCALE / h - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh))),  # 15b
+        10.0 * ((e1 - e0) * E_SCALE / h  # eq. 15b
+                - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh, mean_v))),
         (q1 - q_dep - d_soc + spill_arr) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
         fd - drag_sq,  # eq. 8a, an equality (module docstring)
         fd + drag_sq,  # eq. 8b
@@ -337,7 +364,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
                            soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, spill_arr=spill_arr,
                            lead_dep=lead_dep,
                            arrival_lead=camp_step * lag_camp_arr + after * drain, after_drain=after * drain,
-                           drag_sq=drag_sq * F_SCALE, wind=wind, rho=rho, night0=y0[io["night"]],
+                           drag_sq=drag_sq * F_SCALE, wind=wind, mean_v=mean_v, rho=rho, night0=y0[io["night"]],
                            night1=y1[io["night"]])
 
 
@@ -659,6 +686,8 @@ class RaceOCP:
         lb[ix["ap"]], ub[ix["ap"]] = 0.0, veh.motor.max_acceleration_m_s2
         lb[ix["am"]], ub[ix["am"]] = -veh.motor.max_deceleration_m_s2, 0.0
         f_max = aero_drag_coefficient(veh, 1.4) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
+        if veh.body.yaw_table is not None:  # the largest drag area, and room for the crosswind's pressure
+            f_max = 2.0 * 0.5 * 1.4 * max_drag_area_m2(veh) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
         lb[ix["fd"]], ub[ix["fd"]] = -f_max, f_max
         lb[ix["t"][k0]] = ub[ix["t"][k0]] = initial.clock_s / T_SCALE
         lb[ix["soc"][k0]] = ub[ix["soc"][k0]] = self.start_soc_state(initial)
@@ -745,7 +774,8 @@ class RaceOCP:
         # Controls: the force that gives these speeds against drag, grade and rolling.
         drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
         e = x[ix["E"]]
-        need = (e[1:] - e[:-1]) * E_SCALE / setup.h + drag / veh.body.mass_kg + grade_and_rolling_accel(setup.slope, veh)
+        need = ((e[1:] - e[:-1]) * E_SCALE / setup.h + drag / veh.body.mass_kg
+                + grade_and_rolling_accel(setup.slope, veh, aux["mean_v"]))
         sel = slice(k0, None)
         x[ix["ap"][sel]], x[ix["am"][sel]] = np.maximum(need, 0.0)[sel], np.minimum(need, 0.0)[sel]
         x[ix["fd"][sel]] = (drag / F_SCALE)[sel]

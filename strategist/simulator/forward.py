@@ -7,6 +7,13 @@ route's own elevation at every step, the sun from pvlib at every step's place an
 (no tables), the car parked at the exact place where each driving day ends with the
 night's charge computed there, control-stop charge integrated minute by minute, the
 battery's resistance switched exactly, and charge curtailed when the pack is full.
+
+A car's measured tables enter through the same functions as in the NLP: C_r and the
+drive-loss map at each step's speed, the drag area at its apparent wind's yaw, the regen
+cap exactly (the NLP's is smoothed), and R and V_oc at the SoC of each step. The SoC
+depends on the battery's losses and they on the SoC, so with a battery table the drive
+is integrated twice, the second time with the first pass's SoC (a fixed point: the
+losses change by far less than a percent from one pass to the next).
 """
 
 from __future__ import annotations
@@ -24,14 +31,33 @@ from strategist.model.vehicle import (
     air_density,
     battery_internal_power,
     drag_force,
+    grade_accel,
     grade_and_rolling_accel,
     max_battery_output_w,
     motor_loss_power,
     propulsion_power,
+    rolling_accel,
 )
-from strategist.model.weather import Weather, tailwind, wind_components
+from strategist.model.weather import Weather, crosswind, tailwind, wind_components
 
-__all__ = ["ForwardResult", "simulate_profile", "constant_speed_baseline", "BaselineResult"]
+__all__ = ["ForwardResult", "simulate_profile", "constant_speed_baseline", "BaselineResult", "POWER_TERMS",
+           "power_frame"]
+
+POWER_TERMS = {
+    "aero_w": "aerodynamic drag power, F_drag v (positive: against the car)",
+    "rolling_w": "rolling resistance power, C_r(v) m g cos(theta) v",
+    "gravity_w": "climbing power, m g sin(theta) v (negative downhill)",
+    "kinetic_w": "rate of change of kinetic energy, m a v",
+    "wheel_w": "mechanical power at the wheel (the sum of the four above)",
+    "motor_loss_w": "motor and controller losses (electrical less wheel less standing load; regen's too)",
+    "standing_load_w": "standing electrical load (motor.auxiliary_power_w)",
+    "motor_w": "electrical power of the motor and load (negative: regen)",
+    "array_w": "array power",
+    "battery_loss_w": "battery resistive losses (internal less terminal power)",
+    "battery_w": "battery internal power (positive: discharging)",
+    "curtailed_j": "array energy spilled by a full pack at the step's start (a stop's or camp's included), J",
+}
+"""The columns of :attr:`ForwardResult.power_terms`."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +123,9 @@ class ForwardResult:
     ran_flat_m: float | None = None
     """Where the pack ran empty (SoC 0), m: the car stops there and does not finish (the
     SoC arrays carry on below 0, the deficit of the profile). None if it never did."""
+    power_terms: dict[str, np.ndarray] | None = None
+    """Per fine step (length n - 1), W unless named _j: every term of the power balance
+    (:data:`POWER_TERMS`), for ``strategist plan --export-power``."""
 
     @property
     def min_soc(self) -> float:
@@ -149,22 +178,26 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     sky = sky_at(weather, lat, lon, times)
     p_sun = array_power_driving(sky, veh, heading)
     w = weather.wind(lat, lon, times)
+    wind_cross = None
     if w is None:
         wind_along = np.zeros(len(mid))
     else:
         wind_along = tailwind(*wind_components(*w), heading)
+        if veh.body.yaw_table is not None:
+            wind_cross = crosswind(*wind_components(*w), heading)
     temp = weather.air_temperature(lat, lon, times)
     rho = None if temp is None else air_density(np.asarray(temp, dtype=float), route.altitude_at(mid))
     slope = np.diff(route.altitude_at(s)) / ds
     accel = (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * ds)
-    grade = grade_and_rolling_accel(slope, veh)
 
     def motor_power(u, sel=slice(None)):
         """Electrical power of steps ``sel`` driven at mean speed ``u`` (the steps' own
         change of kinetic energy and grade), W; and their traction per unit mass."""
         w_sel = np.broadcast_to(wind_along, accel.shape)[sel]
         rho_sel = None if rho is None else np.broadcast_to(rho, accel.shape)[sel]
-        need = accel[sel] + drag_force(u, w_sel, veh, rho_sel) / veh.body.mass_kg + grade[sel]
+        c_sel = None if wind_cross is None else np.broadcast_to(wind_cross, accel.shape)[sel]
+        grade = grade_and_rolling_accel(slope[sel], veh, u)  # C_r at the speed driven
+        need = accel[sel] + drag_force(u, w_sel, veh, rho_sel, c_sel) / veh.body.mass_kg + grade
         ap, am = np.maximum(need, 0.0), np.minimum(need, 0.0)
         return propulsion_power(u, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w, ap
 
@@ -195,7 +228,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         p_motor = p_motor.copy()
         p_motor[idx] = motor_power(vbar[idx], idx)[0]
     battery_limited_m = float(ds[limited].sum())
-    p_batt = battery_internal_power(p_motor - p_sun, veh)
+    p_batt = battery_internal_power(p_motor - p_sun, veh)  # at the reference SoC; see below
 
     # Discrete events: standing start, control stops, nights (the car parks where the
     # race clock reaches each night's T_d).
@@ -203,12 +236,10 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     if from_rest:
         events.setdefault(0, []).append(("start", -veh.body.mass_kg * e_nodes[0] / veh.motor.efficiency))
     kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
-    visits = []
     stop_of_point = {}
     for (j, k), i in zip(stops, stop_idx):
         stop_of_point[int(i)] = j
     nights = calendar.nights()
-    camps = []
     finish_clock = clock[-1]
     finished = finish_clock <= calendar.total_s + 1e-6
     for n in nights:
@@ -243,47 +274,61 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
                                                 tt[-1] + pd.Timedelta(seconds=30), step_s=60.0)[0])
         events.setdefault(i, []).append(("stop", e - veh.body.mass_kg * 0.5 * v[i] ** 2 * kin_loss, j))
 
-    # Integrate the state of charge; charge beyond soc_max is curtailed (a full pack).
-    soc = np.empty(len(s))
-    soc_now, curtailed = start_soc, 0.0
-    spill_clock, spill_j = [], []
-    point = 0  # the fine point being integrated (where a curtailment happens)
+    def integrate(p_batt):
+        """The SoC along the drive for the steps' battery powers ``p_batt``, with the
+        events (start, stops, camps) and curtailment; returns what it recorded."""
+        # Integrate the state of charge; charge beyond soc_max is curtailed (a full pack).
+        soc = np.empty(len(s))
+        soc_now, curtailed = start_soc, 0.0
+        visits, camps = [], []
+        spilled_at = np.zeros(len(s))
+        spill_clock, spill_j = [], []
+        point = 0  # the fine point being integrated (where a curtailment happens)
 
-    def charge(energy_j: float) -> float:
-        nonlocal soc_now, curtailed
-        cap = max(bat.soc_max, soc_now)
-        new = min(soc_now + energy_j / bat.energy_j, cap) if energy_j > 0 else soc_now + energy_j / bat.energy_j
-        lost = max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
-        if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
-            curtailed += lost
-            spill_clock.append(float(clock[point]))
-            spill_j.append(lost)
-        soc_now = new
-        return new
+        def charge(energy_j: float) -> float:
+            nonlocal soc_now, curtailed
+            cap = max(bat.soc_max, soc_now)
+            new = min(soc_now + energy_j / bat.energy_j, cap) if energy_j > 0 else soc_now + energy_j / bat.energy_j
+            lost = max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
+            if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
+                curtailed += lost
+                spill_clock.append(float(clock[point]))
+                spill_j.append(lost)
+                spilled_at[point] += lost
+            soc_now = new
+            return new
 
-    for i in range(len(s)):
-        point = i
-        evs = events.get(i, [])
-        for ev in evs:
-            if ev[0] == "camp" and not ev[6]:
-                evening = soc_now
-                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, False))
-        soc[i] = soc_now  # on arrival at point i
-        for ev in evs:
-            if ev[0] == "start":  # a standing start draws the first speed's kinetic energy
-                charge(ev[1])
-        for ev in evs:
-            if ev[0] == "stop":
-                j = ev[2]
-                arrival = soc_now
-                visits.append(StopVisit(grid.stop_names[j], float(s[i]), float(clock[i]), float(clock[i] + pause[i]),
-                                        float(arrival), float(charge(ev[1])), float(ev[1]), i))
-        for ev in evs:
-            if ev[0] == "camp" and ev[6]:  # the night falls inside a control stop
-                evening = soc_now
-                camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, True))
-        if i < len(dt):
-            charge(-p_batt[i] * dt[i])
+        for i in range(len(s)):
+            point = i
+            evs = events.get(i, [])
+            for ev in evs:
+                if ev[0] == "camp" and not ev[6]:
+                    evening = soc_now
+                    camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, False))
+            soc[i] = soc_now  # on arrival at point i
+            for ev in evs:
+                if ev[0] == "start":  # a standing start draws the first speed's kinetic energy
+                    charge(ev[1])
+            for ev in evs:
+                if ev[0] == "stop":
+                    j = ev[2]
+                    arrival = soc_now
+                    visits.append(StopVisit(grid.stop_names[j], float(s[i]), float(clock[i]),
+                                            float(clock[i] + pause[i]), float(arrival), float(charge(ev[1])),
+                                            float(ev[1]), i))
+            for ev in evs:
+                if ev[0] == "camp" and ev[6]:  # the night falls inside a control stop
+                    evening = soc_now
+                    camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, True))
+            if i < len(dt):
+                charge(-p_batt[i] * dt[i])
+        return soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at
+
+    soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at = integrate(p_batt)
+    if bat.table is not None:  # R and V_oc by SoC: again with the first pass's SoC at each step
+        p_batt = battery_internal_power(p_motor - p_sun, veh, soc=np.clip(soc[:-1], 0.0, 1.0))
+        soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at = integrate(p_batt)
+    terms = _power_terms(veh, vbar, accel, slope, wind_along, wind_cross, rho, p_motor, p_sun, p_batt, spilled_at)
     # An empty pack stops the car: where the SoC first falls below 0 it ran flat.
     ran_flat_m = None
     empty = np.flatnonzero(soc < 0.0)
@@ -302,8 +347,46 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         stops=tuple(visits), camps=tuple(sorted(camps, key=lambda c: c.day)), curtailed_j=float(curtailed),
         power_limit_exceeded_m=float(ds[over].sum()), battery_limited_m=battery_limited_m,
         battery_limited=limited, step_speed_ms=vbar, ran_flat_m=ran_flat_m,
-        curtailed_clock_s=np.asarray(spill_clock), curtailed_event_j=np.asarray(spill_j),
+        curtailed_clock_s=np.asarray(spill_clock), curtailed_event_j=np.asarray(spill_j), power_terms=terms,
     )
+
+
+def _power_terms(veh: VehicleConfig, u, accel, slope, wind_along, wind_cross, rho, p_motor, p_sun, p_batt,
+                 spilled_at) -> dict[str, np.ndarray]:
+    """Every term of the power balance per step (:data:`POWER_TERMS`), through the same
+    functions as the drive itself."""
+    m, n = veh.body.mass_kg, len(u)
+    full = lambda a: np.broadcast_to(np.asarray(a, dtype=float), (n,)).copy()  # noqa: E731
+    aero = drag_force(u, full(wind_along), veh, None if rho is None else full(rho),
+                      None if wind_cross is None else full(wind_cross)) * u
+    rolling = m * rolling_accel(slope, veh, u) * u
+    gravity = m * grade_accel(slope, veh) * u
+    kinetic = m * accel * u
+    wheel = aero + rolling + gravity + kinetic
+    aux = full(veh.motor.auxiliary_power_w)
+    curtailed = spilled_at[:-1].copy()
+    curtailed[-1] += spilled_at[-1]
+    return {"aero_w": full(aero), "rolling_w": full(rolling), "gravity_w": full(gravity), "kinetic_w": full(kinetic),
+            "wheel_w": full(wheel), "motor_loss_w": full(p_motor) - aux - wheel, "standing_load_w": aux,
+            "motor_w": full(p_motor), "array_w": full(p_sun), "battery_loss_w": full(p_batt) - (full(p_motor) - p_sun),
+            "battery_w": full(p_batt), "curtailed_j": curtailed}
+
+
+def power_frame(fwd: ForwardResult, calendar: RaceCalendar) -> pd.DataFrame:
+    """The forward simulation's power balance, one row per fine step (100 m): where and
+    when (race clock and wall time at the step's start), the speed driven, the SoC on
+    reaching it, and every term of :data:`POWER_TERMS` (W, curtailment in J), as teams
+    compare a model with their logger."""
+    if fwd.power_terms is None:
+        raise ValueError("this forward result has no power terms")
+    s, n = fwd.distance_m, len(fwd.distance_m) - 1
+    speed = fwd.step_speed_ms if fwd.step_speed_ms is not None else 0.5 * (fwd.speed_ms[:-1] + fwd.speed_ms[1:])
+    wall = calendar.wall_time(fwd.clock_s[:-1])
+    out = {"from_km": s[:-1] / 1000.0, "to_km": s[1:] / 1000.0, "clock_h": fwd.clock_s[:-1] / 3600.0,
+           "time": [t.isoformat() for t in wall], "speed_kmh": speed * 3.6, "dt_s": np.diff(s) / speed,
+           "soc": fwd.soc[:-1]}
+    out.update({name: fwd.power_terms[name][:n] for name in POWER_TERMS})
+    return pd.DataFrame(out)
 
 
 @dataclass(frozen=True)

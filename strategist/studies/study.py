@@ -34,7 +34,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from strategist.config import (EventConfig, PlannerSettings, VehicleConfig, default_config, format_validation_error,
-                               read_toml)
+                               read_toml, resolve_vehicle_tables)
 from strategist.errors import InputError
 
 __all__ = ["Study", "Case", "FileRef", "load_study", "parse_study", "MODES", "OPTIONS", "MAX_CASES"]
@@ -198,7 +198,9 @@ class _Context:
         p = default_config(kind) if value is None else self.resolve(key, value)
         real = str(p.resolve())
         if real not in self._tomls:
-            self._tomls[real] = read_toml(p)
+            doc = read_toml(p)
+            # A vehicle's tables (CSV next to its TOML) go in as data: a case's config is the car.
+            self._tomls[real] = resolve_vehicle_tables(doc, p.resolve().parent) if kind == "vehicle" else doc
         return self._tomls[real], str(p)
 
 
