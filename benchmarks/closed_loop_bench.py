@@ -10,7 +10,7 @@ seed event) and October (the same event moved to 19 Oct). Every race is compared
 the plan made knowing the truth (regret). Prints one JSON object: per case, and per
 schedule the mean and worst regret, the lowest SoC, how many finished.
 
-    python benchmarks/closed_loop_bench.py [--seeds 10] [--schedules daily,never] [--hz 0.1]
+    python benchmarks/closed_loop_bench.py [--seeds 10] [--schedules stops,daily] [--hz 0.1]
                                            [--risk 0.9] [--step-km 3] [--one-hz]
 """
 
@@ -122,11 +122,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--months", default="aug,oct")
-    ap.add_argument("--schedules", default="daily,never")
+    ap.add_argument("--schedules", default="stops,daily")
     ap.add_argument("--hz", type=float, default=0.1, help="telemetry rate while driving")
     ap.add_argument("--risk", type=float, default=0.9, help="risk_confidence of the loop's plans")
     ap.add_argument("--step-km", type=float, default=3.0)
-    ap.add_argument("--one-hz", action="store_true", help="also race seed 0 in August at 1 Hz (the service's rate)")
+    ap.add_argument("--one-hz", action="store_true",
+                    help="also race seed 0 in August at 1 Hz (the service's rate), on the first schedule")
     args = ap.parse_args()
     from strategist.config import load_vehicle
 
@@ -135,7 +136,7 @@ def main() -> None:
     cases = [(s, m, sch, args.hz) for sch in args.schedules.split(",") for m in args.months.split(",")
              for s in range(args.seeds)]
     if args.one_hz:
-        cases.append((0, "aug", "daily", 1.0))
+        cases.append((0, "aug", args.schedules.split(",")[0], 1.0))
     for i, (seed, month, schedule, hz) in enumerate(cases):
         rows.append(race(seed, month, schedule, hz=hz, risk=args.risk, step_km=args.step_km))
         r = rows[-1]

@@ -102,6 +102,40 @@ def test_the_robust_plan_holds_its_backed_off_floor(defaults, plans):
     assert np.all(later[:201] == 0.0) and later.max() > 0.0
 
 
+def test_a_loop_that_replans_guards_only_between_its_replans(defaults, plans):
+    """The back-off of a loop's plan covers the error between two of its re-plans: with
+    re-plans at each control stop it restarts there (at a node just past a stop it is the
+    sun's and wind's error of one segment, far below the plan's back-off without a loop);
+    with deviation re-plans it is at most the deviation plus one interval's error; no
+    schedule is as strict as none."""
+    from strategist.controller.loop import SCHEDULES
+    from strategist.controller.risk import assess, backoff, feedback_of
+
+    st, res = plans[0.0]
+    p = st.problem
+    s = PlannerSettings(step_km=STEP_KM, risk_confidence=0.9)
+    found = assess(p, res.solution.rollout, res.initial, p.calendar.start)
+    n = p.grid.n_segments + 1
+    alone = backoff(found, n, s)
+    fb = {name: feedback_of(SCHEDULES[name], p.grid, p.calendar, found.clock_s, found.node0)
+          for name in ("never", "daily", "stops", "adaptive")}
+    assert len(fb["never"].replan_nodes) == 0
+    np.testing.assert_array_equal(backoff(found, n, s, feedback=fb["never"]), alone)
+    # Daily: one point per driving day after the first; stops adds the control stops.
+    days = int(p.calendar.day_index(found.clock_s[-1], arrival=True))
+    assert len(fb["daily"].replan_nodes) == days
+    assert set(p.grid.stop_nodes) <= set(fb["stops"].replan_nodes.tolist())
+    by = {name: backoff(found, n, s, feedback=f) for name, f in fb.items()}
+    assert np.all(by["daily"] <= alone + 1e-12) and np.all(by["stops"] <= by["daily"] + 1e-12)
+    assert by["stops"].mean() < 0.9 * alone.mean()
+    after = [k + 1 for k in p.grid.stop_nodes if k + 1 < n]
+    assert np.all(by["stops"][after] < 0.25 * alone.max())
+    # Deviation re-plans: the tube is the deviation and one interval's error.
+    dev = SCHEDULES["adaptive"].soc_deviation
+    assert np.all(by["adaptive"] <= by["stops"] + 1e-12)
+    assert dev < by["adaptive"].max() < dev + 0.5 * (alone.max() - dev)
+
+
 def test_the_backoff_shrinks_with_the_horizon(defaults, forecast):
     """A re-plan on the last day guards against less of the sun's error than the plan
     from the start: the error still ahead is smaller."""
@@ -154,3 +188,31 @@ def test_plan_json_carries_the_risk(tmp_path, defaults, capsys):
     assert risk["method"] == "error model" and risk["confidence"] == pytest.approx(0.9)
     assert risk["p10_margin_soc"] == pytest.approx(risk["p10_min_soc"] - defaults[1].battery.soc_min, abs=1e-9)
     assert 0.0 <= risk["probability_below_floor"] <= 1.0
+
+
+def test_the_error_calibration_learns_the_forecasts_real_spread():
+    """Innovations half the stated sigma shrink the scale towards 0.5, twice it grow it
+    towards 2, with the prior's pull at few observations; places off the plan or with
+    no uncertainty teach nothing."""
+    from strategist.controller.risk import ErrorCalibration, PlanRisk
+
+    sigma = np.linspace(0.0, 0.2, 11)
+    risk = PlanRisk(method="forecast P10", p10_min_soc=0.2, p10_margin_soc=0.05, p10_margin_km=0.0,
+                    probability_below_floor=0.1, sigma_soc=sigma, node0=100)
+    rng = np.random.default_rng(3)
+    for true_scale, lo, hi in ((0.5, 0.4, 0.65), (2.0, 1.7, 2.0), (1.0, 0.85, 1.15)):
+        cal = ErrorCalibration(prior_n=3.0)
+        assert cal.scale == 1.0
+        for _ in range(200):
+            x = rng.uniform(1.0, 10.0)
+            predicted = 0.5
+            measured = predicted + true_scale * np.interp(x, np.arange(11), sigma) * rng.normal()
+            assert cal.observe(risk, 100 + x, predicted, measured) is not None
+        assert lo < cal.scale < hi
+    cal = ErrorCalibration(prior_n=3.0)
+    assert cal.observe(risk, 100.0, 0.5, 0.1) is None        # the plan's start: measured, no error
+    assert cal.observe(risk, 100.02, 0.5, 0.1) is None       # too little sigma to learn from
+    assert cal.observe(risk, 99.0, 0.5, 0.1) is None         # behind the plan
+    assert cal.observe(risk, 111.0, 0.5, 0.1) is None        # beyond it
+    cal.observe(risk, 105.0, 0.5, 0.5)                       # one perfect innovation
+    assert cal.scale == pytest.approx(np.sqrt(3.0 / 4.0))

@@ -90,6 +90,7 @@ class MPCLoop:
     def __init__(self, strategist: Strategist, schedule: ReplanSchedule, *, estimator: RaceEstimator | None = None):
         self.strategist = strategist
         self.schedule = schedule
+        strategist.schedule = schedule  # its robust plans' back-off: the error between two re-plans
         self.estimator = estimator or RaceEstimator(strategist.problem, replan_times=schedule.daily_times)
         self.plan: Plan | None = None
         """The plan the car follows (None: none yet)."""
@@ -118,16 +119,20 @@ class MPCLoop:
         re-plans' minimum interval.
         """
         out = Observation()
+        advanced = False
         for rec in records:
             res = self.estimator.ingest(rec)
             if res.duplicate:
                 out.duplicates += 1
                 continue
             out.fresh.append(rec)
+            advanced |= not res.late
             for kind, detail in res.events:
                 if kind == "schedule" or (kind == "control-stop" and self.schedule.on_control_stop_arrival):
                     out.reasons.append(f"{kind}:{detail}")
-        if out.fresh:
+        # Only a batch that moved the state on can reveal a new deviation (retries and
+        # late records leave the state, and so the deviation, as it was).
+        if advanced:
             deviation = self.soc_deviation(now)
             if deviation is not None:
                 self._last_deviation = pd.Timestamp(now or self.estimator.time)
@@ -175,7 +180,11 @@ class MPCLoop:
             return ReplanOutcome(None, False, self.last_failure)
         plan = res.plan
         clean = plan.status in ("optimal", "baseline")
-        accepted = clean or res.solution.status == "slack" or (plan.status == "check_failed" and self.plan is None)
+        # A plan that must break the SoC bounds (slack) or failed its check is followed only
+        # when there is no clean plan to keep: one bad measurement (a SoC glitch) must not
+        # replace a good plan; the served plan's staleness is the caller's to report.
+        serving_clean = self.plan is not None and self.plan.status in ("optimal", "baseline")
+        accepted = clean or (not serving_clean and (res.solution.status == "slack" or plan.status == "check_failed"))
         failure = None if clean else f"{plan.status}: {plan.message}"
         if accepted:
             self.plan = plan

@@ -18,12 +18,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from strategist.config import EventConfig, PlannerSettings, VehicleConfig
+from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
                                             remaining_driving_s, time_infeasibility)
 from strategist.controller.plan import Plan, RiskSummary
-from strategist.controller.risk import assess, backoff, held_with
-from strategist.estimator.nowcast import nowcast_weather
+from strategist.controller.risk import (ErrorCalibration, Feedback, PlanRisk, assess, backoff, feedback_of,
+                                       held_with)
+from strategist.estimator.nowcast import DEAD_BAND, NowcastWeather, nowcast_weather
 from strategist.estimator.state import RaceState
 from strategist.model.route import Route
 from strategist.model.solar import parked_stored_energy
@@ -71,6 +72,14 @@ class Strategist:
         self.last_infeasibility: str | None = None
         self._risk = None
         """The risk of the last checked plan (a robust re-plan's back-off is cut from it)."""
+        prior = self.problem.settings.risk_calibration_prior_n
+        self.calibration = ErrorCalibration(prior) if prior is not None else None
+        """The forecast's error as measured in this race (the robust back-off's scale)."""
+        self._nowcast_built: tuple | None = None
+        """(weather, tables, NLP) of the last nowcast re-plan (the next may re-use them)."""
+        self.schedule: ReplanSchedule | None = None
+        """The re-plan schedule of the loop this strategist plans for (None: no loop known):
+        a robust plan guards the floor only against the error between two re-plans."""
 
     # ---------------------------------------------------------------- inputs
     @property
@@ -84,6 +93,7 @@ class Strategist:
             self.problem.weather = weather
             self._tables = None
             self._ocp = None
+            self._nowcast_built = None
 
     def warm_from(self, solution: OCPSolution | None) -> None:
         """Warm-start the next re-plan from ``solution`` (None: the next solve is cold, as
@@ -176,6 +186,7 @@ class Strategist:
             t0 = time.perf_counter()
             p = self.problem
             initial = self.initial_state(state)
+            self._learn_error(state)
             self.last_infeasibility = time_infeasibility(p, initial)
             if self.last_infeasibility is not None:
                 return None
@@ -184,9 +195,16 @@ class Strategist:
             # that needs tables and an NLP of its own (the forecast's are kept).
             weather, factor = (p.weather, None) if state is None else nowcast_weather(
                 p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time)
-            if weather is not p.weather:
+            built = self._nowcast_built
+            if weather is not p.weather and built is not None and _same_sun(built[0], weather, issued):
+                say(f"the last nowcast's NLP ({built[0].name}): its sun is within {DEAD_BAND:.0%} of this one's")
+                weather, tables, ocp = built
+                rebuilt = False
+                p = replace(p, weather=weather)
+            elif weather is not p.weather:
                 say(f"building the sun tables ({weather.name}) and the NLP")
                 tables, ocp = self._build(weather)
+                self._nowcast_built = (weather, tables, ocp)
                 rebuilt = True
                 p = replace(p, weather=weather)
             else:
@@ -210,9 +228,7 @@ class Strategist:
                 guess = self._last.rollout.speed_ms if self._last is not None else None
                 if guess is None:
                     say("baseline: searching the best constant speed (the cold guess)")
-                    base = self._baseline(initial)
-                    if base is not None and base.result is not None:
-                        guess = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+                    guess = self._cold_guess(initial, precise=baseline)
                 say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
                 b = self._cold_backoff(p, ocp, guess, initial, issued)
                 sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s, floor_backoff=b)
@@ -259,7 +275,7 @@ class Strategist:
             summary = dict(confidence=s.risk_confidence, max_backoff_soc=float(np.max(sol.floor_backoff)),
                            nominal_driving_time_h=None)
         elif s.risk_confidence > 0 and sol.status == "optimal":
-            b = backoff(found, p.grid.n_segments + 1, s)
+            b = backoff(found, p.grid.n_segments + 1, s, feedback=self._feedback(found), error_scale=self._error_scale())
             nominal_h = remaining_driving_s(ocp, sol.rollout, initial) / 3600.0
             for scale in (1.0, 0.5):
                 say(f"risk: the floor raised by up to {scale * b.max():.3f} for {s.risk_confidence:.0%} confidence")
@@ -272,11 +288,40 @@ class Strategist:
         fwd = self._drive(p, sol, initial, p.weather)
         risk = RiskSummary(method=found.method, p10_min_soc=found.p10_min_soc, p10_margin_soc=found.p10_margin_soc,
                            p10_margin_km=found.p10_margin_km, probability_below_floor=found.probability_below_floor,
-                           **summary)
+                           error_scale=self._error_scale(), **summary)
         return sol, fwd, risk, found
 
-    @staticmethod
-    def _cold_backoff(p: PlanningProblem, ocp: RaceOCP, guess, initial: InitialState,
+    def _learn_error(self, state: RaceState | None) -> None:
+        """One innovation for the calibration: the measured SoC against the last plan's
+        where the plan says something sharp about it (driving, or on arrival at a control
+        stop; a car camped overnight has the night's charge half in)."""
+        last, risk, cal = self._last, self._risk, self.calibration
+        if state is None or last is None or risk is None or cal is None or self.problem.settings.risk_confidence <= 0:
+            return
+        g, r = self.problem.grid, last.rollout
+        if state.at_stop is not None:
+            node = int(g.stop_nodes[state.at_stop])
+            cal.observe(risk, float(node), float(r.soc[node]), float(state.soc))
+            return
+        if state.parked or state.speed_ms <= 0.5 or state.distance_m is None:
+            return
+        s = float(np.clip(state.distance_m, 0.0, g.node_m[-1]))
+        k = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
+        frac = (s - g.node_m[k]) / max(g.node_m[k + 1] - g.node_m[k], 1e-9)
+        predicted = float(r.soc_departure[k] + frac * (r.soc[k + 1] - r.soc_departure[k]))
+        cal.observe(risk, k + frac, predicted, float(state.soc))
+
+    def _error_scale(self) -> float:
+        return 1.0 if self.calibration is None else self.calibration.scale
+
+    def _feedback(self, risk: PlanRisk) -> Feedback | None:
+        """What the loop's schedule does about an error on the plan ``risk`` is of."""
+        if self.schedule is None:
+            return None
+        p = self.problem
+        return feedback_of(self.schedule, p.grid, p.calendar, risk.clock_s, risk.node0)
+
+    def _cold_backoff(self, p: PlanningProblem, ocp: RaceOCP, guess, initial: InitialState,
                       issued: pd.Timestamp) -> np.ndarray | None:
         """The back-off for a cold solve on ``p`` (its weather the solve's, a nowcast's
         included), cut from the errors of its guess (the speeds it starts from drive
@@ -284,8 +329,9 @@ class Strategist:
         if p.settings.risk_confidence <= 0:
             return None
         speeds = np.minimum(p.grid.node_limit_ms, 60 / 3.6) if guess is None else guess
-        return backoff(assess(p, ocp.rollout_speeds(speeds, initial), initial, issued), p.grid.n_segments + 1,
-                       p.settings)
+        found = assess(p, ocp.rollout_speeds(speeds, initial), initial, issued)
+        return backoff(found, p.grid.n_segments + 1, p.settings, feedback=self._feedback(found),
+                       error_scale=self._error_scale())
 
     def _warm_backoff(self, initial: InitialState) -> np.ndarray | None:
         """The back-off for a warm re-plan from ``initial``, from the last plan's risk
@@ -293,7 +339,8 @@ class Strategist:
         s, last = self.problem.settings, self._risk
         if s.risk_confidence <= 0 or last is None or not last.node0 <= initial.node < last.node0 + len(last.clock_s):
             return None
-        return backoff(last, self.problem.grid.n_segments + 1, s, start_node=initial.node)
+        return backoff(last, self.problem.grid.n_segments + 1, s, start_node=initial.node,
+                       feedback=self._feedback(last), error_scale=self._error_scale())
 
     def _baseline_plan(self, p, tables, ocp, sol: OCPSolution, initial: InitialState, base, nlp_plan: Plan,
                        wall_s: float) -> Plan:
@@ -315,6 +362,20 @@ class Strategist:
         plan.solver["nlp_status"] = nlp_plan.status
         return plan
 
+    def _cold_guess(self, initial: InitialState, precise: bool) -> np.ndarray | None:
+        """Speeds to start a cold solve from: the best constant speed, to 2 km/h on the
+        search's 500 m steps (a guess needs no more, and it is a third of the full
+        search), or the baseline itself where it is wanted anyway (``precise``)."""
+        p = self.problem
+        if precise or initial.node != 0:
+            base = self._baseline(initial)
+        else:
+            base = constant_speed_baseline(p.route, p.grid, p.calendar, p.weather, p.vehicle, start_soc=initial.soc,
+                                           final_step_m=500.0, tol_kmh=2.0)
+        if base is None or base.result is None:
+            return None
+        return np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+
     def _baseline(self, initial: InitialState):
         if initial.node != 0:
             return None
@@ -327,6 +388,16 @@ class Strategist:
                                                     start_soc=initial.soc, final_step_m=p.settings.forward_step_m)
             self._baseline_of = (p.weather, initial.soc)
         return self.baseline
+
+
+def _same_sun(built: NowcastWeather, new: Weather, now: pd.Timestamp) -> bool:
+    """Whether a new nowcast's sun is the one an NLP was built for, within the nowcast's
+    dead band over the next three decay times (a rebuild costs the sun tables and the
+    NLP: seconds, and a noisy sky would ask for one at every re-plan)."""
+    if not isinstance(new, NowcastWeather) or new.base is not built.base:
+        return False
+    times = pd.Timestamp(now) + pd.to_timedelta(np.linspace(0.0, 3.0 * new.decay_s, 13), unit="s")
+    return bool(np.max(np.abs(new.scale(times) - built.scale(times))) < DEAD_BAND)
 
 
 def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,

@@ -173,6 +173,9 @@ class RiskSummary:
     """The largest raise of the floor in the plan, SoC."""
     nominal_driving_time_h: float | None = None
     """The nominal plan's driving time (what the back-off costs), when one was raised."""
+    error_scale: float = 1.0
+    """The back-off's sigma against the forecast's stated one: how large the race's
+    measured error has turned out (1: nothing measured yet, or calibration off)."""
 
 
 @dataclass

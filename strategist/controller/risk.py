@@ -35,7 +35,8 @@ import pandas as pd
 from strategist.config import PlannerSettings
 from strategist.model.weather import Weather
 
-__all__ = ["PlanRisk", "sun_ratio_p10", "assess", "backoff", "held_with", "Z10", "normal_quantile"]
+__all__ = ["PlanRisk", "Feedback", "feedback_of", "ErrorCalibration", "sun_ratio_p10", "assess", "backoff", "held_with", "Z10",
+           "normal_quantile"]
 
 Z10 = 1.2815515655446004
 """The standard normal's 90th percentile: a P10 lies Z10 sigma below the median."""
@@ -170,22 +171,115 @@ def held_with(scale: float, confidence: float) -> float:
     return float(_phi(scale * normal_quantile(confidence)))
 
 
-def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node: int | None = None) -> np.ndarray:
+@dataclass(frozen=True)
+class Feedback:
+    """What the closed loop does about an error before it reaches the floor: the tube
+    the back-off has to cover is the error between two of its re-plans, not the race's.
+
+    A re-plan starts again from the measured SoC, so the error made before it is made up
+    by the plan after it (it drives slower where the sun was short); the floor needs
+    guarding at a node only against what the sun and wind can take between the last
+    re-plan before that node and the node."""
+
+    replan_nodes: np.ndarray
+    """Grid nodes where the loop re-plans as it reaches them whatever happens (each
+    control-stop arrival; the first node of each driving day after a morning re-plan),
+    sorted."""
+    deviation_soc: float | None = None
+    """The loop also re-plans when the SoC strays this far from the plan (None: not)."""
+    deviation_interval_h: float = 0.0
+    """... at most this often: the error of that long comes on top of the deviation."""
+
+
+def feedback_of(schedule, grid, calendar, clock_s, node0: int = 0) -> Feedback:
+    """The :class:`Feedback` of a re-plan schedule (a :class:`strategist.config.ReplanSchedule`)
+    on a grid: its control-stop arrivals and, with daily times, the first node of each
+    day of a plan whose race clock at nodes ``node0, node0 + 1, ...`` is ``clock_s``."""
+    nodes = [np.asarray(grid.stop_nodes, dtype=int)] if schedule.on_control_stop_arrival else []
+    if schedule.daily_times:
+        day = calendar.day_index(np.asarray(clock_s, dtype=float), arrival=True)
+        nodes.append(node0 + np.nonzero(np.diff(day) > 0)[0] + 1)
+    points = np.unique(np.concatenate(nodes)).astype(int) if nodes else np.zeros(0, dtype=int)
+    return Feedback(points, schedule.soc_deviation, schedule.min_interval_min / 60.0)
+
+
+def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node: int | None = None,
+            feedback: Feedback | None = None, error_scale: float = 1.0) -> np.ndarray:
     """The floor's back-off per grid node (SoC, shape (n_nodes,)) that holds it with
     ``settings.risk_confidence`` under the error of the last ``risk_horizon_h`` before
     each node, counted from ``start_node`` (default: the risk's plan's start; a later
     node: a re-plan from there, cut from the same plan's errors): ``z * sigma_k(H)``, at
-    most ``risk_max_backoff_soc``; zero behind the start and at it (it is measured)."""
+    most ``risk_max_backoff_soc``; zero behind the start and at it (it is measured).
+
+    With the loop's ``feedback``, the window before node k starts no earlier than its
+    last re-plan node before k; with deviation re-plans, the back-off is at most the
+    deviation plus ``z`` sigma of the error one re-plan interval can make (the tube of
+    a loop that corrects its plan whenever the SoC leaves it). ``error_scale``: the
+    measured error's size against the stated one (:class:`ErrorCalibration`), on sigma."""
     k0 = risk.node0 if start_node is None else start_node
     i0 = k0 - risk.node0
     if i0 < 0 or i0 >= len(risk.clock_s):
         raise ValueError(f"node {k0} is not on the plan the risk was found for (from node {risk.node0})")
     clock = risk.clock_s[i0:]
-    first = i0 + np.searchsorted(clock, clock - settings.risk_horizon_h * 3600.0, side="left")
-    cov, wind = risk.recent_sun_cov, risk.recent_wind_soc
     k = np.arange(i0, len(clock) + i0)
-    sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
-    sigma = np.hypot(np.sqrt(np.maximum(sun_var, 0.0)), wind[i0:] - wind[first])
+    lo = np.full(len(k), i0)
+    if feedback is not None and len(feedback.replan_nodes):
+        pts = np.asarray(feedback.replan_nodes, dtype=int) - risk.node0  # on the risk's arrays
+        j = np.searchsorted(pts, k, side="left") - 1  # the last re-plan node before k
+        lo = np.maximum(lo, np.where(j >= 0, pts[np.clip(j, 0, None)], i0))
+    z = normal_quantile(settings.risk_confidence)
+
+    def sigma(window_h: float) -> np.ndarray:
+        first = np.maximum(lo, i0 + np.searchsorted(clock, clock - window_h * 3600.0, side="left"))
+        cov, wind = risk.recent_sun_cov, risk.recent_wind_soc
+        sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
+        return np.hypot(np.sqrt(np.maximum(sun_var, 0.0)), wind[k] - wind[first])
+
+    z = z * error_scale
+    b = z * sigma(settings.risk_horizon_h)
+    if feedback is not None and feedback.deviation_soc is not None:
+        b = np.minimum(b, feedback.deviation_soc + z * sigma(feedback.deviation_interval_h))
     out = np.zeros(n_nodes)
-    out[k0:k0 + len(sigma)] = np.minimum(normal_quantile(settings.risk_confidence) * sigma, settings.risk_max_backoff_soc)
+    out[k0:k0 + len(b)] = np.minimum(b, settings.risk_max_backoff_soc)
+    out[k0] = 0.0
     return out
+
+
+class ErrorCalibration:
+    """How large the forecast's error has turned out against the size it stated: the
+    scale on the back-off's sigma that the race's own measurements support.
+
+    At each re-plan the measured SoC is compared with what the last plan predicted at
+    the same place; divided by that plan's own sigma there (:attr:`PlanRisk.sigma_soc`,
+    from its start), each innovation would be a standard normal draw if the stated
+    spread were right. The scale is the root mean square of the innovations, shrunk to
+    1 by ``prior_n`` pseudo-observations (covariance matching, as in adaptive Kalman
+    filters), within ``limits``. A forecast that states too wide a P10 (a cautious
+    provider) gives a scale below 1, and the loop stops carrying reserve it never uses; a
+    forecast more wrong than it says gives one above 1.
+    """
+
+    def __init__(self, prior_n: float = 3.0, limits: tuple[float, float] = (0.3, 2.0), min_sigma_soc: float = 0.01):
+        self.prior_n, self.limits, self.min_sigma_soc = float(prior_n), limits, float(min_sigma_soc)
+        self.innovations: list[float] = []
+        """The normalised innovations taken so far."""
+
+    def observe(self, risk: PlanRisk, position_node: float, predicted_soc: float, measured_soc: float) -> float | None:
+        """Take one innovation: the car at (fractional) grid node ``position_node`` of the
+        plan ``risk`` is of, its SoC measured and predicted there. Returns it (None: the
+        plan had too little uncertainty there to learn from, or the place is not on it)."""
+        x = position_node - risk.node0
+        if not 0.0 < x <= len(risk.sigma_soc) - 1 or not np.isfinite(predicted_soc) or not np.isfinite(measured_soc):
+            return None
+        sigma = float(np.interp(x, np.arange(len(risk.sigma_soc)), risk.sigma_soc))
+        if sigma < self.min_sigma_soc:
+            return None
+        z = (measured_soc - predicted_soc) / sigma
+        self.innovations.append(float(z))
+        return float(z)
+
+    @property
+    def scale(self) -> float:
+        """The factor on the stated sigma (1 before any innovation)."""
+        n, ss = len(self.innovations), float(np.sum(np.square(self.innovations)))
+        return float(np.clip(np.sqrt((self.prior_n + ss) / (self.prior_n + n)), *self.limits))

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import VehicleConfig
+from strategist.model.memo import PointMemo, points_key
 from strategist.model.solar import array_power_driving, sky_at
 from strategist.model.weather import Weather
 
@@ -33,6 +34,7 @@ FACTOR_RANGE = (0.2, 1.3)
 """Measured / modelled is clipped here: beyond it the sensor, not the sky, is wrong."""
 DEAD_BAND = 0.03
 """A factor this close to 1 is the forecast's own accuracy: plan on the forecast."""
+_BASE_IRRADIANCE = PointMemo()
 
 
 @dataclass(frozen=True)
@@ -104,7 +106,10 @@ class NowcastWeather:
         return 1.0 + (self.factor - 1.0) * np.exp(-np.maximum(age, 0.0) / self.decay_s)
 
     def irradiance(self, latitude, longitude, times, solar_position):
-        irr = self.base.irradiance(latitude, longitude, times, solar_position)
+        # Every nowcast of a race scales the same base forecast on the same table points.
+        key = points_key(np.asarray(latitude, dtype=float), np.asarray(longitude, dtype=float), times.asi8)
+        irr = _BASE_IRRADIANCE.get(key, len(times), lambda: self.base.irradiance(latitude, longitude, times,
+                                                                                 solar_position), owner=self.base)
         g = self.scale(times)
         return {k: np.asarray(irr[k], dtype=float) * g for k in ("ghi", "dni", "dhi")}
 

@@ -32,6 +32,7 @@ latitude and longitude, each with a time series of *period means* (irradiance ov
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,6 +115,10 @@ def _distance_to_intervals(t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
 
 
 # ----------------------------------------------------------------------------- weather
+_SPACE_MEMO_SIZE = 64
+"""Sets of places whose site weights a forecast keeps (see ``ForecastWeather._space``)."""
+
+
 @dataclass(frozen=True)
 class _SiteSeries:
     lat: float
@@ -200,11 +205,23 @@ class ForecastWeather:
         self._sites = [self._prepare(s) for s in data.sites]
         self._lat = np.array([s.lat for s in self._sites])
         self._lon = np.array([s.lon for s in self._sites])
+        self._space_memo: dict[bytes, tuple] = {}
+        self._space_lock = threading.Lock()
         self.has_wind = data.has_wind
         self.has_temperature = data.has_temperature
         fb = getattr(self.fallback, "name", type(self.fallback).__name__)
         self.name = name or (f"{data.provider} forecast ({len(data.sites)} site{'s' if len(data.sites) > 1 else ''}, "
                              f"{_fmt_time(data.start)} to {_fmt_time(data.end)}; {fb} beyond)")
+
+    def __getstate__(self):  # picklable (a study's workers): the memo and its lock stay behind
+        state = dict(self.__dict__)
+        state.pop("_space_lock", None)
+        state["_space_memo"] = {}
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._space_lock = threading.Lock()
 
     @property
     def start(self) -> pd.Timestamp:
@@ -276,7 +293,22 @@ class ForecastWeather:
 
     # ------------------------------------------------------------ evaluation helpers
     def _space(self, lat, lon):
-        """Unique places, the inverse map, site weights and the forecast's spatial weight."""
+        """Unique places, the inverse map, site weights and the forecast's spatial weight.
+
+        Memoised on the places asked for: the planner asks for the same route points
+        again and again (every table row, every forward simulation of a speed search),
+        and their geodesics to every site were most of a plan's weather time."""
+        key = np.ascontiguousarray(lat, dtype=float).tobytes() + np.ascontiguousarray(lon, dtype=float).tobytes()
+        hit = self._space_memo.get(key)
+        if hit is None:
+            hit = self._space_of(lat, lon)
+            with self._space_lock:  # the service reads a forecast from more than one thread
+                if len(self._space_memo) >= _SPACE_MEMO_SIZE:
+                    self._space_memo.pop(next(iter(self._space_memo)))  # the oldest
+                self._space_memo[key] = hit
+        return hit
+
+    def _space_of(self, lat, lon):
         pts = np.stack([lat, lon], axis=1)
         uniq, inv = np.unique(pts, axis=0, return_inverse=True)
         inv = inv.ravel()

@@ -4,6 +4,16 @@
 ground-reflected parts (eq. 19-26), which is pvlib's isotropic transposition
 (:func:`pvlib.irradiance.get_total_irradiance` with ``model='isotropic'``). While driving
 the array lies at the car's tilt and heading; at stops it is tilted to face the sun.
+
+A measured array table (``array.table``: the direct beam's factor by sun elevation x
+azimuth relative to the heading, canopy shading and curvature included) multiplies the
+beam part of the tilted array's irradiance, read bilinearly in the table
+(:class:`strategist.model.vehicle_tables.ArrayFactor`); the sky-diffuse and
+ground-reflected parts stay isotropic. This is evaluated numerically where the sun is
+(the NLP's cumulative tables, the forward simulation, the nowcast), never inside the
+NLP, so a bilinear table needs no smoothing. The sun-facing array at stops keeps the
+isotropic model (its sun is always head-on); parked without tracking it is the driving
+array facing north, table included.
 """
 
 from __future__ import annotations
@@ -15,10 +25,12 @@ import pandas as pd
 import pvlib
 
 from strategist.config import VehicleConfig
+from strategist.model.memo import PointMemo, points_key
 from strategist.model.vehicle import battery_internal_power
+from strategist.model.vehicle_tables import array_factor
 from strategist.model.weather import Weather
 
-__all__ = ["Sky", "sky_at", "array_power_driving", "array_power_sun_facing", "stored_charge_energy",
+__all__ = ["Sky", "sky_at", "solar_position", "array_power_driving", "array_power_sun_facing", "stored_charge_energy",
            "parked_stored_energy"]
 
 
@@ -33,6 +45,17 @@ class Sky:
     dhi: np.ndarray
 
 
+_POSITIONS = PointMemo()
+
+
+def solar_position(latitude, longitude, times: pd.DatetimeIndex) -> pd.DataFrame:
+    """pvlib's SPA solar position at each place and time (degrees), memoised: the same
+    grid and clock samples come back with every table rebuild and speed search."""
+    key = points_key(np.asarray(latitude, dtype=float), np.asarray(longitude, dtype=float), times.asi8)
+    # A copy: a caller may write into its frame, the memo's stays as SPA gave it.
+    return _POSITIONS.get(key, len(times), lambda: pvlib.solarposition.get_solarposition(times, latitude, longitude)).copy()
+
+
 def sky_at(weather: Weather, latitude, longitude, times: pd.DatetimeIndex) -> Sky:
     """Solar position (pvlib SPA) and the weather's irradiance, pointwise.
 
@@ -45,7 +68,7 @@ def sky_at(weather: Weather, latitude, longitude, times: pd.DatetimeIndex) -> Sk
     """
     lat = np.broadcast_to(np.asarray(latitude, dtype=float), (len(times),))
     lon = np.broadcast_to(np.asarray(longitude, dtype=float), (len(times),))
-    pos = pvlib.solarposition.get_solarposition(times, lat, lon)
+    pos = solar_position(lat, lon, times)
     irr = weather.irradiance(lat, lon, times, pos)
     return Sky(
         apparent_zenith_deg=pos["apparent_zenith"].to_numpy(),
@@ -56,8 +79,10 @@ def sky_at(weather: Weather, latitude, longitude, times: pd.DatetimeIndex) -> Sk
     )
 
 
-def _array_power(sky: Sky, vehicle: VehicleConfig, surface_tilt, surface_azimuth) -> np.ndarray:
+def _array_power(sky: Sky, vehicle: VehicleConfig, surface_tilt, surface_azimuth, table: bool = False) -> np.ndarray:
+    """Array power at a tilt and azimuth, W; ``table``: the array table's factor on the beam."""
     arr = vehicle.array
+    factor = array_factor(vehicle) if table else None
     poa = pvlib.irradiance.get_total_irradiance(
         surface_tilt=surface_tilt,
         surface_azimuth=surface_azimuth,
@@ -68,21 +93,27 @@ def _array_power(sky: Sky, vehicle: VehicleConfig, surface_tilt, surface_azimuth
         dhi=sky.dhi,
         albedo=arr.albedo,
         model="isotropic",
-    )["poa_global"]
+    )
+    if factor is None:
+        poa = poa["poa_global"]
+    else:
+        rel_az = sky.azimuth_deg - np.asarray(surface_azimuth, dtype=float)
+        f = factor(90.0 - sky.apparent_zenith_deg, rel_az)
+        poa = np.nan_to_num(np.asarray(poa["poa_direct"], dtype=float), nan=0.0) * f + poa["poa_diffuse"]
     poa = np.nan_to_num(np.asarray(poa, dtype=float), nan=0.0)
     return np.clip(poa, 0.0, None) * arr.area_m2 * arr.efficiency
 
 
 def array_power_driving(sky: Sky, vehicle: VehicleConfig, heading_deg) -> np.ndarray:
     """Array power while driving, W: tilt ``array.tilt_deg`` facing the heading."""
-    return _array_power(sky, vehicle, vehicle.array.tilt_deg, np.asarray(heading_deg, dtype=float))
+    return _array_power(sky, vehicle, vehicle.array.tilt_deg, np.asarray(heading_deg, dtype=float), table=True)
 
 
 def array_power_sun_facing(sky: Sky, vehicle: VehicleConfig) -> np.ndarray:
     """Array power when parked, W: tilted to face the sun (``Delta psi = 0``, tilt =
     zenith) if the car may do so, else as while driving facing north."""
     if not vehicle.array.sun_tracking_at_stops:
-        return _array_power(sky, vehicle, vehicle.array.tilt_deg, 0.0)
+        return _array_power(sky, vehicle, vehicle.array.tilt_deg, 0.0, table=True)
     tilt = np.clip(sky.apparent_zenith_deg, 0.0, 90.0)
     return _array_power(sky, vehicle, tilt, sky.azimuth_deg)
 
