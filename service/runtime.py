@@ -26,7 +26,7 @@ from typing import Any, Callable
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config, load_event, load_vehicle
 from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
-from strategist.controller.plan import Plan
+from strategist.controller.plan import CLEAN_STATUSES, Plan
 from strategist.errors import StrategistError
 from strategist.model.route import Route, load_route
 from strategist.model.weather import ClearSkyWeather
@@ -50,7 +50,6 @@ FORECAST_MAX_OFF_ROUTE_KM = 100.0
 """A forecast none of whose sites is this close to the route is for somewhere else."""
 CLOSE_WAIT_S = 2.0
 """How long stopping waits for the re-plan worker before abandoning its solve."""
-_CLEAN = ("optimal", "baseline")
 
 APPROXIMATE_ROUTE_NOTE = (
     "the service runs on the embedded default route, built from town coordinates and great circles: "
@@ -264,7 +263,7 @@ class ServiceRuntime:
                 self.last_replan = rec
                 if _was_served(rec):
                     served = rec
-                    self.last_failure = None if rec.status in _CLEAN else f"{rec.status}: {rec.message}"
+                    self.last_failure = None if rec.status in CLEAN_STATUSES else f"{rec.status}: {rec.message}"
                 else:
                     self.last_failure = f"{rec.status}: {rec.message}"
         if forecast is not None:  # only the newest counts: parse that one alone
@@ -476,7 +475,7 @@ class ServiceRuntime:
         """(stale, warnings, last re-plan) of the served plan ``rec`` (docs/SERVICE.md)."""
         warnings: list[str] = []
         stale = False
-        if rec.status not in _CLEAN:
+        if rec.status not in CLEAN_STATUSES:
             warnings.append(f"the served plan is {rec.status}: {rec.message}")
         last = self.last_replan
         # Newer than the served plan and not it: refused (an older one is the moment
@@ -484,7 +483,7 @@ class ServiceRuntime:
         refused = last is not None and last.plan_id != rec.plan_id and last.created_at >= rec.created_at
         if refused:
             stale = True
-            kept = "the last good plan" if rec.status in _CLEAN else "the plan kept"
+            kept = "the last good plan" if rec.status in CLEAN_STATUSES else "the plan kept"
             warnings.append(f"the newest re-plan ({last.plan_id}, {last.created_at.isoformat()}) was not served: "
                             f"{last.status}: {last.message}; this is {kept}")
         age_h = (self.clock() - rec.created_at).total_seconds() / 3600.0
@@ -529,5 +528,5 @@ def _was_served(rec: PlanRecord) -> bool:
     was never served over a good one)."""
     if rec.served is not None:
         return rec.served
-    return rec.plan is not None and bool(rec.plan.get("totals")) and rec.status in _CLEAN
+    return rec.plan is not None and bool(rec.plan.get("totals")) and rec.status in CLEAN_STATUSES
 

@@ -24,7 +24,7 @@ import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.mpc import ReplanResult, Strategist
-from strategist.controller.plan import Plan
+from strategist.controller.plan import CLEAN_STATUSES, Plan
 from strategist.estimator.state import RaceEstimator, RaceState
 from strategist.model.route import Route
 from strategist.model.weather import Weather
@@ -90,7 +90,6 @@ class MPCLoop:
     def __init__(self, strategist: Strategist, schedule: ReplanSchedule, *, estimator: RaceEstimator | None = None):
         self.strategist = strategist
         self.schedule = schedule
-        strategist.schedule = schedule  # its robust plans' back-off: the error between two re-plans
         self.estimator = estimator or RaceEstimator(strategist.problem, replan_times=schedule.daily_times)
         self.plan: Plan | None = None
         """The plan the car follows (None: none yet)."""
@@ -106,6 +105,16 @@ class MPCLoop:
                  check: bool = True) -> "MPCLoop":
         """A loop on the given inputs, re-planning on ``schedule`` (default: the event's)."""
         return cls(Strategist(event, vehicle, route, weather, settings, check=check), schedule or event.replan)
+
+    @property
+    def schedule(self) -> ReplanSchedule:
+        """When the loop re-plans by itself. Its strategist's: a robust plan's back-off
+        guards the floor only against the error between two of these re-plans."""
+        return self.strategist.schedule
+
+    @schedule.setter
+    def schedule(self, value: ReplanSchedule) -> None:
+        self.strategist.schedule = value
 
     @property
     def problem(self):
@@ -179,11 +188,11 @@ class MPCLoop:
             self.last_failure = f"no feasible plan: {self.strategist.last_infeasibility}"
             return ReplanOutcome(None, False, self.last_failure)
         plan = res.plan
-        clean = plan.status in ("optimal", "baseline")
+        clean = plan.status in CLEAN_STATUSES
         # A plan that must break the SoC bounds (slack) or failed its check is followed only
         # when there is no clean plan to keep: one bad measurement (a SoC glitch) must not
         # replace a good plan; the served plan's staleness is the caller's to report.
-        serving_clean = self.plan is not None and self.plan.status in ("optimal", "baseline")
+        serving_clean = self.plan is not None and self.plan.status in CLEAN_STATUSES
         accepted = clean or (not serving_clean and (res.solution.status == "slack" or plan.status == "check_failed"))
         failure = None if clean else f"{plan.status}: {plan.message}"
         if accepted:

@@ -22,7 +22,11 @@ import numpy as np
 from strategist.errors import InputError
 
 __all__ = ["Plan", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
-           "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION"]
+           "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
+
+CLEAN_STATUSES = ("optimal", "baseline")
+"""Plan statuses the loop follows as they are (the NLP's optimum, or the constant speed
+that beat it); any other is followed only while there is no clean plan."""
 
 PLAN_SCHEMA_VERSION = 1
 

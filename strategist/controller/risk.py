@@ -227,7 +227,7 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
         pts = np.asarray(feedback.replan_nodes, dtype=int) - risk.node0  # on the risk's arrays
         j = np.searchsorted(pts, k, side="left") - 1  # the last re-plan node before k
         lo = np.maximum(lo, np.where(j >= 0, pts[np.clip(j, 0, None)], i0))
-    z = normal_quantile(settings.risk_confidence)
+    z = normal_quantile(settings.risk_confidence) * error_scale
 
     def sigma(window_h: float) -> np.ndarray:
         first = np.maximum(lo, i0 + np.searchsorted(clock, clock - window_h * 3600.0, side="left"))
@@ -235,7 +235,6 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
         sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
         return np.hypot(np.sqrt(np.maximum(sun_var, 0.0)), wind[k] - wind[first])
 
-    z = z * error_scale
     b = z * sigma(settings.risk_horizon_h)
     if feedback is not None and feedback.deviation_soc is not None:
         b = np.minimum(b, feedback.deviation_soc + z * sigma(feedback.deviation_interval_h))

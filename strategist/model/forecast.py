@@ -32,7 +32,6 @@ latitude and longitude, each with a time series of *period means* (irradiance ov
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +42,7 @@ from strategist.errors import InputError
 from strategist.iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
 from strategist.iotools.forecast_files import detect_format, forecast_body, load_forecast_data
 from strategist.model.geodesy import geodesic_distance_m
+from strategist.model.memo import PointMemo, points_key
 from strategist.model.weather import ClearSkyWeather, Weather, wind_components, wind_from_components
 
 __all__ = ["ForecastSite", "ForecastData", "ForecastWeather", "read_forecast", "load_forecast_data", "forecast_body",
@@ -115,8 +115,8 @@ def _distance_to_intervals(t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
 
 
 # ----------------------------------------------------------------------------- weather
-_SPACE_MEMO_SIZE = 64
-"""Sets of places whose site weights a forecast keeps (see ``ForecastWeather._space``)."""
+_SITE_WEIGHTS = PointMemo()
+"""Each forecast's site weights by the places asked for (see ``ForecastWeather._space``)."""
 
 
 @dataclass(frozen=True)
@@ -205,23 +205,11 @@ class ForecastWeather:
         self._sites = [self._prepare(s) for s in data.sites]
         self._lat = np.array([s.lat for s in self._sites])
         self._lon = np.array([s.lon for s in self._sites])
-        self._space_memo: dict[bytes, tuple] = {}
-        self._space_lock = threading.Lock()
         self.has_wind = data.has_wind
         self.has_temperature = data.has_temperature
         fb = getattr(self.fallback, "name", type(self.fallback).__name__)
         self.name = name or (f"{data.provider} forecast ({len(data.sites)} site{'s' if len(data.sites) > 1 else ''}, "
                              f"{_fmt_time(data.start)} to {_fmt_time(data.end)}; {fb} beyond)")
-
-    def __getstate__(self):  # picklable (a study's workers): the memo and its lock stay behind
-        state = dict(self.__dict__)
-        state.pop("_space_lock", None)
-        state["_space_memo"] = {}
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._space_lock = threading.Lock()
 
     @property
     def start(self) -> pd.Timestamp:
@@ -298,15 +286,8 @@ class ForecastWeather:
         Memoised on the places asked for: the planner asks for the same route points
         again and again (every table row, every forward simulation of a speed search),
         and their geodesics to every site were most of a plan's weather time."""
-        key = np.ascontiguousarray(lat, dtype=float).tobytes() + np.ascontiguousarray(lon, dtype=float).tobytes()
-        hit = self._space_memo.get(key)
-        if hit is None:
-            hit = self._space_of(lat, lon)
-            with self._space_lock:  # the service reads a forecast from more than one thread
-                if len(self._space_memo) >= _SPACE_MEMO_SIZE:
-                    self._space_memo.pop(next(iter(self._space_memo)))  # the oldest
-                self._space_memo[key] = hit
-        return hit
+        key = points_key(np.asarray(lat, dtype=float), np.asarray(lon, dtype=float))
+        return _SITE_WEIGHTS.get(key, len(lat), lambda: self._space_of(lat, lon), owner=self)
 
     def _space_of(self, lat, lon):
         pts = np.stack([lat, lon], axis=1)

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.controller.loop import MPCLoop
-from strategist.controller.plan import Plan
+from strategist.controller.plan import CLEAN_STATUSES, Plan
 from strategist.errors import InfeasibleError, SolverError
 from strategist.simulator.car import SimulatedCar
 
@@ -162,7 +162,7 @@ def clairvoyant_driving_time_h(problem, truth) -> float | None:
     p = problem
     settings = p.settings.model_copy(update={"risk_confidence": 0.0})
     res = Strategist(p.event, p.vehicle, p.route, truth, settings, check=False).replan(None)
-    if res is None or res.plan.status not in ("optimal", "baseline"):
+    if res is None or res.plan.status not in CLEAN_STATUSES:
         return None
     return res.plan.driving_time_h
 
