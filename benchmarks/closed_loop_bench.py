@@ -10,8 +10,8 @@ seed event) and October (the same event moved to 19 Oct). Every race is compared
 the plan made knowing the truth (regret). Prints one JSON object: per case, and per
 schedule the mean and worst regret, the lowest SoC, how many finished.
 
-    python benchmarks/closed_loop_bench.py [--seeds 10] [--schedules stops,daily] [--hz 0.1]
-                                           [--risk 0.9] [--step-km 3] [--one-hz]
+    python benchmarks/closed_loop_bench.py [--seeds 10] [--schedules adaptive,daily] [--hz 0.1]
+                                           [--risk 0.9] [--step-km 5] [--one-hz]
 """
 
 from __future__ import annotations
@@ -122,10 +122,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--months", default="aug,oct")
-    ap.add_argument("--schedules", default="stops,daily")
+    ap.add_argument("--schedules", default="adaptive,daily")
     ap.add_argument("--hz", type=float, default=0.1, help="telemetry rate while driving")
     ap.add_argument("--risk", type=float, default=0.9, help="risk_confidence of the loop's plans")
-    ap.add_argument("--step-km", type=float, default=3.0)
+    ap.add_argument("--step-km", type=float, default=5.0, help="the grid (default: simulate's, 5 km)")
     ap.add_argument("--one-hz", action="store_true",
                     help="also race seed 0 in August at 1 Hz (the service's rate), on the first schedule")
     args = ap.parse_args()

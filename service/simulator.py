@@ -20,8 +20,8 @@ from strategist.errors import InputError, StrategistError
 from strategist.estimator.state import Measurement
 from strategist.model.weather import Weather
 from strategist.simulator.car import SimulatedCar
-from strategist.simulator.closed_loop import (InProcessController, SimulationResult, clairvoyant_driving_time_h,
-                                              run_closed_loop)
+from strategist.simulator.closed_loop import (InProcessController, SimulationResult, run_closed_loop,
+                                              start_clairvoyant)
 from telemetry import TelemetryRecord
 
 from .runtime import RaceInputs, ServiceRuntime
@@ -204,10 +204,11 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
         problem = mpc.problem
     car = SimulatedCar(problem, truth, telemetry_period_s=telemetry_period_s, night_period_s=night_period_s,
                        driver_noise=driver_noise, seed=seed)
+    knowing = start_clairvoyant(problem, truth) if clairvoyant else None  # beside the race
     res = run_closed_loop(loop, car, batch_s=batch_s, follow_replans=replan != "never", progress=progress)
     res.log = str(log_path) if (log_path and url is None) else None
-    if clairvoyant:
-        res.add_clairvoyant(clairvoyant_driving_time_h(problem, truth))
+    if knowing is not None:
+        res.add_clairvoyant(knowing())
     res.wall_s = time.perf_counter() - t_wall
     return res
 

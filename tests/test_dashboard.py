@@ -68,7 +68,7 @@ def browser(sync_playwright, server):
 
 
 @pytest.fixture(scope="module")
-def requests_seen():
+def requests_seen(sync_playwright):  # no browser, no requests to check: skipped with the browser tests
     return []
 
 

@@ -120,3 +120,64 @@ def test_a_night_just_past_a_served_control_stop_is_not_counted_twice(defaults):
     plan = st.replan(state).plan
     assert plan.start.soc == pytest.approx(initial.soc, abs=1e-9)
     assert g.stop_names[j] not in [s.name for s in plan.control_stops]
+
+
+def test_a_car_that_camps_short_of_a_control_stop_still_has_its_stop_to_serve(defaults):
+    """Found in a closed loop: the close caught the car 550 m short of a control stop; at
+    08:00 it moved up to the stop, and the estimator took the move for a departure (stop
+    served), so the re-plan skipped the stop's 30 min. Moving up to the stop keeps it
+    there; only driving off past it serves it."""
+    import pandas as pd
+
+    from strategist.controller.pipeline import prepare
+    from strategist.estimator.state import RaceEstimator
+    from telemetry import TelemetryRecord
+
+    problem = prepare(*defaults)
+    g, cal = problem.grid, problem.calendar
+    j = 1
+    stop_km = g.node_m[g.stop_nodes[j]] / 1000.0
+    est = RaceEstimator(problem)
+    close, morning = cal.closes[0], cal.opens[1]
+
+    def feed(t, km, kmh):
+        est.ingest(TelemetryRecord(time=t.tz_convert("UTC").to_pydatetime(), distance_km=km, speed_kmh=kmh, soc=0.3))
+
+    for i in range(30):  # the last half hour of the day, up to 550 m short of the stop
+        feed(close - pd.Timedelta(minutes=30 - i), stop_km - 0.55 - (29 - i) * 1.0, 60.0)
+    for i in range(12):
+        feed(close + pd.Timedelta(minutes=5 * i), stop_km - 0.55, 0.0)
+    assert est.at_stop == j and est.stops_served == j
+    feed(morning + pd.Timedelta(seconds=30), stop_km - 0.3, 20.0)  # moving up to the stop
+    feed(morning + pd.Timedelta(seconds=60), stop_km, 5.0)
+    assert est.at_stop == j and est.stops_served == j
+    state = est.race_state()
+    assert state.at_stop == j
+    feed(morning + pd.Timedelta(minutes=31), stop_km + 0.2, 40.0)  # off, past it
+    assert est.at_stop is None and est.stops_served == j + 1
+
+
+def test_a_replan_parked_at_a_control_stop_starts_from_the_last_plan_made_there(defaults):
+    """The warm start moves the last plan onto the new start; a plan made parked at a
+    control stop departs after the stop already. Shifted as if its stop were still ahead,
+    its clocks moved 30 min early and its SoC by the stop's charge: a re-plan a minute
+    later, the state unchanged, took 190 iterations (261 from its own optimum) instead
+    of a handful."""
+    import pandas as pd
+
+    from strategist.config import PlannerSettings
+    from strategist.controller.mpc import Strategist
+    from strategist.estimator.state import RaceState
+
+    st = Strategist(*defaults, settings=PlannerSettings(step_km=6.0), check=False)
+    g, cal = st.problem.grid, st.problem.calendar
+    j = 1
+    arrival = cal.opens[1] + pd.Timedelta(hours=2)
+    state = RaceState(time=arrival + pd.Timedelta(minutes=2), distance_m=float(g.node_m[g.stop_nodes[j]]), soc=0.5,
+                      parked=True, at_stop=j, stop_arrival=arrival, stops_served=j)
+    first = st.replan(state)
+    assert first.initial.stop_done and first.plan.status == "optimal"
+    again = st.replan(RaceState(**{**state.__dict__, "time": state.time + pd.Timedelta(minutes=1)}))
+    assert again.warm and again.plan.status == "optimal"
+    assert again.solution.iterations <= 8
+    assert again.plan.totals.driving_time_h == pytest.approx(first.plan.totals.driving_time_h, abs=0.01)

@@ -169,3 +169,54 @@ def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
     assert seen.plan.driving_time_h > blind.plan.driving_time_h
     assert seen.plan.forward_check["clock_error_pct"] < 0.5
     assert seen.plan.forward_check["max_soc_error"] < 0.02
+
+
+def test_the_factor_ends_when_the_next_day_opens():
+    """Tomorrow is the forecast's again: the factor holds until ``until``, 1 from then on."""
+    since = pd.Timestamp("2025-08-27T04:00Z")
+    until = pd.Timestamp("2025-08-27T22:30Z")
+    w = NowcastWeather(ClearSkyWeather(), 0.5, since, decay_s=4 * 3600, until=until)
+    t = pd.DatetimeIndex([since + pd.Timedelta(hours=4), until - pd.Timedelta(seconds=1), until,
+                          until + pd.Timedelta(hours=2)])
+    g = w.scale(t)
+    last_age_s = (until - since).total_seconds() - 1.0
+    np.testing.assert_allclose(g[:2], [1 - 0.5 / math.e, 1 - 0.5 * math.exp(-last_age_s / 14400)], rtol=1e-12)
+    np.testing.assert_array_equal(g[2:], [1.0, 1.0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("factor, hour", [(0.6, 12.0), (1.2, 15.5)])
+def test_the_nlp_believes_a_nowcast_as_tables_of_its_own_would(defaults, factor, hour):
+    """A nowcast enters the forecast's NLP as parameters (strategist.model.sun_scale): the
+    same speeds driven through it give the SoC that tables built from the nowcast weather
+    itself give (a day-long drive, a control stop and the night's charge in it), while the
+    forecast's own differ by far more."""
+    from strategist.controller.mpc import Strategist
+    from strategist.model.sun_scale import sun_scale
+    from strategist.model.tables import build_tables
+    from strategist.nlp.ocp import InitialState, RaceOCP
+
+    s = Strategist(*defaults)
+    s._ensure_ocp()
+    p, cal, ocp = s.problem, s.problem.calendar, s._ocp
+    day = 1
+    now = cal.opens[day].normalize() + pd.Timedelta(hours=hour)
+    nowcast = NowcastWeather(p.weather, factor, now - pd.Timedelta(minutes=10), 4 * 3600.0, until=cal.opens[day + 1])
+    speeds = np.minimum(p.grid.node_limit_ms, 75 / 3.6)
+    clock = cal.clock_at(now)
+    k = int(np.searchsorted(ocp.rollout_speeds(speeds, InitialState()).clock_s, clock))
+    start = InitialState(clock_s=clock, soc=0.6, node=k, from_rest=False)
+    own = RaceOCP(p.grid, build_tables(p.grid, cal, nowcast, p.vehicle, p.settings), p.vehicle, p.settings,
+                  end_clock_s=cal.total_s, stop_close_clock_s=p.stop_close_clock_s)
+    truth = own.rollout_speeds(speeds, start)
+    forecast = ocp.rollout_speeds(speeds, start)
+    ocp.sun = sun_scale(nowcast, s._tables, p.grid, cal, p.vehicle, now)
+    try:
+        scaled = ocp.rollout_speeds(speeds, start)
+        camp_energy = ocp.night_energy_j()[:, day]
+    finally:
+        ocp.sun = None
+    assert np.max(np.abs(forecast.soc[k:] - truth.soc[k:])) > 0.05  # what the nowcast changes
+    assert np.max(np.abs(scaled.soc[k:] - truth.soc[k:])) < 2e-3
+    assert np.max(np.abs(scaled.soc_departure[k:] - truth.soc_departure[k:])) < 2e-3
+    np.testing.assert_allclose(camp_energy, own.tables.night_energy_j[:, day], rtol=1e-9)

@@ -167,3 +167,25 @@ def test_calendar_maps_race_clock_to_driving_windows(defaults):
     assert [w.strftime("%d %H:%M:%S") for w in wall] == ["24 08:30:00", "24 16:59:59", "25 08:00:00", "26 08:01:00"]
     assert cal.wall_time(8.5 * 3600, arrival=True)[0].strftime("%d %H:%M") == "24 17:00"
     assert cal.clock_at(pd.Timestamp("2025-08-24 20:00", tz="Australia/Darwin")) == 8.5 * 3600
+
+
+@pytest.mark.parametrize("unit", ["ns", "us", "s"])
+def test_the_sun_is_where_pvlibs_spa_puts_it(unit):
+    """strategist.model.solarposition evaluates SPA's time-only series hourly and
+    interpolates them: against pvlib's SPA point by point, on random places and times of a
+    race (pandas keeps times in any unit: a microsecond index once gave the sun of 1970)."""
+    import pvlib
+
+    from strategist.model.solarposition import spa_position
+
+    rng = np.random.default_rng(3)
+    n = 4000
+    lat, lon = rng.uniform(-35.0, -11.0, n), rng.uniform(129.0, 139.0, n)
+    offsets = pd.to_timedelta(np.round(rng.uniform(0, 9 * 86400, n)), unit="s")
+    times = pd.DatetimeIndex(pd.Timestamp("2025-10-19", tz="Australia/Darwin") + offsets).as_unit(unit)
+    ours, theirs = spa_position(lat, lon, times), pvlib.solarposition.spa_python(times, lat, lon)
+    np.testing.assert_allclose(ours["apparent_zenith"], theirs["apparent_zenith"], atol=1e-3)
+    np.testing.assert_allclose(ours["zenith"], theirs["zenith"], atol=1e-3)
+    up = theirs["zenith"].to_numpy() < 89.0
+    daz = np.abs(ours["azimuth"].to_numpy() - theirs["azimuth"].to_numpy())
+    assert np.max(np.minimum(daz, 360.0 - daz)[up]) < 0.01

@@ -12,7 +12,8 @@ if TYPE_CHECKING:  # the CLI starts fast: heavy modules load when a command runs
     from strategist.model.weather import Weather
 
 
-def add_input_arguments(p) -> None:
+def add_input_arguments(p, step_km: float = 3.0) -> None:
+    """The inputs of a plan; ``step_km``: the command's default grid (for the help)."""
     p.add_argument("--event", type=Path,
                    help="event TOML, e.g. configs/events/bwsc-2023.toml (default: BWSC 2025 with the seed paper's "
                         "control stops); with --route, stops that have lat/lon are placed on that route by coordinates")
@@ -26,7 +27,7 @@ def add_input_arguments(p) -> None:
                         "the event's stops; the last place is the finish if within 50 km of the route's end or "
                         "named finish, Adelaide, timing line or end)")
     p.add_argument("--forecast", type=Path, help="weather forecast: Solcast or Open-Meteo JSON/CSV (default: clear sky)")
-    p.add_argument("--step-km", type=float, default=None, help="planning grid step in km (default 3)")
+    p.add_argument("--step-km", type=float, default=None, help=f"planning grid step in km (default {step_km:g})")
     p.add_argument("--scenario", choices=("p50", "p10", "p90"), default="p50",
                    help="which sun of the forecast to plan on: its median (default) or Solcast's 10th/90th "
                         "percentile (ghi10/ghi90)")

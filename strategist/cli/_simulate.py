@@ -10,13 +10,22 @@ from pathlib import Path
 
 from ._inputs import add_input_arguments, add_nowcast_arguments, load_inputs
 
+STEP_KM = 5.0
+"""The closed loop's grid (``--step-km``; ``plan`` and the service: 3 km). The loop
+re-plans from the measured state every stretch, so the grid's resolution matters less
+than in one plan: at 5 km a 5-day race takes about 30 s, at 3 km about 45 s."""
+TELEMETRY_HZ = 0.1
+"""The simulated car's telemetry rate while driving (``--telemetry-hz``). The loop
+decides nothing differently at 1 Hz (README, closed-loop table), and a 1 Hz race spends
+about a minute more on the car and the estimator."""
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("simulate", help="race in closed loop: a truth weather drives the car, the MPC re-plans",
                        description="The car follows the current plan through the physics under a TRUTH weather; "
                                    "its telemetry feeds the service's MPC loop (in process, or --url); re-plans "
                                    "happen as --replan says.")
-    add_input_arguments(p)  # --forecast is what the planner believes
+    add_input_arguments(p, step_km=STEP_KM)  # --forecast is what the planner believes
     add_nowcast_arguments(p)
     p.add_argument("--truth", type=Path, help="the weather that really happens: a forecast file "
                                                "(default: the planning weather with seeded clouds and wind)")
@@ -30,7 +39,9 @@ def add_parser(sub) -> None:
                                                            "service's runtime and recorder (faster)")
     p.add_argument("--seed", type=int, default=0, help="seed of the truth perturbation and driver noise")
     p.add_argument("--driver-noise", type=float, default=0.0, help="driver speed noise, fraction of the plan (e.g. 0.03)")
-    p.add_argument("--telemetry-hz", type=float, default=1.0, help="telemetry rate while driving (default 1 Hz)")
+    p.add_argument("--telemetry-hz", type=float, default=TELEMETRY_HZ,
+                   help=f"telemetry rate while driving (default {TELEMETRY_HZ:g} Hz: one record every 10 s; "
+                        "a team's car sends 1 Hz, which the loop handles the same, only slower to simulate)")
     p.add_argument("--url", help="a running service to feed instead of the in-process loop "
                                  "(tokens: STRATEGIST_WRITE_TOKEN, STRATEGIST_READ_TOKEN); --forecast is uploaded "
                                  "to it; it plans on its own grid and [replan] schedule (--replan event or never)")
@@ -92,6 +103,8 @@ def _run(args) -> int:
             if getattr(args, name) is not None:
                 raise InputError(f"{flag} cannot apply to a running service (--url): it plans with its own "
                                  f"{name} setting (STRATEGIST_{name.upper()})")
+    if args.url is None and args.step_km is None:
+        args.step_km = STEP_KM
     inputs = load_inputs(args)
     if not os.environ.get("STRATEGIST_DEBUG"):
         _quiet_service_log()

@@ -24,10 +24,11 @@ from strategist.controller.pipeline import (PlanningProblem, Progress, build_pla
 from strategist.controller.plan import Plan, RiskSummary
 from strategist.controller.risk import (ErrorCalibration, Feedback, PlanRisk, assess, backoff, feedback_of,
                                        held_with)
-from strategist.estimator.nowcast import DEAD_BAND, NowcastWeather, nowcast_weather
+from strategist.estimator.nowcast import nowcast_weather
 from strategist.estimator.state import RaceState
 from strategist.model.route import Route
 from strategist.model.solar import parked_stored_energy
+from strategist.model.sun_scale import sun_scale
 from strategist.model.tables import EnvironmentTables, build_tables
 from strategist.model.weather import Weather
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
@@ -75,8 +76,6 @@ class Strategist:
         prior = self.problem.settings.risk_calibration_prior_n
         self.calibration = ErrorCalibration(prior) if prior is not None else None
         """The forecast's error as measured in this race (the robust back-off's scale)."""
-        self._nowcast_built: tuple | None = None
-        """(weather, tables, NLP) of the last nowcast re-plan (the next may re-use them)."""
         self.schedule: ReplanSchedule | None = None
         """The re-plan schedule of the loop this strategist plans for (None: no loop known):
         a robust plan guards the floor only against the error between two re-plans."""
@@ -93,7 +92,6 @@ class Strategist:
             self.problem.weather = weather
             self._tables = None
             self._ocp = None
-            self._nowcast_built = None
 
     def warm_from(self, solution: OCPSolution | None) -> None:
         """Warm-start the next re-plan from ``solution`` (None: the next solve is cold, as
@@ -103,16 +101,14 @@ class Strategist:
             if solution is None:
                 self._risk = None
 
-    def _build(self, weather: Weather) -> tuple[EnvironmentTables, RaceOCP]:
-        p = self.problem
-        tables = build_tables(p.grid, p.calendar, weather, p.vehicle, p.settings)
-        return tables, RaceOCP(p.grid, tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
-                               stop_close_clock_s=p.stop_close_clock_s)
-
     def _ensure_ocp(self) -> bool:
+        """Build the forecast's tables and NLP if there are none (True: built now)."""
         if self._ocp is not None:
             return False
-        self._tables, self._ocp = self._build(self.problem.weather)
+        p = self.problem
+        self._tables = build_tables(p.grid, p.calendar, p.weather, p.vehicle, p.settings)
+        self._ocp = RaceOCP(p.grid, self._tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
+                            stop_close_clock_s=p.stop_close_clock_s)
         return True
 
     # ---------------------------------------------------------------- state -> NLP start
@@ -167,6 +163,11 @@ class Strategist:
         return InitialState(clock_s=clock, soc=state.soc, node=k0, distance_m=distance,
                             speed_ms=state.speed_ms if moving else None, from_rest=not moving, stop_done=stop_done)
 
+    def _next_open(self, now: pd.Timestamp) -> pd.Timestamp | None:
+        """The first driving day's open after ``now`` (None: none, the last day)."""
+        later = [o for o in self.problem.calendar.opens if o > pd.Timestamp(now)]
+        return later[0] if later else None
+
     def _charged(self, soc: float, gain_j: float) -> float:
         """SoC after a parked charge: a full pack (soc_max) takes no more."""
         bat = self.problem.vehicle.battery
@@ -191,27 +192,23 @@ class Strategist:
             if self.last_infeasibility is not None:
                 return None
             issued = pd.Timestamp(state.time) if state is not None else p.calendar.start  # the plan's time
-            # The sun the car measured lately overrides the forecast for the next hours:
-            # that needs tables and an NLP of its own (the forecast's are kept).
+            if self._ocp is None:
+                say(f"building the sun tables ({p.weather.name}) and the NLP")
+            rebuilt = self._ensure_ocp()
+            tables, ocp = self._tables, self._ocp
+            # The sun the car measured lately overrides the forecast until the day's end: a
+            # factor on the forecast's sun, among the NLP's parameters (no new tables).
             weather, factor = (p.weather, None) if state is None else nowcast_weather(
-                p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time)
-            built = self._nowcast_built
-            if weather is not p.weather and built is not None and _same_sun(built[0], weather, issued):
-                say(f"the last nowcast's NLP ({built[0].name}): its sun is within {DEAD_BAND:.0%} of this one's")
-                weather, tables, ocp = built
-                rebuilt = False
-                p = replace(p, weather=weather)
-            elif weather is not p.weather:
-                say(f"building the sun tables ({weather.name}) and the NLP")
-                tables, ocp = self._build(weather)
-                self._nowcast_built = (weather, tables, ocp)
-                rebuilt = True
-                p = replace(p, weather=weather)
-            else:
-                if self._ocp is None:
-                    say(f"building the sun tables ({p.weather.name}) and the NLP")
-                rebuilt = self._ensure_ocp()
-                tables, ocp = self._tables, self._ocp
+                p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time,
+                until=self._next_open(issued))
+            ocp.sun = None
+            if weather is not p.weather:
+                ocp.sun = sun_scale(weather, tables, p.grid, p.calendar, p.vehicle, issued)
+                if ocp.sun is not None:
+                    say(f"nowcast: {weather.name}")
+                    p = replace(p, weather=weather)
+                else:
+                    weather = p.weather
             sol = None
             used_warm = False
             if warm and self._last is not None:
@@ -363,18 +360,30 @@ class Strategist:
         return plan
 
     def _cold_guess(self, initial: InitialState, precise: bool) -> np.ndarray | None:
-        """Speeds to start a cold solve from: the best constant speed, to 2 km/h on the
-        search's 500 m steps (a guess needs no more, and it is a third of the full
-        search), or the baseline itself where it is wanted anyway (``precise``)."""
+        """Speeds to start a cold solve from: the best constant speed, to 2 km/h, driven
+        through the NLP's own equations (:meth:`RaceOCP.rollout_speeds`: milliseconds a
+        speed, where a forward simulation takes a third of a second), or the baseline
+        itself where it is wanted anyway (``precise``)."""
         p = self.problem
-        if precise or initial.node != 0:
+        if precise:
             base = self._baseline(initial)
-        else:
-            base = constant_speed_baseline(p.route, p.grid, p.calendar, p.weather, p.vehicle, start_soc=initial.soc,
-                                           final_step_m=500.0, tol_kmh=2.0)
-        if base is None or base.result is None:
+            if base is not None and base.result is not None:
+                return np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+        limit, soc_min, ocp = p.grid.node_limit_ms, p.vehicle.battery.soc_min, self._ocp
+
+        def ok(v_kmh: float) -> bool:
+            r = ocp.rollout_speeds(np.minimum(limit, v_kmh / 3.6), initial)
+            return bool(r.soc[initial.node:].min() >= soc_min and r.clock_s[-1] <= p.calendar.total_s)
+
+        v_max = p.vehicle.body.max_speed_kmh
+        lo = next((float(v) for v in np.arange(20.0, v_max + 1e-9, 10.0)[::-1] if ok(float(v))), None)
+        if lo is None:
             return None
-        return np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
+        hi = min(lo + 10.0, v_max)
+        while hi - lo > 2.0:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        return np.minimum(limit, lo / 3.6)
 
     def _baseline(self, initial: InitialState):
         if initial.node != 0:
@@ -388,16 +397,6 @@ class Strategist:
                                                     start_soc=initial.soc, final_step_m=p.settings.forward_step_m)
             self._baseline_of = (p.weather, initial.soc)
         return self.baseline
-
-
-def _same_sun(built: NowcastWeather, new: Weather, now: pd.Timestamp) -> bool:
-    """Whether a new nowcast's sun is the one an NLP was built for, within the nowcast's
-    dead band over the next three decay times (a rebuild costs the sun tables and the
-    NLP: seconds, and a noisy sky would ask for one at every re-plan)."""
-    if not isinstance(new, NowcastWeather) or new.base is not built.base:
-        return False
-    times = pd.Timestamp(now) + pd.to_timedelta(np.linspace(0.0, 3.0 * new.decay_s, 13), unit="s")
-    return bool(np.max(np.abs(new.scale(times) - built.scale(times))) < DEAD_BAND)
 
 
 def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,

@@ -201,7 +201,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             soc_departure=float(r.soc_departure[node]) if node < g.n_segments else float(r.soc[node]),
             energy_kwh=float(r.stop_energy_j[j]) / 3.6e6,
             closes=_iso(cal.wall_time(close, arrival=True)[0]) if np.isfinite(close) else None))
-    camps = _camps(problem, tables, r, k0)
+    camps = _camps(problem, tables, ocp.night_energy_j(), r, k0)
     dt = np.diff(km) * 1000.0 / np.maximum(vbar, 1e-9)
     race_clock = float(r.clock_s[-1])
     driving = remaining_driving_s(ocp, r, initial)
@@ -293,8 +293,10 @@ def _spill_by_day(problem: PlanningProblem, r, k0: int) -> dict[str, float]:
     return _energy_by_date(problem, r.clock_s[k0:-1], r.spill[k0:] * problem.vehicle.battery.energy_j, floor_j=1.0)
 
 
-def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> list[CampPlan]:
-    """Where each driving day ends in the plan, and the SoC there and next morning."""
+def _camps(problem: PlanningProblem, tables: EnvironmentTables, night_energy_j: np.ndarray, r,
+           k0: int) -> list[CampPlan]:
+    """Where each driving day ends in the plan, and the SoC there and next morning
+    (``night_energy_j``: per table row and night, the plan's, :meth:`RaceOCP.night_energy_j`)."""
     g, cal = problem.grid, problem.calendar
     t = r.clock_s
     out = []
@@ -307,14 +309,14 @@ def _camps(problem: PlanningProblem, tables: EnvironmentTables, r, k0: int) -> l
         dep = t[k] + g.stop_duration_at_node_s[k]
         if T < dep:  # the night falls inside a control stop at node k
             s_camp, soc_eve = g.node_m[k], r.soc[k]
-            e = tables.night_energy_j[tables.stop_row(g.stop_nodes.index(k)), j]
+            e = night_energy_j[tables.stop_row(g.stop_nodes.index(k)), j]
         else:
             frac = (T - dep) / (t[k + 1] - dep)
             s_camp = g.node_m[k] + frac * (g.node_m[k + 1] - g.node_m[k])
             # The SoC the car leaves node k with, less the segment's drive before the camp.
             drain = r.battery_power_w[k] * (t[k + 1] - dep) / problem.vehicle.battery.energy_j
             soc_eve = r.soc_departure[k] - frac * drain
-            e = tables.night_energy_j[k, j]
+            e = night_energy_j[k, j]
         lat, lon = problem.route.position_at(s_camp)
         out.append(CampPlan(day=night.day + 1, date=night.start.date().isoformat(), km=float(s_camp / 1000.0),
                             lat=float(lat), lon=float(lon), soc=float(soc_eve),

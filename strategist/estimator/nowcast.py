@@ -6,8 +6,10 @@ array power. Over the last driving hours the ratio of measured to modelled array
 (the modelled power from the planning weather through the same panel model as the
 plan, :func:`strategist.model.solar.array_power_driving`) is the sun factor; the re-plan then
 believes the forecast's irradiance times a factor that starts there and relaxes back to
-the forecast with a time constant of hours (clouds move on; tomorrow is the forecast's
-again). Array power is linear in irradiance, so one factor scales all three components.
+the forecast with a time constant of hours (clouds move on), until the next driving day
+opens: tomorrow is the forecast's again. Array power is linear in irradiance, so one
+factor scales all three components, and the NLP needs no tables of its own for a nowcast
+(:mod:`strategist.model.sun_scale`).
 
 Without array-power telemetry nothing changes: the plan believes the forecast.
 """
@@ -20,7 +22,6 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import VehicleConfig
-from strategist.model.memo import PointMemo, points_key
 from strategist.model.solar import array_power_driving, sky_at
 from strategist.model.weather import Weather
 
@@ -34,7 +35,6 @@ FACTOR_RANGE = (0.2, 1.3)
 """Measured / modelled is clipped here: beyond it the sensor, not the sky, is wrong."""
 DEAD_BAND = 0.03
 """A factor this close to 1 is the forecast's own accuracy: plan on the forecast."""
-_BASE_IRRADIANCE = PointMemo()
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,8 @@ def sun_factor(samples: ArraySamples | None, route, weather: Weather, vehicle: V
 
 class NowcastWeather:
     """A weather's irradiance times ``1 + (factor - 1) exp(-(t - since) / decay_s)`` for
-    t after ``since`` (``factor`` before it); wind and temperature unchanged.
+    t after ``since`` (``factor`` before it) and before ``until`` (1 from then on); wind
+    and temperature unchanged.
 
     Parameters
     ----------
@@ -91,25 +92,28 @@ class NowcastWeather:
         When the factor was measured (the newest sample).
     decay_s : float
         Time constant of the return to the base forecast, s.
+    until : pandas.Timestamp, optional
+        When the base forecast holds again (the next driving day's open; None: never).
     """
 
-    def __init__(self, base: Weather, factor: float, since: pd.Timestamp, decay_s: float):
+    def __init__(self, base: Weather, factor: float, since: pd.Timestamp, decay_s: float,
+                 until: pd.Timestamp | None = None):
         self.base = base
         self.factor = float(factor)
         self.since = pd.Timestamp(since)
         self.decay_s = float(decay_s)
+        self.until = None if until is None else pd.Timestamp(until)
         self.name = f"{getattr(base, 'name', 'forecast')}, sun x{self.factor:.2f} now (array power nowcast)"
 
     def scale(self, times: pd.DatetimeIndex) -> np.ndarray:
         """The factor on the base irradiance at ``times`` (dimensionless)."""
+        times = pd.DatetimeIndex(times)
         age = (times - self.since).total_seconds().to_numpy()
-        return 1.0 + (self.factor - 1.0) * np.exp(-np.maximum(age, 0.0) / self.decay_s)
+        g = 1.0 + (self.factor - 1.0) * np.exp(-np.maximum(age, 0.0) / self.decay_s)
+        return g if self.until is None else np.where(times < self.until, g, 1.0)
 
     def irradiance(self, latitude, longitude, times, solar_position):
-        # Every nowcast of a race scales the same base forecast on the same table points.
-        key = points_key(np.asarray(latitude, dtype=float), np.asarray(longitude, dtype=float), times.asi8)
-        irr = _BASE_IRRADIANCE.get(key, len(times), lambda: self.base.irradiance(latitude, longitude, times,
-                                                                                 solar_position), owner=self.base)
+        irr = self.base.irradiance(latitude, longitude, times, solar_position)
         g = self.scale(times)
         return {k: np.asarray(irr[k], dtype=float) * g for k in ("ghi", "dni", "dhi")}
 
@@ -121,20 +125,21 @@ class NowcastWeather:
 
 
 def nowcast_weather(base: Weather, samples: ArraySamples | None, route, vehicle: VehicleConfig,
-                    decay_s: float, now: pd.Timestamp) -> tuple[Weather, float | None]:
+                    decay_s: float, now: pd.Timestamp, until: pd.Timestamp | None = None) -> tuple[Weather, float | None]:
     """The weather a re-plan made at ``now`` should believe, and the measured sun factor
     (None: none).
 
     The base weather itself when there is no factor, or what is left of it at ``now``
     (yesterday's clouds by this morning) is within :data:`DEAD_BAND` of 1, or
-    ``decay_s`` is 0 (nowcast off)."""
+    ``decay_s`` is 0 (nowcast off). ``until``: when the forecast holds again (the next
+    driving day's open; see :class:`NowcastWeather`)."""
     if decay_s <= 0:
         return base, None
     f = sun_factor(samples, route, base, vehicle)
     if f is None:
         return base, None
     since = pd.Timestamp(float(samples.time_s[-1]), unit="s", tz="UTC")
-    weather = NowcastWeather(base, f, since, decay_s)
+    weather = NowcastWeather(base, f, since, decay_s, until)
     if abs(weather.scale(pd.DatetimeIndex([pd.Timestamp(now)]))[0] - 1.0) < DEAD_BAND:
         return base, f
     return weather, f

@@ -23,6 +23,9 @@ from strategist.estimator.tracker import RouteTracker
 
 __all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult"]
 
+STOP_PASSED_KM = 0.05
+"""A car moving this far past a control stop's place has left it (the stop is served)."""
+
 
 @dataclass(frozen=True)
 class Measurement:
@@ -202,8 +205,10 @@ class RaceEstimator:
             if self.at_stop != j:
                 self.at_stop, self.stop_arrival = j, self._stopped_since
                 out.events.append(("control-stop", g.stop_names[j]))
-        elif self.at_stop is not None and not self.parked:
-            # It drove off: the stop is served (the MPC plans from its departure until then).
+        elif self.at_stop is not None and not self.parked and km > self._stop_km[self.at_stop] + STOP_PASSED_KM:
+            # It drove off past the stop: served (the MPC plans from its departure until
+            # then). A car that only moves up to the stop (a camp short of it, at the close)
+            # is still there: its stop time is still to serve.
             self.stops_served = max(self.stops_served, self.at_stop + 1)
             self.at_stop, self.stop_arrival = None, None
 

@@ -26,6 +26,7 @@ import pvlib
 
 from strategist.config import VehicleConfig
 from strategist.model.memo import PointMemo, points_key
+from strategist.model.solarposition import spa_position
 from strategist.model.vehicle import battery_internal_power
 from strategist.model.vehicle_tables import array_factor
 from strategist.model.weather import Weather
@@ -49,11 +50,12 @@ _POSITIONS = PointMemo()
 
 
 def solar_position(latitude, longitude, times: pd.DatetimeIndex) -> pd.DataFrame:
-    """pvlib's SPA solar position at each place and time (degrees), memoised: the same
-    grid and clock samples come back with every table rebuild and speed search."""
-    key = points_key(np.asarray(latitude, dtype=float), np.asarray(longitude, dtype=float), times.asi8)
+    """The SPA solar position at each place and time (degrees,
+    :func:`strategist.model.solarposition.spa_position`), memoised: the same grid and
+    clock samples come back with every table build and speed search."""
+    key = points_key(np.asarray(latitude, dtype=float), np.asarray(longitude, dtype=float), times.as_unit("ns").asi8)
     # A copy: a caller may write into its frame, the memo's stays as SPA gave it.
-    return _POSITIONS.get(key, len(times), lambda: pvlib.solarposition.get_solarposition(times, latitude, longitude)).copy()
+    return _POSITIONS.get(key, len(times), lambda: spa_position(latitude, longitude, times)).copy()
 
 
 def sky_at(weather: Weather, latitude, longitude, times: pd.DatetimeIndex) -> Sky:
@@ -141,9 +143,13 @@ def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: floa
     eot = pvlib.solarposition.equation_of_time_spencer71(doy)
     lat, lon = np.atleast_1d(lat), np.atleast_1d(lon)
     pick = np.unique(np.linspace(0, len(lat) - 1, min(len(lat), 24)).astype(int))
+    # pvlib's hour_angle, vectorised (it asks each timestamp for its UTC offset in Python):
+    # 15 deg an hour from solar noon, in UTC hours (the same angle, up to whole turns).
+    utc = times.tz_convert("UTC")
+    hours = np.asarray((utc - utc.normalize()) / pd.Timedelta(hours=1), dtype=float)
     up = np.zeros(len(times), dtype=bool)
     for la, lo in zip(lat[pick], lon[pick]):
-        ha = pvlib.solarposition.hour_angle(times, lo, eot)
+        ha = 15.0 * (hours - 12.0) + lo + eot / 4.0
         zen = np.degrees(pvlib.solarposition.solar_zenith_analytical(np.radians(la), np.radians(ha), decl))
         up |= zen < 96.0
     up = up | np.roll(up, 1) | np.roll(up, -1)  # one sample of margin either side

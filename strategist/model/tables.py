@@ -56,7 +56,7 @@ from strategist.model.solar import array_power_driving, array_power_sun_facing, 
 from strategist.model.vehicle import air_density
 from strategist.model.weather import Weather, crosswind, tailwind, wind_components
 
-__all__ = ["EnvironmentTables", "build_tables", "night_ramp"]
+__all__ = ["EnvironmentTables", "build_tables", "night_energy_rows", "night_ramp"]
 
 DEGREE = 3
 INTERPOLATED = ("solar", "wind", "crosswind", "density")
@@ -238,6 +238,44 @@ def _next_row_difference(ramp_lead, n_segment_rows: int) -> np.ndarray:
     return out
 
 
+def _to_rows(grid: PlanningGrid, per_place: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    """Values at stations (segment indices; their places first, then the control stops')
+    to every segment row, linear in distance; stop rows stay as they are."""
+    s_st, n = grid.seg_mid_m[stations], len(stations)
+    seg = np.zeros((grid.n_segments, per_place.shape[1]))
+    for j in range(per_place.shape[1]):
+        seg[:, j] = np.interp(grid.seg_mid_m, s_st, per_place[:n, j])
+    return np.concatenate([seg, per_place[n:]], axis=0)
+
+
+def night_energy_rows(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, vehicle: VehicleConfig,
+                      nights=None) -> np.ndarray:
+    """The overnight energy a parked car stores at each table row, J, shape (n_rows,
+    n_nights): the sun-facing array from each night's close to the next open (``nights``:
+    indices into ``calendar.nights()``; default all).
+
+    At stations of their own, :data:`NIGHT_STATION_KM` apart: a forecast's sites make
+    bull's-eyes in its cloud field a few km wide (inverse-distance weights), and a low
+    sun's charge, interpolated over the day stations' 10 km, was 0.002 SoC off at camps.
+    """
+    all_nights = calendar.nights()
+    picked = [all_nights[j] for j in (range(len(all_nights)) if nights is None else nights)]
+    n_seg, stops = grid.n_segments, np.asarray(grid.stop_nodes, dtype=int)
+    st_night = _station_indices(n_seg, max(1, int(round(NIGHT_STATION_KM * 1000.0 / max(grid.step_m, 1.0)))))
+    lat_n = np.concatenate([grid.seg_mid_lat[st_night], grid.node_lat[stops]])
+    lon_n = np.concatenate([grid.seg_mid_lon[st_night], grid.node_lon[stops]])
+    e_n = np.zeros((len(lat_n), len(picked)))
+    for j, n in enumerate(picked):
+        e_n[:, j] = parked_stored_energy(weather, vehicle, lat_n, lon_n, n.start, n.end, step_s=300.0)
+    e_rows = _to_rows(grid, e_n, st_night)
+    # A night that falls inside a control stop charges, in the NLP, at the row of the
+    # segment leaving the stop (its node's place, 1-2 km on): the ramp then runs on one
+    # row through the stop and on, and the correction (night_next) stays a
+    # segment-to-segment one.
+    e_rows[n_seg:] = e_rows[np.minimum(stops, n_seg - 1)]
+    return e_rows
+
+
 def _station_indices(n_segments: int, every: int) -> np.ndarray:
     idx = np.arange(0, n_segments, max(1, every))
     if idx[-1] != n_segments - 1:
@@ -289,35 +327,14 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
         if has_temp:
             rho_days.append(air_density(np.asarray(temp, dtype=float), np.repeat(alt_all, n_t)).reshape(n_places, n_t))
 
-    def to_rows(per_place: np.ndarray, stations: np.ndarray = st) -> np.ndarray:
-        # Stations (segment indices; their places first, then the stops') to every segment
-        # row, linear in distance; stop rows stay as they are.
-        s_st, n = grid.seg_mid_m[stations], len(stations)
-        seg = np.zeros((n_seg, per_place.shape[1]))
-        for j in range(per_place.shape[1]):
-            seg[:, j] = np.interp(grid.seg_mid_m, s_st, per_place[:n, j])
-        return np.concatenate([seg, per_place[n:]], axis=0)
+    def to_rows(per_place: np.ndarray) -> np.ndarray:
+        return _to_rows(grid, per_place, st)
 
     outputs, columns = ["solar"], [to_rows(_cumulative(coarse, solar_days, full))]
 
-    # Night energy: stored charge of the sun-facing array from close to the next open, at
-    # stations of their own, NIGHT_STATION_KM apart: a forecast's sites make bull's-eyes
-    # in its cloud field a few km wide (inverse-distance weights), and a low sun's
-    # charge, interpolated over the day stations' 10 km, was 0.002 SoC off at camps.
     nights = calendar.nights()
     night_clock = np.array([n.clock_s for n in nights])
-    st_night = _station_indices(n_seg, max(1, int(round(NIGHT_STATION_KM * 1000.0 / max(grid.step_m, 1.0)))))
-    lat_n = np.concatenate([grid.seg_mid_lat[st_night], grid.node_lat[stops]])
-    lon_n = np.concatenate([grid.seg_mid_lon[st_night], grid.node_lon[stops]])
-    e_n = np.zeros((len(lat_n), len(nights)))
-    for j, n in enumerate(nights):
-        e_n[:, j] = parked_stored_energy(weather, vehicle, lat_n, lon_n, n.start, n.end, step_s=300.0)
-    e_rows = to_rows(e_n, st_night)
-    # A night that falls inside a control stop charges, in the NLP, at the row of the
-    # segment leaving the stop (its node's place, 1-2 km on): the ramp then runs on one
-    # row through the stop and on, and the correction below stays a segment-to-segment one.
-    leaving = np.minimum(stops, n_seg - 1)
-    e_rows[n_seg:] = e_rows[leaving]
+    e_rows = night_energy_rows(grid, calendar, weather, vehicle)
     for name, width, lead in (("night", settings.night_ramp_s, 0.0), ("night_late", settings.night_step_s, 0.0),
                               ("night_early", settings.night_step_s, settings.night_step_s)):
         outputs.append(name)

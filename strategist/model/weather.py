@@ -75,12 +75,9 @@ def linke_turbidity(latitude, longitude, times: pd.DatetimeIndex) -> np.ndarray:
     for di, dj, w in ((0, 0, (1 - fy) * (1 - fx)), (1, 0, fy * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 1, fy * fx)):
         key = (i0 + di + 1000) * 10000 + (j0 + dj + 1000)
         uniq, inverse = np.unique(key, return_inverse=True)
-        inverse = inverse.ravel()
-        for k, u in enumerate(uniq):
-            sel = inverse == k
-            node_lat = np.clip((u // 10000 - 1000) * step, -90.0, 90.0)
-            node_lon = ((u % 10000 - 1000) * step + 180.0) % 360.0 - 180.0
-            out[sel] += w[sel] * _turbidity_year(float(node_lat), float(node_lon))[doy[sel]]
+        years = np.stack([_turbidity_year(float(np.clip((u // 10000 - 1000) * step, -90.0, 90.0)),
+                                          float(((u % 10000 - 1000) * step + 180.0) % 360.0 - 180.0)) for u in uniq])
+        out += w * years[inverse.ravel(), doy]
     return out
 
 

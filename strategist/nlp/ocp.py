@@ -73,6 +73,7 @@ from scipy.interpolate import BSpline
 
 from strategist.config import PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
+from strategist.model.sun_scale import NEUTRAL, NIGHT_FAMILY, SunScale, either, night_window, sun_weight
 from strategist.model.tables import DEGREE, EnvironmentTables
 from strategist.model.vehicle import (
     REGEN_CAP_SMOOTHING_W,
@@ -146,6 +147,10 @@ class Setup:
     camp_min: float = 0.0
     """1: with the night smoothed (camp_step 0), hold the minimum at a camp inside a
     segment too (the middle stage of :meth:`RaceOCP.solve_race`)."""
+    night_ratio: np.ndarray | None = None
+    """Per segment: the nowcast's night energy over the forecast's (None: 1, no nowcast)."""
+    sun: tuple[float, float, float, float] = NEUTRAL
+    """The nowcast's (excess, since, rate, close) (:func:`strategist.model.sun_scale.sun_weight`)."""
 
 
 @dataclass(frozen=True)
@@ -201,6 +206,8 @@ class OCPSolution:
     :meth:`RaceOCP.polish`), hours of race clock per unit of SoC."""
     floor_backoff: np.ndarray | None = None
     """The raise of the SoC floor per node it was solved with (None: the floor itself)."""
+    start: InitialState | None = None
+    """Where it was solved from."""
 
     @property
     def max_slack(self) -> float:
@@ -413,14 +420,23 @@ class RaceOCP:
         Race clock at which the event's last driving window closes.
     stop_close_clock_s : array, optional
         Latest race clock of arrival at each control stop (inf: no closing time).
+    sun_rows : array, optional
+        The forecast tables' segment row of each segment, where a nowcast's night ratios
+        (:attr:`sun`) are given (a coarsened grid's; default: its own).
+
+    A nowcast's sun (:attr:`sun`, set before solving) enters as parameters: the same NLP
+    serves the forecast and every nowcast on it.
     """
 
     def __init__(self, grid: PlanningGrid, tables: EnvironmentTables, vehicle: VehicleConfig,
-                 settings: PlannerSettings, *, end_clock_s: float, stop_close_clock_s=None):
+                 settings: PlannerSettings, *, end_clock_s: float, stop_close_clock_s=None, sun_rows=None):
         t_build = time.perf_counter()
         self.grid, self.tables, self.vehicle, self.settings = grid, tables, vehicle, settings
         self.end_clock_s = float(end_clock_s)
         self.n = n = grid.n_segments
+        self._rows = np.arange(n) if sun_rows is None else np.asarray(sun_rows, dtype=int)
+        self.sun: SunScale | None = None
+        """The nowcast the next solves believe (None: the tables' forecast)."""
         self.stop_close_clock_s = (np.full(len(grid.stop_nodes), np.inf) if stop_close_clock_s is None
                                    else np.asarray(stop_close_clock_s, dtype=float))
         self.n_x = (NX + NU) * n + NX
@@ -457,12 +473,56 @@ class RaceOCP:
         cap = np.full(n, self.vehicle.battery.soc_max)
         # The start is what it is (a pack at or above soc_max spills nothing there).
         cap[k0] = max(cap[k0], initial.soc) + 12.0 * self.settings.spill_smoothing_soc
+        sun = self.sun
+        ratio = np.ones(n) if sun is None else np.asarray(sun.night_ratio, dtype=float)[self._rows]
         return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward),
-                     float(camp_min))
+                     float(camp_min), ratio, NEUTRAL if sun is None else sun.parameters)
 
     def parameters(self, setup: Setup) -> np.ndarray:
         return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
-                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.camp_min]])
+                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.camp_min],
+                               self._night_ratio(setup), setup.sun])
+
+    @staticmethod
+    def _night_ratio(setup: Setup) -> np.ndarray:
+        return np.ones(len(setup.h)) if setup.night_ratio is None else setup.night_ratio
+
+    def night_energy_j(self) -> np.ndarray:
+        """The tables' overnight energy per row and night (J) with the nowcast's night
+        (:attr:`sun`) in it."""
+        e = self.tables.night_energy_j.copy()
+        sun = self.sun
+        hit = np.flatnonzero(self.tables.night_clock_s == (sun.close_clock_s if sun is not None else np.nan))
+        if hit.size:
+            ratio = np.asarray(sun.night_ratio, dtype=float)[self._rows]
+            stops = np.minimum(np.asarray(self.grid.stop_nodes, dtype=int), self.n - 1)
+            e[:, hit[0]] *= np.concatenate([ratio, ratio[stops]])
+        return e
+
+    def _sun_scaled(self, y: list, clocks: list, ratio, sun, lib) -> tuple[list, object]:
+        """The table outputs at a segment's four clocks (:meth:`_clocks`) under the
+        nowcast ``sun`` (module :mod:`strategist.model.sun_scale`): the array's energy
+        times the mean of the factor at the two clocks (the segment's on its row, the
+        stop's on the stop's), the night columns times the row's night ``ratio`` near the
+        nowcast's night. Returns the four outputs and the segment's night factor."""
+        excess, since, rate, close = sun
+        before, after = self.settings.night_step_s, self.settings.night_ramp_s
+        out, nights = [], []
+        for a, b in ((0, 1), (2, 3)):
+            g = 0.5 * (sun_weight(clocks[a], excess, since, rate, close, lib)
+                       + sun_weight(clocks[b], excess, since, rate, close, lib))
+            near = either(night_window(clocks[a], close, before, after, lib),
+                          night_window(clocks[b], close, before, after, lib))
+            nu = 1.0 + (ratio - 1.0) * near
+            w = [g if name == "solar" else nu if name in NIGHT_FAMILY else 1.0 for name in self.tables.outputs]
+            if lib is ca:
+                w = ca.vertcat(*[ca.SX(x) if not isinstance(x, ca.SX) else x for x in w])
+                out += [y[a] * w, y[b] * w]
+            else:
+                w = np.stack([np.broadcast_to(x, np.shape(y[a])[1:]) for x in w])
+                out += [y[a] * w, y[b] * w]
+            nights.append(nu)
+        return out, nights[0]
 
     # ------------------------------------------------------------------ pieces shared by NLP and NumPy
     def _clocks(self, t_node_s, t_next_s, dur, lib):
@@ -512,15 +572,17 @@ class RaceOCP:
         veh, tab = self.vehicle, self.tables
         m = len(tab.outputs)
         z = ca.SX.sym("z", 2 * NX + NU)
-        q = ca.SX.sym("q", 9)
+        q = ca.SX.sym("q", 14)
         c = ca.SX.sym("c", 4)
         table = [ca.SX.sym(f"table_d{i}", m, 4) for i in range(3)]
         xk, uk, xk1 = z[:NX], z[NX:NX + NU], z[NX + NU:]
-        h, slope, grade_std, dur, start, stop_on, camp, cap, camp_min = ca.vertsplit(q)
+        h, slope, grade_std, dur, start, stop_on, camp, cap, camp_min, ratio, *sun = ca.vertsplit(q)
         y = []
-        for j, clock in enumerate(self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)):
+        clocks = self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)
+        for j, clock in enumerate(clocks):
             d = clock - c[j]
             y.append(table[0][:, j] + d * (table[1][:, j] + 0.5 * d * table[2][:, j]))
+        y, _ = self._sun_scaled(y, clocks, ratio, sun, ca)
         jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca)
         res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, h, slope, grade_std, dur, jump, y[0], y[1], camp,
                                      cap, self.settings.spill_smoothing_soc, ca, camp_min=camp_min)
@@ -548,8 +610,10 @@ class RaceOCP:
         camp = ca.repmat(P[4 * n + n_stop], 1, n)
         cap = P[4 * n + n_stop + 1:5 * n + n_stop + 1].T
         camp_min = ca.repmat(P[5 * n + n_stop + 2], 1, n)
+        ratio = P[5 * n + n_stop + 3:6 * n + n_stop + 3].T
+        sun = [ca.repmat(P[6 * n + n_stop + 3 + i], 1, n) for i in range(4)]
         Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp, cap,
-                       camp_min)
+                       camp_min, ratio, *sun)
         t = T_SCALE * X[self._ix["t"].tolist()].T
         C = ca.vertcat(*self._clocks(t[:, :n], t[:, 1:], dur, ca))
         # Table points: every segment's row at departure and arrival, each stop's row at
@@ -603,7 +667,7 @@ class RaceOCP:
         self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 5 * n + n_stop + 3)
+        P = ca.MX.sym("p", 6 * n + n_stop + 7)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
         g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
@@ -648,9 +712,12 @@ class RaceOCP:
         opts = {"print_time": False, "calc_lam_p": False, "no_nlp_grad": True, "ipopt": ipopt, **derivatives}
         self._opts_cold = opts
         self._solver = ca.nlpsol("race", "ipopt", nlp, opts)
+        # Warm starts keep the last point this close to its bounds: at 1e-6 (TOOL-FACTS) the
+        # 31 re-plans of a closed-loop race took 695 iterations, at 1e-9 438 (1e-12: the same).
+        push = 1e-9
         self._opts_warm = {**opts, "ipopt": {**ipopt, "warm_start_init_point": "yes", "mu_init": 1e-4,
-                                              "warm_start_bound_push": 1e-6, "warm_start_bound_frac": 1e-6,
-                                              "warm_start_slack_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6}}
+                                              "warm_start_bound_push": push, "warm_start_bound_frac": push,
+                                              "warm_start_slack_bound_push": push, "warm_start_mult_bound_push": push}}
         self._nlp = nlp
         self._solver_warm = None
 
@@ -664,10 +731,19 @@ class RaceOCP:
         less the overnight charge the ramp will still release after the start clock
         (a plan that starts at 08:00 has the night's charge in the pack already)."""
         k0 = initial.node
-        t_dep = np.array([initial.clock_s + self.setup(initial).dur[k0]])
+        setup = self.setup(initial)
+        t_dep = np.array([initial.clock_s + setup.dur[k0]])
         row = np.array([k0])
         ramp = self._spline_np(k0 * self.tables.span_s + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
-        return initial.soc - float(self._exact_lag(row, t_dep, ramp)[0]) / self.vehicle.battery.energy_j
+        nu = self._night_factor(setup, row, t_dep)
+        return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self.vehicle.battery.energy_j
+
+    def _night_factor(self, setup: Setup, segments, clock_s) -> np.ndarray:
+        """The nowcast's factor on the night columns of ``segments`` read at ``clock_s``."""
+        close = setup.sun[3]
+        near = night_window(np.asarray(clock_s, dtype=float), close, self.settings.night_step_s,
+                            self.settings.night_ramp_s, np)
+        return 1.0 + (self._night_ratio(setup)[segments] - 1.0) * near
 
     def bounds(self, initial: InitialState, x_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds; nodes and controls behind the start are fixed at ``x_ref``."""
@@ -744,6 +820,8 @@ class RaceOCP:
         z0, z1 = np.zeros_like(y0), np.zeros_like(y1)
         z0[:, k_idx] = self._spline_np(stop_rows + stop_arr[k_idx]).T
         z1[:, k_idx] = self._spline_np(stop_rows + stop_dep[k_idx]).T
+        (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
+                                                         self._night_ratio(setup), setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
         jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np)
         # Reported: the sun's charge at the stop (the night ramp's share running through a
@@ -753,6 +831,7 @@ class RaceOCP:
         res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
                                      self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
                                      self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min)
+        aux["night_scale"] = night_scale
         return np.array(res), aux, stored
 
     def rollout_speeds(self, speed_ms, initial: InitialState) -> Rollout:
@@ -805,10 +884,11 @@ class RaceOCP:
         if setup.camp_step > 0.5:  # with the next-row correction the lag on arrival is row k+1's
             nxt = np.minimum(rows + 1, n - 1)
             night_next = self._spline_np(nxt * self.tables.span_s + self.tables.clamp_clock(t[1:]))
-            lag_arr = self._exact_lag(nxt, t[1:], night_next[:, self.tables.output_index("night")]) / e_pack
+            nu = self._night_factor(setup, nxt, t[1:])
+            lag_arr = self._exact_lag(nxt, t[1:], nu * night_next[:, self.tables.output_index("night")], nu) / e_pack
         else:
-            lag_arr = self._exact_lag(rows, t[1:], aux["night1"]) / e_pack
-        lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"]) / e_pack
+            lag_arr = self._exact_lag(rows, t[1:], aux["night1"], aux["night_scale"]) / e_pack
+        lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"], aux["night_scale"]) / e_pack
         # On arrival, the spill as the car makes it: at the camp itself (the NLP's spill
         # sees the night on the centred step, a node just before the camp would otherwise
         # show a spill the car has not made yet, and one just after it part of one).
@@ -824,13 +904,15 @@ class RaceOCP:
                        stop_energy_j=np.asarray(stored, dtype=float), wind_along_ms=bc(aux["wind"]),
                        air_density=bc(aux["rho"]), spill=np.asarray(aux["spill"], dtype=float).copy())
 
-    def _exact_lag(self, rows, clock_s, night_ramp_j) -> np.ndarray:
+    def _exact_lag(self, segments, clock_s, night_ramp_j, scale=1.0) -> np.ndarray:
         """Overnight energy the car has at ``clock_s`` but the ramped dynamics have not
         released yet, with the charge arriving in one step at the camp (for reports; the
-        NLP's bounds use near-steps of width ``night_step_s``), J."""
+        NLP's bounds use near-steps of width ``night_step_s``), J. ``night_ramp_j`` is
+        the ramp's column as the segments see it, ``scale`` times the tables' (a
+        nowcast's night, :meth:`_sun_scaled`)."""
         tab = self.tables
         step = (np.asarray(clock_s)[:, None] >= tab.night_clock_s[None, :]).astype(float)
-        return np.sum(tab.night_energy_j[rows] * step, axis=1) - night_ramp_j
+        return scale * np.sum(tab.night_energy_j[segments] * step, axis=1) - night_ramp_j
 
     def pack(self, r: Rollout) -> np.ndarray:
         x = np.zeros(self.n_x)
@@ -855,7 +937,7 @@ class RaceOCP:
             return None
         grid, nodes, rows = self.grid.coarsened(factor)
         ocp = RaceOCP(grid, self.tables.with_segment_rows(rows), self.vehicle, self.settings,
-                      end_clock_s=self.end_clock_s, stop_close_clock_s=self.stop_close_clock_s)
+                      end_clock_s=self.end_clock_s, stop_close_clock_s=self.stop_close_clock_s, sun_rows=rows)
         return ocp, nodes
 
     def _coarse_solution(self, initial: InitialState, guess_speed_ms, max_wall_time_s=None) -> OCPSolution | None:
@@ -863,6 +945,7 @@ class RaceOCP:
         if self._coarse is None:
             return None
         ocp, nodes = self._coarse
+        ocp.sun = self.sun
         k = int(np.searchsorted(nodes, initial.node, side="right") - 1)
         distance = initial.distance_m
         if distance is None and nodes[k] != initial.node:
@@ -1014,7 +1097,7 @@ class RaceOCP:
         constraints IPOPT may report infeasible)."""
         setup = self.setup(initial, camp_step, soc_reward=soc_reward, camp_min=camp_min)
         if warm is not None:
-            x_ref = self.shift_warm_start(warm.x, initial, setup)
+            x_ref = self.shift_warm_start(warm.x, initial, setup, warm.start)
         else:
             if guess_speed_ms is None:
                 guess_speed_ms = np.minimum(self.grid.node_limit_ms, 60 / 3.6)
@@ -1050,6 +1133,7 @@ class RaceOCP:
         sol.violation_lo, sol.violation_hi = self.soc_violations(x, setup)
         sol.soc_reward = float(soc_reward)
         sol.floor_backoff = floor_backoff
+        sol.start = initial
         return sol
 
     def _cold_guess(self, speed_ms, initial: InitialState) -> np.ndarray:
@@ -1066,21 +1150,28 @@ class RaceOCP:
         x[ix["eps_lo"]] = x[ix["eps_hi"]] = 0.0
         return x
 
-    def shift_warm_start(self, x_old: np.ndarray, initial: InitialState, setup: Setup) -> np.ndarray:
+    def shift_warm_start(self, x_old: np.ndarray, initial: InitialState, setup: Setup,
+                         old_start: InitialState | None = None) -> np.ndarray:
         """The previous solution moved onto the measured start: its clock and SoC from
         the start node on shifted by the difference between the plan and the measured
         state, so the old trajectory satisfies the new dynamics again (the charge
-        equation is additive in SoC; the sun shifts only a little with the clock)."""
+        equation is additive in SoC; the sun shifts only a little with the clock).
+        ``old_start``: where the previous solution was solved from (None: behind this
+        start, its control stop here still ahead of it)."""
         ix, k0 = self._ix, setup.k0
         x = x_old.copy()
         t_old = T_SCALE * x_old[ix["t"]]
-        # Where the old plan left the start node, and where the car really leaves it.
-        old_dep = t_old[k0] + self.grid.stop_duration_at_node_s[k0]
+        # Where the old plan left the start node (after its stop there, unless it started
+        # there with the stop done: a re-plan parked at a stop, one a few seconds later),
+        # and where the car really leaves it.
+        here = old_start if old_start is not None and old_start.node == k0 else None
+        old_setup = self.setup(InitialState(clock_s=t_old[k0], soc=float(x_old[ix["soc"][k0]]), node=k0,
+                                            stop_done=here is not None and here.stop_done))
+        old_dep = t_old[k0] + old_setup.dur[k0]
         new_dep = initial.clock_s + setup.dur[k0]
         x[ix["t"][k0 + 1:]] += (new_dep - old_dep) / T_SCALE
         x[ix["t"][k0]] = initial.clock_s / T_SCALE
         # SoC: compare departures, the old plan's stop charge included.
-        old_setup = self.setup(InitialState(clock_s=t_old[k0], soc=float(x_old[ix["soc"][k0]]), node=k0))
         _, aux_old, _ = self.evaluate(x_old, old_setup)
         new_soc0 = self.start_soc_state(initial)
         x[ix["soc"][k0]] = new_soc0

@@ -298,7 +298,8 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
             soc_now = new
             return new
 
-        for i in range(len(s)):
+        def visit(i: int) -> None:
+            nonlocal point
             point = i
             evs = events.get(i, [])
             for ev in evs:
@@ -322,6 +323,26 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
                     camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, True))
             if i < len(dt):
                 charge(-p_batt[i] * dt[i])
+
+        # Between events, a run of steps whose SoC stays below soc_max curtails nothing: its
+        # SoC is a cumulative sum (30 000 steps of Python were a third of a forward run).
+        marks = np.array(sorted(events) + [len(s)], dtype=int)
+        i = 0
+        while i < len(s):
+            if i in events:
+                visit(i)
+                i += 1
+                continue
+            end = int(marks[np.searchsorted(marks, i)])
+            steps = np.arange(i, min(end, len(dt)))
+            path = soc_now - np.concatenate([[0.0], np.cumsum(p_batt[steps] * dt[steps] / bat.energy_j)])
+            if path[1:].max(initial=-np.inf) <= bat.soc_max:
+                soc[i:end] = path[: end - i]
+                soc_now = float(path[-1])
+            else:  # a full pack somewhere in the run: step by step, curtailing
+                for k in range(i, end):
+                    visit(k)
+            i = end
         return soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at
 
     soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at = integrate(p_batt)
