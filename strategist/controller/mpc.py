@@ -32,7 +32,7 @@ from strategist.model.sun_scale import sun_scale
 from strategist.model.tables import EnvironmentTables, build_tables
 from strategist.model.weather import Weather
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
-from strategist.simulator.forward import constant_speed_baseline, simulate_profile
+from strategist.simulator.forward import constant_speed_baseline, highest_speed_kmh, simulate_profile
 
 __all__ = ["ReplanResult", "Strategist", "SNAP_M", "plan_race"]
 
@@ -163,11 +163,6 @@ class Strategist:
         return InitialState(clock_s=clock, soc=state.soc, node=k0, distance_m=distance,
                             speed_ms=state.speed_ms if moving else None, from_rest=not moving, stop_done=stop_done)
 
-    def _next_open(self, now: pd.Timestamp) -> pd.Timestamp | None:
-        """The first driving day's open after ``now`` (None: none, the last day)."""
-        later = [o for o in self.problem.calendar.opens if o > pd.Timestamp(now)]
-        return later[0] if later else None
-
     def _charged(self, soc: float, gain_j: float) -> float:
         """SoC after a parked charge: a full pack (soc_max) takes no more."""
         bat = self.problem.vehicle.battery
@@ -200,7 +195,7 @@ class Strategist:
             # factor on the forecast's sun, among the NLP's parameters (no new tables).
             weather, factor = (p.weather, None) if state is None else nowcast_weather(
                 p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time,
-                until=self._next_open(issued))
+                until=p.calendar.next_open(issued))
             ocp.sun = None
             if weather is not p.weather:
                 ocp.sun = sun_scale(weather, tables, p.grid, p.calendar, p.vehicle, issued)
@@ -375,15 +370,8 @@ class Strategist:
             r = ocp.rollout_speeds(np.minimum(limit, v_kmh / 3.6), initial)
             return bool(r.soc[initial.node:].min() >= soc_min and r.clock_s[-1] <= p.calendar.total_s)
 
-        v_max = p.vehicle.body.max_speed_kmh
-        lo = next((float(v) for v in np.arange(20.0, v_max + 1e-9, 10.0)[::-1] if ok(float(v))), None)
-        if lo is None:
-            return None
-        hi = min(lo + 10.0, v_max)
-        while hi - lo > 2.0:
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-        return np.minimum(limit, lo / 3.6)
+        v = highest_speed_kmh(ok, p.vehicle.body.max_speed_kmh, tol_kmh=2.0)
+        return None if v is None else np.minimum(limit, v / 3.6)
 
     def _baseline(self, initial: InitialState):
         if initial.node != 0:

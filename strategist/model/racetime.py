@@ -125,6 +125,17 @@ class RaceCalendar:
         offs = np.atleast_1d(np.asarray(clock_s, dtype=float)) - self.day_starts_s[day]
         return pd.DatetimeIndex(self.opens[day] + pd.to_timedelta(offs, unit="s"))
 
+    def driving_day(self, wall: dt.datetime | pd.Timestamp) -> int | None:
+        """The 0-based day whose driving window holds the instant ``wall`` (None: outside
+        every window: before the start, a night, after the last close)."""
+        ts = pd.Timestamp(wall)
+        return next((d for d, (o, c) in enumerate(zip(self.opens, self.closes)) if o <= ts < c), None)
+
+    def next_open(self, wall: dt.datetime | pd.Timestamp) -> pd.Timestamp | None:
+        """The first driving window's open after the instant ``wall`` (None: none)."""
+        ts = pd.Timestamp(wall)
+        return next((o for o in self.opens if o > ts), None)
+
     def clock_at(self, wall: dt.datetime | pd.Timestamp) -> float:
         """Race clock at a wall-clock instant.
 

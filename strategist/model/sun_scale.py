@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 import pandas as pd
 
-from strategist.model.tables import CAMP_STEP_S, EnvironmentTables, night_energy_rows
+from strategist.model.tables import CAMP_STEP_S, EnvironmentTables, night_energy_rows, night_ramp
 
 __all__ = ["SunScale", "sun_scale", "sun_weight", "night_window", "NEUTRAL", "NIGHT_FAMILY", "NIGHT_MARGIN_S"]
 
@@ -66,16 +66,10 @@ class SunScale:
         return (self.excess, self.since_clock_s, 1.0 / self.decay_s, self.close_clock_s)
 
 
-def _smoothstep(x, lib):
-    """0 (x <= 0) to 1 (x >= 1), C2 (the tables' night_ramp, for NumPy or CasADi)."""
-    x = ca.fmin(ca.fmax(x, 0.0), 1.0) if lib is ca else np.clip(x, 0.0, 1.0)
-    return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
-
-
 def sun_weight(clock_s, excess, since_clock_s, rate_per_s, close_clock_s, lib):
     """The nowcast's factor ``g`` on the forecast's sun at race clocks (dimensionless)."""
     exp, fmax = (ca.exp, ca.fmax) if lib is ca else (np.exp, np.maximum)
-    open_day = 1.0 - _smoothstep((clock_s - close_clock_s) / CAMP_STEP_S + 0.5, lib)
+    open_day = 1.0 - night_ramp((clock_s - close_clock_s) / CAMP_STEP_S + 0.5, lib)
     return 1.0 + excess * exp(-fmax(clock_s - since_clock_s, 0.0) * rate_per_s) * open_day
 
 
@@ -85,7 +79,7 @@ def night_window(clock_s, close_clock_s, before_s: float, after_s: float, lib):
     away from it, smooth over :data:`NIGHT_EDGE_S`."""
     lo = close_clock_s - before_s - NIGHT_MARGIN_S
     hi = close_clock_s + after_s + NIGHT_MARGIN_S
-    return _smoothstep((clock_s - lo) / NIGHT_EDGE_S + 1.0, lib) * (1.0 - _smoothstep((clock_s - hi) / NIGHT_EDGE_S, lib))
+    return night_ramp((clock_s - lo) / NIGHT_EDGE_S + 1.0, lib) * (1.0 - night_ramp((clock_s - hi) / NIGHT_EDGE_S, lib))
 
 
 def either(a, b):
@@ -101,11 +95,9 @@ def sun_scale(nowcast, tables: EnvironmentTables, grid, calendar, vehicle, now: 
     ``nowcast``: a :class:`~strategist.estimator.nowcast.NowcastWeather` (its ``base``,
     ``factor``, ``since``, ``decay_s``).
     """
-    now = pd.Timestamp(now)
-    days = [d for d, (o, c) in enumerate(zip(calendar.opens, calendar.closes)) if o <= now < c]
-    if not days:
+    d = calendar.driving_day(now)
+    if d is None:
         return None
-    d = days[0]
     since_clock = float(calendar.day_starts_s[d] + (nowcast.since - calendar.opens[d]).total_seconds())
     ratio = np.ones(tables.n_segment_rows)
     if d < calendar.n_days - 1:

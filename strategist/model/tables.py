@@ -71,9 +71,10 @@ CAMP_STEP_S = 60.0
 """Width of the step that says which part of a segment lies after a camp inside it, s."""
 
 
-def night_ramp(x):
-    """Smooth step from 0 (x <= 0) to 1 (x >= 1), C2 (quintic smootherstep)."""
-    x = np.clip(x, 0.0, 1.0)
+def night_ramp(x, lib=np):
+    """Smooth step from 0 (x <= 0) to 1 (x >= 1), C2 (quintic smootherstep); ``lib``:
+    NumPy, or CasADi for the NLP's symbols."""
+    x = np.clip(x, 0.0, 1.0) if lib is np else lib.fmin(lib.fmax(x, 0.0), 1.0)
     return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
 
 

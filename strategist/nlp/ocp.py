@@ -142,13 +142,13 @@ class Setup:
     cap: np.ndarray
     """SoC above which the pack spills on leaving each node (soc_max; at the start a
     measured SoC above it, which the pack has and keeps)."""
+    night_ratio: np.ndarray
+    """Per segment: the nowcast's night energy over the forecast's (1: no nowcast)."""
     soc_reward: float = 0.0
     """Hours of objective per unit of SoC left at the finish (see RaceOCP.polish)."""
     camp_min: float = 0.0
     """1: with the night smoothed (camp_step 0), hold the minimum at a camp inside a
     segment too (the middle stage of :meth:`RaceOCP.solve_race`)."""
-    night_ratio: np.ndarray | None = None
-    """Per segment: the nowcast's night energy over the forecast's (None: 1, no nowcast)."""
     sun: tuple[float, float, float, float] = NEUTRAL
     """The nowcast's (excess, since, rate, close) (:func:`strategist.model.sun_scale.sun_weight`)."""
 
@@ -475,28 +475,24 @@ class RaceOCP:
         cap[k0] = max(cap[k0], initial.soc) + 12.0 * self.settings.spill_smoothing_soc
         sun = self.sun
         ratio = np.ones(n) if sun is None else np.asarray(sun.night_ratio, dtype=float)[self._rows]
-        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, float(soc_reward),
-                     float(camp_min), ratio, NEUTRAL if sun is None else sun.parameters)
+        return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, ratio, float(soc_reward),
+                     float(camp_min), NEUTRAL if sun is None else sun.parameters)
 
     def parameters(self, setup: Setup) -> np.ndarray:
         return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
                                [setup.camp_step], setup.cap, [setup.soc_reward, setup.camp_min],
-                               self._night_ratio(setup), setup.sun])
-
-    @staticmethod
-    def _night_ratio(setup: Setup) -> np.ndarray:
-        return np.ones(len(setup.h)) if setup.night_ratio is None else setup.night_ratio
+                               setup.night_ratio, setup.sun])
 
     def night_energy_j(self) -> np.ndarray:
         """The tables' overnight energy per row and night (J) with the nowcast's night
         (:attr:`sun`) in it."""
         e = self.tables.night_energy_j.copy()
-        sun = self.sun
-        hit = np.flatnonzero(self.tables.night_clock_s == (sun.close_clock_s if sun is not None else np.nan))
-        if hit.size:
-            ratio = np.asarray(sun.night_ratio, dtype=float)[self._rows]
-            stops = np.minimum(np.asarray(self.grid.stop_nodes, dtype=int), self.n - 1)
-            e[:, hit[0]] *= np.concatenate([ratio, ratio[stops]])
+        sun, nights = self.sun, self.tables.night_clock_s
+        if sun is None or sun.close_clock_s not in nights:  # no nowcast, or on the last day
+            return e
+        ratio = np.asarray(sun.night_ratio, dtype=float)[self._rows]
+        stops = np.minimum(np.asarray(self.grid.stop_nodes, dtype=int), self.n - 1)  # a stop row: its leaving row's
+        e[:, int(np.flatnonzero(nights == sun.close_clock_s)[0])] *= np.concatenate([ratio, ratio[stops]])
         return e
 
     def _sun_scaled(self, y: list, clocks: list, ratio, sun, lib) -> tuple[list, object]:
@@ -515,12 +511,9 @@ class RaceOCP:
                           night_window(clocks[b], close, before, after, lib))
             nu = 1.0 + (ratio - 1.0) * near
             w = [g if name == "solar" else nu if name in NIGHT_FAMILY else 1.0 for name in self.tables.outputs]
-            if lib is ca:
-                w = ca.vertcat(*[ca.SX(x) if not isinstance(x, ca.SX) else x for x in w])
-                out += [y[a] * w, y[b] * w]
-            else:
-                w = np.stack([np.broadcast_to(x, np.shape(y[a])[1:]) for x in w])
-                out += [y[a] * w, y[b] * w]
+            # One weight per output: a column of symbols, or rows over all segments.
+            w = ca.vertcat(*w) if lib is ca else np.stack([np.broadcast_to(x, np.shape(y[a])[1:]) for x in w])
+            out += [y[a] * w, y[b] * w]
             nights.append(nu)
         return out, nights[0]
 
@@ -743,7 +736,7 @@ class RaceOCP:
         close = setup.sun[3]
         near = night_window(np.asarray(clock_s, dtype=float), close, self.settings.night_step_s,
                             self.settings.night_ramp_s, np)
-        return 1.0 + (self._night_ratio(setup)[segments] - 1.0) * near
+        return 1.0 + (setup.night_ratio[segments] - 1.0) * near
 
     def bounds(self, initial: InitialState, x_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds; nodes and controls behind the start are fixed at ``x_ref``."""
@@ -821,7 +814,7 @@ class RaceOCP:
         z0[:, k_idx] = self._spline_np(stop_rows + stop_arr[k_idx]).T
         z1[:, k_idx] = self._spline_np(stop_rows + stop_dep[k_idx]).T
         (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
-                                                         self._night_ratio(setup), setup.sun, np)
+                                                         setup.night_ratio, setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
         jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np)
         # Reported: the sun's charge at the stop (the night ramp's share running through a

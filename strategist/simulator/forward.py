@@ -40,8 +40,8 @@ from strategist.model.vehicle import (
 )
 from strategist.model.weather import Weather, crosswind, tailwind, wind_components
 
-__all__ = ["ForwardResult", "simulate_profile", "constant_speed_baseline", "BaselineResult", "POWER_TERMS",
-           "power_frame"]
+__all__ = ["ForwardResult", "simulate_profile", "constant_speed_baseline", "highest_speed_kmh", "BaselineResult",
+           "POWER_TERMS", "power_frame"]
 
 POWER_TERMS = {
     "aero_w": "aerodynamic drag power, F_drag v (positive: against the car)",
@@ -423,6 +423,20 @@ class BaselineResult:
         return self.result.driving_time_s if self.result is not None else float("nan")
 
 
+def highest_speed_kmh(ok, v_max_kmh: float, tol_kmh: float) -> float | None:
+    """The highest cruise speed (km/h) that ``ok(v_kmh)`` accepts, to ``tol_kmh``: a scan
+    down from ``v_max_kmh`` by 10 km/h from 20 km/h up, then a bisection above the fastest
+    accepted (None: not even 20 km/h)."""
+    lo = next((float(v) for v in np.arange(20.0, v_max_kmh + 1e-9, 10.0)[::-1] if ok(float(v))), None)
+    if lo is None or lo == v_max_kmh:
+        return lo
+    hi = min(lo + 10.0, v_max_kmh)
+    while hi - lo > tol_kmh:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return lo
+
+
 def constant_speed_baseline(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather,
                             vehicle: VehicleConfig, *, start_soc: float, start_clock_s: float = 0.0,
                             start_node: int = 0, from_rest: bool = True, search_step_m: float = 500.0,
@@ -442,21 +456,11 @@ def constant_speed_baseline(route: Route, grid: PlanningGrid, calendar: RaceCale
         return r.finished and r.min_soc >= soc_min - 1e-9
 
     v_max = vehicle.body.max_speed_kmh
-    lo, hi = None, None
-    for v in np.arange(20.0, v_max + 1e-9, 10.0)[::-1]:
-        if ok(run(float(v), search_step_m)):
-            lo, hi = float(v), min(float(v) + 10.0, v_max)
-            break
+    lo = highest_speed_kmh(lambda v: ok(run(v, search_step_m)), v_max, tol_kmh)
     if lo is None:
         return BaselineResult(float("nan"), None)
     if lo == v_max:
         return BaselineResult(v_max / 3.6, run(v_max, final_step_m))
-    while hi - lo > tol_kmh:
-        midv = 0.5 * (lo + hi)
-        if ok(run(midv, search_step_m)):
-            lo = midv
-        else:
-            hi = midv
     # Confirm at the fine step; step down if the coarse search was optimistic.
     for _ in range(20):
         r = run(lo, final_step_m)
