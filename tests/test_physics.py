@@ -189,3 +189,47 @@ def test_the_sun_is_where_pvlibs_spa_puts_it(unit):
     up = theirs["zenith"].to_numpy() < 89.0
     daz = np.abs(ours["azimuth"].to_numpy() - theirs["azimuth"].to_numpy())
     assert np.max(np.minimum(daz, 360.0 - daz)[up]) < 0.01
+
+
+def test_pvlibs_maps_read_in_blocks_give_pvlibs_own_values():
+    """strategist.iotools.pvlib_maps reads the altitude and turbidity maps a block at a
+    time: the same values as pvlib's point-by-point lookups, at random places on every
+    continent and at the map's edges (the poles, the antimeridian)."""
+    import pvlib
+
+    from strategist.iotools.pvlib_maps import altitude_m, linke_turbidity_days
+
+    rng = np.random.default_rng(11)
+    lat = np.concatenate([rng.uniform(-90.0, 90.0, 60), [90.0, -90.0, 0.0, -12.46, 0.04]])
+    lon = np.concatenate([rng.uniform(-180.0, 180.0, 60), [180.0, -180.0, 179.99, 130.84, -179.96]])
+    expected = [pvlib.location.lookup_altitude(la, lo) for la, lo in zip(lat, lon)]
+    np.testing.assert_array_equal(altitude_m(lat, lon), expected)
+    days = pd.date_range("2001-01-01", periods=366, freq="1D", tz="UTC")
+    ours = linke_turbidity_days(lat[:25], lon[:25])
+    for k in range(25):
+        theirs = pvlib.clearsky.lookup_linke_turbidity(days, lat[k], lon[k]).to_numpy()
+        np.testing.assert_allclose(ours[k], theirs, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="latitude"):
+        altitude_m([91.0], [0.0])
+
+
+def test_a_forward_run_stores_at_its_stops_and_camps_what_each_span_alone_would():
+    """The forward run evaluates every camp's and control stop's parked charge in one
+    sky (solar.parked_stored_energy_spans): each span's energy is the one-span
+    function's, for places and intervals of all kinds (a night, a stop into the
+    evening, a span with no sun at all)."""
+    from strategist.model.solar import parked_stored_energy, parked_stored_energy_spans
+    from strategist.model.weather import ClearSkyWeather
+
+    vehicle = load_vehicle()
+    tz = "Australia/Darwin"
+    spans = [(-12.5, 130.9, pd.Timestamp("2025-08-24 17:00", tz=tz), pd.Timestamp("2025-08-25 08:00", tz=tz)),
+             (-23.7, 133.9, pd.Timestamp("2025-08-26 16:40", tz=tz), pd.Timestamp("2025-08-26 17:10", tz=tz)),
+             (-30.0, 135.0, pd.Timestamp("2025-08-27 23:00", tz=tz), pd.Timestamp("2025-08-28 02:00", tz=tz)),
+             (-34.9, 138.6, pd.Timestamp("2025-10-20 11:00", tz="UTC"), pd.Timestamp("2025-10-20 11:30", tz="UTC"))]
+    weather = ClearSkyWeather()
+    together = parked_stored_energy_spans(weather, vehicle, [s[0] for s in spans], [s[1] for s in spans],
+                                          [s[2] for s in spans], [s[3] for s in spans], step_s=60.0)
+    alone = [float(parked_stored_energy(weather, vehicle, la, lo, t0, t1, step_s=60.0)[0]) for la, lo, t0, t1 in spans]
+    np.testing.assert_allclose(together, alone, rtol=1e-9, atol=1e-6)
+    assert together[0] > 1e6 and together[1] > 0 and together[2] == 0.0

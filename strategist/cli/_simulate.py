@@ -126,7 +126,7 @@ def _run(args) -> int:
     shown = [None]
 
     def progress(t):  # one line per simulated hour
-        hour = t.floor("h")
+        hour = (t.year, t.month, t.day, t.hour)
         if not args.quiet and hour != shown[0]:
             shown[0] = hour
             print(f"  {t.tz_convert(inputs.event.timezone):%a %d %b %H:%M}", file=sys.stderr, flush=True)

@@ -154,6 +154,12 @@ def _iso(ts) -> str:
     return ts.round("s").isoformat()
 
 
+def _iso_all(times: pd.DatetimeIndex) -> list[str]:
+    """:func:`_iso` of every instant, through Python's datetimes (a pandas timestamp per
+    node was a third of assembling a plan)."""
+    return [t.isoformat() for t in times.round("s").to_pydatetime()]
+
+
 def remaining_driving_s(ocp: RaceOCP, rollout, initial: InitialState) -> float:
     """Driving time of a rollout from ``initial`` to the finish, s: its race clock less
     the control-stop time still ahead."""
@@ -181,7 +187,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
     nodes = PlanNodes(
         distance_km=km[sl], lat=node_lat[sl], lon=node_lon[sl], speed_kmh=r.speed_ms[sl] * 3.6,
         speed_limit_kmh=g.node_limit_ms[sl] * 3.6, soc=r.soc[sl], race_clock_h=r.clock_s[sl] / 3600.0,
-        wall_time=[_iso(w) for w in wall[sl]], solar_power_w=seg_p(r.solar_power_w)[sl],
+        wall_time=_iso_all(wall[sl]), solar_power_w=seg_p(r.solar_power_w)[sl],
         battery_power_w=seg_p(r.battery_power_w)[sl])
     vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])
     ss = slice(k0, None)

@@ -238,7 +238,7 @@ def route_from_config(cfg: RouteConfig, source: str = "") -> Route:
     (:func:`pvlib.location.lookup_altitude`, ~9 km cells), tied to the known elevation of
     each place over 20 km either side.
     """
-    from pvlib.location import lookup_altitude
+    from strategist.iotools.pvlib_maps import altitude_m
 
     wp = cfg.waypoints
     km = np.array([w.km for w in wp])
@@ -271,7 +271,7 @@ def route_from_config(cfg: RouteConfig, source: str = "") -> Route:
     coarse = np.unique(np.concatenate([np.arange(0.0, km[-1], 2.0), km]))
     c_lat, c_lon = np.interp(coarse, pts, lat), np.interp(coarse, pts, lon)
     # Where a great circle cuts a coast the grid holds sea-floor depths: the road is at the shore.
-    grid_alt = np.maximum(np.array([lookup_altitude(la, lo) for la, lo in zip(c_lat, c_lon)], dtype=float), 0.0)
+    grid_alt = np.maximum(altitude_m(c_lat, c_lon), 0.0)
     # Tie to each place's elevation over +-20 km only: a wrong grid cell at one town must
     # not tilt the whole leg to the next.
     off = np.array([w.elevation_m for w in wp]) - np.interp(km, coarse, grid_alt)

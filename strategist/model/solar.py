@@ -32,7 +32,7 @@ from strategist.model.vehicle_tables import array_factor
 from strategist.model.weather import Weather
 
 __all__ = ["Sky", "sky_at", "solar_position", "array_power_driving", "array_power_sun_facing", "stored_charge_energy",
-           "parked_stored_energy"]
+           "parked_stored_energy", "parked_stored_energy_spans"]
 
 
 @dataclass(frozen=True)
@@ -131,6 +131,22 @@ def stored_charge_energy(power_w, dt_s, vehicle: VehicleConfig, axis=-1) -> np.n
     return np.sum(stored * dt_s, axis=axis)
 
 
+def _maybe_up(times: pd.DatetimeIndex, lat, lon) -> np.ndarray:
+    """Whether the sun may be up (zenith below 96 deg by Spencer's analytic sun, which
+    is within a degree of SPA) at each time and place (arrays broadcast together)."""
+    utc = times.tz_convert("UTC")
+    doy = np.asarray(utc.day_of_year)
+    decl = pvlib.solarposition.declination_spencer71(doy)
+    eot = pvlib.solarposition.equation_of_time_spencer71(doy)
+    # pvlib's hour_angle, vectorised (it asks each timestamp for its UTC offset in Python):
+    # 15 deg an hour from solar noon, in UTC hours (the same angle, up to whole turns).
+    hours = np.asarray((utc - utc.normalize()) / pd.Timedelta(hours=1), dtype=float)
+    ha = 15.0 * (hours - 12.0) + np.asarray(lon, dtype=float) + eot / 4.0
+    zen = np.degrees(pvlib.solarposition.solar_zenith_analytical(np.radians(np.asarray(lat, dtype=float)),
+                                                                 np.radians(ha), decl))
+    return zen < 96.0
+
+
 def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: float) -> pd.DatetimeIndex:
     """Midpoints of ``step_s`` samples in [start, end] at which the sun may be up at any
     of the places (a cheap analytic pre-pass with a margin), so that SPA runs only there."""
@@ -138,20 +154,11 @@ def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: floa
     times = pd.DatetimeIndex(start + pd.to_timedelta(offs, unit="s"))
     if len(times) == 0:
         return times
-    doy = np.asarray(times.tz_convert("UTC").day_of_year)
-    decl = pvlib.solarposition.declination_spencer71(doy)
-    eot = pvlib.solarposition.equation_of_time_spencer71(doy)
     lat, lon = np.atleast_1d(lat), np.atleast_1d(lon)
     pick = np.unique(np.linspace(0, len(lat) - 1, min(len(lat), 24)).astype(int))
-    # pvlib's hour_angle, vectorised (it asks each timestamp for its UTC offset in Python):
-    # 15 deg an hour from solar noon, in UTC hours (the same angle, up to whole turns).
-    utc = times.tz_convert("UTC")
-    hours = np.asarray((utc - utc.normalize()) / pd.Timedelta(hours=1), dtype=float)
     up = np.zeros(len(times), dtype=bool)
     for la, lo in zip(lat[pick], lon[pick]):
-        ha = 15.0 * (hours - 12.0) + lo + eot / 4.0
-        zen = np.degrees(pvlib.solarposition.solar_zenith_analytical(np.radians(la), np.radians(ha), decl))
-        up |= zen < 96.0
+        up |= _maybe_up(times, la, lo)
     up = up | np.roll(up, 1) | np.roll(up, -1)  # one sample of margin either side
     return times[up]
 
@@ -173,3 +180,38 @@ def parked_stored_energy(weather: Weather, vehicle: VehicleConfig, latitude, lon
     sky = sky_at(weather, np.repeat(lat, len(times)), np.repeat(lon, len(times)), tt)
     p = array_power_sun_facing(sky, vehicle).reshape(len(lat), len(times))
     return stored_charge_energy(p, step_s, vehicle, axis=1)
+
+
+def parked_stored_energy_spans(weather: Weather, vehicle: VehicleConfig, latitude, longitude, start, end,
+                               step_s: float = 300.0) -> np.ndarray:
+    """Energy stored by the parked car's sun-facing array over each of several spans, J:
+    span ``i`` at (``latitude[i]``, ``longitude[i]``) from ``start[i]`` to ``end[i]``
+    (wall-clock instants), each as :func:`parked_stored_energy` gives it.
+
+    A forward run's camps and control stops in one evaluation of the sky: one call per
+    span cost a forward run most of its time in the sky's fixed costs.
+    """
+    lat = np.atleast_1d(np.asarray(latitude, dtype=float))
+    lon = np.atleast_1d(np.asarray(longitude, dtype=float))
+    out = np.zeros(len(lat))
+    # Every span's sample midpoints at once (as _sun_up_times takes them, span by span).
+    start_ns = np.array([pd.Timestamp(t).value for t in start], dtype=np.int64)
+    length_s = (np.array([pd.Timestamp(t).value for t in end], dtype=np.int64) - start_ns) / 1e9
+    counts = np.maximum(np.ceil((length_s - step_s / 2) / step_s), 0).astype(int)
+    if counts.sum() == 0:
+        return out
+    owner = np.repeat(np.arange(len(lat)), counts)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    offs_s = step_s / 2 + step_s * (np.arange(counts.sum()) - np.repeat(first, counts))
+    times = pd.DatetimeIndex(start_ns[owner] + np.round(offs_s * 1e9).astype(np.int64), tz="UTC")
+    up = _maybe_up(times, lat[owner], lon[owner])
+    # One sample of margin either side, within each span.
+    same_prev = np.concatenate([[False], owner[1:] == owner[:-1]])
+    same_next = np.concatenate([owner[:-1] == owner[1:], [False]])
+    up = up | (np.concatenate([[False], up[:-1]]) & same_prev) | (np.concatenate([up[1:], [False]]) & same_next)
+    if not up.any():
+        return out
+    sky = sky_at(weather, lat[owner[up]], lon[owner[up]], times[up])
+    stored = -battery_internal_power(-array_power_sun_facing(sky, vehicle), vehicle) * step_s
+    np.add.at(out, owner[up], stored)
+    return out

@@ -8,14 +8,16 @@ solver the same way, through the tables of :mod:`strategist.model.tables`.
 
 from __future__ import annotations
 
-from functools import lru_cache
+import threading
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 import pandas as pd
 import pvlib
 
-__all__ = ["Weather", "ClearSkyWeather", "linke_turbidity", "wind_components", "wind_from_components", "tailwind"]
+from strategist.iotools.pvlib_maps import linke_turbidity_days
+
+__all__ = ["Weather", "ClearSkyWeather", "linke_turbidity", "extra_radiation", "wind_components", "wind_from_components", "tailwind"]
 
 
 @runtime_checkable
@@ -48,14 +50,46 @@ class Weather(Protocol):
         """Air temperature at 2 m, degC; None: use the vehicle's standard air density."""
 
 
-@lru_cache(maxsize=4096)
-def _turbidity_year(lat_node: float, lon_node: float) -> np.ndarray:
-    # pvlib's monthly climatology interpolated to days; one h5 read per grid node.
-    days = pd.date_range("2001-01-01", periods=366, freq="1D", tz="UTC")
-    return pvlib.clearsky.lookup_linke_turbidity(days, lat_node, lon_node).to_numpy()
-
-
 TURBIDITY_GRID_DEG = 0.25
+
+
+class _TurbidityNodes:
+    """pvlib's monthly Linke turbidity, interpolated to days, at the 0.25 degree grid
+    nodes asked for so far (read once, all new nodes in one read of pvlib's map): a
+    sorted key per node and its year of daily values, looked up for thousands of points
+    at once."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._years = np.zeros((0, 366))
+
+    @staticmethod
+    def key(i_lat, j_lon) -> np.ndarray:
+        return (np.asarray(i_lat, dtype=np.int64) + 1000) * 10000 + (np.asarray(j_lon, dtype=np.int64) + 1000)
+
+    @staticmethod
+    def _years_at(keys: np.ndarray) -> np.ndarray:
+        step = TURBIDITY_GRID_DEG
+        lat = np.clip((keys // 10000 - 1000) * step, -90.0, 90.0)
+        lon = ((keys % 10000 - 1000) * step + 180.0) % 360.0 - 180.0
+        return linke_turbidity_days(lat, lon)
+
+    def at(self, keys: np.ndarray, day_of_year0: np.ndarray) -> np.ndarray:
+        """The turbidity at nodes ``keys`` on days ``day_of_year0`` (0 = 1 January)."""
+        with self._lock:
+            pos = np.minimum(np.searchsorted(self._keys, keys), max(len(self._keys) - 1, 0))
+            missing = np.unique(keys[self._keys[pos] != keys]) if len(self._keys) else np.unique(keys)
+            if len(missing):
+                keys_all = np.concatenate([self._keys, missing])
+                years = np.concatenate([self._years, self._years_at(missing)])
+                order = np.argsort(keys_all)
+                self._keys, self._years = keys_all[order], years[order]
+                pos = np.searchsorted(self._keys, keys)
+            return self._years[pos, day_of_year0]
+
+
+_TURBIDITY = _TurbidityNodes()
 
 
 def linke_turbidity(latitude, longitude, times: pd.DatetimeIndex) -> np.ndarray:
@@ -73,12 +107,16 @@ def linke_turbidity(latitude, longitude, times: pd.DatetimeIndex) -> np.ndarray:
     fy, fx = lat / step - i0, lon / step - j0
     out = np.zeros(len(doy))
     for di, dj, w in ((0, 0, (1 - fy) * (1 - fx)), (1, 0, fy * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 1, fy * fx)):
-        key = (i0 + di + 1000) * 10000 + (j0 + dj + 1000)
-        uniq, inverse = np.unique(key, return_inverse=True)
-        years = np.stack([_turbidity_year(float(np.clip((u // 10000 - 1000) * step, -90.0, 90.0)),
-                                          float(((u % 10000 - 1000) * step + 180.0) % 360.0 - 180.0)) for u in uniq])
-        out += w * years[inverse.ravel(), doy]
+        out += w * _TURBIDITY.at(_TurbidityNodes.key(i0 + di, j0 + dj), doy)
     return out
+
+
+def extra_radiation(times: pd.DatetimeIndex) -> np.ndarray:
+    """Extraterrestrial normal irradiance, W/m2 (pvlib's ``get_extra_radiation``,
+    Spencer), one value per instant: evaluated once per distinct day of year (in UTC,
+    as pvlib reads it)."""
+    days, inverse = np.unique(np.asarray(times.tz_convert("UTC").dayofyear), return_inverse=True)
+    return np.asarray(pvlib.irradiance.get_extra_radiation(days.astype(float)), dtype=float)[inverse.ravel()]
 
 
 class ClearSkyWeather:
@@ -107,7 +145,7 @@ class ClearSkyWeather:
             am_rel = pvlib.atmosphere.get_relative_airmass(zen)
             am_abs = pvlib.atmosphere.get_absolute_airmass(am_rel, pvlib.atmosphere.alt2pres(alt))
             tl = linke_turbidity(lat, lon, times)
-            dni_extra = pvlib.irradiance.get_extra_radiation(times).to_numpy()
+            dni_extra = extra_radiation(times)
             cs = pvlib.clearsky.ineichen(zen, am_abs, tl, altitude=alt, dni_extra=dni_extra)
         return {k: np.nan_to_num(np.asarray(cs[k], dtype=float), nan=0.0) for k in ("ghi", "dni", "dhi")}
 

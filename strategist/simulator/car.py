@@ -10,6 +10,8 @@ telemetry off that trace, so a measurement costs an interpolation, not a time st
 
 from __future__ import annotations
 
+import datetime as dt
+import math
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -30,7 +32,8 @@ __all__ = ["SimulatedCar", "Sample", "truth_samples", "grid_speeds"]
 
 @dataclass
 class Sample:
-    time: pd.Timestamp
+    wall: dt.datetime
+    """When (timezone-aware, to the microsecond, as the car's clock reports it)."""
     distance_m: float
     speed_ms: float
     soc: float
@@ -40,7 +43,28 @@ class Sample:
     """Index of the stop visit or camp for 'stop'/'night', of the fine point for 'drive'."""
     array_power_w: float | None = None
     """What the array delivers while driving, W (None when parked)."""
+    lat: float = math.nan
+    lon: float = math.nan
+    """Where (degrees): the route at ``distance_m``."""
 
+    @property
+    def time(self) -> pd.Timestamp:
+        return pd.Timestamp(self.wall)
+
+
+def _samples(walls: pd.DatetimeIndex, route, dist, speed, soc, phase: str, ref, solar=None) -> Iterator[Sample]:
+    """Samples of one phase at once: the times, places and values as arrays (a pandas
+    timestamp and a route lookup per sample were most of a closed loop's car)."""
+    if len(walls) == 0:
+        return
+    when = walls.round("us").to_pydatetime()
+    dist = np.broadcast_to(np.asarray(dist, dtype=float), (len(walls),))
+    lat, lon = route.position_at(dist)
+    speed, soc = (np.broadcast_to(np.asarray(a, dtype=float), (len(walls),)).tolist() for a in (speed, soc))
+    ref = np.broadcast_to(np.asarray(ref, dtype=int), (len(walls),)).tolist()
+    power = [None] * len(walls) if solar is None else np.maximum(solar, 0.0).tolist()
+    for k, (w, d, la, lo) in enumerate(zip(when, dist.tolist(), lat.tolist(), lon.tolist())):
+        yield Sample(w, d, speed[k], soc[k], phase, ref[k], power[k], la, lo)
 
 
 def _night_fractions(truth: Weather, vehicle, lat: float, lon: float, start: pd.Timestamp, end: pd.Timestamp,
@@ -100,12 +124,14 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
             point = np.searchsorted(s, dist)
             solar = fwd.solar_power_w[np.clip(point - 1, 0, len(fwd.solar_power_w) - 1)] if len(fwd.solar_power_w) else \
                 np.zeros(len(grid))
-            for k in range(len(grid)):
-                if phase[k] >= 0:
-                    yield Sample(walls[k], float(dist[k]), 0.0, float(q[k]), "stop", int(phase[k]))
+            # Runs of samples in one phase (driving, or parked at one stop), in time order.
+            edges = np.flatnonzero(np.diff(phase)) + 1
+            for a, b in zip(np.concatenate([[0], edges]), np.concatenate([edges, [len(grid)]])):
+                run = slice(int(a), int(b))
+                if phase[a] >= 0:
+                    yield from _samples(walls[run], route, dist[run], 0.0, q[run], "stop", phase[run])
                 else:
-                    yield Sample(walls[k], float(dist[k]), float(speed[k]), float(q[k]), "drive", int(point[k]),
-                                 max(float(solar[k]), 0.0))
+                    yield from _samples(walls[run], route, dist[run], speed[run], q[run], "drive", point[run], solar[run])
         # The night after day d, if the car camps before the finish.
         night = nights.get(d)
         if night is None or d not in camp_of_night or night.clock_s >= finish:
@@ -114,8 +140,8 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
         times = pd.DatetimeIndex(night.start + pd.to_timedelta(np.arange(0.0, (night.end - night.start).total_seconds(),
                                                                          night_period_s), unit="s"))[1:]
         frac = _night_fractions(truth, vehicle, camp.lat, camp.lon, night.start, night.end, times)
-        for t, f in zip(times, frac):
-            yield Sample(t, camp.distance_m, 0.0, camp.soc_evening + f * (camp.soc_morning - camp.soc_evening), "night", k)
+        yield from _samples(times, route, camp.distance_m, 0.0,
+                            camp.soc_evening + frac * (camp.soc_morning - camp.soc_evening), "night", k)
 
 
 def _state_after(sample: Sample, fwd: ForwardResult, grid, calendar) -> InitialState:
@@ -190,7 +216,7 @@ class SimulatedCar:
         """Where the pack ran empty and the car stopped (None if it never did)."""
         self.battery_limited_m = 0.0
         """Distance driven slower than planned because the pack could not deliver the power."""
-        self.times: list[pd.Timestamp] = []
+        self.times: list[dt.datetime] = []
         self.km: list[float] = []
         self.soc: list[float] = []
         self.trace: ForwardResult | None = None
@@ -224,30 +250,28 @@ class SimulatedCar:
             raise RuntimeError("give the car a plan to follow first")
         out: list[Measurement] = []
         end = None
-        route = self.problem.route
         for smp in self._samples:
-            if not (np.isfinite(smp.soc) and np.isfinite(smp.distance_m) and np.isfinite(smp.speed_ms)):
+            if not (math.isfinite(smp.soc) and math.isfinite(smp.distance_m) and math.isfinite(smp.speed_ms)):
                 # Never reported: the simulated car's state is broken, not the car's battery.
                 raise StrategistError(f"the simulated car's state is not finite at km {smp.distance_m / 1000:.0f} "
-                                      f"({smp.time.isoformat()}: SoC {smp.soc}, speed {smp.speed_ms} m/s)")
+                                      f"({smp.wall.isoformat()}: SoC {smp.soc}, speed {smp.speed_ms} m/s)")
             if smp.soc < 0.0:
                 # The pack is empty: the car stops where it ran flat (SoC 0), and is out.
                 flat_m = self.trace.ran_flat_m if self.trace.ran_flat_m is not None else smp.distance_m
                 self.ran_flat_km = min(flat_m, smp.distance_m) / 1000.0
-                self._log(smp.time, self.ran_flat_km, 0.0)
-                self._end(f"ran flat: battery empty at km {self.ran_flat_km:.0f} ({smp.time.isoformat()})",
+                self._log(smp.wall, self.ran_flat_km, 0.0)
+                self._end(f"ran flat: battery empty at km {self.ran_flat_km:.0f} ({smp.wall.isoformat()})",
                           upto_m=self.ran_flat_km * 1000.0)
                 return out
-            self._log(smp.time, smp.distance_m / 1000.0, smp.soc)
+            self._log(smp.wall, smp.distance_m / 1000.0, smp.soc)
             self._last = smp
-            lat, lon = route.position_at(smp.distance_m)
-            out.append(Measurement(time=smp.time.round("us").to_pydatetime(), lat=float(lat), lon=float(lon),
-                                   speed_kmh=float(np.clip(smp.speed_ms * 3.6, 0.0, 250.0)),
-                                   soc=float(np.clip(smp.soc, 0.0, 1.0)),
+            out.append(Measurement(time=smp.wall, lat=smp.lat, lon=smp.lon,
+                                   speed_kmh=min(max(smp.speed_ms * 3.6, 0.0), 250.0),
+                                   soc=min(max(smp.soc, 0.0), 1.0),
                                    array_power_w=None if smp.array_power_w is None
-                                   else float(np.clip(smp.array_power_w, 0.0, 10000.0))))
-            end = end or smp.time + pd.Timedelta(seconds=seconds)
-            if smp.time >= end:
+                                   else min(max(smp.array_power_w, 0.0), 10000.0)))
+            end = end or smp.wall + dt.timedelta(seconds=seconds)
+            if smp.wall >= end:
                 return out
         # The trace is driven to its end: the finish, the last day's close, or empty.
         tr = self.trace
@@ -259,7 +283,7 @@ class SimulatedCar:
             self._end("finished" if tr.finished else "out of driving days before the finish", upto_m=np.inf)
         return out
 
-    def _log(self, time: pd.Timestamp, km: float, soc: float) -> None:
+    def _log(self, time: dt.datetime, km: float, soc: float) -> None:
         self.times.append(time)
         self.km.append(km)
         self.soc.append(soc)

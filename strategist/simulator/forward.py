@@ -26,7 +26,7 @@ import pandas as pd
 from strategist.config import VehicleConfig
 from strategist.model.racetime import RaceCalendar
 from strategist.model.route import PlanningGrid, Route
-from strategist.model.solar import array_power_driving, parked_stored_energy, sky_at
+from strategist.model.solar import array_power_driving, parked_stored_energy_spans, sky_at
 from strategist.model.vehicle import (
     air_density,
     battery_internal_power,
@@ -242,6 +242,18 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     nights = calendar.nights()
     finish_clock = clock[-1]
     finished = finish_clock <= calendar.total_s + 1e-6
+    # What the parked array stores at each camp and control stop, all in one evaluation
+    # of the sky (spans: place, start, end; each camp's or stop's share of them).
+    span_lat, span_lon, span_start, span_end, span_of = [], [], [], [], []
+
+    def span(la, lo, t0, t1, owner):
+        span_lat.append(float(la))
+        span_lon.append(float(lo))
+        span_start.append(t0)
+        span_end.append(t1)
+        span_of.append(owner)
+
+    camp_events = []
     for n in nights:
         if not clock[0] < n.clock_s < clock[-1]:
             continue
@@ -254,25 +266,34 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         else:
             at = i + 1
             s_camp = s[i] + (n.clock_s - clock[i] - pause[i]) / dt[i] * ds[i]
-        la, lo = route.position_at(s_camp)
-        e = float(parked_stored_energy(weather, veh, la, lo, n.start, n.end, step_s=60.0)[0])
-        events.setdefault(at, []).append(("camp", e, n.day, float(s_camp), float(la), float(lo), bool(in_pause)))
+        la, lo = (float(c) for c in route.position_at(s_camp))
+        span(la, lo, n.start, n.end, ("camp", len(camp_events)))
+        camp_events.append((at, n.day, float(s_camp), la, lo, bool(in_pause)))
 
+    stop_events = []
     for i, j in stop_of_point.items():
         t0 = clock[i]
         dur = grid.stop_duration_s[j]
         # Sun-facing charge over the stop, minute by minute in race clock (a stop that
         # runs into the evening continues next morning; the night itself is a camp).
         sub = t0 + np.arange(30.0, dur, 60.0)
-        e = 0.0
         if len(sub):
             la, lo = grid.node_lat[grid.stop_nodes[j]], grid.node_lon[grid.stop_nodes[j]]
-            for day in np.unique(calendar.day_index(sub)):
-                sel = calendar.day_index(sub) == day
-                tt = calendar.wall_time(sub[sel])
-                e += float(parked_stored_energy(weather, veh, la, lo, tt[0] - pd.Timedelta(seconds=30),
-                                                tt[-1] + pd.Timedelta(seconds=30), step_s=60.0)[0])
-        events.setdefault(i, []).append(("stop", e - veh.body.mass_kg * 0.5 * v[i] ** 2 * kin_loss, j))
+            day_of = calendar.day_index(sub)
+            for day in np.unique(day_of):
+                tt = calendar.wall_time(sub[day_of == day])
+                span(la, lo, tt[0] - pd.Timedelta(seconds=30), tt[-1] + pd.Timedelta(seconds=30), ("stop", len(stop_events)))
+        stop_events.append((i, j))
+
+    stored = parked_stored_energy_spans(weather, veh, span_lat, span_lon, span_start, span_end, step_s=60.0) \
+        if span_of else np.zeros(0)
+    gain = {"camp": np.zeros(len(camp_events)), "stop": np.zeros(len(stop_events))}
+    for (kind, m), e in zip(span_of, stored):
+        gain[kind][m] += e
+    for (at, day, s_camp, la, lo, in_pause), e in zip(camp_events, gain["camp"]):
+        events.setdefault(at, []).append(("camp", float(e), day, s_camp, la, lo, in_pause))
+    for (i, j), e in zip(stop_events, gain["stop"]):
+        events.setdefault(i, []).append(("stop", float(e) - veh.body.mass_kg * 0.5 * v[i] ** 2 * kin_loss, j))
 
     def integrate(p_batt):
         """The SoC along the drive for the steps' battery powers ``p_batt``, with the
