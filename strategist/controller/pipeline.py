@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.plan import (BaselineSummary, CampPlan, ControlStopPlan, Plan, PlanNodes, PlanSegments,
