@@ -218,6 +218,40 @@ def test_sites_interpolate_continuously_and_fade_far_away():
     np.testing.assert_allclose(kb, k, atol=0.02)
 
 
+def test_site_weights_need_the_geodesics_to_the_nearest_sites_only():
+    """The weights (modified Shepard over the two nearest sites, cut at the third) and the
+    distance blend (the nearest) from geodesics to each point's nearest sites only, the
+    sphere picking them: the same as from the geodesics to every site, on random sites
+    and points, some of them nearly equidistant from two sites."""
+    from strategist.model.forecast import _site_weights
+    from strategist.model.geodesy import geodesic_distance_m, geodesic_distance_nearest_m
+
+    rng = np.random.default_rng(5)
+    s_lat, s_lon = rng.uniform(-38.0, -11.0, 25), rng.uniform(125.0, 142.0, 25)
+    lat, lon = rng.uniform(-40.0, -9.0, 20000), rng.uniform(123.0, 144.0, 20000)
+    # Points on the perpendicular bisector of two sites: ties where the sphere and the
+    # ellipsoid could disagree on which is nearer.
+    f = rng.uniform(0.0, 1.0, 500)
+    lat = np.concatenate([lat, (s_lat[0] + s_lat[1]) / 2 + f * (s_lon[1] - s_lon[0]) * 0.1])
+    lon = np.concatenate([lon, (s_lon[0] + s_lon[1]) / 2 - f * (s_lat[1] - s_lat[0]) * 0.1])
+    full = geodesic_distance_m(lat[:, None], lon[:, None], s_lat[None, :], s_lon[None, :])
+    near = geodesic_distance_nearest_m(lat, lon, s_lat, s_lon, 3)
+    assert np.isfinite(near).sum(axis=1).min() >= 3
+    np.testing.assert_array_equal(near[np.isfinite(near)], full[np.isfinite(near)])
+    np.testing.assert_array_equal(near.min(axis=1), full.min(axis=1))
+    np.testing.assert_array_equal(_site_weights(near / 1000.0), _site_weights(full / 1000.0))
+
+
+def test_the_p10_twin_is_the_p10_forecast_made_once():
+    start, end = pd.Timestamp("2025-08-23T12:00Z"), pd.Timestamp("2025-08-24T12:00Z")
+    recs = solcast_records(SyntheticWeather(), *DARWIN, start, end, percentiles=True)
+    w = one_site(recs)
+    t = minutes(str(start), str(end))
+    twin = w.with_scenario("p10")
+    assert twin is w.with_scenario("p10") and w.with_scenario("p50") is w
+    np.testing.assert_array_equal(sample(twin, *DARWIN, t)[0]["ghi"], sample(one_site(recs, scenario="p10"), *DARWIN, t)[0]["ghi"])
+
+
 def test_wind_is_interpolated_as_a_vector():
     """Winds from 350 and from 10 degrees average to a wind from the north (an average of
     the angles would say south), slightly weaker (10 cos 10 deg)."""

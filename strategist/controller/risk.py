@@ -67,11 +67,8 @@ def sun_ratio_p10(weather: Weather, latitude, longitude, times: pd.DatetimeIndex
     from strategist.model.solar import sky_at
 
     if _has_quantiles(weather) and getattr(weather, "scenario", "p50") == "p50":
-        from strategist.model.forecast import ForecastWeather
-
         w = weather
-        low = ForecastWeather(w.data, w.fallback, blend_hours=w.blend_s / 3600.0, max_distance_km=w.max_distance_km,
-                              distance_blend_km=w.distance_blend_km, scenario="p10")
+        low = w.with_scenario("p10")
         mid, p10 = sky_at(w, latitude, longitude, times).ghi, sky_at(low, latitude, longitude, times).ghi
         return np.where(mid > 1.0, np.clip(p10 / np.maximum(mid, 1.0), 0.0, 1.0), 1.0), "forecast P10"
     lead_days = np.clip((times - issued).total_seconds().to_numpy() / 86400.0, 0.0, max_lead_h / 24.0)

@@ -36,12 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-import pvlib
 
 from strategist.errors import InputError
 from strategist.iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
 from strategist.iotools.forecast_files import detect_format, forecast_body, load_forecast_data
-from strategist.model.geodesy import geodesic_distance_m
+from strategist.model.geodesy import geodesic_distance_nearest_m
+from strategist.model.solarposition import spa_position
 from strategist.model.memo import PointMemo, points_key
 from strategist.model.weather import ClearSkyWeather, Weather, wind_components, wind_from_components
 
@@ -211,6 +211,18 @@ class ForecastWeather:
         self.name = name or (f"{data.provider} forecast ({len(data.sites)} site{'s' if len(data.sites) > 1 else ''}, "
                              f"{_fmt_time(data.start)} to {_fmt_time(data.end)}; {fb} beyond)")
 
+    def with_scenario(self, scenario: str) -> "ForecastWeather":
+        """The same forecast planned on another scenario ('p50', 'p10', 'p90'), made once
+        and kept (each re-plan's risk reads the P10 twin of its forecast)."""
+        if scenario == self.scenario:
+            return self
+        twins = self.__dict__.setdefault("_twins", {})
+        if scenario not in twins:
+            twins[scenario] = ForecastWeather(self.data, self.fallback, blend_hours=self.blend_s / 3600.0,
+                                              max_distance_km=self.max_distance_km,
+                                              distance_blend_km=self.distance_blend_km, scenario=scenario)
+        return twins[scenario]
+
     @property
     def start(self) -> pd.Timestamp:
         return self.data.start
@@ -247,7 +259,7 @@ class ForecastWeather:
         times = pd.to_datetime(ts, unit="s", utc=True)
         lat = np.full(ts.size, s.latitude)
         lon = np.full(ts.size, s.longitude)
-        pos = pvlib.solarposition.get_solarposition(times, lat, lon)
+        pos = spa_position(lat, lon, times)
         cs = self.fallback.irradiance(lat, lon, times, pos)
         cosz = np.clip(np.cos(np.radians(pos["apparent_zenith"].to_numpy())), 0.0, None)
 
@@ -293,7 +305,9 @@ class ForecastWeather:
         pts = np.stack([lat, lon], axis=1)
         uniq, inv = np.unique(pts, axis=0, return_inverse=True)
         inv = inv.ravel()
-        d = geodesic_distance_m(uniq[:, :1], uniq[:, 1:2], self._lat[None, :], self._lon[None, :]) / 1000.0
+        # Only the three nearest sites weigh (_site_weights): geodesics to those only (the
+        # others infinitely far), which also leaves the nearest for the distance blend.
+        d = geodesic_distance_nearest_m(uniq[:, 0], uniq[:, 1], self._lat, self._lon, 3) / 1000.0
         lam = _site_weights(d)
         if self.max_distance_km is None:
             ws = np.ones(len(uniq))

@@ -10,7 +10,13 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["geodesic_distance_m", "geodesic_azimuth_deg", "wgs84"]
+__all__ = ["geodesic_distance_m", "geodesic_distance_nearest_m", "geodesic_azimuth_deg", "wgs84"]
+
+MEAN_RADIUS_M = 6371008.8
+"""The Earth's mean radius (IUGG), for the sphere that picks the nearest points."""
+SPHERE_ERROR = 0.01
+"""A bound on the relative difference of great-circle distances on that sphere from
+WGS84 geodesics (at most about 0.56 %)."""
 
 
 @lru_cache(maxsize=1)
@@ -26,6 +32,37 @@ def geodesic_distance_m(lat1, lon1, lat2, lon2) -> np.ndarray:
     lat1, lon1, lat2, lon2 = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (lat1, lon1, lat2, lon2)))
     _, _, dist = wgs84().inv(lon1.ravel(), lat1.ravel(), lon2.ravel(), lat2.ravel())
     return np.asarray(dist, dtype=float).reshape(lat1.shape)
+
+
+def _unit_vectors(lat, lon) -> np.ndarray:
+    la, lo = np.radians(np.asarray(lat, dtype=float)), np.radians(np.asarray(lon, dtype=float))
+    return np.stack([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)], axis=-1)
+
+
+def geodesic_distance_nearest_m(lat, lon, lat2, lon2, k: int) -> np.ndarray:
+    """WGS84 geodesic distance from each point (``lat``, ``lon``: 1-d) to each of the
+    points 2 (1-d), metres, shape (points, points 2), computed exactly for each point's
+    ``k`` nearest points 2 (and any as near as they, within the sphere's error) and
+    infinite for the others.
+
+    Where only the nearest few matter (a forecast's site weights), this spends the
+    geodesics on those: the sphere's great circles pick them, with a margin wider than
+    the sphere's error, so every one of the ``k`` nearest on the ellipsoid is among them.
+    """
+    a = _unit_vectors(lat, lon)
+    b = _unit_vectors(lat2, lon2)
+    if b.shape[0] <= k:
+        return geodesic_distance_m(np.asarray(lat, float)[:, None], np.asarray(lon, float)[:, None],
+                                   np.asarray(lat2, float)[None, :], np.asarray(lon2, float)[None, :])
+    sphere = 2.0 * MEAN_RADIUS_M * np.arcsin(np.clip(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2) / 2.0,
+                                                     0.0, 1.0))
+    kth = np.partition(sphere, k - 1, axis=1)[:, k - 1:k]
+    near = sphere <= kth * (1.0 + SPHERE_ERROR) / (1.0 - SPHERE_ERROR) + 1.0
+    rows, cols = np.nonzero(near)
+    out = np.full(sphere.shape, np.inf)
+    out[rows, cols] = geodesic_distance_m(np.asarray(lat, float)[rows], np.asarray(lon, float)[rows],
+                                          np.asarray(lat2, float)[cols], np.asarray(lon2, float)[cols])
+    return out
 
 
 def geodesic_azimuth_deg(lat1, lon1, lat2, lon2) -> np.ndarray:

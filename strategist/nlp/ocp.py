@@ -707,8 +707,13 @@ class RaceOCP:
         self._solver = ca.nlpsol("race", "ipopt", nlp, opts)
         # Warm starts keep the last point this close to its bounds: at 1e-6 (TOOL-FACTS) the
         # 31 re-plans of a closed-loop race took 695 iterations, at 1e-9 438 (1e-12: the same).
+        # The LOQO barrier oracle needs no extra solves for its mu (the default quality
+        # function takes several an iteration): the 29 recorded warm re-plans of a race at
+        # 5 km took 376 iterations and 8.3 s instead of 520 and 13 s, their optima within
+        # 9 s of racing of the default's. (A cold solve it slows: 391 iterations, not 278.)
         push = 1e-9
         self._opts_warm = {**opts, "ipopt": {**ipopt, "warm_start_init_point": "yes", "mu_init": 1e-4,
+                                              "mu_oracle": "loqo",
                                               "warm_start_bound_push": push, "warm_start_bound_frac": push,
                                               "warm_start_slack_bound_push": push, "warm_start_mult_bound_push": push}}
         self._nlp = nlp
