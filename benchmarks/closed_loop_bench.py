@@ -11,7 +11,7 @@ the plan made knowing the truth (regret). Prints one JSON object: per case, and 
 schedule the mean and worst regret, the lowest SoC, how many finished.
 
     python benchmarks/closed_loop_bench.py [--seeds 10] [--schedules adaptive,daily] [--hz 0.1]
-                                           [--risk 0.9] [--step-km 5] [--one-hz]
+                                           [--risk 0.95] [--step-km 5] [--one-hz]
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def main() -> None:
     ap.add_argument("--months", default="aug,oct")
     ap.add_argument("--schedules", default="adaptive,daily")
     ap.add_argument("--hz", type=float, default=0.1, help="telemetry rate while driving")
-    ap.add_argument("--risk", type=float, default=0.9, help="risk_confidence of the loop's plans")
+    ap.add_argument("--risk", type=float, default=0.95, help="risk_confidence of the loop's plans")
     ap.add_argument("--step-km", type=float, default=5.0, help="the grid (default: simulate's, 5 km)")
     ap.add_argument("--one-hz", action="store_true",
                     help="also race seed 0 in August at 1 Hz (the service's rate), on the first schedule")

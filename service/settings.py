@@ -37,7 +37,7 @@ class ServiceSettings(BaseSettings):
     """The sun nowcast's window, h (PlannerSettings; None: its default, 0: no nowcast)."""
     nowcast_decay_h: NowcastDecayH | None = None
     """The nowcast's return to the forecast, h (PlannerSettings; None: its default)."""
-    risk_confidence: Annotated[float, Field(ge=0, lt=1)] = 0.9
+    risk_confidence: Annotated[float, Field(ge=0, lt=1)] = 0.95
     """Confidence with which the closed loop's plans keep the SoC floor under the error of
     sun and wind (PlannerSettings.risk_confidence; 0: the nominal plan). A race re-plans
     from what the car measures: it needs the floor held until then, not the fastest plan
