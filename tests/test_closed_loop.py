@@ -176,7 +176,7 @@ def test_the_event_schedule_survives_the_default_truth(tmp_path):
     """The default truth (seeded clouds and wind the clear-sky plan does not know). The
     nominal loop (no back-off of the floor): the event config's own re-plan schedule, as
     the service runs it, gets the car to Adelaide, while a plan made each morning alone
-    runs the battery flat. The robust loop (the default: the floor held with 90 %
+    runs the battery flat. The robust loop (the default: the floor held with 95 %
     confidence against the error of sun and wind) re-planned each morning alone holds the
     floor, within 3 % of the plan made knowing the truth."""
     soc_min = load_vehicle().battery.soc_min

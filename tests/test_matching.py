@@ -245,3 +245,15 @@ def test_tracker_reasons_and_reacquisition(route_2017):
     tr2 = RouteTracker(route_2017)
     assert tr2.update(t0, lat[0], lon[0]).accepted
     assert tr2.update(t0 + dt.timedelta(seconds=1), lat[1], lon[1]).time_s - t0.timestamp() == pytest.approx(1.0)
+
+
+def test_the_distance_to_the_nearest_vertex_bounds_the_offset_from_the_route():
+    """The estimator refuses a record only if the k-d tree's nearest vertex is beyond its
+    tolerance, then measures the offset: sound because no place is farther from the route
+    than from its nearest vertex (random places near and far from the embedded route)."""
+    idx = route_index(load_route())
+    rng = np.random.default_rng(2)
+    lat = np.concatenate([rng.uniform(-35.0, -12.0, 300), idx.route.lat[::97] + rng.normal(0.0, 0.02, len(idx.route.lat[::97]))])
+    lon = np.concatenate([rng.uniform(128.0, 140.0, 300), idx.route.lon[::97] + rng.normal(0.0, 0.02, len(idx.route.lon[::97]))])
+    for la, lo in zip(lat, lon):
+        assert idx.nearest(la, lo).offset_m <= idx.vertex_distance_m(la, lo) + 1e-6

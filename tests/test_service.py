@@ -116,10 +116,14 @@ def test_scripted_race_morning(server, route):
         assert 10.0 < advice["target_speed_kmh"] <= advice["speed_limit_kmh"] + 1e-6
         assert advice["next_stop"]["name"] == "Katherine" and advice["camp_today"] is not None
         # Every plan states its risk, and the advice carries it with the plan's status: the
-        # service's plans hold the floor with its confidence (0.9 by default).
+        # service's plans hold the floor with its confidence (its setting's default).
+        from service.settings import ServiceSettings
+
         risk = plan["plan"]["risk"]
         assert advice["status"] == "optimal" and advice["risk"] == risk
-        assert risk["confidence"] == pytest.approx(0.9) and risk["method"] == "error model"
+        default = ServiceSettings.model_fields["risk_confidence"].default
+        assert 0.5 < default < 1.0
+        assert risk["confidence"] == pytest.approx(default) and risk["method"] == "error model"
         assert plan["plan"]["totals"]["min_soc"] >= plan["plan"]["totals"]["soc_min_bound"] - 1e-3
         assert 0.0 <= risk["probability_below_floor"] <= 1.0
         # Queued re-plans answer at once.

@@ -33,7 +33,7 @@ def add_input_arguments(p, step_km: float = 3.0) -> None:
                         "percentile (ghi10/ghi90)")
     p.add_argument("--risk-confidence", type=float, default=None,
                    help="probability with which the plan keeps the SoC floor under the sun's error: the floor is "
-                        "raised by the back-off that holds it so (default: 0, the nominal plan, for plan; 0.9 for "
+                        "raised by the back-off that holds it so (default: 0, the nominal plan, for plan; 0.95 for "
                         "simulate, as the service)")
 
 

@@ -138,9 +138,10 @@ class RaceEstimator:
     # ------------------------------------------------------------ validation
     def check(self, rec) -> tuple[str, str] | None:
         """(field, reason) if a record is bad input the service must refuse; None if fine."""
-        if rec.lat is not None:
-            # The nearest route point only (a k-d tree query and a few projections): this
-            # runs for every record on the ingestion path.
+        # A record within the tolerance of a route vertex is within it of the route: one
+        # k-d tree query; the projections only for one that may be off it (this runs for
+        # every record on the ingestion path).
+        if rec.lat is not None and self.tracker.index.vertex_distance_m(rec.lat, rec.lon) > self.off_route_m:
             offset = self.tracker.index.nearest(rec.lat, rec.lon).offset_m
             if offset > self.off_route_m:
                 return "lat", (f"position ({rec.lat:.5f}, {rec.lon:.5f}) is {offset / 1000:.1f} km from the route "

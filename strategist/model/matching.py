@@ -135,6 +135,13 @@ class RouteIndex:
         seg = np.concatenate([verts - 1, verts])
         return np.unique(seg[(seg >= 0) & (seg < self.n_segments)])
 
+    def vertex_distance_m(self, lat: float, lon: float) -> float:
+        """Straight-line distance from one position to the nearest route vertex, m: a
+        bound on its offset from the route (the vertices lie on it), from one k-d tree
+        query, where :meth:`nearest` also projects onto the segments around it."""
+        q, _ = _ecef_up(float(lat), float(lon))
+        return float(self._tree.query(q)[0])
+
     def nearest(self, lat: float, lon: float) -> RouteMatch:
         """The nearest route point to one position (global search)."""
         return self._nearest(*_ecef_up(float(lat), float(lon)))
