@@ -59,8 +59,9 @@ def warm_replan(repeats: int) -> dict:
         times.append(res.solution.solve_time_s)
         iters.append(res.solution.iterations)
     initial = s.initial_state(state)
-    base = s.baseline.cruise_speed_ms
-    cold = s._ocp.solve_race(initial, np.minimum(s.problem.grid.node_limit_ms, base))
+    # The cold solve from the same state starts where the strategist's own would: the
+    # best constant speed (its cold guess).
+    cold = s._ocp.solve_race(initial, s._cold_guess(initial, precise=False))
     return {"state": {"time": state.time.isoformat(), "km": km, "soc": state.soc},
             "warm_solve_s_median": statistics.median(times), "warm_solve_s_max": max(times),
             "warm_replan_wall_s_last": wall, "warm_iterations_median": statistics.median(iters),
