@@ -41,8 +41,8 @@ from strategist.errors import InputError
 from strategist.iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
 from strategist.iotools.forecast_files import detect_format, forecast_body, load_forecast_data
 from strategist.model.geodesy import geodesic_distance_nearest_m
-from strategist.model.solarposition import spa_position
 from strategist.model.memo import PointMemo, points_key
+from strategist.model.solarposition import spa_position
 from strategist.model.weather import ClearSkyWeather, Weather, wind_components, wind_from_components
 
 __all__ = ["ForecastSite", "ForecastData", "ForecastWeather", "read_forecast", "load_forecast_data", "forecast_body",
@@ -202,6 +202,7 @@ class ForecastWeather:
         self.max_distance_km = None if max_distance_km is None else float(max_distance_km)
         self.distance_blend_km = max(float(distance_blend_km), 1e-3)
         self.scenario = scenario
+        self._twins: dict[str, ForecastWeather] = {}  # with_scenario's, made on demand
         self._sites = [self._prepare(s) for s in data.sites]
         self._lat = np.array([s.lat for s in self._sites])
         self._lon = np.array([s.lon for s in self._sites])
@@ -216,7 +217,7 @@ class ForecastWeather:
         and kept (each re-plan's risk reads the P10 twin of its forecast)."""
         if scenario == self.scenario:
             return self
-        twins = self.__dict__.setdefault("_twins", {})
+        twins = self._twins
         if scenario not in twins:
             twins[scenario] = ForecastWeather(self.data, self.fallback, blend_hours=self.blend_s / 3600.0,
                                               max_distance_km=self.max_distance_km,

@@ -49,19 +49,15 @@ def geodesic_distance_nearest_m(lat, lon, lat2, lon2, k: int) -> np.ndarray:
     geodesics on those: the sphere's great circles pick them, with a margin wider than
     the sphere's error, so every one of the ``k`` nearest on the ellipsoid is among them.
     """
-    a = _unit_vectors(lat, lon)
-    b = _unit_vectors(lat2, lon2)
-    if b.shape[0] <= k:
-        return geodesic_distance_m(np.asarray(lat, float)[:, None], np.asarray(lon, float)[:, None],
-                                   np.asarray(lat2, float)[None, :], np.asarray(lon2, float)[None, :])
-    sphere = 2.0 * MEAN_RADIUS_M * np.arcsin(np.clip(np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2) / 2.0,
-                                                     0.0, 1.0))
+    lat, lon, lat2, lon2 = (np.asarray(x, dtype=float) for x in (lat, lon, lat2, lon2))
+    if len(lat2) <= k:
+        return geodesic_distance_m(lat[:, None], lon[:, None], lat2[None, :], lon2[None, :])
+    chord = np.linalg.norm(_unit_vectors(lat, lon)[:, None, :] - _unit_vectors(lat2, lon2)[None, :, :], axis=2)
+    sphere = 2.0 * MEAN_RADIUS_M * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
     kth = np.partition(sphere, k - 1, axis=1)[:, k - 1:k]
-    near = sphere <= kth * (1.0 + SPHERE_ERROR) / (1.0 - SPHERE_ERROR) + 1.0
-    rows, cols = np.nonzero(near)
+    rows, cols = np.nonzero(sphere <= kth * (1.0 + SPHERE_ERROR) / (1.0 - SPHERE_ERROR) + 1.0)
     out = np.full(sphere.shape, np.inf)
-    out[rows, cols] = geodesic_distance_m(np.asarray(lat, float)[rows], np.asarray(lon, float)[rows],
-                                          np.asarray(lat2, float)[cols], np.asarray(lon2, float)[cols])
+    out[rows, cols] = geodesic_distance_m(lat[rows], lon[rows], lat2[cols], lon2[cols])
     return out
 
 

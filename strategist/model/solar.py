@@ -147,6 +147,16 @@ def _maybe_up(times: pd.DatetimeIndex, lat, lon) -> np.ndarray:
     return zen < 96.0
 
 
+def _widen(up: np.ndarray, span: np.ndarray | None = None) -> np.ndarray:
+    """``up`` with one sample of margin either side, within each span (``span``: each
+    sample's span; None: all one span)."""
+    prev, nxt = np.concatenate([[False], up[:-1]]), np.concatenate([up[1:], [False]])
+    if span is not None:
+        prev &= np.concatenate([[False], span[1:] == span[:-1]])
+        nxt &= np.concatenate([span[:-1] == span[1:], [False]])
+    return up | prev | nxt
+
+
 def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: float) -> pd.DatetimeIndex:
     """Midpoints of ``step_s`` samples in [start, end] at which the sun may be up at any
     of the places (a cheap analytic pre-pass with a margin), so that SPA runs only there."""
@@ -159,8 +169,7 @@ def _sun_up_times(lat, lon, start: pd.Timestamp, end: pd.Timestamp, step_s: floa
     up = np.zeros(len(times), dtype=bool)
     for la, lo in zip(lat[pick], lon[pick]):
         up |= _maybe_up(times, la, lo)
-    up = up | np.roll(up, 1) | np.roll(up, -1)  # one sample of margin either side
-    return times[up]
+    return times[_widen(up)]
 
 
 def parked_stored_energy(weather: Weather, vehicle: VehicleConfig, latitude, longitude, start: pd.Timestamp,
@@ -193,7 +202,7 @@ def parked_stored_energy_spans(weather: Weather, vehicle: VehicleConfig, latitud
     """
     lat = np.atleast_1d(np.asarray(latitude, dtype=float))
     lon = np.atleast_1d(np.asarray(longitude, dtype=float))
-    out = np.zeros(len(lat))
+    out = np.zeros(len(lat))  # no sun in any span
     # Every span's sample midpoints at once (as _sun_up_times takes them, span by span).
     start_ns = np.array([pd.Timestamp(t).value for t in start], dtype=np.int64)
     length_s = (np.array([pd.Timestamp(t).value for t in end], dtype=np.int64) - start_ns) / 1e9
@@ -204,14 +213,9 @@ def parked_stored_energy_spans(weather: Weather, vehicle: VehicleConfig, latitud
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     offs_s = step_s / 2 + step_s * (np.arange(counts.sum()) - np.repeat(first, counts))
     times = pd.DatetimeIndex(start_ns[owner] + np.round(offs_s * 1e9).astype(np.int64), tz="UTC")
-    up = _maybe_up(times, lat[owner], lon[owner])
-    # One sample of margin either side, within each span.
-    same_prev = np.concatenate([[False], owner[1:] == owner[:-1]])
-    same_next = np.concatenate([owner[:-1] == owner[1:], [False]])
-    up = up | (np.concatenate([[False], up[:-1]]) & same_prev) | (np.concatenate([up[1:], [False]]) & same_next)
+    up = _widen(_maybe_up(times, lat[owner], lon[owner]), owner)
     if not up.any():
         return out
     sky = sky_at(weather, lat[owner[up]], lon[owner[up]], times[up])
-    stored = -battery_internal_power(-array_power_sun_facing(sky, vehicle), vehicle) * step_s
-    np.add.at(out, owner[up], stored)
-    return out
+    stored = stored_charge_energy(array_power_sun_facing(sky, vehicle)[:, None], step_s, vehicle, axis=1)
+    return np.bincount(owner[up], weights=stored, minlength=len(lat))

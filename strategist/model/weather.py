@@ -78,15 +78,13 @@ class _TurbidityNodes:
     def at(self, keys: np.ndarray, day_of_year0: np.ndarray) -> np.ndarray:
         """The turbidity at nodes ``keys`` on days ``day_of_year0`` (0 = 1 January)."""
         with self._lock:
-            pos = np.minimum(np.searchsorted(self._keys, keys), max(len(self._keys) - 1, 0))
-            missing = np.unique(keys[self._keys[pos] != keys]) if len(self._keys) else np.unique(keys)
+            missing = np.setdiff1d(keys, self._keys)
             if len(missing):
                 keys_all = np.concatenate([self._keys, missing])
                 years = np.concatenate([self._years, self._years_at(missing)])
                 order = np.argsort(keys_all)
                 self._keys, self._years = keys_all[order], years[order]
-                pos = np.searchsorted(self._keys, keys)
-            return self._years[pos, day_of_year0]
+            return self._years[np.searchsorted(self._keys, keys), day_of_year0]
 
 
 _TURBIDITY = _TurbidityNodes()

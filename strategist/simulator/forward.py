@@ -243,17 +243,9 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     finish_clock = clock[-1]
     finished = finish_clock <= calendar.total_s + 1e-6
     # What the parked array stores at each camp and control stop, all in one evaluation
-    # of the sky (spans: place, start, end; each camp's or stop's share of them).
-    span_lat, span_lon, span_start, span_end, span_of = [], [], [], [], []
-
-    def span(la, lo, t0, t1, owner):
-        span_lat.append(float(la))
-        span_lon.append(float(lo))
-        span_start.append(t0)
-        span_end.append(t1)
-        span_of.append(owner)
-
-    camp_events = []
+    # of the sky: a span (place, start, end) per camp, then one per stop and day it covers.
+    camp_list, stop_list, stop_of_span = [], [], []
+    spans = []  # (lat, lon, start, end)
     for n in nights:
         if not clock[0] < n.clock_s < clock[-1]:
             continue
@@ -267,32 +259,25 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
             at = i + 1
             s_camp = s[i] + (n.clock_s - clock[i] - pause[i]) / dt[i] * ds[i]
         la, lo = (float(c) for c in route.position_at(s_camp))
-        span(la, lo, n.start, n.end, ("camp", len(camp_events)))
-        camp_events.append((at, n.day, float(s_camp), la, lo, bool(in_pause)))
-
-    stop_events = []
+        spans.append((la, lo, n.start, n.end))
+        camp_list.append((at, n.day, float(s_camp), la, lo, bool(in_pause)))
     for i, j in stop_of_point.items():
-        t0 = clock[i]
-        dur = grid.stop_duration_s[j]
         # Sun-facing charge over the stop, minute by minute in race clock (a stop that
         # runs into the evening continues next morning; the night itself is a camp).
-        sub = t0 + np.arange(30.0, dur, 60.0)
+        sub = clock[i] + np.arange(30.0, grid.stop_duration_s[j], 60.0)
         if len(sub):
             la, lo = grid.node_lat[grid.stop_nodes[j]], grid.node_lon[grid.stop_nodes[j]]
             day_of = calendar.day_index(sub)
             for day in np.unique(day_of):
                 tt = calendar.wall_time(sub[day_of == day])
-                span(la, lo, tt[0] - pd.Timedelta(seconds=30), tt[-1] + pd.Timedelta(seconds=30), ("stop", len(stop_events)))
-        stop_events.append((i, j))
-
-    stored = parked_stored_energy_spans(weather, veh, span_lat, span_lon, span_start, span_end, step_s=60.0) \
-        if span_of else np.zeros(0)
-    gain = {"camp": np.zeros(len(camp_events)), "stop": np.zeros(len(stop_events))}
-    for (kind, m), e in zip(span_of, stored):
-        gain[kind][m] += e
-    for (at, day, s_camp, la, lo, in_pause), e in zip(camp_events, gain["camp"]):
+                spans.append((la, lo, tt[0] - pd.Timedelta(seconds=30), tt[-1] + pd.Timedelta(seconds=30)))
+                stop_of_span.append(len(stop_list))
+        stop_list.append((i, j))
+    stored = parked_stored_energy_spans(weather, veh, *zip(*spans), step_s=60.0) if spans else np.zeros(0)
+    stop_gain = np.bincount(np.asarray(stop_of_span, dtype=int), weights=stored[len(camp_list):], minlength=len(stop_list))
+    for (at, day, s_camp, la, lo, in_pause), e in zip(camp_list, stored[:len(camp_list)]):
         events.setdefault(at, []).append(("camp", float(e), day, s_camp, la, lo, in_pause))
-    for (i, j), e in zip(stop_events, gain["stop"]):
+    for (i, j), e in zip(stop_list, stop_gain):
         events.setdefault(i, []).append(("stop", float(e) - veh.body.mass_kg * 0.5 * v[i] ** 2 * kin_loss, j))
 
     def integrate(p_batt):
