@@ -7,7 +7,7 @@ replay`` accepts) or a running service over HTTP.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pandas as pd
@@ -145,7 +145,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
                   seed: int = 0, driver_noise: float = 0.0, telemetry_period_s: float = 1.0,
                   night_period_s: float = 300.0, batch_s: float = 60.0, url: str | None = None,
                   token: str | None = None, read_token: str | None = None, risk_confidence: float | None = None,
-                  scenario: str = "p50", clairvoyant: bool = True, progress=None) -> SimulationResult:
+                  scenario: str = "p50", clairvoyant: bool = True, truth_vehicle=None, sensor_noise: float = 0.0,
+                  progress=None) -> SimulationResult:
     """Race the whole event in closed loop under ``truth``, re-planning on the schedule
     ``replan`` names ("event": the event config's own).
 
@@ -154,7 +155,9 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     log) the library's :class:`MPCLoop`. ``step_km``, the nowcast's hours, the risk
     confidence (PlannerSettings; None: its defaults) and the forecast's ``scenario``
     apply to the in-process loops. ``clairvoyant``: compare with the plan made knowing
-    the truth (``regret_pct``).
+    the truth (``regret_pct``: the truth weather and the true car). ``truth_vehicle``: the
+    car as it really is (default: as the loop believes it); ``sensor_noise``: relative
+    noise of its electrical readings.
     """
     if replan != "event" and replan not in SCHEDULES:
         raise ValueError(f"replan must be 'event' or one of {sorted(SCHEDULES)}")
@@ -203,8 +206,9 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
         loop.start()
         problem = mpc.problem
     car = SimulatedCar(problem, truth, telemetry_period_s=telemetry_period_s, night_period_s=night_period_s,
-                       driver_noise=driver_noise, seed=seed)
-    knowing = start_clairvoyant(problem, truth) if clairvoyant else None  # beside the race
+                       driver_noise=driver_noise, seed=seed, vehicle=truth_vehicle, sensor_noise=sensor_noise)
+    real = problem if truth_vehicle is None else replace(problem, vehicle=truth_vehicle)
+    knowing = start_clairvoyant(real, truth) if clairvoyant else None  # beside the race
     res = run_closed_loop(loop, car, batch_s=batch_s, follow_replans=replan != "never", progress=progress)
     res.log = str(log_path) if (log_path and url is None) else None
     if knowing is not None:

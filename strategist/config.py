@@ -20,6 +20,7 @@ from .errors import InputError
 
 __all__ = [
     "VehicleConfig",
+    "CorrectionConfig",
     "EventConfig",
     "RouteConfig",
     "PlannerSettings",
@@ -171,6 +172,30 @@ class MotorConfig(StrictModel):
     """Most electrical power regen returns; braking beyond it is lost to the friction brakes."""
 
 
+class CorrectionConfig(StrictModel):
+    """Corrections of the car's model, learned from its own telemetry (``strategist
+    calibrate``, or the closed loop's estimator): what the car really consumes against
+    what its tables and scalars say. Neutral by default. They apply wherever the car's
+    physics is evaluated (:mod:`strategist.model.vehicle`, :mod:`strategist.model.solar`),
+    measured tables included: a calibration scales a wind-tunnel drag table, it does not
+    replace it."""
+
+    drag_scale: Annotated[float, Field(gt=0.2, lt=5)] = 1.0
+    """Factor on the drag area c_D A_f (a yaw table's too)."""
+    rolling_scale: Annotated[float, Field(gt=0.1, lt=10)] = 1.0
+    """Factor on C_r (its speed term, a rolling or tyre table's too)."""
+    rolling_per_kmh_delta: Annotated[float, Field(gt=-1e-3, lt=1e-3)] = 0.0
+    """Added to C_r per km/h of speed."""
+    auxiliary_power_delta_w: Annotated[float, Field(gt=-5000, lt=5000)] = 0.0
+    """Added to the standing electrical load, W."""
+    array_scale: Annotated[float, Field(gt=0.2, lt=3)] = 1.0
+    """Factor on the array's efficiency (its table's too)."""
+    energy_scale: Annotated[float, Field(gt=0.2, lt=3)] = 1.0
+    """Factor on the pack's usable energy."""
+    resistance_scale: Annotated[float, Field(gt=0.02, lt=20)] = 1.0
+    """Factor on the pack's resistances (its table's too)."""
+
+
 class VehicleConfig(StrictModel):
     name: str
     description: str = ""
@@ -178,6 +203,7 @@ class VehicleConfig(StrictModel):
     array: ArrayConfig
     battery: BatteryConfig
     motor: MotorConfig = MotorConfig()
+    correction: CorrectionConfig = CorrectionConfig()
 
     @property
     def max_speed_ms(self) -> float:
@@ -432,6 +458,38 @@ class PlannerSettings(StrictModel):
     a forecast without it), m/s: the drag the plan does not know."""
     wind_error_forecast_ms: Annotated[float, Field(ge=0, le=10)] = 1.0
     """... and where the forecast gives the wind."""
+    learn_car: bool = True
+    """A closed loop learns the car from its telemetry (strategist.estimator.learning) and
+    plans with what it learned; False: the vehicle TOML as it is."""
+    learn_sun: bool = True
+    """... and the forecast's sun bias from the measured array power."""
+    learn_drag_std: Annotated[float, Field(ge=0, le=1)] = 0.15
+    """Prior 1-sigma of the drag area's relative error (the TOML's word on it)."""
+    learn_rolling_std: Annotated[float, Field(ge=0, le=1)] = 0.2
+    """Prior 1-sigma of C_r's relative error."""
+    learn_rolling_c1_std: Annotated[float, Field(ge=0, le=1e-3)] = 1e-5
+    """Prior 1-sigma of an extra speed term of C_r, per km/h."""
+    learn_auxiliary_std_w: Annotated[float, Field(ge=0, le=2000)] = 30.0
+    """Prior 1-sigma of an extra standing load, W."""
+    learn_array_std: Annotated[float, Field(ge=0, le=1)] = 0.08
+    """Prior 1-sigma of the array efficiency's relative error (log)."""
+    learn_sun_bias_std: Annotated[float, Field(ge=0, le=1)] = 0.15
+    """Prior 1-sigma of a forecast's persistent sun bias (log)."""
+    learn_sun_now_std: Annotated[float, Field(ge=0, le=1)] = 0.1
+    """1-sigma of the sun's hour-to-hour error about the biased forecast (log; correlated
+    over ``sun_error_correlation_h``)."""
+    learn_sun_bias_carryover: Annotated[float, Field(ge=0, le=1)] = 0.5
+    """Share of a source's learned bias a new forecast keeps (1: all; 0: a new forecast
+    starts unbiased)."""
+    learn_sun_bias_drift_per_day: Annotated[float, Field(ge=0, le=1)] = 0.03
+    """How fast a forecast's bias may change, 1-sigma per day (log)."""
+    learn_car_drift_per_day: Annotated[float, Field(ge=0, le=1)] = 0.03
+    """How fast the car's effective drag and rolling resistance may change while racing,
+    1-sigma per day (relative): a wind the forecast lacks, tyres, dirt."""
+    learn_energy_std: Annotated[float, Field(ge=0, le=1)] = 0.1
+    """Prior 1-sigma of the pack's usable energy's relative error."""
+    learn_resistance_std: Annotated[float, Field(ge=0, le=5)] = 0.5
+    """Prior 1-sigma of the pack's resistance's relative error."""
 
 
 # ----------------------------------------------------------------------------- loading

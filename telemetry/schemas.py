@@ -56,7 +56,17 @@ class TelemetryRecord(_Message):
     soc: Annotated[float, Field(ge=0, le=1)]
     """State of charge, 0..1 (not percent)."""
     battery_power_w: Annotated[float, Field(ge=-50000, le=50000)] | None = None
+    """The pack's terminal power, W (positive: discharging; current times voltage)."""
     array_power_w: Annotated[float, Field(ge=0, le=10000)] | None = None
+    """The array's (MPPTs') output power, W."""
+    battery_current_a: Annotated[float, Field(ge=-1000, le=1000)] | None = None
+    """The pack's current, A (positive: discharging)."""
+    battery_voltage_v: Annotated[float, Field(ge=0, le=1500)] | None = None
+    """The pack's terminal voltage, V."""
+    motor_power_w: Annotated[float, Field(ge=-50000, le=50000)] | None = None
+    """The motor controller's input power, W (negative: regen), without the standing load."""
+    air_speed_kmh: Annotated[float, Field(ge=0, le=400)] | None = None
+    """The car's speed through the air, head-on (a pitot or anemometer on the car), km/h."""
 
     @field_validator("time")
     @classmethod
@@ -83,7 +93,8 @@ class TelemetryRecord(_Message):
         """Identity for de-duplication: a retried record is the same record (one differing
         only in its power readings is another measurement, and is kept)."""
         return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc,
-                self.battery_power_w, self.array_power_w)
+                self.battery_power_w, self.array_power_w, self.battery_current_a, self.battery_voltage_v,
+                self.motor_power_w, self.air_speed_kmh)
 
 
 class ForecastMessage(_Message):

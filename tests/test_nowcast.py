@@ -157,7 +157,9 @@ def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
     est = RaceEstimator(problem)
     for rec in _drive(problem, HazyWeather(0.6), hours=3.0):
         est.ingest(rec)
-    state = est.race_state()
+    # The nowcast alone (the learned sun bias, which would take part of the haze for the
+    # forecast's, is tests/test_learning.py's).
+    state = replace(est.race_state(), model=None)
     s = Strategist(*defaults)
     blind = s.replan(replace(state, array_samples=None))
     seen = s.replan(state)

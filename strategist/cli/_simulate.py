@@ -29,6 +29,10 @@ def add_parser(sub) -> None:
     add_nowcast_arguments(p)
     p.add_argument("--truth", type=Path, help="the weather that really happens: a forecast file "
                                                "(default: the planning weather with seeded clouds and wind)")
+    p.add_argument("--truth-vehicle", type=Path,
+                   help="the car as it really is (a vehicle TOML): the simulated car drives with its physics while "
+                        "the loop plans with --vehicle and learns the difference from the telemetry (default: "
+                        "the car is as --vehicle says)")
     p.add_argument("--replan", choices=("event", "daily", "stops", "adaptive", "never"), default="event",
                    help="event (default): the event config's [replan] schedule, as the service runs it; daily: "
                         "07:30 each morning; stops: also on arriving at each control stop; adaptive: also "
@@ -119,6 +123,11 @@ def _run(args) -> int:
         from strategist.model.forecast import forecast_body
 
         body = forecast_body(args.forecast)
+    truth_vehicle = None
+    if args.truth_vehicle is not None:
+        from strategist.config import load_vehicle
+
+        truth_vehicle = load_vehicle(args.truth_vehicle)
     log = None if args.no_log else args.log
     if log is not None and log.exists() and args.url is None:
         log.unlink()  # a new race, a new log
@@ -136,7 +145,7 @@ def _run(args) -> int:
                         nowcast_window_h=inputs.settings.nowcast_window_h,
                         nowcast_decay_h=inputs.settings.nowcast_decay_h,
                         risk_confidence=args.risk_confidence, scenario=args.scenario,
-                        clairvoyant=not args.no_clairvoyant, seed=args.seed,
+                        clairvoyant=not args.no_clairvoyant, seed=args.seed, truth_vehicle=truth_vehicle,
                         driver_noise=args.driver_noise, telemetry_period_s=1.0 / args.telemetry_hz, url=args.url,
                         token=os.environ.get("STRATEGIST_WRITE_TOKEN"), read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
                         progress=progress)

@@ -24,13 +24,15 @@ from strategist.controller.pipeline import (PlanningProblem, Progress, build_pla
 from strategist.controller.plan import Plan, RiskSummary
 from strategist.controller.risk import (ErrorCalibration, Feedback, PlanRisk, assess, backoff, feedback_of,
                                        held_with)
+from strategist.estimator.learning import LearnedModel
 from strategist.estimator.nowcast import nowcast_weather
 from strategist.estimator.state import RaceState
 from strategist.model.route import Route
 from strategist.model.solar import parked_stored_energy
-from strategist.model.sun_scale import sun_scale
+from strategist.model.sun_scale import SunScale, sun_scale
 from strategist.model.tables import EnvironmentTables, build_tables
-from strategist.model.weather import Weather
+from strategist.model.vehicle import usable_energy_j
+from strategist.model.weather import ScaledWeather, Weather
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
 from strategist.simulator.forward import constant_speed_baseline, highest_speed_kmh, simulate_profile
 
@@ -112,9 +114,22 @@ class Strategist:
         return True
 
     # ---------------------------------------------------------------- state -> NLP start
-    def initial_state(self, state: RaceState | None) -> InitialState:
-        """Where the NLP starts for a measured race state (MODEL.md section 10)."""
+    def believed(self, model: LearnedModel | None) -> tuple[PlanningProblem, float]:
+        """The problem as a learned model has it, and the factor on the tables' array
+        energy: the car with its learned correction, the forecast's sun times its learned
+        bias (the problem itself where there is no model)."""
         p = self.problem
+        if model is None:
+            return p, 1.0
+        vehicle = p.vehicle.model_copy(update={"correction": model.correction})
+        weather = p.weather if model.sun_bias == 1.0 else ScaledWeather(p.weather, model.sun_bias)
+        return replace(p, vehicle=vehicle, weather=weather), model.sun_gain / p.vehicle.correction.array_scale
+
+    def initial_state(self, state: RaceState | None, problem: PlanningProblem | None = None) -> InitialState:
+        """Where the NLP starts for a measured race state (MODEL.md section 10); the
+        parked charge still to come under ``problem``'s car and sun (default: the
+        strategist's)."""
+        p = problem or self.problem
         g, cal, veh = p.grid, p.calendar, p.vehicle
         if state is None or state.time <= cal.start:
             soc = p.start_soc if state is None else state.soc
@@ -136,7 +151,7 @@ class Strategist:
             depart_clock = max(depart_clock, cal.clock_at(t))
             depart_wall = cal.wall_time(depart_clock)[0]
             gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, depart_wall, step_s=120.0)[0]) if depart_wall > t else 0.0
-            return InitialState(clock_s=depart_clock, soc=self._charged(state.soc, gain), node=node,
+            return InitialState(clock_s=depart_clock, soc=self._charged(state.soc, gain, veh), node=node,
                                 from_rest=True, stop_done=True)
         clock = cal.clock_at(t)
         k0 = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
@@ -157,16 +172,17 @@ class Strategist:
             # adding what the array collects until then.
             start_wall = cal.wall_time(clock)[0]
             gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, start_wall, step_s=120.0)[0]) if start_wall > t else 0.0
-            return InitialState(clock_s=clock, soc=self._charged(state.soc, gain), node=k0,
+            return InitialState(clock_s=clock, soc=self._charged(state.soc, gain, veh), node=k0,
                                 distance_m=distance, from_rest=True, stop_done=stop_done)
         moving = state.speed_ms > 0.5 and not state.parked
         return InitialState(clock_s=clock, soc=state.soc, node=k0, distance_m=distance,
                             speed_ms=state.speed_ms if moving else None, from_rest=not moving, stop_done=stop_done)
 
-    def _charged(self, soc: float, gain_j: float) -> float:
+    @staticmethod
+    def _charged(soc: float, gain_j: float, vehicle: VehicleConfig) -> float:
         """SoC after a parked charge: a full pack (soc_max) takes no more."""
-        bat = self.problem.vehicle.battery
-        return min(soc + gain_j / bat.energy_j, max(bat.soc_max, soc))
+        bat = vehicle.battery
+        return min(soc + gain_j / usable_energy_j(vehicle), max(bat.soc_max, soc))
 
     # ---------------------------------------------------------------- re-plan
     def replan(self, state: RaceState | None = None, *, max_wall_time_s: float | None = None,
@@ -180,8 +196,10 @@ class Strategist:
         say = progress or (lambda msg: None)
         with self._lock:
             t0 = time.perf_counter()
-            p = self.problem
-            initial = self.initial_state(state)
+            # The car and the sun as the telemetry taught them (offset-free MPC): the NLP
+            # takes them as parameters, the checks and the nowcast as the problem's.
+            p, gain = self.believed(None if state is None else state.model)
+            initial = self.initial_state(state, p)
             self._learn_error(state)
             self.last_infeasibility = time_infeasibility(p, initial)
             if self.last_infeasibility is not None:
@@ -196,14 +214,16 @@ class Strategist:
             weather, factor = (p.weather, None) if state is None else nowcast_weather(
                 p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time,
                 until=p.calendar.next_open(issued))
-            ocp.sun = None
+            ocp.sun, ocp.correction = None, p.vehicle.correction
             if weather is not p.weather:
-                ocp.sun = sun_scale(weather, tables, p.grid, p.calendar, p.vehicle, issued)
+                ocp.sun = sun_scale(weather, tables, p.grid, p.calendar, p.vehicle, issued, gain)
                 if ocp.sun is not None:
                     say(f"nowcast: {weather.name}")
                     p = replace(p, weather=weather)
                 else:
                     weather = p.weather
+            if ocp.sun is None and gain != 1.0:
+                ocp.sun = SunScale.constant(gain, tables.n_segment_rows)
             sol = None
             used_warm = False
             if warm and self._last is not None:

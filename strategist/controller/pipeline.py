@@ -21,6 +21,7 @@ from strategist.errors import InputError
 from strategist.model.racetime import RaceCalendar
 from strategist.model.route import PlanningGrid, Route, build_grid
 from strategist.model.tables import EnvironmentTables
+from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import ClearSkyWeather, Weather
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
 from strategist.simulator.forward import BaselineResult, ForwardResult
@@ -227,7 +228,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
         energy_motor_j=float(np.sum(r.motor_power_w[ss] * dt[ss])),
         energy_battery_out_j=float(np.sum(np.maximum(r.battery_power_w[ss], 0.0) * dt[ss])),
         energy_battery_in_j=float(np.sum(np.maximum(-r.battery_power_w[ss], 0.0) * dt[ss])),
-        energy_curtailed_j=float(np.sum(r.spill[k0:]) * veh.battery.energy_j),
+        energy_curtailed_j=float(np.sum(r.spill[k0:]) * usable_energy_j(veh)),
         curtailed_by_day_j=_spill_by_day(problem, r, k0))
     solver = {"iterations": sol.iterations, "solve_time_s": sol.solve_time_s, "build_time_s": ocp.build_time_s,
               "return_status": sol.return_status, "max_slack": sol.max_slack, "objective": sol.objective,
@@ -297,7 +298,7 @@ def _spill_by_day(problem: PlanningProblem, r, k0: int) -> dict[str, float]:
     """The plan's curtailed (spilled) energy per local date, J: what a full pack could not
     take (overnight and stop charge, the array's surplus), at the clock of the node the
     car leaves when it spills; the softplus's sub-joule trickle left out."""
-    return _energy_by_date(problem, r.clock_s[k0:-1], r.spill[k0:] * problem.vehicle.battery.energy_j, floor_j=1.0)
+    return _energy_by_date(problem, r.clock_s[k0:-1], r.spill[k0:] * usable_energy_j(problem.vehicle), floor_j=1.0)
 
 
 def _camps(problem: PlanningProblem, tables: EnvironmentTables, night_energy_j: np.ndarray, r,
@@ -321,13 +322,13 @@ def _camps(problem: PlanningProblem, tables: EnvironmentTables, night_energy_j: 
             frac = (T - dep) / (t[k + 1] - dep)
             s_camp = g.node_m[k] + frac * (g.node_m[k + 1] - g.node_m[k])
             # The SoC the car leaves node k with, less the segment's drive before the camp.
-            drain = r.battery_power_w[k] * (t[k + 1] - dep) / problem.vehicle.battery.energy_j
+            drain = r.battery_power_w[k] * (t[k + 1] - dep) / usable_energy_j(problem.vehicle)
             soc_eve = r.soc_departure[k] - frac * drain
             e = night_energy_j[k, j]
         lat, lon = problem.route.position_at(s_camp)
         out.append(CampPlan(day=night.day + 1, date=night.start.date().isoformat(), km=float(s_camp / 1000.0),
                             lat=float(lat), lon=float(lon), soc=float(soc_eve),
-                            soc_morning=float(min(soc_eve + e / problem.vehicle.battery.energy_j,
+                            soc_morning=float(min(soc_eve + e / usable_energy_j(problem.vehicle),
                                                   max(problem.vehicle.battery.soc_max, soc_eve))),
                             energy_kwh=float(e) / 3.6e6))
     return out

@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import PlannerSettings
+from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import Weather
 
 __all__ = ["PlanRisk", "Feedback", "feedback_of", "ErrorCalibration", "sun_ratio_p10", "assess", "backoff", "held_with", "Z10",
@@ -114,6 +115,7 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     """The risk of a solution's plan (a :class:`strategist.nlp.ocp.Rollout` from
     ``initial``), its sun's P10 taken at ``issued`` (the plan's time)."""
     g, cal, bat, s = problem.grid, problem.calendar, problem.vehicle.battery, problem.settings
+    e_pack = usable_energy_j(problem.vehicle)
     r, k0 = rollout, initial.node
     seg = np.arange(k0, g.n_segments)
     # Energy in per segment: the array while driving, the night's ramp, a stop's charge at its start node.
@@ -130,7 +132,7 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     wind_sigma = s.wind_error_forecast_ms if getattr(problem.weather, "has_wind", False) else s.wind_error_ms
     v_air = np.maximum(vbar - r.wind_along_ms, 1.0)
     drag = 2.0 * np.maximum(r.drag_n, 0.0) / v_air * wind_sigma * np.diff(g.node_m) / problem.vehicle.motor.efficiency
-    drag = np.concatenate([[0.0], np.cumsum(drag[seg] / bat.energy_j)])
+    drag = np.concatenate([[0.0], np.cumsum(drag[seg] / e_pack)])
 
     # The sun's errors of hours apart partly cancel: correlation exp(-|dt| / tau) in wall time.
     wall_s = (times - times[0]).total_seconds().to_numpy() if len(times) else np.zeros(0)
@@ -139,7 +141,7 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     def sun_cov(ratio):
         """The sun's SoC error covariance summed over the first i and j segments (a full
         pack spills the shortfall first), shape (M+1, M+1)."""
-        x = np.maximum((1.0 - ratio) * np.maximum(e_in[seg], 0.0) / bat.energy_j / Z10 - r.spill[seg] / Z10, 0.0)
+        x = np.maximum((1.0 - ratio) * np.maximum(e_in[seg], 0.0) / e_pack / Z10 - r.spill[seg] / Z10, 0.0)
         c = np.outer(x, x) * np.exp(-np.abs(wall_s[:, None] - wall_s[None, :]) / tau)
         out = np.zeros((len(x) + 1, len(x) + 1))
         out[1:, 1:] = c.cumsum(axis=0).cumsum(axis=1)

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.controller.pipeline import PlanningProblem
+from strategist.estimator.learning import LearnedModel, ModelLearner
 from strategist.estimator.nowcast import ArraySamples
 from strategist.estimator.tracker import RouteTracker
 
@@ -42,13 +43,24 @@ class Measurement:
     distance_km: float | None = None
     """Distance along the route, if the car knows it (else matched from lat/lon)."""
     battery_power_w: float | None = None
+    """The pack's terminal power, W (positive: discharging)."""
     array_power_w: float | None = None
+    """The array's (MPPTs') output power, W."""
+    battery_current_a: float | None = None
+    """The pack's current, A (positive: discharging)."""
+    battery_voltage_v: float | None = None
+    """The pack's terminal voltage, V."""
+    motor_power_w: float | None = None
+    """The motor controller's input power, W (negative: regen); no standing load in it."""
+    air_speed_kmh: float | None = None
+    """The car's speed through the air, head-on (a pitot or anemometer on the car), km/h."""
 
     def key(self) -> tuple:
         """Identity for de-duplication: a retried record is the same record (a record
         differing only in its power readings is another measurement, not a retry)."""
         return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc,
-                self.battery_power_w, self.array_power_w)
+                self.battery_power_w, self.array_power_w, self.battery_current_a, self.battery_voltage_v,
+                self.motor_power_w, self.air_speed_kmh)
 
 
 @dataclass(frozen=True)
@@ -68,6 +80,8 @@ class RaceState:
     """How many control stops, in route order, are behind the car."""
     array_samples: ArraySamples | None = None
     """Array power measured while driving lately (the sun nowcast's input)."""
+    model: LearnedModel | None = None
+    """The car and the sun as learned from the telemetry so far (None: not learning)."""
 
 
 @dataclass
@@ -134,6 +148,10 @@ class RaceEstimator:
         # (epoch s, distance m, array power W) while driving, the nowcast's last hours.
         self._array: deque[tuple[float, float, float]] = deque()
         self._array_window_s = problem.settings.nowcast_window_h * 3600.0
+        s = problem.settings
+        self.learner: ModelLearner | None = (ModelLearner(problem.route, problem.vehicle, problem.weather, s)
+                                             if s.learn_car or s.learn_sun else None)
+        """The car's and the sun's parameters, learned from the same records."""
 
     # ------------------------------------------------------------ validation
     def check(self, rec) -> tuple[str, str] | None:
@@ -182,6 +200,8 @@ class RaceEstimator:
             self.distance_m = float(distance)
         self._update_stops(t, out)
         self._record_array(t, rec)
+        if self.learner is not None:
+            self.learner.add(t.timestamp(), self.distance_m, rec, moving=not (self.parked or self.parked_for_night))
         if previous is not None:
             self._schedule(previous, t, out)
         return out
@@ -261,13 +281,25 @@ class RaceEstimator:
             return "stopped"
         return None
 
+    def new_forecast(self, weather) -> None:
+        """The plans believe ``weather`` from now on (the learner's sun bias is of it)."""
+        if self.learner is not None:
+            self.learner.new_forecast(weather)
+
+    def learned(self) -> LearnedModel | None:
+        """What the records so far teach of the car and the sun (None: not learning)."""
+        if self.learner is None:
+            return None
+        self.learner.update()
+        return self.learner.estimate()
+
     def race_state(self) -> RaceState | None:
         if self.time is None or self.distance_m is None or self.soc is None:
             return None
         return RaceState(time=self.time, distance_m=self.distance_m, soc=self.soc,
                          speed_ms=(self.speed_kmh or 0.0) / 3.6, parked=self.parked or self.parked_for_night,
                          at_stop=self.at_stop, stop_arrival=self.stop_arrival, stops_served=self.stops_served,
-                         array_samples=self._array_samples())
+                         array_samples=self._array_samples(), model=self.learned())
 
     def _array_samples(self) -> ArraySamples | None:
         if not self._array:

@@ -103,7 +103,7 @@ def _array_power(sky: Sky, vehicle: VehicleConfig, surface_tilt, surface_azimuth
         f = factor(90.0 - sky.apparent_zenith_deg, rel_az)
         poa = np.nan_to_num(np.asarray(poa["poa_direct"], dtype=float), nan=0.0) * f + poa["poa_diffuse"]
     poa = np.nan_to_num(np.asarray(poa, dtype=float), nan=0.0)
-    return np.clip(poa, 0.0, None) * arr.area_m2 * arr.efficiency
+    return np.clip(poa, 0.0, None) * arr.area_m2 * arr.efficiency * vehicle.correction.array_scale
 
 
 def array_power_driving(sky: Sky, vehicle: VehicleConfig, heading_deg) -> np.ndarray:

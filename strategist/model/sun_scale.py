@@ -40,8 +40,8 @@ NIGHT_EDGE_S = 600.0
 """Width of the smooth edges of that window, s."""
 FAR_CLOCK_S = 1.0e9
 """A race clock beyond any race: the close of a nowcast that runs to the finish."""
-NEUTRAL = (0.0, 0.0, 0.0, FAR_CLOCK_S)
-"""(excess, since, rate, close) of no nowcast: g = 1 everywhere."""
+NEUTRAL = (0.0, 0.0, 0.0, FAR_CLOCK_S, 1.0)
+"""(excess, since, rate, close, gain) of no nowcast and no learned gain: g = 1 everywhere."""
 
 
 @dataclass(frozen=True)
@@ -49,9 +49,10 @@ class SunScale:
     """A nowcast as the NLP's parameters.
 
     ``g(t) = 1 + excess exp(-(t - since_clock_s) / decay_s)`` on the race clock ``t`` of
-    the nowcast's day, 1 from ``close_clock_s`` (its night's clock) on;
+    the nowcast's day, 1 from ``close_clock_s`` (its night's clock) on, on top of the
+    learned ``gain`` (the array's and the forecast's learned bias, every day);
     ``night_ratio``: per segment row of the tables, that night's stored energy under the
-    nowcast over the forecast's (1 where the day is the last).
+    nowcast over the gained forecast's (1 where the day is the last).
     """
 
     excess: float
@@ -59,18 +60,25 @@ class SunScale:
     decay_s: float
     close_clock_s: float
     night_ratio: np.ndarray
+    gain: float = 1.0
 
     @property
-    def parameters(self) -> tuple[float, float, float, float]:
-        """(excess, since, rate, close), the NLP's scalar parameters (see :func:`sun_weight`)."""
-        return (self.excess, self.since_clock_s, 1.0 / self.decay_s, self.close_clock_s)
+    def parameters(self) -> tuple[float, float, float, float, float]:
+        """(excess, since, rate, close, gain), the NLP's scalar parameters (see :func:`sun_weight`)."""
+        return (self.excess, self.since_clock_s, 1.0 / self.decay_s, self.close_clock_s, self.gain)
+
+    @classmethod
+    def constant(cls, gain: float, n_rows: int) -> "SunScale":
+        """No nowcast, the learned gain only."""
+        return cls(0.0, 0.0, 1.0, FAR_CLOCK_S, np.ones(n_rows), float(gain))
 
 
-def sun_weight(clock_s, excess, since_clock_s, rate_per_s, close_clock_s, lib):
-    """The nowcast's factor ``g`` on the forecast's sun at race clocks (dimensionless)."""
+def sun_weight(clock_s, excess, since_clock_s, rate_per_s, close_clock_s, lib, gain=1.0):
+    """The factor on the forecast's sun at race clocks (dimensionless): the learned
+    ``gain`` times the nowcast's ``g``."""
     exp, fmax = (ca.exp, ca.fmax) if lib is ca else (np.exp, np.maximum)
     open_day = 1.0 - night_ramp((clock_s - close_clock_s) / CAMP_STEP_S + 0.5, lib)
-    return 1.0 + excess * exp(-fmax(clock_s - since_clock_s, 0.0) * rate_per_s) * open_day
+    return gain * (1.0 + excess * exp(-fmax(clock_s - since_clock_s, 0.0) * rate_per_s) * open_day)
 
 
 def night_window(clock_s, close_clock_s, before_s: float, after_s: float, lib):
@@ -87,10 +95,12 @@ def either(a, b):
     return a + b - a * b
 
 
-def sun_scale(nowcast, tables: EnvironmentTables, grid, calendar, vehicle, now: pd.Timestamp) -> SunScale | None:
+def sun_scale(nowcast, tables: EnvironmentTables, grid, calendar, vehicle, now: pd.Timestamp,
+              gain: float = 1.0) -> SunScale | None:
     """The NLP's parameters of a nowcast believed at ``now``, on tables built from its
-    base forecast; None where it changes nothing the plan can see (``now`` outside the
-    driving windows: the nowcast ends at the next open).
+    base forecast (``gain`` times the tables' array energy: the learned array and bias,
+    which ``nowcast`` and ``vehicle`` already carry); None where it changes nothing the
+    plan can see (``now`` outside the driving windows: the nowcast ends at the next open).
 
     ``nowcast``: a :class:`~strategist.estimator.nowcast.NowcastWeather` (its ``base``,
     ``factor``, ``since``, ``decay_s``).
@@ -104,8 +114,8 @@ def sun_scale(nowcast, tables: EnvironmentTables, grid, calendar, vehicle, now: 
         close = float(calendar.nights()[d].clock_s)
         base = tables.night_energy_j[: tables.n_segment_rows, d]
         new = night_energy_rows(grid, calendar, nowcast, vehicle, nights=[d])[: tables.n_segment_rows, 0]
-        ratio = np.divide(new, base, out=np.ones_like(base), where=base > 1.0)
+        ratio = np.divide(new, gain * base, out=np.ones_like(base), where=base > 1.0)
     else:
         close = FAR_CLOCK_S
     return SunScale(excess=nowcast.factor - 1.0, since_clock_s=since_clock, decay_s=nowcast.decay_s,
-                    close_clock_s=close, night_ratio=ratio)
+                    close_clock_s=close, night_ratio=ratio, gain=float(gain))

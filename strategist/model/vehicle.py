@@ -37,11 +37,20 @@ __all__ = [
     "max_battery_output_w",
     "BATTERY_OUTPUT_MARGIN",
     "air_density",
+    "auxiliary_power_w",
+    "usable_energy_j",
+    "drive_power",
 ]
 
 
 def _is_symbolic(x) -> bool:
     return type(x).__module__.startswith("casadi")
+
+
+def _correction(vehicle: VehicleConfig, correction):
+    """The correction in force: ``correction`` (the NLP passes its parameters, anything
+    with CorrectionConfig's attributes) or the vehicle's own ``[correction]``."""
+    return vehicle.correction if correction is None else correction
 
 
 def _sqrt(x):
@@ -77,28 +86,28 @@ def _smooth_min(x, cap: float, width: float):
 
 
 # ------------------------------------------------------------------------------- aero
-def drag_area_m2(vehicle: VehicleConfig, yaw_rad=None):
-    """``c_D A_f``, m2: the yaw table's fit at ``yaw_rad`` (0 if None), else the scalars."""
+def drag_area_m2(vehicle: VehicleConfig, yaw_rad=None, correction=None):
+    """``c_D A_f``, m2: the yaw table's fit at ``yaw_rad`` (0 if None), else the scalars;
+    times the correction's ``drag_scale``."""
+    scale = _correction(vehicle, correction).drag_scale
     curve = vt.drag_area_curve(vehicle)
     if curve is None:
-        return vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
-    return curve(0.0 if yaw_rad is None else yaw_rad)
+        return vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2 * scale
+    return curve(0.0 if yaw_rad is None else yaw_rad) * scale
 
 
 def max_drag_area_m2(vehicle: VehicleConfig) -> float:
-    """The largest drag area at any yaw (for bounds), m2."""
+    """The largest drag area at any yaw (for bounds), m2 (uncorrected)."""
     curve = vt.drag_area_curve(vehicle)
     if curve is None:
         return vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
     return float(np.max(curve(np.linspace(0.0, curve.hi, 91))))
 
 
-def aero_drag_coefficient(vehicle: VehicleConfig, air_density_kg_m3=None, yaw_rad=None):
+def aero_drag_coefficient(vehicle: VehicleConfig, air_density_kg_m3=None, yaw_rad=None, correction=None):
     """``0.5 rho c_D A_f`` of eq. 4, N/(m/s)^2 (with a yaw table: at ``yaw_rad``)."""
     rho = vehicle.body.air_density_kg_m3 if air_density_kg_m3 is None else air_density_kg_m3
-    if vehicle.body.yaw_table is None:
-        return 0.5 * rho * vehicle.body.drag_coefficient * vehicle.body.frontal_area_m2
-    return 0.5 * rho * drag_area_m2(vehicle, yaw_rad)
+    return 0.5 * rho * drag_area_m2(vehicle, yaw_rad, correction)
 
 
 def yaw_angle_rad(speed_ms, wind_along_ms, wind_cross_ms, vehicle: VehicleConfig):
@@ -118,7 +127,8 @@ def crosswind_share(vehicle: VehicleConfig) -> float:
     return 1.0 if vehicle.body.yaw_table is not None and vehicle.body.yaw_reference == "apparent" else 0.0
 
 
-def drag_force(speed_ms, wind_along_ms, vehicle: VehicleConfig, air_density_kg_m3=None, wind_cross_ms=None):
+def drag_force(speed_ms, wind_along_ms, vehicle: VehicleConfig, air_density_kg_m3=None, wind_cross_ms=None,
+               correction=None):
     """Signed aerodynamic drag along the track, eq. 4-5, N.
 
     ``v_rel = v - alpha_w * w_eff`` with ``w_eff`` the along-track wind (positive:
@@ -130,25 +140,29 @@ def drag_force(speed_ms, wind_along_ms, vehicle: VehicleConfig, air_density_kg_m
     """
     v_rel = np.asarray(speed_ms) - vehicle.body.wind_altitude_coefficient * np.asarray(wind_along_ms)
     if vehicle.body.yaw_table is None:
-        c = aero_drag_coefficient(vehicle, air_density_kg_m3)
+        c = aero_drag_coefficient(vehicle, air_density_kg_m3, correction=correction)
         return c * v_rel * np.abs(v_rel)
     cross = 0.0 if wind_cross_ms is None else np.asarray(wind_cross_ms)
     yaw = yaw_angle_rad(speed_ms, wind_along_ms, cross, vehicle)
-    c = aero_drag_coefficient(vehicle, air_density_kg_m3, yaw)
+    c = aero_drag_coefficient(vehicle, air_density_kg_m3, yaw, correction)
     aw_c = vehicle.body.wind_altitude_coefficient * cross
     return c * (v_rel * np.abs(v_rel) + crosswind_share(vehicle) * aw_c * aw_c * np.sign(v_rel))
 
 
 # ---------------------------------------------------------------------------- rolling
-def rolling_coefficient(vehicle: VehicleConfig, speed_ms=None):
+def rolling_coefficient(vehicle: VehicleConfig, speed_ms=None, correction=None):
     """C_r: ``rolling_resistance``, or by speed (``c0 + c1 v``, the tyre table at its
-    pressure, or the speed table's fit), which needs ``speed_ms``."""
+    pressure, or the speed table's fit), which needs ``speed_ms``; times the correction's
+    ``rolling_scale``, plus its ``rolling_per_kmh_delta`` per km/h."""
+    c = _correction(vehicle, correction)
     curve = vt.rolling_curve(vehicle)
-    if curve is None:
-        return vehicle.body.rolling_resistance
+    extra = c.rolling_per_kmh_delta
     if speed_ms is None:
-        raise ValueError(f"vehicle {vehicle.name!r} has a speed-dependent rolling resistance: give the speed")
-    return curve(speed_ms)
+        if curve is not None or _is_symbolic(extra) or extra != 0.0:
+            raise ValueError(f"vehicle {vehicle.name!r} has a speed-dependent rolling resistance: give the speed")
+        return vehicle.body.rolling_resistance * c.rolling_scale
+    base = vehicle.body.rolling_resistance if curve is None else curve(speed_ms)
+    return base * c.rolling_scale + extra * 3.6 * speed_ms
 
 
 def _cos_slope(slope):
@@ -160,18 +174,18 @@ def grade_accel(slope, vehicle: VehicleConfig):
     return vehicle.body.gravity_m_s2 * slope * _cos_slope(slope)
 
 
-def rolling_accel(slope, vehicle: VehicleConfig, speed_ms=None):
+def rolling_accel(slope, vehicle: VehicleConfig, speed_ms=None, correction=None):
     """``C_r(v) g cos(theta)``, m/s2."""
-    return rolling_coefficient(vehicle, speed_ms) * vehicle.body.gravity_m_s2 * _cos_slope(slope)
+    return rolling_coefficient(vehicle, speed_ms, correction) * vehicle.body.gravity_m_s2 * _cos_slope(slope)
 
 
-def grade_and_rolling_accel(slope, vehicle: VehicleConfig, speed_ms=None):
+def grade_and_rolling_accel(slope, vehicle: VehicleConfig, speed_ms=None, correction=None):
     """``g sin(theta) + C_r g cos(theta)`` of eq. 15b for a slope (rise/run), m/s2
     (``speed_ms`` for a speed-dependent C_r; for the NLP's segment the mean speed over
     its distance, exact for ``c0 + c1 v``)."""
     g = vehicle.body.gravity_m_s2
     cos_t = _cos_slope(slope)
-    return g * slope * cos_t + rolling_coefficient(vehicle, speed_ms) * g * cos_t
+    return g * slope * cos_t + rolling_coefficient(vehicle, speed_ms, correction) * g * cos_t
 
 
 # ------------------------------------------------------------------------------ motor
@@ -228,7 +242,7 @@ BATTERY_OUTPUT_MARGIN = 0.02
 """Share of the pack's theoretical maximum power the motor controller keeps in reserve."""
 
 
-def max_battery_output_w(vehicle: VehicleConfig, margin: float = BATTERY_OUTPUT_MARGIN) -> float:
+def max_battery_output_w(vehicle: VehicleConfig, margin: float = BATTERY_OUTPUT_MARGIN, correction=None) -> float:
     """Most terminal power the pack delivers, ``(1 - margin) V_oc^2 / (4 R_dis)``, W.
 
     ``V_oc^2 / (4 R_dis)`` is the top of eq. 6: there the terminal voltage is half
@@ -240,15 +254,16 @@ def max_battery_output_w(vehicle: VehicleConfig, margin: float = BATTERY_OUTPUT_
     bat = vehicle.battery
     if bat.table is not None:  # by SoC: the least over the usable range
         soc = np.linspace(bat.soc_min, bat.soc_max, 81)
-        r_dis, _, v_oc = battery_parameters(vehicle, soc)
+        r_dis, _, v_oc = battery_parameters(vehicle, soc, correction)
         r_dis = np.broadcast_to(r_dis, soc.shape)
         if np.all(r_dis <= 0):
             return float("inf")
         with np.errstate(divide="ignore"):
             return float(np.min((1.0 - margin) * np.broadcast_to(v_oc, soc.shape) ** 2 / (4.0 * r_dis)))
-    if bat.resistance_discharge_ohm <= 0:
+    r_dis = bat.resistance_discharge_ohm * _correction(vehicle, correction).resistance_scale
+    if r_dis <= 0:
         return float("inf")
-    return (1.0 - margin) * bat.open_circuit_voltage_v**2 / (4.0 * bat.resistance_discharge_ohm)
+    return (1.0 - margin) * bat.open_circuit_voltage_v**2 / (4.0 * r_dis)
 
 
 def reference_soc(vehicle: VehicleConfig) -> float:
@@ -258,22 +273,36 @@ def reference_soc(vehicle: VehicleConfig) -> float:
     return 0.5 * (vehicle.battery.soc_min + vehicle.battery.soc_max)
 
 
-def battery_parameters(vehicle: VehicleConfig, soc=None):
+def battery_parameters(vehicle: VehicleConfig, soc=None, correction=None):
     """(R_dis, R_chg, V_oc) at ``soc`` (None: :func:`reference_soc`): the battery
-    table's fits where it has them, else the scalars."""
+    table's fits where it has them, else the scalars; the resistances times the
+    correction's ``resistance_scale``."""
     bat = vehicle.battery
+    k = _correction(vehicle, correction).resistance_scale
     if bat.table is None:
-        return bat.resistance_discharge_ohm, bat.resistance_charge_ohm, bat.open_circuit_voltage_v
+        return bat.resistance_discharge_ohm * k, bat.resistance_charge_ohm * k, bat.open_circuit_voltage_v
     s = reference_soc(vehicle) if soc is None else soc
     out = []
     for name, scalar in (("resistance_discharge_ohm", bat.resistance_discharge_ohm),
                          ("resistance_charge_ohm", bat.resistance_charge_ohm), ("ocv_v", bat.open_circuit_voltage_v)):
         curve = vt.battery_curve(vehicle, name)
         out.append(scalar if curve is None else curve(s))
-    return tuple(out)
+    return out[0] * k, out[1] * k, out[2]
 
 
-def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float = 0.0, soc=None):
+def usable_energy_j(vehicle: VehicleConfig, correction=None):
+    """The pack's energy between SoC 0 and 1, J: ``battery.energy_j`` times the
+    correction's ``energy_scale`` (a SoC is a share of this)."""
+    return vehicle.battery.energy_j * _correction(vehicle, correction).energy_scale
+
+
+def auxiliary_power_w(vehicle: VehicleConfig, correction=None):
+    """The standing electrical load, W: ``motor.auxiliary_power_w`` plus the correction's
+    ``auxiliary_power_delta_w``."""
+    return vehicle.motor.auxiliary_power_w + _correction(vehicle, correction).auxiliary_power_delta_w
+
+
+def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float = 0.0, soc=None, correction=None):
     """Battery internal (chemical) power ``P_b`` for a terminal demand, W (eq. 6).
 
     Solves ``P_b = P_net + R (P_b / V_oc)^2`` for the root through the origin,
@@ -290,7 +319,7 @@ def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float 
     With a battery table R and V_oc are its fits at ``soc`` (the SoC at the start of the
     step or segment; None: :func:`reference_soc`).
     """
-    r_dis, r_chg, v_oc = battery_parameters(vehicle, soc)
+    r_dis, r_chg, v_oc = battery_parameters(vehicle, soc, correction)
     v2 = v_oc**2
     symbolic = _is_symbolic(net_power_w)
     if not symbolic:
@@ -316,3 +345,27 @@ def air_density(temperature_c, altitude_m):
     """Dry-air density from temperature and altitude (ISA pressure), kg/m3."""
     pressure_pa = 101325.0 * (1.0 - 2.25577e-5 * np.asarray(altitude_m, dtype=float)) ** 5.25588
     return pressure_pa / (287.05 * (np.asarray(temperature_c, dtype=float) + 273.15))
+
+
+def drive_power(speed_ms, accel_ms2, slope, vehicle: VehicleConfig, *, wind_along_ms=0.0, air_density_kg_m3=None,
+                wind_cross_ms=None, correction=None):
+    """Electrical power of the motor and the standing load, W, and the traction per unit
+    mass (m/s2), for steps driven at mean speed ``speed_ms`` with acceleration
+    ``accel_ms2`` up ``slope`` (rise/run) in the along-track wind ``wind_along_ms``
+    (NumPy arrays, broadcast together).
+
+    The net force per unit mass is split into traction (through the motor, eq. 6) and
+    braking (regenerated); C_r at the speed driven, the drag at the apparent wind's yaw
+    where the car has a yaw table. The forward simulation's step and the estimator's
+    model of a measured interval (:mod:`strategist.estimator.learning`).
+    """
+    speed = np.asarray(speed_ms, dtype=float)
+    shape = np.broadcast_shapes(speed.shape, np.shape(accel_ms2), np.shape(slope), np.shape(wind_along_ms))
+    full = lambda a: None if a is None else np.broadcast_to(np.asarray(a, dtype=float), shape)  # noqa: E731
+    u, wind = full(speed), full(wind_along_ms)
+    need = (full(accel_ms2) + drag_force(u, wind, vehicle, full(air_density_kg_m3), full(wind_cross_ms), correction)
+            / vehicle.body.mass_kg + grade_and_rolling_accel(full(slope), vehicle, u, correction))
+    ap, am = np.maximum(need, 0.0), np.minimum(need, 0.0)
+    power = propulsion_power(u, ap, am, vehicle) + motor_loss_power(ap, am, vehicle) + auxiliary_power_w(vehicle,
+                                                                                                          correction)
+    return power, ap

@@ -17,7 +17,7 @@ import pvlib
 
 from strategist.iotools.pvlib_maps import linke_turbidity_days
 
-__all__ = ["Weather", "ClearSkyWeather", "linke_turbidity", "extra_radiation", "wind_components", "wind_from_components", "tailwind"]
+__all__ = ["Weather", "ClearSkyWeather", "ScaledWeather", "linke_turbidity", "extra_radiation", "wind_components", "wind_from_components", "tailwind"]
 
 
 @runtime_checkable
@@ -152,6 +152,28 @@ class ClearSkyWeather:
 
     def air_temperature(self, latitude, longitude, times):
         return None
+
+
+class ScaledWeather:
+    """Another weather's irradiance times a constant ``factor`` (a forecast's learned bias:
+    the sun a forecast promised over the sun the car measured); wind and temperature as
+    the base's. ``base`` stays reachable (the forecast's own quantiles, its sites)."""
+
+    def __init__(self, base: Weather, factor: float):
+        self.base = base
+        self.factor = float(factor)
+        self.name = f"{getattr(base, 'name', 'weather')}, sun x{self.factor:.3f} (learned bias)"
+        self.has_wind = getattr(base, "has_wind", False)
+
+    def irradiance(self, latitude, longitude, times, solar_position):
+        irr = self.base.irradiance(latitude, longitude, times, solar_position)
+        return {k: np.asarray(irr[k], dtype=float) * self.factor for k in ("ghi", "dni", "dhi")}
+
+    def wind(self, latitude, longitude, times):
+        return self.base.wind(latitude, longitude, times)
+
+    def air_temperature(self, latitude, longitude, times):
+        return self.base.air_temperature(latitude, longitude, times)
 
 
 # ------------------------------------------------------------------ wind geometry

@@ -66,18 +66,20 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
 from scipy.interpolate import BSpline
 
-from strategist.config import PlannerSettings, VehicleConfig
+from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
 from strategist.model.sun_scale import NEUTRAL, NIGHT_FAMILY, SunScale, either, night_window, sun_weight
 from strategist.model.tables import DEGREE, EnvironmentTables
 from strategist.model.vehicle import (
     REGEN_CAP_SMOOTHING_W,
     aero_drag_coefficient,
+    auxiliary_power_w,
     battery_internal_power,
     crosswind_share,
     grade_and_rolling_accel,
@@ -85,6 +87,7 @@ from strategist.model.vehicle import (
     max_drag_area_m2,
     motor_loss_power,
     propulsion_power,
+    usable_energy_j,
     yaw_angle_rad,
 )
 from strategist.nlp.compiled import compiled
@@ -101,6 +104,19 @@ N_SEG_G = 8  # constraints per segment
 BATTERY_SWITCH_W = 50.0  # width of the smooth R_dis / R_chg switch
 COARSE_STEP_M = 3000.0  # grids finer than about half this start cold solves from one this coarse
 SLACK_FALLBACK_MAX_ITER = 400  # the least-violating plan after a proven-infeasible hard solve
+CORRECTION_FIELDS = ("drag_scale", "rolling_scale", "rolling_per_kmh_delta", "auxiliary_power_delta_w", "energy_scale",
+                     "resistance_scale")
+"""The car's corrections the NLP takes as parameters (the array's is in the sun's gain)."""
+
+
+def correction_values(correction: CorrectionConfig) -> tuple[float, ...]:
+    """A correction as the NLP's parameters (:data:`CORRECTION_FIELDS`)."""
+    return tuple(float(getattr(correction, name)) for name in CORRECTION_FIELDS)
+
+
+def _correction(values) -> SimpleNamespace:
+    """The NLP's correction parameters (numbers or symbols) as the physics takes them."""
+    return SimpleNamespace(**dict(zip(CORRECTION_FIELDS, values)))
 
 
 @dataclass(frozen=True)
@@ -149,8 +165,11 @@ class Setup:
     camp_min: float = 0.0
     """1: with the night smoothed (camp_step 0), hold the minimum at a camp inside a
     segment too (the middle stage of :meth:`RaceOCP.solve_race`)."""
-    sun: tuple[float, float, float, float] = NEUTRAL
-    """The nowcast's (excess, since, rate, close) (:func:`strategist.model.sun_scale.sun_weight`)."""
+    sun: tuple[float, float, float, float, float] = NEUTRAL
+    """The nowcast's (excess, since, rate, close) and the learned gain
+    (:func:`strategist.model.sun_scale.sun_weight`)."""
+    correction: tuple[float, ...] = (1.0, 1.0, 0.0, 0.0, 1.0, 1.0)
+    """The car's corrections (:data:`CORRECTION_FIELDS`)."""
 
 
 @dataclass(frozen=True)
@@ -214,10 +233,10 @@ class OCPSolution:
         return float(max(self.slack_lo.max(initial=0.0), self.slack_hi.max(initial=0.0)))
 
 
-def _battery(p_net, vehicle: VehicleConfig, soc=None):
+def _battery(p_net, vehicle: VehicleConfig, soc=None, correction=None):
     """Battery root of eq. 6 with the smooth R_dis/R_chg switch the NLP needs (R and V_oc
     at ``soc`` where the car has a battery table; None: at its reference SoC)."""
-    return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W, soc=soc)
+    return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W, soc=soc, correction=correction)
 
 
 # Three-point rule (exact to the fourth moment of a normal law) for the slope spread
@@ -237,7 +256,7 @@ def softplus(x, width: float, lib):
 
 
 def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, xk1, h, slope, grade_std, dur, jump,
-                      y0, y1, camp_step, cap, spill_width: float, lib, camp_min=0.0):
+                      y0, y1, camp_step, cap, spill_width: float, lib, camp_min=0.0, corr=None):
     """The equations of one segment (SX scalars) or of all segments (NumPy arrays).
 
     ``xk``, ``xk1``: node states (t, E, soc, eps_lo, eps_hi) at both ends (scaled);
@@ -248,7 +267,8 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     segment's departure and arrival clocks; ``cap``: the SoC above which a full pack
     spills on leaving node k (on arrival: soc_max); ``spill_width``: the spill's smoothing,
     SoC; ``camp_min``: with the night smoothed (``camp_step`` 0), 1 holds the minimum at a
-    camp inside the segment too. Returns residuals (N_SEG_G, bounds in
+    camp inside the segment too; ``corr``: the car's corrections (the NLP's parameters,
+    :func:`_correction`; None: the vehicle's own). Returns residuals (N_SEG_G, bounds in
     :data:`SEGMENT_BOUNDS`) and the physical quantities.
     """
     veh = vehicle
@@ -265,7 +285,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     wind = d("wind") / dt if "wind" in io else 0.0 * dt
     rho = d("density") / dt if "density" in io else veh.body.air_density_kg_m3 + 0.0 * dt
     p_solar = d("solar") / dt
-    e_pack = veh.battery.energy_j
+    e_pack = usable_energy_j(veh, corr)
     # Overnight energy the car has but the ramp has not released (near-step minus ramp):
     # counted late for the minimum and early for the maximum, so both bounds are safe.
     # On arrival at node k+1 the lag is that of row k+1 (the correction's telescoping).
@@ -276,7 +296,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     spill_dep = softplus(q0 + jump + lead_dep - cap, spill_width, lib)
     q_dep = q0 + jump - spill_dep
     p_motor = (propulsion_power(vbar, ap, am, veh, REGEN_CAP_SMOOTHING_W) + motor_loss_power(ap, am, veh)
-               + veh.motor.auxiliary_power_w)
+               + auxiliary_power_w(veh, corr))
     p_batt = 0.0
     a_net = ap + am
     traction = lambda a: softplus(a, TRACTION_SPLIT_M_S2, lib)  # noqa: E731 (a smooth max(a, 0))
@@ -295,7 +315,7 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
             swing = (propulsion_power(vbar, traction(a_z), a_z - traction(a_z), veh, REGEN_CAP_SMOOTHING_W)
                      - propulsion_power(vbar, traction(a_net), a_net - traction(a_net), veh, REGEN_CAP_SMOOTHING_W))
         # A battery table reads R and V_oc at the SoC on leaving the node (eq. 6 by SoC).
-        p_batt = p_batt + w * _battery(p_motor - p_solar + swing, veh, q_dep)
+        p_batt = p_batt + w * _battery(p_motor - p_solar + swing, veh, q_dep, corr)
     # The ramp's overnight energy, made the camp's own by the next-row correction
     # (tables.night_next; with the bounds' near-steps, camp_step 1).
     d_night = d("night") + camp_step * y1[io["night_next"]]
@@ -345,20 +365,20 @@ def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, 
     mean_v2 = 0.5 * (v0 * v0 + v1 * v1)
     mean_v = (2.0 / 3.0) * (v0 * v0 + v0 * v1 + v1 * v1) / (v0 + v1)
     if veh.body.yaw_table is None:
-        drag_sq = aero_drag_coefficient(veh, rho) * (mean_v2 - 2.0 * aw * mean_v + aw * aw) / F_SCALE
+        drag_sq = aero_drag_coefficient(veh, rho, correction=corr) * (mean_v2 - 2.0 * aw * mean_v + aw * aw) / F_SCALE
     else:
         # Drag area by the apparent wind's yaw (at the segment's mean speed), and with
         # yaw_reference "apparent" the crosswind's dynamic pressure (vehicle.drag_force).
         cross = d("crosswind") / dt if "crosswind" in io else 0.0 * dt
         yaw = yaw_angle_rad(vbar, wind, cross, veh)
         awc = veh.body.wind_altitude_coefficient * cross
-        drag_sq = aero_drag_coefficient(veh, rho, yaw) * (mean_v2 - 2.0 * aw * mean_v + aw * aw
+        drag_sq = aero_drag_coefficient(veh, rho, yaw, corr) * (mean_v2 - 2.0 * aw * mean_v + aw * aw
                                                           + crosswind_share(veh) * awc * awc) / F_SCALE
     m = veh.body.mass_kg
     residuals = [
         (T_SCALE * t1 - t_dep) * V_REF / h - V_REF / vbar,  # eq. 15a, O(1)
         10.0 * ((e1 - e0) * E_SCALE / h  # eq. 15b
-                - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh, mean_v))),
+                - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh, mean_v, corr))),
         (q1 - q_dep - d_soc + spill_arr) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
         fd - drag_sq,  # eq. 8a, an equality (module docstring)
         fd + drag_sq,  # eq. 8b
@@ -436,7 +456,9 @@ class RaceOCP:
         self.n = n = grid.n_segments
         self._rows = np.arange(n) if sun_rows is None else np.asarray(sun_rows, dtype=int)
         self.sun: SunScale | None = None
-        """The nowcast the next solves believe (None: the tables' forecast)."""
+        """The nowcast and learned gain the next solves believe (None: the tables' forecast)."""
+        self.correction: CorrectionConfig | None = None
+        """The car's corrections the next solves believe (None: the vehicle's own)."""
         self.stop_close_clock_s = (np.full(len(grid.stop_nodes), np.inf) if stop_close_clock_s is None
                                    else np.asarray(stop_close_clock_s, dtype=float))
         self.n_x = (NX + NU) * n + NX
@@ -476,18 +498,36 @@ class RaceOCP:
         sun = self.sun
         ratio = np.ones(n) if sun is None else np.asarray(sun.night_ratio, dtype=float)[self._rows]
         return Setup(k0, h, g.seg_slope.copy(), dur, start, active, float(camp_step), cap, ratio, float(soc_reward),
-                     float(camp_min), NEUTRAL if sun is None else sun.parameters)
+                     float(camp_min), NEUTRAL if sun is None else sun.parameters,
+                     correction_values(self.correction or self.vehicle.correction))
+
+    def _parameter_slices(self) -> dict[str, slice]:
+        """Where each of a Setup's numbers sits in the NLP's parameter vector, in order."""
+        n, n_stop = self.n, len(self._stops)
+        sizes = (("h", n), ("slope", n), ("dur", n), ("start_mask", n), ("stop_active", n_stop), ("camp_step", 1),
+                 ("cap", n), ("soc_reward", 1), ("camp_min", 1), ("night_ratio", n), ("sun", len(NEUTRAL)),
+                 ("correction", len(CORRECTION_FIELDS)))
+        out, at = {}, 0
+        for name, size in sizes:
+            out[name] = slice(at, at + size)
+            at += size
+        return out
 
     def parameters(self, setup: Setup) -> np.ndarray:
-        return np.concatenate([setup.h, setup.slope, setup.dur, setup.start_mask, setup.stop_active,
-                               [setup.camp_step], setup.cap, [setup.soc_reward, setup.camp_min],
-                               setup.night_ratio, setup.sun])
+        return np.concatenate([np.atleast_1d(np.asarray(getattr(setup, name), dtype=float))
+                               for name in self._parameter_slices()])
+
+    def _e_pack(self, setup: Setup) -> float:
+        """The pack's usable energy the solve believes, J."""
+        return float(usable_energy_j(self.vehicle, _correction(setup.correction)))
 
     def night_energy_j(self) -> np.ndarray:
-        """The tables' overnight energy per row and night (J) with the nowcast's night
-        (:attr:`sun`) in it."""
+        """The tables' overnight energy per row and night (J) with the learned gain and
+        the nowcast's night (:attr:`sun`) in it."""
         e = self.tables.night_energy_j.copy()
         sun, nights = self.sun, self.tables.night_clock_s
+        if sun is not None:
+            e *= sun.gain
         if sun is None or sun.close_clock_s not in nights:  # no nowcast, or on the last day
             return e
         ratio = np.asarray(sun.night_ratio, dtype=float)[self._rows]
@@ -501,15 +541,15 @@ class RaceOCP:
         times the mean of the factor at the two clocks (the segment's on its row, the
         stop's on the stop's), the night columns times the row's night ``ratio`` near the
         nowcast's night. Returns the four outputs and the segment's night factor."""
-        excess, since, rate, close = sun
+        excess, since, rate, close, gain = sun
         before, after = self.settings.night_step_s, self.settings.night_ramp_s
         out, nights = [], []
         for a, b in ((0, 1), (2, 3)):
-            g = 0.5 * (sun_weight(clocks[a], excess, since, rate, close, lib)
-                       + sun_weight(clocks[b], excess, since, rate, close, lib))
+            g = 0.5 * (sun_weight(clocks[a], excess, since, rate, close, lib, gain)
+                       + sun_weight(clocks[b], excess, since, rate, close, lib, gain))
             near = either(night_window(clocks[a], close, before, after, lib),
                           night_window(clocks[b], close, before, after, lib))
-            nu = 1.0 + (ratio - 1.0) * near
+            nu = gain * (1.0 + (ratio - 1.0) * near)
             w = [g if name == "solar" else nu if name in NIGHT_FAMILY else 1.0 for name in self.tables.outputs]
             # One weight per output: a column of symbols, or rows over all segments.
             w = ca.vertcat(*w) if lib is ca else np.stack([np.broadcast_to(x, np.shape(y[a])[1:]) for x in w])
@@ -526,18 +566,19 @@ class RaceOCP:
         clamp = (lambda x: ca.fmin(ca.fmax(x, lo), hi)) if lib is ca else (lambda x: np.clip(x, lo, hi))  # noqa: E731
         return [clamp(c) for c in (t_node_s + dur, t_next_s, t_node_s, t_node_s + dur)]
 
-    def _node_jumps(self, e_scaled, dur, start_mask, stop_on, z0, z1, lib):
+    def _node_jumps(self, e_scaled, dur, start_mask, stop_on, z0, z1, lib, corr):
         """SoC added at nodes: the control-stop charge (eq. 32-33) less the stop-and-go
         kinetic loss where ``stop_on`` (1 at a stop still ahead, else 0), minus a standing
         start's kinetic energy. ``z0``, ``z1``: the stop's table row on arrival and on
-        departure (anything where ``stop_on`` is 0). Returns (jump, stored energy, J)."""
+        departure (anything where ``stop_on`` is 0); ``corr``: the car's corrections.
+        Returns (jump, stored energy, J)."""
         veh, io = self.vehicle, {name: i for i, name in enumerate(self.tables.outputs)}
-        e_pack, m = veh.battery.energy_j, veh.body.mass_kg
+        e_pack, m = usable_energy_j(veh, corr), veh.body.mass_kg
         kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
         fmax = ca.fmax if lib is ca else np.maximum
         start = m * E_SCALE * e_scaled / veh.motor.efficiency / e_pack
         solar = (z1[io["solar"]] - z0[io["solar"]]) / fmax(dur, 1.0)
-        stored = -_battery(-solar, veh) * dur + z1[io["night"]] - z0[io["night"]]
+        stored = -_battery(-solar, veh, correction=corr) * dur + z1[io["night"]] - z0[io["night"]]
         gain = stop_on * (stored - m * E_SCALE * e_scaled * kin_loss)
         return -start_mask * start + gain / e_pack, stored
 
@@ -565,20 +606,21 @@ class RaceOCP:
         veh, tab = self.vehicle, self.tables
         m = len(tab.outputs)
         z = ca.SX.sym("z", 2 * NX + NU)
-        q = ca.SX.sym("q", 14)
+        q = ca.SX.sym("q", 10 + len(NEUTRAL) + len(CORRECTION_FIELDS))
         c = ca.SX.sym("c", 4)
         table = [ca.SX.sym(f"table_d{i}", m, 4) for i in range(3)]
         xk, uk, xk1 = z[:NX], z[NX:NX + NU], z[NX + NU:]
-        h, slope, grade_std, dur, start, stop_on, camp, cap, camp_min, ratio, *sun = ca.vertsplit(q)
+        h, slope, grade_std, dur, start, stop_on, camp, cap, camp_min, ratio, *rest = ca.vertsplit(q)
+        sun, corr = rest[:len(NEUTRAL)], _correction(rest[len(NEUTRAL):])
         y = []
         clocks = self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)
         for j, clock in enumerate(clocks):
             d = clock - c[j]
             y.append(table[0][:, j] + d * (table[1][:, j] + 0.5 * d * table[2][:, j]))
         y, _ = self._sun_scaled(y, clocks, ratio, sun, ca)
-        jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca)
+        jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca, corr)
         res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, h, slope, grade_std, dur, jump, y[0], y[1], camp,
-                                     cap, self.settings.spill_smoothing_soc, ca, camp_min=camp_min)
+                                     cap, self.settings.spill_smoothing_soc, ca, camp_min=camp_min, corr=corr)
         out = ca.vertcat(*res, aux["soc_arr_hi"] - xk1[4])
         lam = ca.SX.sym("lam", out.numel())
         args = [z, q, c, *table]
@@ -598,15 +640,14 @@ class RaceOCP:
         n, tab = self.n, self.tables
         n_stop = len(self._stops)
         Z = ca.reshape(X[self._segment_variables().ravel(order="F").tolist()], 2 * NX + NU, n)
-        dur, start_mask = P[2 * n:3 * n].T, P[3 * n:4 * n].T
-        stop_on = ca.mtimes(P[4 * n:4 * n + n_stop].T, ca.DM(self._stop_select()))
-        camp = ca.repmat(P[4 * n + n_stop], 1, n)
-        cap = P[4 * n + n_stop + 1:5 * n + n_stop + 1].T
-        camp_min = ca.repmat(P[5 * n + n_stop + 2], 1, n)
-        ratio = P[5 * n + n_stop + 3:6 * n + n_stop + 3].T
-        sun = [ca.repmat(P[6 * n + n_stop + 3 + i], 1, n) for i in range(4)]
-        Q = ca.vertcat(P[:n].T, P[n:2 * n].T, ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on, camp, cap,
-                       camp_min, ratio, *sun)
+        at = self._parameter_slices()
+        row = lambda name: P[at[name]].T  # noqa: E731 (one per segment)
+        each = lambda name: [ca.repmat(P[i], 1, n) for i in range(at[name].start, at[name].stop)]  # noqa: E731
+        dur, start_mask = row("dur"), row("start_mask")
+        stop_on = ca.mtimes(row("stop_active"), ca.DM(self._stop_select()))
+        Q = ca.vertcat(row("h"), row("slope"), ca.DM(self.grid.seg_grade_std).T, dur, start_mask, stop_on,
+                       *each("camp_step"), row("cap"), *each("camp_min"), row("night_ratio"), *each("sun"),
+                       *each("correction"))
         t = T_SCALE * X[self._ix["t"].tolist()].T
         C = ca.vertcat(*self._clocks(t[:, :n], t[:, 1:], dur, ca))
         # Table points: every segment's row at departure and arrival, each stop's row at
@@ -660,7 +701,7 @@ class RaceOCP:
         self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
-        P = ca.MX.sym("p", 6 * n + n_stop + 7)
+        P = ca.MX.sym("p", self._parameter_slices()["correction"].stop)
         constraints = lambda R: ca.vertcat(ca.vec(R[:N_SEG_G, :]), R[N_SEG_G, n - 1])  # noqa: E731 (last: SoC max)
         g_all = constraints(residual.map(n)(*self._segment_inputs(X, P, 0)))
         eps = ca.vertcat(X[self._ix["eps_lo"]], X[self._ix["eps_hi"]])
@@ -670,7 +711,7 @@ class RaceOCP:
         # drive and brake (and, before eq. 8a was an equality, drag the car does not have)
         # burn the surplus for nothing, and the plan's SoC there parts from the car's.
         objective = (X[self._ix["t"][-1]] + s.slack_penalty * ca.sum1(eps)
-                     - P[5 * n + n_stop + 1] * X[self._ix["soc"][-1]])
+                     - P[self._parameter_slices()["soc_reward"].start] * X[self._ix["soc"][-1]])
         nlp = {"x": X, "p": P, "f": objective, "g": g_all}
         # IPOPT's derivatives from the segments' own (AD through the mapped graph and the
         # spline cost several times more per iteration): blocks scattered into place.
@@ -734,14 +775,15 @@ class RaceOCP:
         row = np.array([k0])
         ramp = self._spline_np(k0 * self.tables.span_s + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
         nu = self._night_factor(setup, row, t_dep)
-        return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self.vehicle.battery.energy_j
+        return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self._e_pack(setup)
 
     def _night_factor(self, setup: Setup, segments, clock_s) -> np.ndarray:
-        """The nowcast's factor on the night columns of ``segments`` read at ``clock_s``."""
-        close = setup.sun[3]
+        """The learned gain and the nowcast's factor on the night columns of ``segments``
+        read at ``clock_s``."""
+        close, gain = setup.sun[3], setup.sun[4]
         near = night_window(np.asarray(clock_s, dtype=float), close, self.settings.night_step_s,
                             self.settings.night_ramp_s, np)
-        return 1.0 + (setup.night_ratio[segments] - 1.0) * near
+        return gain * (1.0 + (setup.night_ratio[segments] - 1.0) * near)
 
     def bounds(self, initial: InitialState, x_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds; nodes and controls behind the start are fixed at ``x_ref``."""
@@ -759,9 +801,10 @@ class RaceOCP:
         lb[ix["eps_lo"]], lb[ix["eps_hi"]] = 0.0, 0.0
         lb[ix["ap"]], ub[ix["ap"]] = 0.0, veh.motor.max_acceleration_m_s2
         lb[ix["am"]], ub[ix["am"]] = -veh.motor.max_deceleration_m_s2, 0.0
-        f_max = aero_drag_coefficient(veh, 1.4) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
+        scale = max(1.0, (self.correction or veh.correction).drag_scale)  # room for a learned drag
+        f_max = scale * aero_drag_coefficient(veh, 1.4, correction=CorrectionConfig()) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
         if veh.body.yaw_table is not None:  # the largest drag area, and room for the crosswind's pressure
-            f_max = 2.0 * 0.5 * 1.4 * max_drag_area_m2(veh) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
+            f_max = scale * 2.0 * 0.5 * 1.4 * max_drag_area_m2(veh) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
         lb[ix["fd"]], ub[ix["fd"]] = -f_max, f_max
         lb[ix["t"][k0]] = ub[ix["t"][k0]] = initial.clock_s / T_SCALE
         lb[ix["soc"][k0]] = ub[ix["soc"][k0]] = self.start_soc_state(initial)
@@ -821,14 +864,15 @@ class RaceOCP:
         (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
                                                          setup.night_ratio, setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
-        jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np)
+        corr = _correction(setup.correction)
+        jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np, corr)
         # Reported: the sun's charge at the stop (the night ramp's share running through a
         # morning stop is the camp's, reported there).
         i_night = self.tables.output_index("night")
         stored = (stored - (z1[i_night] - z0[i_night]))[k_idx]
         res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
                                      self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
-                                     self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min)
+                                     self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min, corr=corr)
         aux["night_scale"] = night_scale
         return np.array(res), aux, stored
 
@@ -852,7 +896,7 @@ class RaceOCP:
         drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
         e = x[ix["E"]]
         need = ((e[1:] - e[:-1]) * E_SCALE / setup.h + drag / veh.body.mass_kg
-                + grade_and_rolling_accel(setup.slope, veh, aux["mean_v"]))
+                + grade_and_rolling_accel(setup.slope, veh, aux["mean_v"], _correction(setup.correction)))
         sel = slice(k0, None)
         x[ix["ap"][sel]], x[ix["am"][sel]] = np.maximum(need, 0.0)[sel], np.minimum(need, 0.0)[sel]
         x[ix["fd"][sel]] = (drag / F_SCALE)[sel]
@@ -875,7 +919,7 @@ class RaceOCP:
         """Physical quantities of a point ``x`` (a solution or a guess)."""
         ix, n = self._ix, self.n
         res, aux, stored = self.evaluate(x, setup)
-        e_pack = self.vehicle.battery.energy_j
+        e_pack = self._e_pack(setup)
         t = T_SCALE * x[ix["t"]]
         soc = x[ix["soc"]]
         rows = np.arange(n)
@@ -943,7 +987,7 @@ class RaceOCP:
         if self._coarse is None:
             return None
         ocp, nodes = self._coarse
-        ocp.sun = self.sun
+        ocp.sun, ocp.correction = self.sun, self.correction
         k = int(np.searchsorted(nodes, initial.node, side="right") - 1)
         distance = initial.distance_m
         if distance is None and nodes[k] != initial.node:

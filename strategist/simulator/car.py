@@ -46,13 +46,51 @@ class Sample:
     lat: float = math.nan
     lon: float = math.nan
     """Where (degrees): the route at ``distance_m``."""
+    power: "_Power | None" = None
+    """What the car's BMS, MPPTs and motor controller say while driving (None when parked)."""
 
     @property
     def time(self) -> pd.Timestamp:
         return pd.Timestamp(self.wall)
 
 
-def _samples(walls: pd.DatetimeIndex, route, dist, speed, soc, phase: str, ref, solar=None) -> Iterator[Sample]:
+@dataclass(frozen=True)
+class _Power:
+    """The electrical readings of a driving sample."""
+
+    battery_power_w: float
+    battery_current_a: float
+    battery_voltage_v: float
+    motor_power_w: float
+    air_speed_kmh: float
+
+
+def _electrical(fwd: ForwardResult, vehicle, step: np.ndarray, soc: np.ndarray, rng, noise: float) -> list[_Power]:
+    """The readings at fine steps ``step`` of a drive (its SoC ``soc``): the pack's terminal
+    power, current and voltage (eq. 6: ``I = P_b / V_oc``, ``V = V_oc - I R``), the motor
+    controller's power without the standing load, the speed through the air; each with a
+    relative noise of ``noise`` (seeded)."""
+    from strategist.model.vehicle import auxiliary_power_w, battery_parameters
+
+    terms = fwd.power_terms
+    motor = terms["motor_w"][step]
+    terminal = motor - fwd.solar_power_w[step]
+    internal = fwd.battery_power_w[step]
+    r_dis, r_chg, v_oc = battery_parameters(vehicle, np.clip(soc, 0.0, 1.0))
+    v_oc = np.broadcast_to(np.asarray(v_oc, dtype=float), step.shape)
+    current = internal / v_oc
+    voltage = v_oc - current * np.where(current > 0, r_dis, r_chg)
+    speed = fwd.step_speed_ms[step]
+    air = speed - vehicle.body.wind_altitude_coefficient * fwd.wind_along_ms[step]
+    jitter = (lambda k=1.0: 1.0 + k * noise * rng.standard_normal(len(step))) if noise > 0 else (lambda k=1.0: 1.0)  # noqa: E731
+    # A pack's voltage is read ten times more precisely than its current or power.
+    cols = (terminal * jitter(), current * jitter(), voltage * jitter(0.1),
+            (motor - auxiliary_power_w(vehicle)) * jitter(), np.maximum(air * 3.6 * jitter(), 0.0))
+    return [_Power(*row) for row in zip(*(np.broadcast_to(c, step.shape).tolist() for c in cols))]
+
+
+def _samples(walls: pd.DatetimeIndex, route, dist, speed, soc, phase: str, ref, solar=None,
+             power: list[_Power] | None = None) -> Iterator[Sample]:
     """Samples of one phase at once: the times, places and values as arrays (a pandas
     timestamp and a route lookup per sample were most of a closed loop's car)."""
     if len(walls) == 0:
@@ -62,9 +100,10 @@ def _samples(walls: pd.DatetimeIndex, route, dist, speed, soc, phase: str, ref, 
     lat, lon = route.position_at(dist)
     speed, soc = (np.broadcast_to(np.asarray(a, dtype=float), (len(walls),)).tolist() for a in (speed, soc))
     ref = np.broadcast_to(np.asarray(ref, dtype=int), (len(walls),)).tolist()
-    power = [None] * len(walls) if solar is None else np.maximum(solar, 0.0).tolist()
+    array = [None] * len(walls) if solar is None else np.maximum(solar, 0.0).tolist()
+    power = power or [None] * len(walls)
     for k, (w, d, la, lo) in enumerate(zip(when, dist.tolist(), lat.tolist(), lon.tolist())):
-        yield Sample(w, d, speed[k], soc[k], phase, ref[k], power[k], la, lo)
+        yield Sample(w, d, speed[k], soc[k], phase, ref[k], array[k], la, lo, power[k])
 
 
 def _night_fractions(truth: Weather, vehicle, lat: float, lon: float, start: pd.Timestamp, end: pd.Timestamp,
@@ -82,10 +121,12 @@ def _night_fractions(truth: Weather, vehicle, lat: float, lon: float, start: pd.
 
 
 def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, *, period_s: float,
-                  night_period_s: float, start_clock_s: float) -> Iterator[Sample]:
+                  night_period_s: float, start_clock_s: float, rng=None, sensor_noise: float = 0.0) -> Iterator[Sample]:
     """The car's telemetry along a forward simulation, in time order: every
     ``period_s`` of race clock while driving or at a control stop, every
-    ``night_period_s`` overnight (parked at the camp, charging)."""
+    ``night_period_s`` overnight (parked at the camp, charging). Driving samples carry
+    the electrical readings (:func:`_electrical`, ``sensor_noise`` relative)."""
+    rng = rng or np.random.default_rng(0)
     s, clock, soc, v = fwd.distance_m, fwd.clock_s, fwd.soc, fwd.speed_ms
     # The SoC without the nights' jumps is continuous in race clock; add them back below.
     jumps = np.zeros(len(s))
@@ -122,8 +163,8 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
                 phase[(grid >= st.arrival_clock_s) & (grid < st.departure_clock_s)] = j
             speed[phase >= 0] = 0.0
             point = np.searchsorted(s, dist)
-            solar = fwd.solar_power_w[np.clip(point - 1, 0, len(fwd.solar_power_w) - 1)] if len(fwd.solar_power_w) else \
-                np.zeros(len(grid))
+            step = np.clip(point - 1, 0, max(len(fwd.solar_power_w) - 1, 0))
+            solar = fwd.solar_power_w[step] if len(fwd.solar_power_w) else np.zeros(len(grid))
             # Runs of samples in one phase (driving, or parked at one stop), in time order.
             edges = np.flatnonzero(np.diff(phase)) + 1
             for a, b in zip(np.concatenate([[0], edges]), np.concatenate([edges, [len(grid)]])):
@@ -131,7 +172,12 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
                 if phase[a] >= 0:
                     yield from _samples(walls[run], route, dist[run], 0.0, q[run], "stop", phase[run])
                 else:
-                    yield from _samples(walls[run], route, dist[run], speed[run], q[run], "drive", point[run], solar[run])
+                    power = _electrical(fwd, vehicle, step[run], q[run], rng, sensor_noise) if len(fwd.solar_power_w) \
+                        else None
+                    solar_read = solar[run] * (1.0 + sensor_noise * rng.standard_normal(len(solar[run]))) \
+                        if sensor_noise > 0 else solar[run]
+                    yield from _samples(walls[run], route, dist[run], speed[run], q[run], "drive", point[run],
+                                        solar_read, power)
         # The night after day d, if the car camps before the finish.
         night = nights.get(d)
         if night is None or d not in camp_of_night or night.clock_s >= finish:
@@ -198,14 +244,23 @@ class SimulatedCar:
         overnight (parked at the camp, charging).
     driver_noise : float
         Relative speed noise of the driver (0.03: 3 % rms about the plan), seeded.
+    vehicle : VehicleConfig, optional
+        The car as it really is (its physics drives the car; default: the problem's, the
+        car the planner believes).
+    sensor_noise : float
+        Relative noise of the electrical readings (power, current, voltage, air speed), seeded.
     """
 
     def __init__(self, problem: PlanningProblem, truth: Weather, *, telemetry_period_s: float = 1.0,
-                 night_period_s: float = 300.0, driver_noise: float = 0.0, seed: int = 0):
+                 night_period_s: float = 300.0, driver_noise: float = 0.0, seed: int = 0, vehicle=None,
+                 sensor_noise: float = 0.0):
         self.problem, self.truth = problem, truth
+        self.vehicle = vehicle or problem.vehicle
         self.telemetry_period_s, self.night_period_s = telemetry_period_s, night_period_s
         self.driver_noise = driver_noise
+        self.sensor_noise = sensor_noise
         self.rng = np.random.default_rng(seed)
+        self._sensor_rng = np.random.default_rng([seed, 1])
         self.state = InitialState(clock_s=0.0, soc=problem.start_soc, node=0, from_rest=True)
         """Where the car drives the current plan from."""
         self.plans_followed = 0
@@ -234,12 +289,12 @@ class SimulatedCar:
             self.state = _state_after(self._last, self.trace, p.grid, p.calendar)
         s = self.state
         speeds = grid_speeds(plan, p.grid, self.driver_noise, self.rng)
-        self.trace = simulate_profile(p.route, p.grid, p.calendar, self.truth, p.vehicle, speeds, start_node=s.node,
-                                      start_clock_s=s.clock_s, start_soc=s.soc, from_rest=s.from_rest,
-                                      start_distance_m=s.distance_m, stop_done=s.stop_done)
-        self._samples = truth_samples(self.trace, p.route, p.calendar, self.truth, p.vehicle,
+        self.trace = simulate_profile(p.route, p.grid, p.calendar, self.truth, self.vehicle, speeds,
+                                      start_node=s.node, start_clock_s=s.clock_s, start_soc=s.soc,
+                                      from_rest=s.from_rest, start_distance_m=s.distance_m, stop_done=s.stop_done)
+        self._samples = truth_samples(self.trace, p.route, p.calendar, self.truth, self.vehicle,
                                       period_s=self.telemetry_period_s, night_period_s=self.night_period_s,
-                                      start_clock_s=s.clock_s)
+                                      start_clock_s=s.clock_s, rng=self._sensor_rng, sensor_noise=self.sensor_noise)
         self._last = None
         self.plans_followed += 1
 
@@ -265,11 +320,17 @@ class SimulatedCar:
                 return out
             self._log(smp.wall, smp.distance_m / 1000.0, smp.soc)
             self._last = smp
+            pw = smp.power
             out.append(Measurement(time=smp.wall, lat=smp.lat, lon=smp.lon,
                                    speed_kmh=min(max(smp.speed_ms * 3.6, 0.0), 250.0),
                                    soc=min(max(smp.soc, 0.0), 1.0),
                                    array_power_w=None if smp.array_power_w is None
-                                   else min(max(smp.array_power_w, 0.0), 10000.0)))
+                                   else min(max(smp.array_power_w, 0.0), 10000.0),
+                                   battery_power_w=None if pw is None else pw.battery_power_w,
+                                   battery_current_a=None if pw is None else pw.battery_current_a,
+                                   battery_voltage_v=None if pw is None else pw.battery_voltage_v,
+                                   motor_power_w=None if pw is None else pw.motor_power_w,
+                                   air_speed_kmh=None if pw is None else pw.air_speed_kmh))
             end = end or smp.wall + dt.timedelta(seconds=seconds)
             if smp.wall >= end:
                 return out

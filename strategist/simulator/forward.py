@@ -29,14 +29,14 @@ from strategist.model.route import PlanningGrid, Route
 from strategist.model.solar import array_power_driving, parked_stored_energy_spans, sky_at
 from strategist.model.vehicle import (
     air_density,
+    auxiliary_power_w,
     battery_internal_power,
     drag_force,
+    drive_power,
     grade_accel,
-    grade_and_rolling_accel,
     max_battery_output_w,
-    motor_loss_power,
-    propulsion_power,
     rolling_accel,
+    usable_energy_j,
 )
 from strategist.model.weather import Weather, crosswind, tailwind, wind_components
 
@@ -126,6 +126,8 @@ class ForwardResult:
     power_terms: dict[str, np.ndarray] | None = None
     """Per fine step (length n - 1), W unless named _j: every term of the power balance
     (:data:`POWER_TERMS`), for ``strategist plan --export-power``."""
+    wind_along_ms: np.ndarray | None = None
+    """Per fine step: the wind along the track (positive: tailwind), m/s."""
 
     @property
     def min_soc(self) -> float:
@@ -150,6 +152,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     the node is the speed there); ``stop_done`` skips a control stop at the start node.
     """
     veh, bat = vehicle, vehicle.battery
+    e_pack = usable_energy_j(veh)
     nodes = grid.node_m[start_node:].copy()
     if start_distance_m is not None:
         nodes[0] = start_distance_m
@@ -193,13 +196,9 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     def motor_power(u, sel=slice(None)):
         """Electrical power of steps ``sel`` driven at mean speed ``u`` (the steps' own
         change of kinetic energy and grade), W; and their traction per unit mass."""
-        w_sel = np.broadcast_to(wind_along, accel.shape)[sel]
-        rho_sel = None if rho is None else np.broadcast_to(rho, accel.shape)[sel]
-        c_sel = None if wind_cross is None else np.broadcast_to(wind_cross, accel.shape)[sel]
-        grade = grade_and_rolling_accel(slope[sel], veh, u)  # C_r at the speed driven
-        need = accel[sel] + drag_force(u, w_sel, veh, rho_sel, c_sel) / veh.body.mass_kg + grade
-        ap, am = np.maximum(need, 0.0), np.minimum(need, 0.0)
-        return propulsion_power(u, ap, am, veh) + motor_loss_power(ap, am, veh) + veh.motor.auxiliary_power_w, ap
+        pick = lambda a: None if a is None else np.broadcast_to(a, accel.shape)[sel]  # noqa: E731
+        return drive_power(u, accel[sel], slope[sel], veh, wind_along_ms=pick(wind_along), air_density_kg_m3=pick(rho),
+                           wind_cross_ms=pick(wind_cross))
 
     p_motor, ap = motor_power(vbar)
     over = veh.body.mass_kg * ap * vbar > veh.motor.peak_power_w * (1 + 1e-6)
@@ -294,8 +293,8 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         def charge(energy_j: float) -> float:
             nonlocal soc_now, curtailed
             cap = max(bat.soc_max, soc_now)
-            new = min(soc_now + energy_j / bat.energy_j, cap) if energy_j > 0 else soc_now + energy_j / bat.energy_j
-            lost = max(0.0, soc_now + energy_j / bat.energy_j - new) * bat.energy_j
+            new = min(soc_now + energy_j / e_pack, cap) if energy_j > 0 else soc_now + energy_j / e_pack
+            lost = max(0.0, soc_now + energy_j / e_pack - new) * e_pack
             if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
                 curtailed += lost
                 spill_clock.append(float(clock[point]))
@@ -341,7 +340,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
                 continue
             end = int(marks[np.searchsorted(marks, i)])
             steps = np.arange(i, min(end, len(dt)))
-            path = soc_now - np.concatenate([[0.0], np.cumsum(p_batt[steps] * dt[steps] / bat.energy_j)])
+            path = soc_now - np.concatenate([[0.0], np.cumsum(p_batt[steps] * dt[steps] / e_pack)])
             if path[1:].max(initial=-np.inf) <= bat.soc_max:
                 soc[i:end] = path[: end - i]
                 soc_now = float(path[-1])
@@ -375,6 +374,7 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         power_limit_exceeded_m=float(ds[over].sum()), battery_limited_m=battery_limited_m,
         battery_limited=limited, step_speed_ms=vbar, ran_flat_m=ran_flat_m,
         curtailed_clock_s=np.asarray(spill_clock), curtailed_event_j=np.asarray(spill_j), power_terms=terms,
+        wind_along_ms=np.broadcast_to(np.asarray(wind_along, dtype=float), vbar.shape).copy(),
     )
 
 
@@ -390,7 +390,7 @@ def _power_terms(veh: VehicleConfig, u, accel, slope, wind_along, wind_cross, rh
     gravity = m * grade_accel(slope, veh) * u
     kinetic = m * accel * u
     wheel = aero + rolling + gravity + kinetic
-    aux = full(veh.motor.auxiliary_power_w)
+    aux = full(auxiliary_power_w(veh))
     curtailed = spilled_at[:-1].copy()
     curtailed[-1] += spilled_at[-1]
     return {"aero_w": full(aero), "rolling_w": full(rolling), "gravity_w": full(gravity), "kinetic_w": full(kinetic),

@@ -1,0 +1,614 @@
+"""Learning the real car and the forecast's real error from the car's own telemetry.
+
+An MPC that plans on its vehicle TOML and its forecast is open-loop on that model: a car
+that uses 10 % more than its TOML, or a forecast 20 % optimistic for days, drives the
+pack down one re-plan after another, each "optimal" on the same wrong model. This module
+is the estimator's other half (beside the race state): a Kalman filter on the model's
+parameters, fed from the telemetry the car sends anyway, whose estimates the re-plans use
+(offset-free MPC) and whose uncertainties the robust back-off uses.
+
+The filter's state (each relative to the car's TOML and the forecast, prior mean 0):
+
+==================  ======================================================================
+``drag``            c_D A relative error: the drag area is ``(1 + drag)`` times the TOML's
+``rolling``         C_r relative error (its speed term scaled alike)
+``rolling_c1``      an extra speed term of C_r, per km/h, in units of 1e-5
+``auxiliary``       an extra standing electrical load, in units of 100 W
+``log_array``       log of the array's effective efficiency over the TOML's
+``log_sun_bias``    log of the sun over the forecast's, the forecast's persistent bias
+``sun_now``         log of the sun over the biased forecast now: clouds the forecast
+                    misplaced, an Ornstein-Uhlenbeck error with the forecast's correlation
+                    time (``sun_error_correlation_h``), which the 2 h nowcast also sees
+==================  ======================================================================
+
+Rows (measurements), each built from consecutive telemetry records over a bin of fixed
+wall-clock time (so the same records give the same rows whenever they are processed:
+the service rebuilds the estimate from its flight log):
+
+- **drive power** (bins of :data:`POWER_BIN_S`): the pack's terminal power plus the
+  array's (or the motor controller's own power) against the model's electrical power for
+  the measured speeds, accelerations and grades (:func:`strategist.model.vehicle.drive_power`,
+  the physics of the NLP and the forward simulation), linear in the car's four
+  parameters. Intervals where the model regenerates, or where the car starts or stops,
+  are left out (their efficiency is another one).
+- **array** (bins of :data:`ARRAY_BIN_S`, driving): log of the measured array energy over
+  the model's for the forecast's sky: ``log_array + log_sun_bias + sun_now``.
+- **state of charge** (bins of :data:`SOC_BIN_S`), only where no power is measured: the
+  SoC's fall while driving against the model's, which sees the car and, without array
+  power, the sun too.
+
+Outliers (a row more than :data:`OUTLIER_Z` sigma off) are counted and left out; rows
+between 2.5 and that are down-weighted (Huber). The array and the sun's bias are told
+apart only by their priors (array 8 %, bias 15 % by default): for a re-plan on the same
+forecast only their product matters; a new forecast keeps the array and part of the bias
+(:meth:`ModelLearner.new_forecast`).
+
+With battery power (or current and voltage) the pack is learned too, outside the filter:
+its usable energy from the SoC's change against the energy drawn (:data:`ENERGY_BIN_S`
+bins), its resistance from the voltage's drop with current within a minute (current and
+voltage only). Parameters the data do not identify stay at their prior and say so
+(``identified`` false: the posterior sigma is more than half the prior's).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
+from strategist.model.solar import array_power_driving, sky_at
+from strategist.model.vehicle import (battery_internal_power, battery_parameters, drive_power,
+                                      usable_energy_j)
+from strategist.model.weather import Weather, tailwind, wind_components
+
+__all__ = ["ModelLearner", "LearnedModel", "ParameterEstimate", "STATES", "POWER_BIN_S", "ARRAY_BIN_S",
+           "SOC_BIN_S", "ENERGY_BIN_S"]
+
+STATES = ("drag", "rolling", "rolling_c1", "auxiliary", "log_array", "log_sun_bias", "sun_now")
+DRAG, ROLL, C1, AUX, ARRAY, BIAS, NOW = range(len(STATES))
+CAR = slice(DRAG, AUX + 1)
+SUN = slice(ARRAY, NOW + 1)
+C1_UNIT = 1e-5
+"""The filter's unit of ``rolling_c1``: C_r per km/h."""
+AUX_UNIT_W = 100.0
+"""The filter's unit of ``auxiliary``, W."""
+
+POWER_BIN_S = 60.0
+ARRAY_BIN_S = 600.0
+SOC_BIN_S = 1200.0
+ENERGY_BIN_S = 1800.0
+RESISTANCE_BIN_S = 60.0
+
+MIN_DRIVE_KMH = 15.0
+"""Slower than this at either end of an interval: a start or a stop, not cruising."""
+MAX_INTERVAL_S = 120.0
+"""Records further apart than this are not one interval (a gap in the telemetry)."""
+MIN_TRACTION_SHARE = 0.8
+"""An interval enters the drive-power rows only where the model's wheel force pulls:
+at least this share of its drive power above the standing load (no regen inside)."""
+OUTLIER_Z = 6.0
+HUBER_Z = 2.5
+POWER_REL_NOISE = 0.03
+"""A drive-power bin's error, relative (sensors, the grade's and the wind's errors)..."""
+POWER_ABS_NOISE_W = 15.0
+"""... plus this, W."""
+ARRAY_LOG_NOISE = 0.03
+"""An array bin's error beyond the sun's (the sensor, the panel's temperature), log."""
+SOC_NOISE = 0.003
+"""A SoC reading's error (resolution and noise of a BMS), SoC."""
+RESISTANCE_MIN_SAMPLES = 5
+"""Current and voltage readings a one-minute bin needs for the resistance's slope."""
+MIN_MODEL_ARRAY_J = 50.0 * ARRAY_BIN_S
+"""Modelled array energy of a bin below this (dawn, dusk): no array row, J."""
+
+
+@dataclass(frozen=True)
+class ParameterEstimate:
+    """One learned parameter: its estimate, 1-sigma, prior, and whether the data identify it."""
+
+    value: float
+    std: float
+    prior: float
+    prior_std: float
+    unit: str
+    identified: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {"value": self.value, "std": self.std, "prior": self.prior, "prior_std": self.prior_std,
+                "unit": self.unit, "identified": self.identified}
+
+
+@dataclass(frozen=True)
+class LearnedModel:
+    """What the learner believes of the car and the sun, as the planner takes it."""
+
+    correction: CorrectionConfig
+    """The car's correction on its TOML (its own ``[correction]`` included): what the NLP,
+    the forward check and the nowcast plan with."""
+    sun_bias: float
+    """The forecast's sun times this is the sun (1: unbiased)."""
+    sun_gain_log_std: float
+    """1-sigma of log(array x bias) (the learned array energy's error, fully correlated
+    over the race)."""
+    sun_error_rel: float
+    """1-sigma of the sun's relative error hour to hour about the biased forecast."""
+    car_cov: np.ndarray
+    """Posterior covariance of the four car states (filter units)."""
+    parameters: dict[str, ParameterEstimate]
+    rows: dict[str, int]
+    """Rows taken so far by kind (and outliers left out)."""
+    forecast: str = ""
+    """The forecast source the bias is of."""
+
+    @property
+    def sun_gain(self) -> float:
+        """Array x bias over the TOML's array under the forecast: the NLP's factor on its
+        tables' array energy."""
+        return float(self.correction.array_scale * self.sun_bias)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"correction": self.correction.model_dump(), "sun_bias": self.sun_bias,
+                "sun_gain_log_std": self.sun_gain_log_std, "sun_error_rel": self.sun_error_rel,
+                "parameters": {k: v.to_json() for k, v in self.parameters.items()}, "rows": dict(self.rows),
+                "forecast": self.forecast}
+
+
+@dataclass
+class _Record:
+    t: float
+    distance_m: float
+    speed_ms: float
+    soc: float
+    moving: bool
+    terminal_w: float | None
+    motor_w: float | None
+    array_w: float | None
+    current_a: float | None
+    voltage_v: float | None
+    air_speed_ms: float | None
+
+
+@dataclass
+class _Scalar:
+    """A scalar Bayesian regression y = beta x (prior beta ~ N(mean, var))."""
+
+    mean: float
+    var: float
+    prior: float
+    prior_var: float
+    n: int = 0
+
+    def update(self, x: float, y: float, r: float) -> None:
+        s = x * x * self.var + r
+        k = self.var * x / s
+        self.mean += k * (y - x * self.mean)
+        self.var *= 1.0 - k * x
+        self.n += 1
+
+
+def _base_correction(vehicle: VehicleConfig) -> CorrectionConfig:
+    return vehicle.correction
+
+
+class ModelLearner:
+    """The car's and the sun's parameters from telemetry (see the module).
+
+    Parameters
+    ----------
+    route : Route
+        For the grade, heading and place of each record.
+    vehicle : VehicleConfig
+        The car as its TOML says (the prior).
+    weather : Weather
+        The forecast the plans believe (the array rows' reference).
+    settings : PlannerSettings
+        Priors and drift (``learn_*``), the sun's correlation time.
+    drift : bool
+        Let the car's parameters drift slowly (online: a car's effective drag follows a
+        wind the forecast lacks); False for an offline calibration.
+    """
+
+    def __init__(self, route, vehicle: VehicleConfig, weather: Weather, settings: PlannerSettings, *,
+                 drift: bool = True):
+        self.route, self.vehicle, self.weather, self.settings = route, vehicle, weather, settings
+        self.drift = drift
+        s = settings
+        c1_prior = s.learn_rolling_c1_std / C1_UNIT
+        self._prior_std = np.array([s.learn_drag_std, s.learn_rolling_std, c1_prior, s.learn_auxiliary_std_w / AUX_UNIT_W,
+                                    s.learn_array_std, s.learn_sun_bias_std, s.learn_sun_now_std])
+        self.x = np.zeros(len(STATES))
+        self.P = np.diag(self._prior_std**2)
+        self.enabled = {"car": s.learn_car, "sun": s.learn_sun}
+        if not s.learn_car:
+            self.P[CAR, CAR] = 0.0
+        if not s.learn_sun:
+            self.P[SUN, SUN] = 0.0
+        e0 = s.learn_energy_std
+        self.energy = _Scalar(1.0, e0**2, 1.0, e0**2)  # beta = E_toml / E
+        r0 = s.learn_resistance_std
+        self.resistance = _Scalar(1.0, r0**2, 1.0, r0**2)
+        self._res_sxy = self._res_sxx = 0.0
+        self.rows: dict[str, int] = {"drive_power": 0, "array": 0, "soc": 0, "energy": 0, "resistance": 0,
+                                     "outliers": 0}
+        self.forecast = getattr(weather, "name", "forecast")
+        self._records: list[_Record] = []
+        self._done_until = -math.inf
+        """Bins ending at or before this epoch second are processed."""
+        self._t_filter: float | None = None
+        """Epoch second the filter's state is at (the time-correlated states' clock)."""
+
+    # ------------------------------------------------------------------ input
+    def add(self, t: float, distance_m: float | None, rec, moving: bool) -> None:
+        """Take one record (a validated measurement) the estimator placed at ``distance_m``
+        at epoch second ``t``; ``moving``: driving (not parked, not the night)."""
+        if distance_m is None or rec.soc is None:
+            return
+        if self._records and t <= self._records[-1].t:
+            return
+        terminal = rec.battery_power_w
+        current, voltage = getattr(rec, "battery_current_a", None), getattr(rec, "battery_voltage_v", None)
+        if terminal is None and current is not None and voltage is not None:
+            terminal = current * voltage
+        air = getattr(rec, "air_speed_kmh", None)
+        self._records.append(_Record(t, float(distance_m), rec.speed_kmh / 3.6, float(rec.soc), bool(moving), terminal,
+                                     getattr(rec, "motor_power_w", None), rec.array_power_w, current, voltage,
+                                     None if air is None else air / 3.6))
+
+    def new_forecast(self, weather: Weather) -> None:
+        """A new forecast from now on: the rows so far are taken on the old one first; the
+        array is kept, and the bias only as far as the settings trust a source to stay as
+        biased as it was (``learn_sun_bias_carryover``); the clouds of now are the
+        forecast's again."""
+        self.update(final=True)
+        keep = self.settings.learn_sun_bias_carryover
+        prior = self._prior_std[BIAS] ** 2
+        self.x[BIAS] *= keep
+        self.P[BIAS, :] *= keep
+        self.P[:, BIAS] *= keep
+        self.P[BIAS, BIAS] += (1.0 - keep * keep) * prior
+        self.x[NOW] = 0.0
+        self.P[NOW, :] = 0.0
+        self.P[:, NOW] = 0.0
+        self.P[NOW, NOW] = self._prior_std[NOW] ** 2 if self.enabled["sun"] else 0.0
+        self.weather = weather
+        self.forecast = getattr(weather, "name", "forecast")
+
+    # ------------------------------------------------------------------ processing
+    def update(self, final: bool = False) -> None:
+        """Process every complete bin of the records taken (``final``: all of them, the
+        last bin too; a log's end)."""
+        recs = self._records
+        if len(recs) < 2:
+            return
+        t = np.array([r.t for r in recs])
+        upto = t[-1] + 1.0 if final else math.floor(t[-1] / POWER_BIN_S) * POWER_BIN_S
+        # Intervals (i, i + 1) starting in bins not yet processed and complete.
+        start = np.searchsorted(t, self._done_until, side="left")
+        stop = np.searchsorted(t, upto, side="left")
+        if stop - start < 1:
+            return
+        idx = np.arange(max(start - 1, 0), min(stop, len(recs) - 1))
+        idx = idx[(t[idx] >= self._done_until) & (t[idx] < upto)]
+        if len(idx):
+            self._process(recs, idx, upto)
+        self._done_until = upto
+        # Keep the last record: the next interval starts there.
+        keep_from = max(int(np.searchsorted(t, upto, side="left")) - 1, 0)
+        del recs[:keep_from]
+
+    def _process(self, recs: list[_Record], idx: np.ndarray, upto: float) -> None:
+        a = [recs[i] for i in idx]
+        b = [recs[i + 1] for i in idx]
+        col = lambda rs, name: np.array([np.nan if getattr(r, name) is None else getattr(r, name) for r in rs],  # noqa: E731
+                                        dtype=float)
+        t0, t1 = col(a, "t"), col(b, "t")
+        dt = t1 - t0
+        s0, s1 = col(a, "distance_m"), col(b, "distance_m")
+        v0, v1 = col(a, "speed_ms"), col(b, "speed_ms")
+        q0, q1 = col(a, "soc"), col(b, "soc")
+        moving = np.array([x.moving and y.moving for x, y in zip(a, b)])
+        ok = (dt > 0) & (dt <= MAX_INTERVAL_S)
+        u = 0.5 * (v0 + v1)
+        drive = ok & moving & (np.minimum(v0, v1) * 3.6 >= MIN_DRIVE_KMH) & (s1 > s0)
+        # A position that moved unlike the wheel speed says (a GPS jump): not this interval.
+        drive &= np.abs((s1 - s0) / np.where(dt > 0, dt, 1.0) - u) <= 0.3 * np.maximum(u, 1.0)
+        rows: list[tuple[float, str, Any]] = []  # (time, kind, payload) in time order
+        if drive.any():
+            rows += self._drive_rows(a, b, drive, t0, dt, s0, s1, v0, v1, u, q0, q1)
+        self._energy_and_resistance(a, b, ok, t0, dt, q0, q1)
+        rows.sort(key=lambda r: r[0])
+        for t_row, kind, (h, y, f0, r) in rows:
+            self._predict(t_row)
+            self._correct(kind, h, y, f0, r)
+
+    def _drive_rows(self, a, b, drive, t0, dt, s0, s1, v0, v1, u, q0, q1) -> list:
+        veh, settings = self.vehicle, self.settings
+        sel = np.flatnonzero(drive)
+        ds = u[sel] * dt[sel]  # the wheel's distance: the speed sensor, not the GPS
+        accel = (v1[sel] ** 2 - v0[sel] ** 2) / (2.0 * ds)
+        mid = 0.5 * (s0[sel] + s1[sel])
+        span = np.maximum(s1[sel] - s0[sel], 1.0)
+        slope = np.clip((self.route.altitude_at(s1[sel]) - self.route.altitude_at(s0[sel])) / span,
+                        -settings.max_grade, settings.max_grade)
+        heading = self.route.heading_between(s0[sel], s1[sel])
+        t_mid = t0[sel] + 0.5 * dt[sel]
+        times = pd.DatetimeIndex(pd.to_datetime(t_mid, unit="s", utc=True))
+        lat, lon = self.route.position_at(mid)
+        air = np.array([np.nan if (a[i].air_speed_ms is None or b[i].air_speed_ms is None)
+                        else 0.5 * (a[i].air_speed_ms + b[i].air_speed_ms) for i in sel])
+        alpha = max(veh.body.wind_altitude_coefficient, 1e-6)
+        wind = np.zeros(len(sel))
+        w = self.weather.wind(lat, lon, times) if np.isnan(air).any() else None
+        if w is not None:
+            wind = tailwind(*wind_components(*w), heading)
+        measured_air = ~np.isnan(air)
+        wind = np.where(measured_air, (u[sel] - np.nan_to_num(air)) / alpha, wind)
+        base = _base_correction(veh)
+        f0, traction = drive_power(u[sel], accel, slope, veh, wind_along_ms=wind, correction=base)
+        aux0 = veh.motor.auxiliary_power_w + base.auxiliary_power_delta_w
+        jac = np.empty((len(sel), 4))
+        for j, dx in enumerate(self._unit_steps()):
+            fj, _ = drive_power(u[sel], accel, slope, veh, wind_along_ms=wind, correction=self._correction(dx, base))
+            jac[:, j] = fj - f0
+        pull = (f0 - aux0) > 0.0
+        share = np.where(pull, jac[:, DRAG] + jac[:, ROLL], 0.0)  # how much of the drive the resistances are
+        pulling = pull & (traction > 0.0) & ((f0 - aux0) >= MIN_TRACTION_SHARE * np.abs(f0 - aux0))
+        pulling &= share > 0
+        # Measured: terminal + array (motor and standing load), else the motor's own power.
+        term = np.array([[np.nan if r.terminal_w is None else r.terminal_w for r in rs] for rs in (a, b)])[:, sel]
+        arr = np.array([[np.nan if r.array_w is None else r.array_w for r in rs] for rs in (a, b)])[:, sel]
+        mot = np.array([[np.nan if r.motor_w is None else r.motor_w for r in rs] for rs in (a, b)])[:, sel]
+        has_term, has_arr, has_mot = (~np.isnan(x).any(axis=0) for x in (term, arr, mot))
+        sun = None
+        if (has_arr.any() and self.enabled["sun"]) or (has_term & ~has_arr).any() or not (has_term | has_mot).all():
+            sun = array_power_driving(sky_at(self.weather, lat, lon, times), veh, heading)
+        out = []
+        bins = np.floor(t0[sel] / POWER_BIN_S)
+        # Drive power: terminal + array (the car's draw) or the motor's (no standing load).
+        kind = np.where(has_term & has_arr, 1, np.where(has_mot, 2, np.where(has_term, 3, 0)))
+        for k in (1, 2, 3):
+            use = pulling & (kind == k)
+            if not use.any() or not (self.enabled["car"] or (k == 3 and self.enabled["sun"])):
+                continue
+            y = {1: 0.5 * (term[0] + term[1] + arr[0] + arr[1]), 2: 0.5 * (mot[0] + mot[1]),
+                 3: 0.5 * (term[0] + term[1])}[k]
+            for bin_id in np.unique(bins[use]):
+                m = use & (bins == bin_id)
+                w_dt = dt[sel][m]
+                tot = w_dt.sum()
+                h = np.zeros(len(STATES))
+                h[CAR] = (jac[m] * w_dt[:, None]).sum(axis=0) / tot
+                model = float((f0[m] * w_dt).sum() / tot)
+                if k == 2:  # the motor's own power has no standing load in it
+                    h[AUX] = 0.0
+                    model -= aux0
+                if k == 3:
+                    # The pack's power is the drive less the array: the sun's states too,
+                    # linearised at their estimate (model = f0 + J x_car - g S).
+                    g = math.exp(self.x[ARRAY] + self.x[BIAS] + self.x[NOW])
+                    s_mean = float((sun[m] * w_dt).sum() / tot)
+                    h[SUN] = -g * s_mean
+                    model -= g * s_mean + float(h[SUN] @ self.x[SUN])
+                ym = float((y[m] * w_dt).sum() / tot)
+                r = (POWER_REL_NOISE * abs(ym) + POWER_ABS_NOISE_W) ** 2
+                out.append((float(bin_id * POWER_BIN_S + POWER_BIN_S / 2), "drive_power", (h, ym, model, r)))
+        # The array: measured over modelled energy per bin (log).
+        if sun is not None and has_arr.any() and self.enabled["sun"]:
+            abins = np.floor(t0[sel] / ARRAY_BIN_S)
+            e_meas = 0.5 * (arr[0] + arr[1]) * dt[sel]
+            e_model = sun * dt[sel]
+            for bin_id in np.unique(abins[has_arr]):
+                m = has_arr & (abins == bin_id)
+                em, eo = float(e_meas[m].sum()), float(e_model[m].sum())
+                if eo < MIN_MODEL_ARRAY_J * (dt[sel][m].sum() / ARRAY_BIN_S) or em <= 0:
+                    continue
+                h = np.zeros(len(STATES))
+                h[SUN] = 1.0
+                out.append((float(bin_id * ARRAY_BIN_S + ARRAY_BIN_S / 2), "array",
+                            (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2)))
+        # The SoC's fall, where no power is measured at all.
+        no_power = ~(has_term | has_mot)
+        if no_power.any():
+            out += self._soc_rows(sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1)
+        return out
+
+    def _soc_rows(self, sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1) -> list:
+        veh = self.vehicle
+        e = usable_energy_j(veh, self._pack_correction())
+        g = math.exp(self.x[ARRAY] + self.x[BIAS] + self.x[NOW])
+        p_arr = np.where(has_arr, 0.5 * (arr[0] + arr[1]), g * (sun if sun is not None else 0.0))
+        net = f0 - p_arr
+        corr = self._pack_correction()
+        kappa = (battery_internal_power(net + 1.0, veh, correction=corr) - battery_internal_power(net, veh, correction=corr))
+        p_int = battery_internal_power(net, veh, correction=corr)
+        sbins = np.floor(t0[sel] / SOC_BIN_S)
+        dq = (q1 - q0)[sel]
+        out = []
+        for bin_id in np.unique(sbins[no_power]):
+            m = no_power & (sbins == bin_id)
+            w_dt = dt[sel][m]
+            h = np.zeros(len(STATES))
+            if self.enabled["car"]:
+                h[CAR] = -(kappa[m, None] * jac[m] * w_dt[:, None]).sum(axis=0) / e
+            sun_part = ~has_arr[m]
+            if sun_part.any() and self.enabled["sun"] and sun is not None:
+                h[SUN] = float((kappa[m][sun_part] * g * sun[m][sun_part] * w_dt[sun_part]).sum()) / e
+            model = -float((p_int[m] * w_dt).sum()) / e - float(h[SUN] @ self.x[SUN])
+            y = float(dq[m].sum())
+            r = 2.0 * SOC_NOISE**2 + (0.02 * model) ** 2
+            out.append((float(bin_id * SOC_BIN_S + SOC_BIN_S / 2), "soc", (h, y, model, r)))
+        return out
+
+    def _energy_and_resistance(self, a, b, ok, t0, dt, q0, q1) -> None:
+        """The pack's usable energy (SoC change against energy drawn) and resistance (the
+        voltage's drop with current), where the telemetry has them."""
+        veh = self.vehicle
+        term = np.array([[np.nan if r.terminal_w is None else r.terminal_w for r in rs] for rs in (a, b)])
+        use = ok & ~np.isnan(term).any(axis=0)
+        if use.any():
+            corr = self._pack_correction()
+            p_int = battery_internal_power(0.5 * (term[0] + term[1]), veh, correction=corr)
+            e0 = veh.battery.energy_j
+            bins = np.floor(t0 / ENERGY_BIN_S)
+            for bin_id in np.unique(bins[use]):
+                m = use & (bins == bin_id)
+                x = -float((p_int[m] * dt[m]).sum()) / e0
+                if abs(x) < 0.02:
+                    continue
+                y = float((q1 - q0)[m].sum())
+                # y = x / energy_scale: beta = 1 / energy_scale.
+                self.energy.update(x, y, 2.0 * SOC_NOISE**2 + (0.01 * x) ** 2)
+                self.rows["energy"] += 1
+        cur = np.array([[np.nan if r.current_a is None else r.current_a for r in rs] for rs in (a, b)])
+        vol = np.array([[np.nan if r.voltage_v is None else r.voltage_v for r in rs] for rs in (a, b)])
+        use = ok & ~np.isnan(cur).any(axis=0) & ~np.isnan(vol).any(axis=0) & (cur.min(axis=0) > 0.5)
+        if use.any():
+            r_dis = float(np.atleast_1d(battery_parameters(veh, float(np.nanmean(q0[use])))[0])[0])
+            bins = np.floor(t0 / RESISTANCE_BIN_S)
+            for bin_id in np.unique(bins[use]):
+                m = np.flatnonzero(use & (bins == bin_id))
+                i = np.concatenate([cur[0, m], cur[1, m[-1:]]])
+                v = np.concatenate([vol[0, m], vol[1, m[-1:]]])
+                if len(i) < RESISTANCE_MIN_SAMPLES:
+                    continue
+                # Within a minute V_oc stands still: V = V_oc - R I, the slope of V on I is
+                # -R, its error from the bin's own scatter (the sensors' noise as it is).
+                di, dv = i - i.mean(), v - v.mean()
+                sxx, sxy = float(di @ di), float(di @ dv)
+                if sxx <= 0.0:
+                    continue
+                resid = float(dv @ dv) - sxy * sxy / sxx
+                slope_var = max(resid, 0.0) / (len(i) - 2) / sxx
+                scale, scale_var = -sxy / sxx / r_dis, slope_var / r_dis**2
+                if scale_var <= 0.0 or scale_var > 4.0 * self.resistance.prior_var:
+                    continue  # too little swing in the current to say anything
+                self.resistance.update(1.0, scale, scale_var)
+                self.rows["resistance"] += 1
+
+    # ------------------------------------------------------------------ the filter
+    def _unit_steps(self) -> list[np.ndarray]:
+        return [np.eye(4)[j] for j in range(4)]
+
+    def _correction(self, dx: np.ndarray, base: CorrectionConfig) -> CorrectionConfig:
+        """The correction with the car's states ``dx`` (filter units) on ``base``."""
+        return base.model_copy(update={
+            "drag_scale": base.drag_scale * (1.0 + dx[DRAG]),
+            "rolling_scale": base.rolling_scale * (1.0 + dx[ROLL]),
+            "rolling_per_kmh_delta": base.rolling_per_kmh_delta + dx[C1] * C1_UNIT,
+            "auxiliary_power_delta_w": base.auxiliary_power_delta_w + dx[AUX] * AUX_UNIT_W,
+        })
+
+    def _pack_correction(self) -> CorrectionConfig:
+        base = _base_correction(self.vehicle)
+        return base.model_copy(update={"energy_scale": base.energy_scale * self._energy_scale(),
+                                       "resistance_scale": base.resistance_scale * self._resistance_scale()})
+
+    def _energy_scale(self) -> float:
+        return 1.0 / max(self.energy.mean, 0.2) if self.settings.learn_car else 1.0
+
+    def _resistance_scale(self) -> float:
+        return max(self.resistance.mean, 0.05) if self.settings.learn_car else 1.0
+
+    def _predict(self, t: float) -> None:
+        """Carry the filter to epoch second ``t``: the clouds of now decay to the forecast's
+        bias, the bias and (online) the car drift a little."""
+        if self._t_filter is None:
+            self._t_filter = t
+            return
+        dt = t - self._t_filter
+        if dt <= 0:
+            return
+        self._t_filter = t
+        s = self.settings
+        tau = s.sun_error_correlation_h * 3600.0
+        phi = math.exp(-dt / tau)
+        self.x[NOW] *= phi
+        self.P[NOW, :] *= phi
+        self.P[:, NOW] *= phi
+        if self.enabled["sun"]:
+            self.P[NOW, NOW] += self._prior_std[NOW] ** 2 * (1.0 - phi * phi)
+            self.P[BIAS, BIAS] += s.learn_sun_bias_drift_per_day**2 * dt / 86400.0
+        if self.drift and self.enabled["car"]:
+            q = s.learn_car_drift_per_day**2 * dt / 86400.0
+            self.P[DRAG, DRAG] += q
+            self.P[ROLL, ROLL] += q
+
+    def _correct(self, kind: str, h: np.ndarray, y: float, f0: float, r: float) -> None:
+        """One scalar measurement ``y`` of ``f0 + h x`` with variance ``r`` (robust)."""
+        s = float(h @ self.P @ h) + r
+        if s <= 0:
+            return
+        nu = y - f0 - float(h @ self.x)
+        z = nu / math.sqrt(s)
+        if abs(z) > OUTLIER_Z:
+            self.rows["outliers"] += 1
+            return
+        if abs(z) > HUBER_Z:  # Huber: the row counts as if its noise were larger
+            r *= abs(z) / HUBER_Z
+            s = float(h @ self.P @ h) + r
+        k = self.P @ h / s
+        self.x += k * nu
+        self.P -= np.outer(k, h @ self.P)
+        self.P = 0.5 * (self.P + self.P.T)
+        self.rows[kind] += 1
+
+    # ------------------------------------------------------------------ output
+    def estimate(self) -> LearnedModel:
+        """The model the next re-plan plans with (the bins complete so far)."""
+        base = _base_correction(self.vehicle)
+        x, std = self.x, np.sqrt(np.maximum(np.diag(self.P), 0.0))
+        prior = self._prior_std
+        corr = self._correction(x, base).model_copy(update={
+            "array_scale": base.array_scale * math.exp(x[ARRAY]),
+            "energy_scale": base.energy_scale * self._energy_scale(),
+            "resistance_scale": base.resistance_scale * self._resistance_scale()})
+        veh, body = self.vehicle, self.vehicle.body
+        ident = lambda i: bool(prior[i] > 0 and std[i] < 0.5 * prior[i])  # noqa: E731
+        params = {
+            "drag_area_m2": ParameterEstimate(
+                body.drag_coefficient * body.frontal_area_m2 * corr.drag_scale,
+                body.drag_coefficient * body.frontal_area_m2 * base.drag_scale * std[DRAG],
+                body.drag_coefficient * body.frontal_area_m2 * base.drag_scale,
+                body.drag_coefficient * body.frontal_area_m2 * base.drag_scale * prior[DRAG], "m2", ident(DRAG)),
+            "rolling_resistance": ParameterEstimate(
+                body.rolling_resistance * corr.rolling_scale, body.rolling_resistance * base.rolling_scale * std[ROLL],
+                body.rolling_resistance * base.rolling_scale, body.rolling_resistance * base.rolling_scale * prior[ROLL],
+                "", ident(ROLL)),
+            "rolling_resistance_per_kmh": ParameterEstimate(
+                body.rolling_resistance_per_kmh * corr.rolling_scale + corr.rolling_per_kmh_delta, std[C1] * C1_UNIT,
+                body.rolling_resistance_per_kmh * base.rolling_scale + base.rolling_per_kmh_delta,
+                prior[C1] * C1_UNIT, "1/(km/h)", ident(C1)),
+            "auxiliary_power_w": ParameterEstimate(
+                veh.motor.auxiliary_power_w + corr.auxiliary_power_delta_w, std[AUX] * AUX_UNIT_W,
+                veh.motor.auxiliary_power_w + base.auxiliary_power_delta_w, prior[AUX] * AUX_UNIT_W, "W", ident(AUX)),
+            "array_efficiency": ParameterEstimate(
+                veh.array.efficiency * corr.array_scale, veh.array.efficiency * corr.array_scale * std[ARRAY],
+                veh.array.efficiency * base.array_scale, veh.array.efficiency * base.array_scale * prior[ARRAY],
+                "", ident(ARRAY)),
+            "sun_bias": ParameterEstimate(math.exp(x[BIAS]), math.exp(x[BIAS]) * std[BIAS], 1.0, prior[BIAS], "",
+                                          ident(BIAS)),
+            "battery_energy_j": self._scalar_estimate(self.energy, veh.battery.energy_j * base.energy_scale, "J",
+                                                      invert=True),
+            "battery_resistance_ohm": self._scalar_estimate(
+                self.resistance, veh.battery.resistance_discharge_ohm * base.resistance_scale, "ohm"),
+        }
+        gain_var = self.P[ARRAY, ARRAY] + self.P[BIAS, BIAS] + 2.0 * self.P[ARRAY, BIAS]
+        return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])),
+                            sun_gain_log_std=float(math.sqrt(max(gain_var, 0.0))),
+                            sun_error_rel=float(prior[NOW]), car_cov=self.P[CAR, CAR].copy(), parameters=params,
+                            rows=dict(self.rows), forecast=self.forecast)
+
+    @staticmethod
+    def _scalar_estimate(est: _Scalar, nominal: float, unit: str, invert: bool = False) -> ParameterEstimate:
+        std = math.sqrt(max(est.var, 0.0))
+        prior_std = math.sqrt(est.prior_var)
+        if invert:  # beta = nominal / value
+            value = nominal / max(est.mean, 0.2)
+            return ParameterEstimate(value, value * std / max(est.mean, 0.2), nominal, nominal * prior_std, unit,
+                                     bool(est.n and std < 0.5 * prior_std))
+        return ParameterEstimate(nominal * est.mean, nominal * std, nominal, nominal * prior_std, unit,
+                                 bool(est.n and std < 0.5 * prior_std))
