@@ -1,17 +1,21 @@
-"""Closed-loop races (issue 11): the robust MPC loop against truths it does not know.
+"""Closed-loop races (issues 11, 23): the robust, learning MPC loop against truths, cars
+and forecasts it does not know.
 
 Each case is one race of the library's loop (``MPCLoop`` + ``SimulatedCar``, no flight
-log) under a seeded truth the benchmark makes itself: half-hourly clouds in latitude
-bands that drift north over the days (moving in space and time), and a wind (a seeded
-steady part and a slow swing) that the forecast lacks. The planner believes a Solcast
-multi-site forecast of that sky made an hour late (its clouds arrive an hour after the
-truth's) and 3 % optimistic, without wind, with P10 = 0.75 of its median. August (the
-seed event) and October (the same event moved to 19 Oct). Every race is compared with
-the plan made knowing the truth (regret). Prints one JSON object: per case, and per
-schedule the mean and worst regret, the lowest SoC, how many finished.
+log) under a seeded truth the benchmark makes itself (``tests/closed_loop_cases.py``):
+half-hourly clouds in latitude bands that drift north over the days, a wind the
+forecast lacks. The planner believes a Solcast multi-site forecast of those clouds made
+an hour late, without wind, with P10 = 0.75 of its median, and ``--biases`` too bright
+(0.2: the truth 20 % darker for the whole week; negative: too dark). The car is its TOML,
+or (``--car-errors``) a seeded car within +-15 % drag, rolling and array and 0-50 W of
+standing load, whose telemetry (battery power, current and voltage, motor and array
+power, air speed, 1 % sensor noise) the loop learns from. Every race is compared with the
+plan made knowing the truth and the true car (regret). Prints one JSON object: per case,
+and per group the mean and worst regret, the lowest SoC, how many finished and held the
+floor (within 0.005), and the learned-vs-true consumption.
 
-    python benchmarks/closed_loop_bench.py [--seeds 10] [--schedules adaptive,daily] [--hz 0.1]
-                                           [--risk 0.95] [--step-km 5] [--one-hz]
+    python benchmarks/closed_loop_bench.py [--seeds 4] [--months aug,oct] [--schedules event,daily]
+                                           [--biases 0,0.2,-0.15] [--car-errors] [--jobs 2] [--hz 0.1]
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ import statistics
 import sys
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,86 +39,67 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 warnings.filterwarnings("ignore", category=RuntimeWarning)
 
-MONTHS = {"aug": "2025-08-24", "oct": "2025-10-19"}
 
-
-def truth_and_forecast(seed: int, first_day: str):
-    """(truth, forecast weather) of one seed: see the module docstring."""
-    from forecast_fixtures import SyntheticWeather, event_window, route_sites, solcast_multisite
-    from strategist.model.forecast import read_forecast
-    from strategist.model.route import load_route
-
-    rng = np.random.default_rng(seed)
-    t0 = pd.Timestamp(first_day, tz="Australia/Darwin").timestamp()
-    period, cell, days = 1800.0, 1.0, 9
-    n_t = int(days * 86400 / period) + 2
-    lats = np.arange(-45.0, -5.0, cell)
-    field = rng.uniform(0.55, 1.0, (len(lats), n_t))
-    field[rng.uniform(size=field.shape) < 0.5] = 1.0
-    drift = rng.uniform(0.5, 1.5) / 86400.0  # deg of latitude per second: clouds drift north
-
-    def k(lat, lon, t):
-        lat, t = np.broadcast_arrays(np.asarray(lat, float), np.asarray(t, float))
-        i = np.clip(((lat - lats[0] - drift * (t - t0)) / cell).astype(int), 0, len(lats) - 1)
-        j = np.clip(((t - t0) / period).astype(int), 0, n_t - 1)
-        return field[i, j]
-
-    u0, v0 = rng.normal(0.0, 1.5, 2)
-    phase = rng.uniform(0, 2 * np.pi)
-
-    def wind_uv(lat, lon, t):
-        swing = np.sin(2 * np.pi * (t - t0) / (2.5 * 86400.0) + phase)
-        return u0 + 1.0 * swing, v0 + 0.5 * swing
-
-    truth = SyntheticWeather(k=k, wind_uv=wind_uv, name=f"moving clouds and wind (seed {seed})")
-    believed = SyntheticWeather(k=lambda lat, lon, t: np.minimum(1.0, 1.03 * k(lat, lon, np.asarray(t) - 3600.0)),
-                                name="forecast: an hour late, 3 % optimistic, no wind")
-    start, end = event_window(first_day, str((pd.Timestamp(first_day) + pd.Timedelta(days=days - 1)).date()))
-    forecast = read_forecast(solcast_multisite(believed, route_sites(load_route(), 150.0), start, end))
-    return truth, forecast
-
-
-def race(seed: int, month: str, schedule: str, *, hz: float, risk: float, step_km: float) -> dict:
+def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *, hz: float, risk: float,
+         step_km: float, learn: bool = True) -> dict:
+    sys.path.insert(0, str(HERE.parent / "tests"))
+    warnings.filterwarnings("ignore", category=RuntimeWarning)
+    from closed_loop_cases import FIRST_DAYS, car_with_errors, truth_and_forecast
     from strategist.config import PlannerSettings, load_event, load_vehicle
     from strategist.controller.loop import SCHEDULES, MPCLoop
     from strategist.model.route import load_route
+    from strategist.model.vehicle import drive_power
     from strategist.simulator.car import SimulatedCar
     from strategist.simulator.closed_loop import InProcessController, clairvoyant_driving_time_h, run_closed_loop
 
-    first = MONTHS[month]
+    first = FIRST_DAYS[month]
     event = load_event()
     begin = pd.Timestamp(first)
     event = event.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
                                      "last_day": (begin + pd.Timedelta(days=7)).date()})
-    truth, forecast = truth_and_forecast(seed, first)
+    truth, forecast = truth_and_forecast(seed, first, bias=bias)
+    toml = load_vehicle()
+    true, errors = car_with_errors(toml, seed) if car_errors else (toml, {})
+    settings = PlannerSettings(step_km=step_km, risk_confidence=risk, learn_car=learn, learn_sun=learn)
     t0 = time.perf_counter()
-    loop = MPCLoop.for_race(event, load_vehicle(), load_route(), forecast,
-                            PlannerSettings(step_km=step_km, risk_confidence=risk), schedule=SCHEDULES[schedule])
+    sched = event.replan if schedule == "event" else SCHEDULES[schedule]
+    loop = MPCLoop.for_race(event, toml, load_route(), forecast, settings, schedule=sched)
     controller = InProcessController(loop)
     controller.start()
-    car = SimulatedCar(loop.problem, truth, telemetry_period_s=1.0 / hz)
+    car = SimulatedCar(loop.problem, truth, telemetry_period_s=1.0 / hz, vehicle=true, sensor_noise=0.01, seed=seed)
     res = run_closed_loop(controller, car, follow_replans=schedule != "never")
     wall = time.perf_counter() - t0
     t1 = time.perf_counter()
-    res.add_clairvoyant(clairvoyant_driving_time_h(loop.problem, truth))
-    return {"seed": seed, "month": month, "schedule": schedule, "hz": hz, "risk_confidence": risk,
+    res.add_clairvoyant(clairvoyant_driving_time_h(replace(loop.problem, vehicle=true), truth))
+    model = loop.estimator.learned()
+    v = np.array([60.0, 75.0, 90.0]) / 3.6
+    p_true = drive_power(v, 0.0, 0.0, true)[0]
+    fitted = (drive_power(v, 0.0, 0.0, toml, correction=model.correction)[0] if model is not None
+              else drive_power(v, 0.0, 0.0, toml)[0])
+    return {"seed": seed, "month": month, "schedule": schedule, "bias": bias, "car_errors": errors, "hz": hz,
             "finished": res.finished, "reason": res.reason, "driving_time_h": res.driving_time_h,
             "clairvoyant_driving_time_h": res.clairvoyant_driving_time_h, "regret_pct": res.regret_pct,
-            "min_soc": res.min_soc, "min_soc_km": res.min_soc_km, "replans": res.replans, "race_wall_s": wall,
-            "clairvoyant_wall_s": time.perf_counter() - t1}
+            "min_soc": res.min_soc, "min_soc_km": res.min_soc_km, "below_floor_soc": res.below_floor_soc,
+            "below_floor_reason": res.below_floor_reason, "replans": res.replans, "race_wall_s": wall,
+            "clairvoyant_wall_s": time.perf_counter() - t1,
+            "power_error_pct": (100.0 * (fitted / p_true - 1.0)).round(2).tolist(),
+            "toml_power_error_pct": (100.0 * (drive_power(v, 0.0, 0.0, toml)[0] / p_true - 1.0)).round(2).tolist(),
+            "sun_gain": None if model is None else model.sun_gain}
 
 
 def _summary(rows: list[dict], soc_min: float) -> dict:
     out = {}
-    for key in sorted({(r["schedule"], r["month"], r["hz"]) for r in rows}):
-        sel = [r for r in rows if (r["schedule"], r["month"], r["hz"]) == key]
+    key = lambda r: (r["schedule"], r["month"], f"bias {r['bias']:+g}", "car errors" if r["car_errors"] else "car as TOML")  # noqa: E731
+    for k in sorted({key(r) for r in rows}):
+        sel = [r for r in rows if key(r) == k]
         regret = [r["regret_pct"] for r in sel if r["regret_pct"] is not None]
-        out["/".join(map(str, key))] = {
+        out["/".join(k)] = {
             "races": len(sel), "finished": sum(r["finished"] for r in sel),
             "min_soc_worst": min(r["min_soc"] for r in sel),
             "floor_held": sum(r["min_soc"] >= soc_min - 0.005 for r in sel),
             "regret_mean_pct": statistics.fmean(regret) if regret else None,
             "regret_worst_pct": max(regret) if regret else None,
+            "power_error_worst_pct": max(max(abs(x) for x in r["power_error_pct"]) for r in sel),
             "race_wall_median_s": statistics.median(r["race_wall_s"] for r in sel),
         }
     return out
@@ -120,31 +107,37 @@ def _summary(rows: list[dict], soc_min: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--months", default="aug,oct")
-    ap.add_argument("--schedules", default="adaptive,daily")
+    ap.add_argument("--schedules", default="event,daily")
+    ap.add_argument("--biases", default="0", help="forecast biases, e.g. 0,0.2,-0.15 (0.2: truth 20 %% darker)")
+    ap.add_argument("--car-errors", action="store_true", help="the real car is a seeded draw off its TOML")
+    ap.add_argument("--no-learning", action="store_true", help="the loop as it was: the TOML and the forecast")
     ap.add_argument("--hz", type=float, default=0.1, help="telemetry rate while driving")
     ap.add_argument("--risk", type=float, default=0.95, help="risk_confidence of the loop's plans")
     ap.add_argument("--step-km", type=float, default=5.0, help="the grid (default: simulate's, 5 km)")
-    ap.add_argument("--one-hz", action="store_true",
-                    help="also race seed 0 in August at 1 Hz (the service's rate), on the first schedule")
+    ap.add_argument("--jobs", type=int, default=2, help="races at a time (processes)")
     args = ap.parse_args()
     from strategist.config import load_vehicle
 
+    cases = [(s, m, sch, float(b), args.car_errors) for sch in args.schedules.split(",") for m in args.months.split(",")
+             for b in args.biases.split(",") for s in range(args.first_seed, args.first_seed + args.seeds)]
+    kw = dict(hz=args.hz, risk=args.risk, step_km=args.step_km, learn=not args.no_learning)
     rows = []
     t0 = time.perf_counter()
-    cases = [(s, m, sch, args.hz) for sch in args.schedules.split(",") for m in args.months.split(",")
-             for s in range(args.seeds)]
-    if args.one_hz:
-        cases.append((0, "aug", args.schedules.split(",")[0], 1.0))
-    for i, (seed, month, schedule, hz) in enumerate(cases):
-        rows.append(race(seed, month, schedule, hz=hz, risk=args.risk, step_km=args.step_km))
-        r = rows[-1]
-        print(f"[{i + 1}/{len(cases)}] {schedule} {month} seed {seed} {hz:g} Hz: {r['reason']}, min SoC "
-              f"{r['min_soc']:.3f}, regret {r['regret_pct'] if r['regret_pct'] is None else round(r['regret_pct'], 2)} %"
-              f", {r['race_wall_s']:.1f} s", file=sys.stderr, flush=True)
-    print(json.dumps({"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
-                      "step_km": args.step_km, "risk_confidence": args.risk,
+    with ProcessPoolExecutor(args.jobs) as pool:
+        futures = [pool.submit(race, *c, **kw) for c in cases]
+        for i, f in enumerate(futures):
+            r = f.result()
+            rows.append(r)
+            print(f"[{i + 1}/{len(cases)}] {r['schedule']} {r['month']} bias {r['bias']:+g} seed {r['seed']}"
+                  f"{' car ' + json.dumps({k: round(v, 3) for k, v in r['car_errors'].items()}) if r['car_errors'] else ''}: "
+                  f"{r['reason']}, min SoC {r['min_soc']:.3f}, regret "
+                  f"{r['regret_pct'] if r['regret_pct'] is None else round(r['regret_pct'], 2)} %, power error "
+                  f"{r['power_error_pct']} %, {r['race_wall_s']:.1f} s", file=sys.stderr, flush=True)
+    print(json.dumps({"machine": {"cpus": os.cpu_count(), "python": platform.python_version()}, "jobs": args.jobs,
+                      "step_km": args.step_km, "risk_confidence": args.risk, "learning": not args.no_learning,
                       "summary": _summary(rows, load_vehicle().battery.soc_min), "wall_s": time.perf_counter() - t0,
                       "cases": rows}))
 

@@ -31,6 +31,7 @@ from strategist.errors import StrategistError
 from strategist.model.route import Route, load_route
 from strategist.model.weather import ClearSkyWeather
 from telemetry import FlightRecorder, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
+from telemetry.schemas import EstimateRecord
 from telemetry.reader import LogReport
 from telemetry.recorder import RecorderClosed
 from telemetry.recovery import finalise_torn_logs
@@ -252,10 +253,18 @@ class ServiceRuntime:
         re-plan the live service refused stays refused after a restart)."""
         n = 0
         served = forecast = None
+        learner = self.estimator.learner
         for m in read_log(self.settings.log_dir, report=self.log_report):
             n += 1
             if m.topic == "/telemetry":
                 self.estimator.ingest(m.message)
+            elif m.topic == "/estimate" and learner is not None:
+                # The learner goes on from its state at the last re-plan (learned on the
+                # forecasts of their day), not from the records relearned on one forecast.
+                try:
+                    learner.load_state(m.message.filter_state)
+                except (ValueError, KeyError, TypeError) as exc:
+                    log.warning("estimate in the log not used: %s", exc)
             elif m.topic == "/forecast":
                 forecast = m.message
             elif m.topic == "/plan":
@@ -272,9 +281,12 @@ class ServiceRuntime:
             except (StrategistError, BadRecord) as exc:  # a log from before a check existed
                 log.warning("forecast %s in the log not used: %s", forecast.forecast_id, exc)
             else:
-                with self._cond:
-                    self._next_forecast = (weather, forecast.forecast_id)
-                self._apply_next_forecast()
+                # The forecast the service was planning with: the learner's bias is already
+                # of it (a restart is not a new forecast).
+                self.strategist.set_weather(weather)
+                self.forecast_id = forecast.forecast_id
+                if learner is not None:
+                    learner.weather = weather
         if served is not None:
             self._serve(served, Plan.from_dict(served.plan))
         if n:
@@ -356,7 +368,7 @@ class ServiceRuntime:
             nxt, self._next_forecast = self._next_forecast, None
         if nxt is not None:
             weather, fid = nxt
-            self.strategist.set_weather(weather)
+            self.loop.set_weather(weather)
             self.forecast_id = fid
 
     def _record_forecast(self, body: Any) -> tuple[ForecastMessage, bool]:
@@ -439,6 +451,7 @@ class ServiceRuntime:
         with self._lock:
             state = self.estimator.race_state()
             started = StateRecord(**self.estimator.snapshot())
+            learned = None if self.estimator.learner is None else self.estimator.learner.state_dict()
         out = self.loop.replan(state, max_wall_time_s=self.settings.solve_time_limit_s)
         res = out.result
         if res is None:  # e.g. the car has finished, or cannot reach a stop in time
@@ -460,6 +473,10 @@ class ServiceRuntime:
                          served=out.accepted)
         with self._lock:
             self.recorder.append("/plan", rec, self.clock())
+            if state is not None and state.model is not None and learned is not None:
+                self.recorder.append("/estimate", EstimateRecord(time=state.time.to_pydatetime(), plan_id=rec.plan_id,
+                                                                 learned=state.model.to_json(), filter_state=learned),
+                                     self.clock())
         self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
         if plan.solver.get("solve_time_s") is not None:
             self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])

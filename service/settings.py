@@ -42,6 +42,10 @@ class ServiceSettings(BaseSettings):
     sun and wind (PlannerSettings.risk_confidence; 0: the nominal plan). A race re-plans
     from what the car measures: it needs the floor held until then, not the fastest plan
     on paper (README: closed loop)."""
+    learn: bool = True
+    """The loop learns the car and the forecast's sun bias from the telemetry and plans with
+    them (PlannerSettings.learn_car, learn_sun); False: the vehicle TOML and the forecast
+    as they are."""
     forecast_scenario: Literal["p50", "p10", "p90"] = "p50"
     """Which sun of an uploaded forecast to plan on (p10/p90 need the forecast's quantiles)."""
     solve_time_limit_s: Annotated[float, Field(gt=0)] = 120.0
@@ -62,8 +66,9 @@ class ServiceSettings(BaseSettings):
 
     def planner_overrides(self) -> dict[str, float]:
         """The PlannerSettings this service sets (the rest keep the planner's defaults)."""
-        return {k: v for k in ("nowcast_window_h", "nowcast_decay_h", "risk_confidence")
-                if (v := getattr(self, k)) is not None}
+        out = {k: v for k in ("nowcast_window_h", "nowcast_decay_h", "risk_confidence")
+               if (v := getattr(self, k)) is not None}
+        return out if self.learn else {**out, "learn_car": False, "learn_sun": False}
 
     def configured_tokens(self) -> None:
         missing = [n for n in ("write_token", "read_token") if getattr(self, n) is None]

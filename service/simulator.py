@@ -62,6 +62,9 @@ class _RuntimeLoop:
         return int(sum(s.value for m in self.rt.metrics.replans.collect() for s in m.samples
                        if s.name.endswith("_total")))
 
+    def learned(self) -> dict | None:
+        return self.rt.state().learned
+
     def close(self) -> None:
         self.rt.close()
 
@@ -135,6 +138,10 @@ class _HttpLoop:
     def replans(self) -> int:
         return self.n
 
+    def learned(self) -> dict | None:
+        r = self._call("GET /v1/state", lambda: self.r.get("/v1/state"))
+        return r.json().get("learned") if r.status_code == 200 else None
+
     def close(self) -> None:
         self.w.close()
         self.r.close()
@@ -146,7 +153,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
                   night_period_s: float = 300.0, batch_s: float = 60.0, url: str | None = None,
                   token: str | None = None, read_token: str | None = None, risk_confidence: float | None = None,
                   scenario: str = "p50", clairvoyant: bool = True, truth_vehicle=None, sensor_noise: float = 0.0,
-                  progress=None) -> SimulationResult:
+                  learn: bool = True, progress=None) -> SimulationResult:
     """Race the whole event in closed loop under ``truth``, re-planning on the schedule
     ``replan`` names ("event": the event config's own).
 
@@ -157,7 +164,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     apply to the in-process loops. ``clairvoyant``: compare with the plan made knowing
     the truth (``regret_pct``: the truth weather and the true car). ``truth_vehicle``: the
     car as it really is (default: as the loop believes it); ``sensor_noise``: relative
-    noise of its electrical readings.
+    noise of its electrical readings; ``learn``: the loop learns the car and the sun's
+    bias from the telemetry (False: the TOML and the forecast as they are).
     """
     if replan != "event" and replan not in SCHEDULES:
         raise ValueError(f"replan must be 'event' or one of {sorted(SCHEDULES)}")
@@ -186,7 +194,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     elif log_path is not None:
         settings = ServiceSettings(log_dir=log_path.parent, step_km=step_km, nowcast_window_h=nowcast_window_h,
                                    nowcast_decay_h=nowcast_decay_h, risk_confidence=risk_confidence,
-                                   forecast_scenario=scenario, check_plans=True, replan_on_start=True)
+                                   forecast_scenario=scenario, check_plans=True, replan_on_start=True, learn=learn)
         clock_ref = [(pd.Timestamp(event.localize(event.start)).tz_convert("UTC") - pd.Timedelta(minutes=5))
                      .to_pydatetime()]
         runtime = ServiceRuntime(settings, clock=lambda: clock_ref[0], inputs=inputs, log_file=log_path.name,
@@ -200,7 +208,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
         weather = _forecast_weather(inputs.forecast_body, scenario)
         given = (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h),
                  ("risk_confidence", risk_confidence))
-        planner = PlannerSettings(step_km=step_km, **{k: v for k, v in given if v is not None})
+        planner = PlannerSettings(step_km=step_km, learn_car=learn, learn_sun=learn,
+                                  **{k: v for k, v in given if v is not None})
         mpc = MPCLoop(Strategist(event, inputs.vehicle, inputs.route, weather, planner), event.replan)
         loop = InProcessController(mpc)
         loop.start()

@@ -437,13 +437,11 @@ class PlannerSettings(StrictModel):
     node (the race clock runs only while the car may drive): what came before, the closed
     loop's next re-plan has made up (9 h: a driving day, for a re-plan each morning;
     shorter for a loop that re-plans more often)."""
-    risk_calibration_prior_n: Annotated[float, Field(ge=0)] | None = None
-    """With a number: a closed loop scales the back-off by how large the forecast's error
-    has turned out against the size it stated (the root mean square of its normalised SoC
-    innovations, shrunk to 1 by this many pseudo-observations, e.g. 3;
-    strategist.controller.risk.ErrorCalibration). None (the default): the stated spread as
-    it is (calibrated, the stops-only loop went below the floor on 2 of 6 benchmark races:
-    docs/ROBUST.md)."""
+    risk_calibration_prior_n: Annotated[float, Field(ge=0)] | None = 3.0
+    """A closed loop scales the back-off by how large the error of its plans' SoC has
+    turned out against the size they stated (the root mean square of its normalised SoC
+    innovations, shrunk to 1 by this many pseudo-observations;
+    strategist.controller.risk.ErrorCalibration). None: the stated spread as it is."""
     sun_error_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.05
     """The error model's relative 1-sigma error of the sun at zero lead (a forecast without
     quantiles: clear sky, Open-Meteo, a Solcast file without ghi10)."""

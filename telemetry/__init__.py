@@ -5,6 +5,7 @@ from .recorder import FlightRecorder
 from . import schemas
 from .schemas import (
     TOPICS,
+    EstimateRecord,
     ForecastMessage,
     LocationFix,
     PlanRecord,

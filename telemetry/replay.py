@@ -107,11 +107,12 @@ def _speed_diff(recorded, replayed) -> float | None:
 
 def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[[int], None] | None = None,
                 total: Callable[[int], None] | None = None, nowcast_window_h: float | None = None,
-                nowcast_decay_h: float | None = None) -> ReplayReport:
+                nowcast_decay_h: float | None = None, learn: bool | None = None) -> ReplayReport:
     """Replay one or several flight logs (rotated files in order, torn files up to their
     last complete record). ``progress(n)`` is called as telemetry records are taken;
     ``total(n)`` once with their count. ``nowcast_window_h`` / ``nowcast_decay_h``
-    replace the logged planner's (None: as logged; 0: no nowcast)."""
+    replace the logged planner's (None: as logged; 0: no nowcast); ``learn`` False replays
+    without learning the car and the sun (None: as logged)."""
     import time
 
     from strategist.config import load_planner_settings
@@ -147,8 +148,8 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
 
         raise InputError("the log has no /session record (not written by the strategist service?)", source=str(files[0]))
     event, vehicle, route, planner = configs_from_session(sessions[0])
-    overrides = {k: v for k, v in (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h))
-                 if v is not None}
+    overrides = {k: v for k, v in (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h),
+                                   ("learn_car", learn), ("learn_sun", learn)) if v is not None}
     if overrides:
         planner = load_planner_settings({**planner.model_dump(), **overrides},
                                         source=", ".join("--" + k.replace("_", "-") for k in overrides))
@@ -176,11 +177,11 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
             fid = item.forecast_id
             if fid != weather_id[0]:
                 if fid in forecasts:
-                    strategist.set_weather(read_forecast(forecasts[fid]))
+                    loop.set_weather(read_forecast(forecasts[fid]))
                 elif fid is None:
                     from strategist.model.weather import ClearSkyWeather
 
-                    strategist.set_weather(ClearSkyWeather())
+                    loop.set_weather(ClearSkyWeather())
                 weather_id[0] = fid
             t0 = time.perf_counter()
             report.replans.append(_replan(loop, item))

@@ -18,6 +18,7 @@ __all__ = [
     "ReplanRequest",
     "PlanRecord",
     "StateRecord",
+    "EstimateRecord",
     "LocationFix",
     "SessionInfo",
     "RouteData",
@@ -131,6 +132,24 @@ class StateRecord(_Message):
     telemetry_count: int = 0
     rejected_count: int = 0
     last_rejection: str | None = None
+    learned: dict[str, Any] | None = None
+    """What the telemetry so far teaches of the car and the sun, each with its 1-sigma and
+    whether the data identify it (strategist.estimator.learning.LearnedModel.to_json);
+    None while not learning."""
+
+
+class EstimateRecord(_Message):
+    """The learned car and sun at a re-plan (the /estimate channel): what the plan was made
+    with, readable, and the learner's full state, so a restart or a replay goes on from it."""
+
+    time: AwareDatetime
+    """The race state's time the estimate is of."""
+    plan_id: str | None = None
+    """The re-plan it was made for."""
+    learned: dict[str, Any]
+    """strategist.estimator.learning.LearnedModel.to_json()."""
+    filter_state: dict[str, Any]
+    """strategist.estimator.learning.ModelLearner.state_dict()."""
 
 
 class PlanRecord(_Message):
@@ -209,6 +228,7 @@ TOPICS: dict[str, tuple[str, type[BaseModel]]] = {
     "/forecast": ("strategist.ForecastMessage", ForecastMessage),
     "/replan": ("strategist.ReplanRequest", ReplanRequest),
     "/plan": ("strategist.PlanRecord", PlanRecord),
+    "/estimate": ("strategist.EstimateRecord", EstimateRecord),
     "/session": ("strategist.SessionInfo", SessionInfo),
 }
 """Topic -> (schema name, model). Foxglove's map recognises the schema name

@@ -43,6 +43,9 @@ def add_nowcast_arguments(p) -> None:
                    help="driving hours of measured array power behind the sun nowcast (default 2; 0: no nowcast)")
     p.add_argument("--nowcast-decay-h", type=float, default=None,
                    help="time constant of the nowcast's return to the forecast, h (default 4; 0: no nowcast)")
+    p.add_argument("--no-learning", action="store_true",
+                   help="plan with the vehicle TOML and the forecast as they are: no car or sun bias learned from "
+                        "the telemetry (docs/LEARNING.md)")
 
 
 @dataclass
@@ -77,6 +80,8 @@ def load_inputs(args) -> Inputs:
     given = {name: getattr(args, name, None) for name in ("step_km", "nowcast_window_h", "nowcast_decay_h",
                                                          "risk_confidence")}
     overrides = {name: v for name, v in given.items() if v is not None}
+    if getattr(args, "no_learning", False):
+        overrides.update(learn_car=False, learn_sun=False)
     settings = load_planner_settings(overrides, source=", ".join("--" + n.replace("_", "-") for n in overrides))
     event = load_event(args.event)
     vehicle = load_vehicle(args.vehicle)

@@ -33,7 +33,7 @@ def run(args) -> int:
         bar.refresh()
 
     report = replay_logs(args.logs, progress=bar.update, total=total, nowcast_window_h=args.nowcast_window_h,
-                         nowcast_decay_h=args.nowcast_decay_h)
+                         nowcast_decay_h=args.nowcast_decay_h, learn=False if args.no_learning else None)
     bar.close()
     out = report.to_json()
     if args.out:

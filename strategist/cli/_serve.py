@@ -49,4 +49,4 @@ def settings_from_args(args):
 
     return load_settings(args.config, log_dir=args.log_dir, nowcast_window_h=args.nowcast_window_h,
                          nowcast_decay_h=args.nowcast_decay_h, risk_confidence=args.risk_confidence,
-                         forecast_scenario=args.scenario)
+                         forecast_scenario=args.scenario, learn=False if args.no_learning else None)

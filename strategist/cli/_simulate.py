@@ -75,6 +75,16 @@ def run(args) -> int:
                               "(STRATEGIST_DEBUG=1 shows where)") from exc
 
 
+def learned_summary(learned: dict) -> str:
+    """One line of what the loop learned: each identified parameter against its prior."""
+    parts = []
+    for name, p in learned["parameters"].items():
+        if not p["identified"]:
+            continue
+        parts.append(f"{name} {p['value']:.4g} ± {p['std']:.2g} (TOML {p['prior']:.4g})")
+    return "; ".join(parts) or "nothing identified yet (the TOML and the forecast as they are)"
+
+
 class _OneLine(logging.Formatter):
     """Log records as one line each: a failed re-plan is a message, not a traceback."""
 
@@ -146,6 +156,7 @@ def _run(args) -> int:
                         nowcast_decay_h=inputs.settings.nowcast_decay_h,
                         risk_confidence=args.risk_confidence, scenario=args.scenario,
                         clairvoyant=not args.no_clairvoyant, seed=args.seed, truth_vehicle=truth_vehicle,
+                        learn=not args.no_learning,
                         driver_noise=args.driver_noise, telemetry_period_s=1.0 / args.telemetry_hz, url=args.url,
                         token=os.environ.get("STRATEGIST_WRITE_TOKEN"), read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
                         progress=progress)
@@ -159,6 +170,11 @@ def _run(args) -> int:
                      if res.regret_pct is not None else ""))
         print(f"min SoC {res.min_soc:.3f} at km {res.min_soc_km:.0f}; {res.replans} plans made, "
               f"{res.plans_followed} followed" + (f"; log {res.log}" if res.log else ""))
+        if res.below_floor_km is not None:
+            print(f"below the floor {res.floor_soc:.2f} by {res.below_floor_soc:.3f} at km {res.below_floor_km:.0f}: "
+                  f"{res.below_floor_reason}")
+        if res.learned:
+            print("learned: " + learned_summary(res.learned))
         if res.battery_limited_km > 0:
             print(f"the pack could not deliver the power asked over {res.battery_limited_km:.1f} km: "
                   "driven slower there")

@@ -120,6 +120,13 @@ class MPCLoop:
     def problem(self):
         return self.strategist.problem
 
+    def set_weather(self, weather: Weather) -> None:
+        """Plan on ``weather`` (a new forecast) from the next re-plan on; the estimator learns
+        its bias from then on (what it learned of the last one it keeps as far as it
+        deserves: :meth:`strategist.estimator.learning.ModelLearner.new_forecast`)."""
+        self.strategist.set_weather(weather)
+        self.estimator.new_forecast(weather)
+
     # ---------------------------------------------------------------- estimator
     def observe(self, records: Iterable, now: dt.datetime | None = None) -> Observation:
         """Take a batch of (validated) measurements; say whether a re-plan is due.
@@ -189,11 +196,15 @@ class MPCLoop:
             return ReplanOutcome(None, False, self.last_failure)
         plan = res.plan
         clean = plan.status in CLEAN_STATUSES
-        # A plan that must break the SoC bounds (slack) or failed its check is followed only
-        # when there is no clean plan to keep: one bad measurement (a SoC glitch) must not
-        # replace a good plan; the served plan's staleness is the caller's to report.
+        # Where no plan keeps the floor from the measured state, the recovery plan (the least
+        # shortfall) is followed: the last plan, made for a state the car is not in, would
+        # drive the pack further down. Unless the low SoC is one reading (a glitch): then
+        # it must not replace a good plan, as a plan that failed its check must not; the
+        # served plan's staleness is the caller's to report.
         serving_clean = self.plan is not None and self.plan.status in CLEAN_STATUSES
-        accepted = clean or (not serving_clean and (res.solution.status == "slack" or plan.status == "check_failed"))
+        confirmed = plan.status == "recovery" and self.estimator.soc_confirmed()
+        accepted = clean or confirmed or (not serving_clean and (res.solution.status == "slack"
+                                                                 or plan.status == "check_failed"))
         failure = None if clean else f"{plan.status}: {plan.message}"
         if accepted:
             self.plan = plan

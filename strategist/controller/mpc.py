@@ -198,7 +198,8 @@ class Strategist:
             t0 = time.perf_counter()
             # The car and the sun as the telemetry taught them (offset-free MPC): the NLP
             # takes them as parameters, the checks and the nowcast as the problem's.
-            p, gain = self.believed(None if state is None else state.model)
+            learned = None if state is None else state.model
+            p, gain = self.believed(learned)
             initial = self.initial_state(state, p)
             self._learn_error(state)
             self.last_infeasibility = time_infeasibility(p, initial)
@@ -242,7 +243,7 @@ class Strategist:
                     say("baseline: searching the best constant speed (the cold guess)")
                     guess = self._cold_guess(initial, precise=baseline)
                 say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
-                b = self._cold_backoff(p, ocp, guess, initial, issued)
+                b = self._cold_backoff(p, ocp, guess, initial, issued, learned)
                 sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s, floor_backoff=b)
                 if b is not None and sol.status != "optimal":  # the raised floor cannot be held: the nominal
                     sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
@@ -250,11 +251,12 @@ class Strategist:
             fwd = risk = None
             if self.check and sol.status in ("optimal", "slack"):
                 say("check: forward simulation of the plan; its risk under the P10 sun")
-                sol, fwd, risk, self._risk = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say)
+                sol, fwd, risk, self._risk = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say, learned)
             if sol.status in ("optimal", "slack"):
                 self._last = sol
             base = self._baseline(initial) if baseline else None
-            plan = build_plan(p, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0)
+            plan = build_plan(p, tables, ocp, sol, initial, fwd, base, time.perf_counter() - t0,
+                              recovery=state is not None)
             plan.risk = risk
             # A robust plan (the floor backed off) is not compared: the constant speed holds
             # the floor itself only, with no confidence.
@@ -276,12 +278,12 @@ class Strategist:
                                 start_distance_m=initial.distance_m, stop_done=initial.stop_done)
 
     def _checked(self, p: PlanningProblem, ocp: RaceOCP, sol: OCPSolution, initial: InitialState,
-                 issued: pd.Timestamp, max_wall_time_s, say):
+                 issued: pd.Timestamp, max_wall_time_s, say, learned: LearnedModel | None = None):
         """The solution's forward check and risk; with ``risk_confidence`` set, the
         solution re-solved with the floor backed off to hold with that confidence (half
         the back-off where the whole cannot be held; the nominal where neither can)."""
         s = p.settings
-        found = assess(p, sol.rollout, initial, issued)
+        found = assess(p, sol.rollout, initial, issued, learned)
         summary = dict(confidence=0.0, max_backoff_soc=0.0, nominal_driving_time_h=None)
         if sol.floor_backoff is not None:  # solved with the back-off already (a warm re-plan)
             summary = dict(confidence=s.risk_confidence, max_backoff_soc=float(np.max(sol.floor_backoff)),
@@ -293,7 +295,7 @@ class Strategist:
                 say(f"risk: the floor raised by up to {scale * b.max():.3f} for {s.risk_confidence:.0%} confidence")
                 tight = ocp.tighten(initial, sol, scale * b, max_wall_time_s=max_wall_time_s)
                 if tight.status == "optimal":
-                    sol, found = tight, assess(p, tight.rollout, initial, issued)
+                    sol, found = tight, assess(p, tight.rollout, initial, issued, learned)
                     summary = dict(confidence=held_with(scale, s.risk_confidence), max_backoff_soc=float(scale * b.max()),
                                    nominal_driving_time_h=nominal_h)
                     break
@@ -334,14 +336,14 @@ class Strategist:
         return feedback_of(self.schedule, p.grid, p.calendar, risk.clock_s, risk.node0)
 
     def _cold_backoff(self, p: PlanningProblem, ocp: RaceOCP, guess, initial: InitialState,
-                      issued: pd.Timestamp) -> np.ndarray | None:
+                      issued: pd.Timestamp, learned: LearnedModel | None = None) -> np.ndarray | None:
         """The back-off for a cold solve on ``p`` (its weather the solve's, a nowcast's
         included), cut from the errors of its guess (the speeds it starts from drive
         through the same sun and wind as the plan it finds); None: no robust loop."""
         if p.settings.risk_confidence <= 0:
             return None
         speeds = np.minimum(p.grid.node_limit_ms, 60 / 3.6) if guess is None else guess
-        found = assess(p, ocp.rollout_speeds(speeds, initial), initial, issued)
+        found = assess(p, ocp.rollout_speeds(speeds, initial), initial, issued, learned)
         return backoff(found, p.grid.n_segments + 1, p.settings, feedback=self._feedback(found),
                        error_scale=self._error_scale())
 

@@ -138,9 +138,12 @@ def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:
     return "; ".join(parts) or "the SoC bounds (no single stretch stands out)"
 
 
-def _status_message(problem: PlanningProblem, sol: OCPSolution) -> tuple[str, str]:
+def _status_message(problem: PlanningProblem, sol: OCPSolution, recovery: bool = False) -> tuple[str, str]:
     if sol.status in ("optimal", "baseline"):
         return sol.status, ""
+    if sol.status == "slack" and recovery:
+        return "recovery", ("no plan keeps the SoC floor from here: these speeds minimise the shortfall ("
+                            + _violations(problem, sol, problem.settings.slack_tolerance) + ")")
     if sol.status == "slack":
         return "infeasible", "no plan keeps the SoC bounds: " + _violations(problem, sol, problem.settings.slack_tolerance)
     if sol.status == "infeasible":
@@ -171,8 +174,10 @@ def remaining_driving_s(ocp: RaceOCP, rollout, initial: InitialState) -> float:
 
 def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP, sol: OCPSolution,
                initial: InitialState, fwd: ForwardResult | None, base: BaselineResult | None,
-               wall_s: float) -> Plan:
-    """Assemble the Plan value object from a solution and its checks."""
+               wall_s: float, recovery: bool = False) -> Plan:
+    """Assemble the Plan value object from a solution and its checks. ``recovery``: the
+    plan starts from a measured state, so one that cannot keep the SoC bounds is the
+    recovery (status ``recovery``: the least shortfall), not merely ``infeasible``."""
     g, cal, veh = problem.grid, problem.calendar, problem.vehicle
     r = sol.rollout
     k0 = initial.node
@@ -183,7 +188,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
         km = km.copy()
         km[k0] = initial.distance_m / 1000.0
         node_lat[k0], node_lon[k0] = problem.route.position_at(initial.distance_m)
-    status, message = _status_message(problem, sol)
+    status, message = _status_message(problem, sol, recovery)
     wall = cal.wall_time(r.clock_s, arrival=True)
     seg_p = lambda a: np.concatenate([a, a[-1:]])  # noqa: E731 (segment value at its start node)
     nodes = PlanNodes(

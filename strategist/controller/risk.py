@@ -109,18 +109,29 @@ class PlanRisk:
     recent_wind_soc: np.ndarray | None = None
     """The wind's 1-sigma SoC error summed from the start (fully correlated). With the
     sun's, what the back-offs are cut from."""
+    recent_car_soc: np.ndarray | None = None
+    """The learned car's consumption error summed from the start, (M+1, 4): a column per
+    principal direction of its posterior (fully correlated along the plan; zeros without
+    a learned model)."""
 
 
-def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
+def assess(problem, rollout, initial, issued: pd.Timestamp, learned=None) -> PlanRisk:
     """The risk of a solution's plan (a :class:`strategist.nlp.ocp.Rollout` from
-    ``initial``), its sun's P10 taken at ``issued`` (the plan's time)."""
+    ``initial``), its sun's P10 taken at ``issued`` (the plan's time).
+
+    With a ``learned`` model (:class:`strategist.estimator.learning.LearnedModel`) that has
+    measured the sun, the sun's error is the learned one: the clouds' spread about the
+    biased forecast (correlated ``sun_error_correlation_h``, growing with the lead as the
+    error model's), plus the learned array-and-bias's own uncertainty (fully correlated);
+    and the car's posterior uncertainty adds its consumption's error (fully correlated)."""
     g, cal, bat, s = problem.grid, problem.calendar, problem.vehicle.battery, problem.settings
     e_pack = usable_energy_j(problem.vehicle)
     r, k0 = rollout, initial.node
     seg = np.arange(k0, g.n_segments)
     # Energy in per segment: the array while driving, the night's ramp, a stop's charge at its start node.
     vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])
-    e_in = r.solar_power_w * np.diff(g.node_m) / np.maximum(vbar, 1e-9) + r.night_energy_j
+    dt = np.diff(g.node_m) / np.maximum(vbar, 1e-9)
+    e_in = r.solar_power_w * dt + r.night_energy_j
     for j, node in enumerate(g.stop_nodes):
         if node < g.n_segments:
             e_in[node] += r.stop_energy_j[j]
@@ -133,23 +144,39 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     v_air = np.maximum(vbar - r.wind_along_ms, 1.0)
     drag = 2.0 * np.maximum(r.drag_n, 0.0) / v_air * wind_sigma * np.diff(g.node_m) / problem.vehicle.motor.efficiency
     drag = np.concatenate([[0.0], np.cumsum(drag[seg] / e_pack)])
+    car = _car_soc(problem, r, seg, dt, e_pack, learned)
 
     # The sun's errors of hours apart partly cancel: correlation exp(-|dt| / tau) in wall time.
     wall_s = (times - times[0]).total_seconds().to_numpy() if len(times) else np.zeros(0)
-    tau = s.sun_error_correlation_h * 3600.0
+    use_learned = learned is not None and learned.rows.get("array", 0) > 0
+    tau = learned.sun_error_correlation_s if use_learned else s.sun_error_correlation_h * 3600.0
 
-    def sun_cov(ratio):
+    def sun_cov(sigma_rel, sigma_common=0.0):
         """The sun's SoC error covariance summed over the first i and j segments (a full
-        pack spills the shortfall first), shape (M+1, M+1)."""
-        x = np.maximum((1.0 - ratio) * np.maximum(e_in[seg], 0.0) / e_pack / Z10 - r.spill[seg] / Z10, 0.0)
-        c = np.outer(x, x) * np.exp(-np.abs(wall_s[:, None] - wall_s[None, :]) / tau)
+        pack spills the shortfall first), shape (M+1, M+1): each segment's relative
+        1-sigma ``sigma_rel`` correlated in time, plus ``sigma_common`` on all at once."""
+        e = np.maximum(e_in[seg], 0.0) / e_pack
+        x = np.maximum(sigma_rel * e - r.spill[seg] / Z10, 0.0)
+        xc = np.maximum(sigma_common * e - r.spill[seg] / Z10, 0.0)
+        c = np.outer(x, x) * np.exp(-np.abs(wall_s[:, None] - wall_s[None, :]) / tau) + np.outer(xc, xc)
         out = np.zeros((len(x) + 1, len(x) + 1))
         out[1:, 1:] = c.cumsum(axis=0).cumsum(axis=1)
         return out
 
-    ratio, method = sun_ratio_p10(problem.weather, lat, lon, times, issued, s)
-    cov = sun_cov(ratio)
-    cum = np.hypot(np.sqrt(np.maximum(np.diag(cov), 0.0)), drag)  # per node k0 .. N; the two independent
+    if use_learned:
+        method = "learned"
+        lead_days = np.clip((times - issued).total_seconds().to_numpy() / 86400.0, 0.0, None)
+
+        def learned_sigma(max_lead_days=np.inf):
+            return np.minimum(0.5, np.hypot(learned.sun_error_rel,
+                                            s.sun_error_rel_per_day * np.minimum(lead_days, max_lead_days)))
+
+        cov = sun_cov(learned_sigma(), learned.sun_gain_log_std)
+    else:
+        ratio, method = sun_ratio_p10(problem.weather, lat, lon, times, issued, s)
+        cov = sun_cov((1.0 - ratio) / Z10)
+    drive = np.sqrt(drag**2 + np.sum(car**2, axis=1))
+    cum = np.hypot(np.sqrt(np.maximum(np.diag(cov), 0.0)), drive)  # per node k0 .. N; the sun independent of the rest
     soc = np.asarray(r.soc[k0:], dtype=float)
     low = soc - Z10 * cum
     i = int(np.argmin(low))
@@ -158,11 +185,38 @@ def assess(problem, rollout, initial, issued: pd.Timestamp) -> PlanRisk:
     # The error of a forecast at most risk_horizon_h old: the one the re-plan then will
     # have (the forecast's own quantiles are what they are).
     if method == "error model":
-        cov = sun_cov(sun_ratio_p10(problem.weather, lat, lon, times, issued, s, max_lead_h=s.risk_horizon_h)[0])
+        cov = sun_cov((1.0 - sun_ratio_p10(problem.weather, lat, lon, times, issued, s, max_lead_h=s.risk_horizon_h)[0])
+                      / Z10)
+    elif use_learned:
+        cov = sun_cov(learned_sigma(s.risk_horizon_h / 24.0), learned.sun_gain_log_std)
     return PlanRisk(method=method, p10_min_soc=float(low[i]), p10_margin_soc=float(low[i] - bat.soc_min),
                     p10_margin_km=float(g.node_m[k0 + i] / 1000.0), probability_below_floor=float(np.max(_phi(-z))),
                     sigma_soc=cum, node0=k0, clock_s=np.asarray(r.clock_s[k0:], dtype=float), recent_sun_cov=cov,
-                    recent_wind_soc=drag)
+                    recent_wind_soc=drag, recent_car_soc=car)
+
+
+def _car_soc(problem, r, seg: np.ndarray, dt: np.ndarray, e_pack: float, learned) -> np.ndarray:
+    """The car's consumption error the learned model leaves, SoC, summed from the plan's
+    start: shape (M+1, 4), one column per principal direction of the car's posterior (the
+    variance by node k is the sum of squares of row k; fully correlated along the plan).
+    Zeros without a learned model."""
+    out = np.zeros((len(seg) + 1, 4))
+    if learned is None or not np.any(learned.car_cov):
+        return out
+    from strategist.estimator.learning import AUX_UNIT_W, C1_UNIT
+    from strategist.model.vehicle import rolling_coefficient
+
+    veh, grid = problem.vehicle, problem.grid
+    h = np.diff(grid.node_m)[seg]
+    vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])[seg]
+    eta = veh.motor.efficiency
+    mg = veh.body.mass_kg * veh.body.gravity_m_s2 / np.sqrt(1.0 + grid.seg_slope[seg] ** 2)
+    # Energy per unit of each car state (filter units), J: drag, C_r, its speed term, standing load.
+    sens = np.stack([np.maximum(r.drag_n[seg], 0.0) * h / eta, rolling_coefficient(veh, vbar) * mg * h / eta,
+                     C1_UNIT * 3.6 * vbar * mg * h / eta, AUX_UNIT_W * dt[seg]], axis=1) / e_pack
+    w, v = np.linalg.eigh(0.5 * (learned.car_cov + learned.car_cov.T))
+    out[1:] = np.cumsum(sens @ (v * np.sqrt(np.maximum(w, 0.0))), axis=0)
+    return out
 
 
 def held_with(scale: float, confidence: float) -> float:
@@ -230,9 +284,12 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
 
     def sigma(window_h: float) -> np.ndarray:
         first = np.maximum(lo, i0 + np.searchsorted(clock, clock - window_h * 3600.0, side="left"))
-        cov, wind = risk.recent_sun_cov, risk.recent_wind_soc
+        cov, wind, car = risk.recent_sun_cov, risk.recent_wind_soc, risk.recent_car_soc
         sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
-        return np.hypot(np.sqrt(np.maximum(sun_var, 0.0)), wind[k] - wind[first])
+        drive_var = (wind[k] - wind[first]) ** 2
+        if car is not None:
+            drive_var = drive_var + np.sum((car[k] - car[first]) ** 2, axis=1)
+        return np.sqrt(np.maximum(sun_var, 0.0) + drive_var)
 
     b = z * sigma(settings.risk_horizon_h)
     if feedback is not None and feedback.deviation_soc is not None:

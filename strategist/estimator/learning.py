@@ -82,6 +82,9 @@ ARRAY_BIN_S = 600.0
 SOC_BIN_S = 1200.0
 ENERGY_BIN_S = 1800.0
 RESISTANCE_BIN_S = 60.0
+BINS = {"drive_power": POWER_BIN_S, "array": ARRAY_BIN_S, "soc": SOC_BIN_S, "energy": ENERGY_BIN_S,
+        "resistance": RESISTANCE_BIN_S}
+"""Each kind of row's bin of wall-clock time, s."""
 
 MIN_DRIVE_KMH = 15.0
 """Slower than this at either end of an interval: a start or a stop, not cruising."""
@@ -101,7 +104,13 @@ ARRAY_LOG_NOISE = 0.03
 SOC_NOISE = 0.003
 """A SoC reading's error (resolution and noise of a BMS), SoC."""
 RESISTANCE_MIN_SAMPLES = 5
-"""Current and voltage readings a one-minute bin needs for the resistance's slope."""
+"""Current and voltage readings a one-minute bin needs for the resistance's slope..."""
+RESISTANCE_MIN_SWING_A = 1.0
+"""... and the least swing of its current, A (and a tenth of its mean)."""
+NOW_PRIOR_ROWS = 12.0
+"""Weight of the prior on the clouds' spread and correlation, in array rows (10-min bins)."""
+NOW_CORRELATION_S = (900.0, 12 * 3600.0)
+"""The clouds' learned correlation time lies within these, s."""
 MIN_MODEL_ARRAY_J = 50.0 * ARRAY_BIN_S
 """Modelled array energy of a bin below this (dawn, dusk): no array row, J."""
 
@@ -136,6 +145,8 @@ class LearnedModel:
     over the race)."""
     sun_error_rel: float
     """1-sigma of the sun's relative error hour to hour about the biased forecast."""
+    sun_error_correlation_s: float
+    """... and its correlation time, s."""
     car_cov: np.ndarray
     """Posterior covariance of the four car states (filter units)."""
     parameters: dict[str, ParameterEstimate]
@@ -153,6 +164,7 @@ class LearnedModel:
     def to_json(self) -> dict[str, Any]:
         return {"correction": self.correction.model_dump(), "sun_bias": self.sun_bias,
                 "sun_gain_log_std": self.sun_gain_log_std, "sun_error_rel": self.sun_error_rel,
+                "sun_error_correlation_h": self.sun_error_correlation_s / 3600.0,
                 "parameters": {k: v.to_json() for k, v in self.parameters.items()}, "rows": dict(self.rows),
                 "forecast": self.forecast}
 
@@ -235,9 +247,14 @@ class ModelLearner:
         self.rows: dict[str, int] = {"drive_power": 0, "array": 0, "soc": 0, "energy": 0, "resistance": 0,
                                      "outliers": 0}
         self.forecast = getattr(weather, "name", "forecast")
+        self._now_sq, self._now_n = 0.0, 0
+        """Squares and count of the array rows' departures from the learned bias (the
+        clouds of now, as measured: :meth:`sun_now_std`)..."""
+        self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
+        """... and the products of consecutive departures (:meth:`sun_now_correlation_s`)."""
         self._records: list[_Record] = []
-        self._done_until = -math.inf
-        """Bins ending at or before this epoch second are processed."""
+        self._done = {k: -math.inf for k in BINS}
+        """Per kind of row: its bins ending at or before this epoch second are processed."""
         self._t_filter: float | None = None
         """Epoch second the filter's state is at (the time-correlated states' clock)."""
 
@@ -273,34 +290,36 @@ class ModelLearner:
         self.x[NOW] = 0.0
         self.P[NOW, :] = 0.0
         self.P[:, NOW] = 0.0
-        self.P[NOW, NOW] = self._prior_std[NOW] ** 2 if self.enabled["sun"] else 0.0
+        self.P[NOW, NOW] = self.sun_now_std() ** 2 if self.enabled["sun"] else 0.0
+        self._now_sq, self._now_n = 0.0, 0
+        self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
         self.weather = weather
         self.forecast = getattr(weather, "name", "forecast")
 
     # ------------------------------------------------------------------ processing
     def update(self, final: bool = False) -> None:
         """Process every complete bin of the records taken (``final``: all of them, the
-        last bin too; a log's end)."""
+        last bins too; a log's end). Each kind of row waits for its own bins to be
+        complete, so the same records give the same rows whenever this runs."""
         recs = self._records
         if len(recs) < 2:
             return
         t = np.array([r.t for r in recs])
-        upto = t[-1] + 1.0 if final else math.floor(t[-1] / POWER_BIN_S) * POWER_BIN_S
-        # Intervals (i, i + 1) starting in bins not yet processed and complete.
-        start = np.searchsorted(t, self._done_until, side="left")
-        stop = np.searchsorted(t, upto, side="left")
-        if stop - start < 1:
-            return
-        idx = np.arange(max(start - 1, 0), min(stop, len(recs) - 1))
-        idx = idx[(t[idx] >= self._done_until) & (t[idx] < upto)]
+        upto = {k: t[-1] + 1.0 if final else math.floor(t[-1] / size) * size for k, size in BINS.items()}
+        lo, hi = min(self._done.values()), max(upto.values())
+        # Intervals (i, i + 1) starting in bins some kind has not processed and can now.
+        idx = np.arange(len(recs) - 1)
+        idx = idx[(t[idx] >= lo) & (t[idx] < hi)]
         if len(idx):
-            self._process(recs, idx, upto)
-        self._done_until = upto
-        # Keep the last record: the next interval starts there.
-        keep_from = max(int(np.searchsorted(t, upto, side="left")) - 1, 0)
+            t0 = t[idx]
+            due = {k: (t0 >= self._done[k]) & (t0 < upto[k]) for k in BINS}
+            self._process(recs, idx, due)
+        self._done = {k: max(self._done[k], upto[k]) for k in BINS}
+        # Keep the records the kinds still need (and the last: the next interval starts there).
+        keep_from = min(int(np.searchsorted(t, min(self._done.values()), side="left")), len(recs) - 1)
         del recs[:keep_from]
 
-    def _process(self, recs: list[_Record], idx: np.ndarray, upto: float) -> None:
+    def _process(self, recs: list[_Record], idx: np.ndarray, due: dict[str, np.ndarray]) -> None:
         a = [recs[i] for i in idx]
         b = [recs[i + 1] for i in idx]
         col = lambda rs, name: np.array([np.nan if getattr(r, name) is None else getattr(r, name) for r in rs],  # noqa: E731
@@ -317,17 +336,18 @@ class ModelLearner:
         # A position that moved unlike the wheel speed says (a GPS jump): not this interval.
         drive &= np.abs((s1 - s0) / np.where(dt > 0, dt, 1.0) - u) <= 0.3 * np.maximum(u, 1.0)
         rows: list[tuple[float, str, Any]] = []  # (time, kind, payload) in time order
-        if drive.any():
-            rows += self._drive_rows(a, b, drive, t0, dt, s0, s1, v0, v1, u, q0, q1)
-        self._energy_and_resistance(a, b, ok, t0, dt, q0, q1)
+        if (drive & (due["drive_power"] | due["array"] | due["soc"])).any():
+            rows += self._drive_rows(a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1)
+        self._energy_and_resistance(a, b, ok, due, t0, dt, q0, q1)
         rows.sort(key=lambda r: r[0])
         for t_row, kind, (h, y, f0, r) in rows:
             self._predict(t_row)
             self._correct(kind, h, y, f0, r)
 
-    def _drive_rows(self, a, b, drive, t0, dt, s0, s1, v0, v1, u, q0, q1) -> list:
+    def _drive_rows(self, a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1) -> list:
         veh, settings = self.vehicle, self.settings
-        sel = np.flatnonzero(drive)
+        sel = np.flatnonzero(drive & (due["drive_power"] | due["array"] | due["soc"]))
+        due = {k: m[sel] for k, m in due.items()}
         ds = u[sel] * dt[sel]  # the wheel's distance: the speed sensor, not the GPS
         accel = (v1[sel] ** 2 - v0[sel] ** 2) / (2.0 * ds)
         mid = 0.5 * (s0[sel] + s1[sel])
@@ -371,7 +391,7 @@ class ModelLearner:
         # Drive power: terminal + array (the car's draw) or the motor's (no standing load).
         kind = np.where(has_term & has_arr, 1, np.where(has_mot, 2, np.where(has_term, 3, 0)))
         for k in (1, 2, 3):
-            use = pulling & (kind == k)
+            use = pulling & (kind == k) & due["drive_power"]
             if not use.any() or not (self.enabled["car"] or (k == 3 and self.enabled["sun"])):
                 continue
             y = {1: 0.5 * (term[0] + term[1] + arr[0] + arr[1]), 2: 0.5 * (mot[0] + mot[1]),
@@ -395,23 +415,23 @@ class ModelLearner:
                     model -= g * s_mean + float(h[SUN] @ self.x[SUN])
                 ym = float((y[m] * w_dt).sum() / tot)
                 r = (POWER_REL_NOISE * abs(ym) + POWER_ABS_NOISE_W) ** 2
-                out.append((float(bin_id * POWER_BIN_S + POWER_BIN_S / 2), "drive_power", (h, ym, model, r)))
+                out.append((float((bin_id + 1) * POWER_BIN_S), "drive_power", (h, ym, model, r)))
         # The array: measured over modelled energy per bin (log).
         if sun is not None and has_arr.any() and self.enabled["sun"]:
             abins = np.floor(t0[sel] / ARRAY_BIN_S)
             e_meas = 0.5 * (arr[0] + arr[1]) * dt[sel]
             e_model = sun * dt[sel]
-            for bin_id in np.unique(abins[has_arr]):
-                m = has_arr & (abins == bin_id)
+            for bin_id in np.unique(abins[has_arr & due["array"]]):
+                m = has_arr & due["array"] & (abins == bin_id)
                 em, eo = float(e_meas[m].sum()), float(e_model[m].sum())
                 if eo < MIN_MODEL_ARRAY_J * (dt[sel][m].sum() / ARRAY_BIN_S) or em <= 0:
                     continue
                 h = np.zeros(len(STATES))
                 h[SUN] = 1.0
-                out.append((float(bin_id * ARRAY_BIN_S + ARRAY_BIN_S / 2), "array",
+                out.append((float((bin_id + 1) * ARRAY_BIN_S), "array",
                             (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2)))
         # The SoC's fall, where no power is measured at all.
-        no_power = ~(has_term | has_mot)
+        no_power = ~(has_term | has_mot) & due["soc"]
         if no_power.any():
             out += self._soc_rows(sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1)
         return out
@@ -440,15 +460,15 @@ class ModelLearner:
             model = -float((p_int[m] * w_dt).sum()) / e - float(h[SUN] @ self.x[SUN])
             y = float(dq[m].sum())
             r = 2.0 * SOC_NOISE**2 + (0.02 * model) ** 2
-            out.append((float(bin_id * SOC_BIN_S + SOC_BIN_S / 2), "soc", (h, y, model, r)))
+            out.append((float((bin_id + 1) * SOC_BIN_S), "soc", (h, y, model, r)))
         return out
 
-    def _energy_and_resistance(self, a, b, ok, t0, dt, q0, q1) -> None:
+    def _energy_and_resistance(self, a, b, ok, due, t0, dt, q0, q1) -> None:
         """The pack's usable energy (SoC change against energy drawn) and resistance (the
         voltage's drop with current), where the telemetry has them."""
         veh = self.vehicle
         term = np.array([[np.nan if r.terminal_w is None else r.terminal_w for r in rs] for rs in (a, b)])
-        use = ok & ~np.isnan(term).any(axis=0)
+        use = ok & ~np.isnan(term).any(axis=0) & due["energy"]
         if use.any():
             corr = self._pack_correction()
             p_int = battery_internal_power(0.5 * (term[0] + term[1]), veh, correction=corr)
@@ -465,7 +485,7 @@ class ModelLearner:
                 self.rows["energy"] += 1
         cur = np.array([[np.nan if r.current_a is None else r.current_a for r in rs] for rs in (a, b)])
         vol = np.array([[np.nan if r.voltage_v is None else r.voltage_v for r in rs] for rs in (a, b)])
-        use = ok & ~np.isnan(cur).any(axis=0) & ~np.isnan(vol).any(axis=0) & (cur.min(axis=0) > 0.5)
+        use = ok & ~np.isnan(cur).any(axis=0) & ~np.isnan(vol).any(axis=0) & (cur.min(axis=0) > 0.5) & due["resistance"]
         if use.any():
             r_dis = float(np.atleast_1d(battery_parameters(veh, float(np.nanmean(q0[use])))[0])[0])
             bins = np.floor(t0 / RESISTANCE_BIN_S)
@@ -473,7 +493,9 @@ class ModelLearner:
                 m = np.flatnonzero(use & (bins == bin_id))
                 i = np.concatenate([cur[0, m], cur[1, m[-1:]]])
                 v = np.concatenate([vol[0, m], vol[1, m[-1:]]])
-                if len(i) < RESISTANCE_MIN_SAMPLES:
+                # A swing of the current well beyond its sensor's noise: else that noise
+                # pulls the slope towards zero (regression dilution).
+                if len(i) < RESISTANCE_MIN_SAMPLES or np.ptp(i) < max(RESISTANCE_MIN_SWING_A, 0.1 * abs(i.mean())):
                     continue
                 # Within a minute V_oc stands still: V = V_oc - R I, the slope of V on I is
                 # -R, its error from the bin's own scatter (the sensors' noise as it is).
@@ -524,13 +546,12 @@ class ModelLearner:
             return
         self._t_filter = t
         s = self.settings
-        tau = s.sun_error_correlation_h * 3600.0
-        phi = math.exp(-dt / tau)
+        phi = math.exp(-dt / self.sun_now_correlation_s())
         self.x[NOW] *= phi
         self.P[NOW, :] *= phi
         self.P[:, NOW] *= phi
         if self.enabled["sun"]:
-            self.P[NOW, NOW] += self._prior_std[NOW] ** 2 * (1.0 - phi * phi)
+            self.P[NOW, NOW] += self.sun_now_std() ** 2 * (1.0 - phi * phi)
             self.P[BIAS, BIAS] += s.learn_sun_bias_drift_per_day**2 * dt / 86400.0
         if self.drift and self.enabled["car"]:
             q = s.learn_car_drift_per_day**2 * dt / 86400.0
@@ -547,6 +568,14 @@ class ModelLearner:
         if abs(z) > OUTLIER_Z:
             self.rows["outliers"] += 1
             return
+        if kind == "array":  # how far the sun is from the biased forecast now: the clouds' spread
+            dep = y - f0 - float(self.x[ARRAY] + self.x[BIAS])
+            self._now_sq += dep * dep
+            self._now_n += 1
+            if self._now_prev is not None and abs(self._t_filter - self._now_prev[0] - ARRAY_BIN_S) < 1.0:
+                self._now_lag += dep * self._now_prev[1]
+                self._now_lag_sq += self._now_prev[1] ** 2
+            self._now_prev = (self._t_filter, dep)
         if abs(z) > HUBER_Z:  # Huber: the row counts as if its noise were larger
             r *= abs(z) / HUBER_Z
             s = float(h @ self.P @ h) + r
@@ -555,6 +584,52 @@ class ModelLearner:
         self.P -= np.outer(k, h @ self.P)
         self.P = 0.5 * (self.P + self.P.T)
         self.rows[kind] += 1
+
+    def sun_now_std(self) -> float:
+        """1-sigma of the sun's departure from the biased forecast (log): the array rows'
+        root mean square about the learned bias, shrunk to the prior (``learn_sun_now_std``)
+        by :data:`NOW_PRIOR_ROWS` pseudo-rows (two hours of bins)."""
+        prior = self._prior_std[NOW]
+        return float(math.sqrt((NOW_PRIOR_ROWS * prior**2 + self._now_sq) / (NOW_PRIOR_ROWS + self._now_n)))
+
+    def sun_now_correlation_s(self) -> float:
+        """Correlation time of the clouds' departures, s: from the lag-one autocorrelation
+        of consecutive array rows (10 min apart), shrunk to the prior
+        (``sun_error_correlation_h``) by :data:`NOW_PRIOR_ROWS` pseudo-rows."""
+        tau0 = self.settings.sun_error_correlation_h * 3600.0
+        rho0, s0 = math.exp(-ARRAY_BIN_S / tau0), self._prior_std[NOW] ** 2
+        rho = (NOW_PRIOR_ROWS * rho0 * s0 + self._now_lag) / (NOW_PRIOR_ROWS * s0 + self._now_lag_sq)
+        rho = min(max(rho, math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[0])), math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[1]))
+        return float(-ARRAY_BIN_S / math.log(rho))
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        """The filter as plain JSON data (the flight log's ``/estimate``): restored with
+        :meth:`load_state`, the learner goes on from where it was."""
+        return {"states": list(STATES), "x": self.x.tolist(), "P": self.P.tolist(),
+                "energy": self.energy.__dict__.copy(), "resistance": self.resistance.__dict__.copy(),
+                "rows": dict(self.rows), "now_sq": self._now_sq, "now_n": self._now_n,
+                "now_lag": self._now_lag, "now_lag_sq": self._now_lag_sq, "now_prev": self._now_prev,
+                "done": {k: (v if math.isfinite(v) else None) for k, v in self._done.items()},
+                "t_filter": self._t_filter, "forecast": self.forecast,
+                "records": [r.__dict__.copy() for r in self._records]}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Go on from a :meth:`state_dict` (records newer than it are taken as they come)."""
+        if list(state.get("states", ())) != list(STATES):
+            raise ValueError(f"an estimate of other states ({state.get('states')}) cannot be restored")
+        self.x = np.asarray(state["x"], dtype=float)
+        self.P = np.asarray(state["P"], dtype=float)
+        self.energy = _Scalar(**state["energy"])
+        self.resistance = _Scalar(**state["resistance"])
+        self.rows = dict(state["rows"])
+        self._now_sq, self._now_n = float(state["now_sq"]), int(state["now_n"])
+        self._now_lag, self._now_lag_sq = float(state["now_lag"]), float(state["now_lag_sq"])
+        self._now_prev = None if state["now_prev"] is None else tuple(state["now_prev"])
+        self._done = {k: -math.inf if state["done"].get(k) is None else float(state["done"][k]) for k in BINS}
+        self._t_filter = state["t_filter"]
+        self.forecast = state.get("forecast", self.forecast)
+        self._records = [_Record(**r) for r in state.get("records", [])]
 
     # ------------------------------------------------------------------ output
     def estimate(self) -> LearnedModel:
@@ -599,7 +674,8 @@ class ModelLearner:
         gain_var = self.P[ARRAY, ARRAY] + self.P[BIAS, BIAS] + 2.0 * self.P[ARRAY, BIAS]
         return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])),
                             sun_gain_log_std=float(math.sqrt(max(gain_var, 0.0))),
-                            sun_error_rel=float(prior[NOW]), car_cov=self.P[CAR, CAR].copy(), parameters=params,
+                            sun_error_rel=self.sun_now_std(), sun_error_correlation_s=self.sun_now_correlation_s(),
+                            car_cov=self.P[CAR, CAR].copy(), parameters=params,
                             rows=dict(self.rows), forecast=self.forecast)
 
     @staticmethod

@@ -26,6 +26,11 @@ __all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult"]
 
 STOP_PASSED_KM = 0.05
 """A car moving this far past a control stop's place has left it (the stop is served)."""
+SOC_CONFIRM_S = 60.0
+SOC_CONFIRM_RECORDS = 3
+SOC_CONFIRM_TOLERANCE = 0.03
+"""A SoC reading is confirmed by at least this many records over this long, each within
+this of it (one reading, a glitch, is not)."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +139,8 @@ class RaceEstimator:
         self._sched_label = [tod.strftime("%H:%M") for _, tod in sched]
         self._stop_km = np.array([problem.grid.node_m[k] for k in problem.grid.stop_nodes]) / 1000.0
         self._seen: set = set()
+        self._socs: deque[tuple[float, float]] = deque()
+        """(epoch s, SoC) of the records of the last SOC_CONFIRM_S and one before them."""
         self.count = 0
         self.rejected = 0
         self.last_rejection: str | None = None
@@ -196,6 +203,9 @@ class RaceEstimator:
                 self.last_rejection = f"{t.isoformat()}: {tr.reason}"
                 out.position_rejected = tr.reason
         self.time, self.soc, self.speed_kmh = t, rec.soc, rec.speed_kmh
+        self._socs.append((t.timestamp(), float(rec.soc)))
+        while len(self._socs) > SOC_CONFIRM_RECORDS and self._socs[1][0] <= t.timestamp() - SOC_CONFIRM_S:
+            self._socs.popleft()
         if distance is not None:
             self.distance_m = float(distance)
         self._update_stops(t, out)
@@ -281,6 +291,15 @@ class RaceEstimator:
             return "stopped"
         return None
 
+    def soc_confirmed(self) -> bool:
+        """Whether the newest SoC is borne out by the records before it: at least
+        SOC_CONFIRM_RECORDS readings spanning SOC_CONFIRM_S, all within
+        SOC_CONFIRM_TOLERANCE of it."""
+        if self.soc is None or len(self._socs) < SOC_CONFIRM_RECORDS:
+            return False
+        t0, t1 = self._socs[0][0], self._socs[-1][0]
+        return t1 - t0 >= SOC_CONFIRM_S and all(abs(q - self.soc) <= SOC_CONFIRM_TOLERANCE for _, q in self._socs)
+
     def new_forecast(self, weather) -> None:
         """The plans believe ``weather`` from now on (the learner's sun bias is of it)."""
         if self.learner is not None:
@@ -323,4 +342,5 @@ class RaceEstimator:
             "telemetry_count": self.count,
             "rejected_count": self.rejected,
             "last_rejection": self.last_rejection,
+            "learned": None if self.learner is None else self.learned().to_json(),
         }

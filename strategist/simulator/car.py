@@ -53,6 +53,18 @@ class Sample:
     def time(self) -> pd.Timestamp:
         return pd.Timestamp(self.wall)
 
+    def measurement(self) -> Measurement:
+        """What the car's telemetry says of this sample (readings within their valid ranges)."""
+        pw = self.power
+        return Measurement(time=self.wall, lat=self.lat, lon=self.lon, speed_kmh=min(max(self.speed_ms * 3.6, 0.0), 250.0),
+                           soc=min(max(self.soc, 0.0), 1.0),
+                           array_power_w=None if self.array_power_w is None else min(max(self.array_power_w, 0.0), 10000.0),
+                           battery_power_w=None if pw is None else pw.battery_power_w,
+                           battery_current_a=None if pw is None else pw.battery_current_a,
+                           battery_voltage_v=None if pw is None else pw.battery_voltage_v,
+                           motor_power_w=None if pw is None else pw.motor_power_w,
+                           air_speed_kmh=None if pw is None else pw.air_speed_kmh)
+
 
 @dataclass(frozen=True)
 class _Power:
@@ -320,17 +332,7 @@ class SimulatedCar:
                 return out
             self._log(smp.wall, smp.distance_m / 1000.0, smp.soc)
             self._last = smp
-            pw = smp.power
-            out.append(Measurement(time=smp.wall, lat=smp.lat, lon=smp.lon,
-                                   speed_kmh=min(max(smp.speed_ms * 3.6, 0.0), 250.0),
-                                   soc=min(max(smp.soc, 0.0), 1.0),
-                                   array_power_w=None if smp.array_power_w is None
-                                   else min(max(smp.array_power_w, 0.0), 10000.0),
-                                   battery_power_w=None if pw is None else pw.battery_power_w,
-                                   battery_current_a=None if pw is None else pw.battery_current_a,
-                                   battery_voltage_v=None if pw is None else pw.battery_voltage_v,
-                                   motor_power_w=None if pw is None else pw.motor_power_w,
-                                   air_speed_kmh=None if pw is None else pw.air_speed_kmh))
+            out.append(smp.measurement())
             end = end or smp.wall + dt.timedelta(seconds=seconds)
             if smp.wall >= end:
                 return out

@@ -56,6 +56,16 @@ class SimulationResult:
     or no such plan)."""
     regret_pct: float | None = None
     """How much longer the closed loop drove than the clairvoyant plan, % of it."""
+    floor_soc: float = 0.0
+    """The SoC floor the loop planned to keep (the car's ``soc_min``)."""
+    below_floor_soc: float = 0.0
+    """How far below the floor the car went at worst (0: never below it)."""
+    below_floor_km: float | None = None
+    """Where it was lowest below the floor (None: never below it)."""
+    below_floor_reason: str | None = None
+    """Why: the plan it was following there and what that plan expected."""
+    learned: dict | None = None
+    """What the loop learned of the car and the sun by the end (LearnedModel.to_json)."""
 
     def add_clairvoyant(self, driving_time_h: float | None) -> None:
         """Compare with the clairvoyant plan's driving time."""
@@ -114,6 +124,11 @@ class InProcessController:
     def replans(self) -> int:
         return self.loop.replans
 
+    def learned(self) -> dict | None:
+        """What the loop's estimator learned of the car and the sun so far (None: nothing)."""
+        model = self.loop.estimator.learned()
+        return None if model is None else model.to_json()
+
     @property
     def last_failure(self) -> str | None:
         return self.loop.last_failure
@@ -141,6 +156,7 @@ def run_closed_loop(controller: Controller, car: SimulatedCar, *, batch_s: float
         if not plan.has_speeds:
             raise SolverError(f"the MPC loop's first plan has no usable speeds ({plan.status}: {plan.message})")
         car.follow(plan)
+        followed = [(None, plan)]  # (since when, the plan) in the order the car followed them
         while not car.done:
             batch = car.drive(batch_s)
             if not batch:
@@ -151,12 +167,41 @@ def run_closed_loop(controller: Controller, car: SimulatedCar, *, batch_s: float
             if new is not None and new[0] != plan_id and new[1].has_speeds:
                 plan_id, plan = new
                 car.follow(plan)
+                followed.append((pd.Timestamp(batch[-1].time), plan))
             if progress:
                 progress(pd.Timestamp(batch[-1].time))
         replans = controller.replans()
+        learned = getattr(controller, "learned", lambda: None)()
     finally:
         controller.close()
-    return _result(car, replans, time.perf_counter() - t_wall)
+    res = _result(car, replans, time.perf_counter() - t_wall)
+    res.learned = learned
+    _explain_floor(res, car, followed)
+    return res
+
+
+def _explain_floor(res: SimulationResult, car: SimulatedCar, followed: list) -> None:
+    """Say how far below the floor the car went, where, and why: the plan it followed
+    there and what that plan expected of the SoC."""
+    res.floor_soc = floor = car.problem.vehicle.battery.soc_min
+    if not car.soc or res.min_soc >= floor:
+        return
+    i = int(np.argmin(car.soc))
+    when, km = pd.Timestamp(car.times[i]), car.km[i]
+    since, plan = next((f for f in reversed(followed) if f[0] is None or f[0] <= when), followed[0])
+    res.below_floor_soc, res.below_floor_km = float(floor - res.min_soc), float(km)
+    made = f"made at {plan.start.time or 'the start'} from km {plan.start.km:.0f}"
+    if plan.status == "recovery":
+        res.below_floor_reason = (f"no plan could keep the floor {floor:.2f}: the car followed the recovery plan {made} "
+                                  f"(SoC {plan.start.soc:.3f} there; {plan.message})")
+        return
+    try:
+        expected = float(plan.nodes.soc_at_km(km))
+    except (LookupError, ValueError):
+        expected = float("nan")
+    res.below_floor_reason = (f"the car followed the {plan.status} plan {made}, which expected SoC {expected:.3f} at km "
+                              f"{km:.0f} where the car had {res.min_soc:.3f}: an error of {expected - res.min_soc:.3f} "
+                              "that the plan's back-off did not cover before the next re-plan")
 
 
 def clairvoyant_driving_time_h(problem, truth) -> float | None:
