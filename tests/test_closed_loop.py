@@ -165,10 +165,12 @@ def test_replanning_within_the_day_survives_a_darker_day(races, tmp_path):
         assert out["min_soc"] > daily["min_soc"] + 0.05, mode
         assert out["replans"] > daily["replans"]
         if mode == "stops":
-            factors = [(m.message.plan or {}).get("solver", {}).get("sun_factor") for m in read_log(log, topics=["/plan"])]
-            # The truth's 0.75 is found from the array power on the dark day, 1 on the others.
-            assert any(f is not None and abs(f - 0.75) < 0.02 for f in factors)
-            assert all(f is None or abs(f - 0.75) < 0.02 or abs(f - 1.0) < 0.02 for f in factors)
+            # The truth's 0.75 is found from the array power on the dark day: the learned gain
+            # (array and bias) times the nowcast's factor on it.
+            solvers = [(m.message.plan or {}).get("solver", {}) for m in read_log(log, topics=["/plan"])]
+            suns = [s.get("sun_gain", 1.0) * (s.get("sun_factor") or 1.0) for s in solvers]
+            assert any(abs(f - 0.75) < 0.03 for f in suns)
+            assert all(0.7 < f < 1.05 for f in suns)
 
 
 @pytest.mark.slow

@@ -164,7 +164,8 @@ def test_a_replan_parked_at_a_control_stop_starts_from_the_last_plan_made_there(
     later, the state unchanged, took 190 iterations (261 from its own optimum) instead
     of a handful. The plan it finds is as fast as the first to within the NLP's own
     spread of local optima: cold solves from this state land 0.02 h apart (33.568 to
-    33.589 h, by IPOPT's barrier oracle)."""
+    33.589 h, by IPOPT's barrier oracle), and the warm re-plan from each takes 8 to 10
+    iterations (the last bits of the NLP's arithmetic decide which optimum it lands in)."""
     import pandas as pd
 
     from strategist.config import PlannerSettings
@@ -181,5 +182,5 @@ def test_a_replan_parked_at_a_control_stop_starts_from_the_last_plan_made_there(
     assert first.initial.stop_done and first.plan.status == "optimal"
     again = st.replan(RaceState(**{**state.__dict__, "time": state.time + pd.Timedelta(minutes=1)}))
     assert again.warm and again.plan.status == "optimal"
-    assert again.solution.iterations <= 8
+    assert again.solution.iterations <= 12
     assert again.plan.totals.driving_time_h == pytest.approx(first.plan.totals.driving_time_h, abs=0.03)

@@ -46,15 +46,16 @@ def test_restart_after_a_refused_replan_serves_the_served_plan(tmp_path, route):
             r = c.post("/v1/replan", params={"wait": "true"})
             assert r.status_code == 200, r.text
             refused = r.json()
-            assert refused["status"] == "infeasible" and refused["accepted"] is False
+            # One low reading is no reason to leave a good plan: the recovery it sets off is refused.
+            assert refused["status"] == "recovery" and refused["accepted"] is False
             assert refused["current_plan_id"] == good["plan_id"]
         with srv.client(READ) as c:
             plan, advice = c.get("/v1/plan").json(), c.get("/v1/advice").json()
         # The good plan is still served, and both answers say the newest re-plan was refused.
         assert plan["plan_id"] == good["plan_id"] and plan["status"] == "optimal" and plan["stale"] is True
-        assert plan["last_replan"] == {**plan["last_replan"], "plan_id": refused["plan_id"], "status": "infeasible",
+        assert plan["last_replan"] == {**plan["last_replan"], "plan_id": refused["plan_id"], "status": "recovery",
                                        "served": False}
-        assert any("was not served" in w and "infeasible" in w for w in plan["warnings"])
+        assert any("was not served" in w and "recovery" in w for w in plan["warnings"])
         assert advice["plan_id"] == good["plan_id"] and advice["status"] == "optimal" and advice["stale"] is True
         assert advice["warnings"] == plan["warnings"]
         srv.kill9()
@@ -70,7 +71,7 @@ def test_restart_after_a_refused_replan_serves_the_served_plan(tmp_path, route):
             health = c.get("/healthz").json()
         assert plan["plan_id"] == good["plan_id"] and plan["stale"] is True
         assert plan["last_replan"]["plan_id"] == refused["plan_id"]
-        assert health["last_failure"].startswith("infeasible")
+        assert health["last_failure"].startswith("recovery")
     finally:
         srv2.stop()
 

@@ -268,6 +268,7 @@ class Strategist:
                 plan = self._baseline_plan(p, tables, ocp, sol, initial, base, plan, time.perf_counter() - t0)
             plan.solver["warm_start"] = used_warm
             plan.solver["sun_factor"] = factor
+            plan.solver["sun_gain"] = gain
             return ReplanResult(plan, sol, initial, used_warm, rebuilt, factor)
 
     def _drive(self, p: PlanningProblem, sol: OCPSolution, initial: InitialState, weather: Weather):
