@@ -272,9 +272,6 @@ def test_openmeteo_error_response_and_interior_null(om_location):
     om["hourly"]["shortwave_radiation"][12] = None
     err = _raises(om, "NaN or missing", field="hourly.shortwave_radiation")
     assert om["hourly"]["time"][12] in str(err)
-    om = copy.deepcopy(om_location)
-    del om["hourly"]["direct_normal_irradiance"], om["hourly"]["diffuse_radiation"]
-    _raises(om, "direct/diffuse split", field="direct_normal_irradiance")
 
 
 def test_sites_must_agree_on_wind(multisite):

@@ -47,8 +47,9 @@ def _opt(a) -> np.ndarray | None:
 class ForecastSite:
     """One forecast location: period-mean irradiance and instantaneous wind/temperature.
 
-    Irradiance values are means over ``[period_start[i], period_end[i]]``, W/m2. At least
-    one of ``dni`` and ``dhi`` must be given (the beam is ``ghi - dhi`` without ``dni``).
+    Irradiance values are means over ``[period_start[i], period_end[i]]``, W/m2. Without
+    ``dni`` the beam is ``ghi - dhi``; with neither, the weather splits the GHI by a
+    decomposition model (:mod:`strategist.model.decomposition`).
     Wind (10 m, m/s, direction it blows *from*, degrees from north) and air temperature
     (2 m, degC) describe the instants ``met_time`` (default: the period midpoints).
     """
@@ -217,9 +218,6 @@ def _check_site(s: ForecastSite, source: str) -> None:
             raise InputError(f"{label}: {k} has {len(v)} values for {n} periods", source=source, field=k)
         lo, hi, unit = PLAUSIBLE[k]
         check_values(v, k, source, where, lo=lo, hi=hi, unit=unit, hint=hint)
-    if s.dni is None and s.dhi is None:
-        raise InputError(f"{label}: neither dni nor dhi given; the direct/diffuse split needs one of them",
-                         source=source, field="dni")
     if 0.0 < np.max(s.ghi) <= 1.5:
         raise InputError(f"{label}: ghi never exceeds {np.max(s.ghi):g}; that looks like kW/m2, expected W/m2",
                          source=source, field="ghi")

@@ -8,7 +8,8 @@ A response (``/v1/forecast?latitude=..&longitude=..&hourly=shortwave_radiation,.
      "hourly": {"time": ["2025-08-24T00:00", ...], "shortwave_radiation": [0.0, ...], ...}}
 
 Used: ``shortwave_radiation`` (GHI), ``direct_normal_irradiance`` (DNI),
-``diffuse_radiation`` (DHI) or ``direct_radiation`` (beam on the horizontal), and
+``diffuse_radiation`` (DHI) or ``direct_radiation`` (beam on the horizontal; with none
+of the three the GHI is split by a decomposition model, :mod:`strategist.model.decomposition`), and
 optionally ``wind_speed_10m``, ``wind_direction_10m``, ``temperature_2m`` (also the
 older ``windspeed_10m``/``winddirection_10m`` spellings), from a ``minutely_15`` block,
 an ``hourly`` block, or both (then the 15-min values, continued by the hourly ones beyond
@@ -275,10 +276,6 @@ def parse_openmeteo_location(loc: dict, *, source: str = "forecast", index: int 
     dhi = vals.get("dhi")
     if dhi is None and "direct_horizontal" in vals:
         dhi = np.clip(ghi - vals["direct_horizontal"], 0.0, None)
-    if dni is None and dhi is None:
-        raise InputError(f"{where}: needs direct_normal_irradiance, diffuse_radiation or direct_radiation besides "
-                         "shortwave_radiation (the direct/diffuse split)", source=source,
-                         field="direct_normal_irradiance")
     wind = "wind_speed" in keys and "wind_direction" in keys
     if ("wind_speed" in keys) != ("wind_direction" in keys):
         raise InputError(f"{where}: wind needs both wind_speed_10m and wind_direction_10m", source=source,

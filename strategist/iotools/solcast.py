@@ -187,9 +187,6 @@ def parse_solcast_records(records, *, source: str = "forecast", latitude: float 
         v = _numbers(records, p.solcast_name, source, where)
         values[p.name] = check_values(p.conversion(v), p.solcast_name, source, where, lo=p.lo, hi=p.hi, unit=p.unit,
                                       hint=_HINTS[p.unit])
-    if "dni" not in values and "dhi" not in values:
-        raise InputError(f"{prefix}records have neither dni nor dhi; the direct/diffuse split needs one "
-                         "(request output_parameters=ghi,dni,dhi,...)", source=source, field="dni")
     # Order: Solcast lists forecasts oldest first, estimated actuals newest first.
     t = end.as_unit("ns").asi8
     d = np.diff(t)

@@ -32,7 +32,7 @@ latitude and longitude, each with a time series of *period means* (irradiance ov
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -40,6 +40,8 @@ import pandas as pd
 from strategist.errors import InputError
 from strategist.iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
 from strategist.iotools.forecast_files import detect_format, forecast_body, load_forecast_data
+from strategist.model.decomposition import MODELS as DECOMPOSITIONS
+from strategist.model.decomposition import split_dni
 from strategist.model.geodesy import geodesic_distance_nearest_m
 from strategist.model.memo import PointMemo, points_key
 from strategist.model.solarposition import spa_position
@@ -138,11 +140,73 @@ class _SiteSeries:
 
 
 def _index_series(mid, value, clear, ok):
-    """Index ``value / clear`` at the period midpoints where ``ok`` (night: none)."""
+    """Index ``value / clear`` at the period midpoints where ``ok`` (night: none);
+    ``value`` of shape (n,) or (members, n)."""
     ok = ok & (clear > 1e-6)
+    value = np.asarray(value, dtype=float)
     if not ok.any():
-        return np.array([mid[0]]), np.array([1.0])
-    return mid[ok], np.clip(value[ok] / clear[ok], 0.0, INDEX_MAX)
+        return np.array([mid[0]]), np.ones(value.shape[:-1] + (1,))
+    return mid[ok], np.clip(value[..., ok] / clear[ok], 0.0, INDEX_MAX)
+
+
+@dataclass(frozen=True)
+class PeriodSky:
+    """A site's forecast periods against the clear sky: each period cut into substeps (at
+    least 6, at most ``SUBSTEP_S`` apart), the sun and the clear sky at each substep, and
+    the clear sky's means over each period (W/m2)."""
+
+    t0: np.ndarray
+    """Period starts, Unix s."""
+    t1: np.ndarray
+    """Period ends, Unix s."""
+    first: np.ndarray
+    """The index of each period's first substep."""
+    n_sub: np.ndarray
+    times: pd.DatetimeIndex
+    """The substeps' instants."""
+    zenith_deg: np.ndarray
+    """True solar zenith at each substep."""
+    ghi_clear: np.ndarray
+    dni_clear: np.ndarray
+    c_ghi: np.ndarray
+    c_dni: np.ndarray
+    c_beam: np.ndarray
+    """The period means of clear-sky GHI, DNI and DNI cos(z) (the beam on the horizontal)."""
+
+    @property
+    def mid(self) -> np.ndarray:
+        return 0.5 * (self.t0 + self.t1)
+
+    def mean(self, x) -> np.ndarray:
+        """Period means of substep values (the last axis)."""
+        x = np.nan_to_num(np.asarray(x, dtype=float))
+        return np.add.reduceat(x, self.first, axis=-1) / self.n_sub
+
+    def substeps(self, x) -> np.ndarray:
+        """Period values (the last axis) repeated at each of the period's substeps."""
+        return np.repeat(np.asarray(x, dtype=float), self.n_sub, axis=-1)
+
+
+def site_indices(sky: PeriodSky, ghi, dni, dhi, decomposition: str = "erbs"):
+    """The clear-sky and beam indices of one site's period means, at the period midpoints
+    where the sun is up: ``(k_t, k, kb_t, kb)``; ``ghi``, ``dni``, ``dhi`` (W/m2, None:
+    not given) of shape (n,) or (members, n). With neither DNI nor DHI the DNI is split
+    from the GHI by ``decomposition`` (:mod:`strategist.model.decomposition`), each
+    period's GHI spread over its substeps as the clear sky goes."""
+    day = sky.c_ghi >= CLEAR_MIN_W_M2
+    mid = sky.mid
+    k_t, k = _index_series(mid, ghi, sky.c_ghi, day)
+    if dni is None and dhi is None:
+        k_period = np.clip(np.where(sky.c_ghi > 1e-6, ghi / np.where(sky.c_ghi > 1e-6, sky.c_ghi, 1.0), 0.0), 0.0,
+                           INDEX_MAX)
+        ghi_sub = sky.substeps(k_period) * sky.ghi_clear
+        dni = sky.mean(split_dni(ghi_sub, sky.zenith_deg, sky.times, decomposition, ghi_clear_w_m2=sky.ghi_clear,
+                                 dni_clear_w_m2=sky.dni_clear))
+    if dni is not None:
+        kb_t, kb = _index_series(mid, dni, sky.c_dni, day)
+    else:  # the beam on the horizontal, against the clear sky's
+        kb_t, kb = _index_series(mid, np.clip(ghi - dhi, 0.0, None), sky.c_beam, day)
+    return k_t, k, kb_t, kb
 
 
 def _diurnal_profile(t_s: np.ndarray, temp: np.ndarray) -> np.ndarray:
@@ -184,24 +248,31 @@ class ForecastWeather:
     scenario : {'p50', 'p10', 'p90'}
         Which GHI to plan on: the median or Solcast's 10th/90th percentile (``ghi10``/
         ``ghi90``; ``dni10``/``dni90`` if given, else DNI scaled like GHI).
+    decomposition : {'erbs', 'dirint', 'dirindex'}
+        How a site with GHI alone (no DNI, no DHI) is split into direct and diffuse
+        (:func:`site_indices`).
     name : str, optional
     """
 
     def __init__(self, data: ForecastData, fallback: Weather | None = None, *, blend_hours: float = 2.0,
                  max_distance_km: float | None = 250.0, distance_blend_km: float = 100.0, scenario: str = "p50",
-                 name: str | None = None):
+                 decomposition: str = "erbs", name: str | None = None):
         if not isinstance(data, ForecastData):
             raise TypeError("ForecastWeather needs ForecastData (use read_forecast for files and JSON objects)")
         if scenario not in ("p50", "p10", "p90"):
             raise InputError(f"unknown scenario {scenario!r}; expected 'p50', 'p10' or 'p90'", field="scenario")
         if blend_hours <= 0:
             raise InputError("blend_hours must be positive", field="blend_hours")
+        if decomposition not in DECOMPOSITIONS:
+            raise InputError(f"unknown decomposition {decomposition!r}; expected one of {', '.join(DECOMPOSITIONS)}",
+                             field="decomposition")
         self.data = data
         self.fallback = fallback if fallback is not None else ClearSkyWeather()
         self.blend_s = float(blend_hours) * 3600.0
         self.max_distance_km = None if max_distance_km is None else float(max_distance_km)
         self.distance_blend_km = max(float(distance_blend_km), 1e-3)
         self.scenario = scenario
+        self.decomposition = decomposition
         self._twins: dict[str, ForecastWeather] = {}  # with_scenario's, made on demand
         self._sites = [self._prepare(s) for s in data.sites]
         self._lat = np.array([s.lat for s in self._sites])
@@ -221,7 +292,8 @@ class ForecastWeather:
         if scenario not in twins:
             twins[scenario] = ForecastWeather(self.data, self.fallback, blend_hours=self.blend_s / 3600.0,
                                               max_distance_km=self.max_distance_km,
-                                              distance_blend_km=self.distance_blend_km, scenario=scenario)
+                                              distance_blend_km=self.distance_blend_km, scenario=scenario,
+                                              decomposition=self.decomposition)
         return twins[scenario]
 
     @property
@@ -249,7 +321,8 @@ class ForecastWeather:
             dhi = dhi * ratio
         return alt, dni, dhi
 
-    def _prepare(self, s: ForecastSite) -> _SiteSeries:
+    def _period_sky(self, s: ForecastSite) -> PeriodSky:
+        """The site's periods against the fallback's clear sky (see :class:`PeriodSky`)."""
         t0, t1 = _epoch_s(s.period_start), _epoch_s(s.period_end)
         length = t1 - t0
         n_sub = np.maximum(6, np.ceil(length / SUBSTEP_S)).astype(int)
@@ -263,25 +336,22 @@ class ForecastWeather:
         pos = spa_position(lat, lon, times)
         cs = self.fallback.irradiance(lat, lon, times, pos)
         cosz = np.clip(np.cos(np.radians(pos["apparent_zenith"].to_numpy())), 0.0, None)
+        ghi_c = np.nan_to_num(np.asarray(cs["ghi"], dtype=float))
+        dni_c = np.nan_to_num(np.asarray(cs["dni"], dtype=float))
+        sky = PeriodSky(t0, t1, first, n_sub, times, pos["zenith"].to_numpy(), ghi_c, dni_c, *([np.zeros(0)] * 3))
+        return replace(sky, c_ghi=sky.mean(ghi_c), c_dni=sky.mean(dni_c), c_beam=sky.mean(dni_c * cosz))
 
-        def mean(x):
-            return np.bincount(rep, weights=np.nan_to_num(np.asarray(x, dtype=float)), minlength=len(t0)) / n_sub
-
-        c_ghi, c_dni, c_beam = mean(cs["ghi"]), mean(cs["dni"]), mean(np.asarray(cs["dni"]) * cosz)
+    def _prepare(self, s: ForecastSite) -> _SiteSeries:
+        sky = self._period_sky(s)
+        t0, t1 = sky.t0, sky.t1
         ghi, dni, dhi = self._scenario_series(s)
-        total = float(np.sum(ghi * length))
-        night = float(np.sum((ghi * length)[c_ghi < 1.0]))
+        total = float(np.sum(ghi * (t1 - t0)))
+        night = float(np.sum((ghi * (t1 - t0))[sky.c_ghi < 1.0]))
         if total > 0 and night > NIGHT_ENERGY_MAX_FRACTION * total:
             raise InputError(f"{s.label}: {100 * night / total:.0f} % of the forecast's irradiance falls while the sun "
                              "is down; the times are probably not what they claim (local time marked as UTC, or "
                              "period start taken for period end)", source=self.data.source, field="period_end")
-        mid = 0.5 * (t0 + t1)
-        day = c_ghi >= CLEAR_MIN_W_M2
-        k_t, k = _index_series(mid, ghi, c_ghi, day)
-        if dni is not None:
-            kb_t, kb = _index_series(mid, dni, c_dni, day)
-        else:  # the beam on the horizontal, against the clear sky's
-            kb_t, kb = _index_series(mid, np.clip(ghi - dhi, 0.0, None), c_beam, day)
+        k_t, k, kb_t, kb = site_indices(sky, ghi, dni, dhi, self.decomposition)
         lo, hi = _merge_intervals(t0, t1)
         met_t = _epoch_s(s.met_time)
         u = v = temp = prof = None
