@@ -21,6 +21,7 @@ import pandas as pd
 from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
                                             remaining_driving_s, time_infeasibility)
+from strategist.controller.ensemble_risk import MemberRisk, explain_risk
 from strategist.controller.plan import Plan, RiskSummary
 from strategist.controller.risk import (ErrorCalibration, Feedback, PlanRisk, assess, backoff, feedback_of,
                                        held_with)
@@ -78,6 +79,8 @@ class Strategist:
         prior = self.problem.settings.risk_calibration_prior_n
         self.calibration = ErrorCalibration(prior) if prior is not None else None
         """The forecast's error as measured in this race (the robust back-off's scale)."""
+        self.member_risk: MemberRisk | None = None
+        """The last checked plan under each member of an ensemble forecast (None: no members)."""
         self.schedule: ReplanSchedule | None = None
         """The re-plan schedule of the loop this strategist plans for (None: no loop known):
         a robust plan guards the floor only against the error between two re-plans."""
@@ -301,6 +304,7 @@ class Strategist:
         risk = RiskSummary(method=found.method, p10_min_soc=found.p10_min_soc, p10_margin_soc=found.p10_margin_soc,
                            p10_margin_km=found.p10_margin_km, probability_below_floor=found.probability_below_floor,
                            error_scale=self._error_scale(), **summary)
+        self.member_risk = explain_risk(risk, p, sol.rollout, initial, fwd, found, self.problem.weather)
         return sol, fwd, risk, found
 
     def _learn_error(self, state: RaceState | None) -> None:

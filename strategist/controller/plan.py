@@ -22,7 +22,7 @@ import numpy as np
 from strategist.errors import InputError
 
 __all__ = ["Plan", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
-           "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
+           "MemberRiskSummary", "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
 
 CLEAN_STATUSES = ("optimal", "baseline")
 """Plan statuses the loop follows as they are (the NLP's optimum, or the constant speed
@@ -157,14 +157,47 @@ class PlanTotals:
 
 
 @dataclass
+class MemberRiskSummary:
+    """The plan's speeds driven under each member of an ensemble forecast
+    (strategist.controller.ensemble_risk says how)."""
+
+    members: int
+    holding: int
+    """Members whose SoC stays at or above the floor all the way."""
+    probability_below_floor: float
+    """The share of members that go below it."""
+    failing: list[str] = field(default_factory=list)
+    """The names of those members."""
+    breach_days: list[int] = field(default_factory=list)
+    """The driving days (1-based) on which they first reach the floor."""
+    breach_km_min: float | None = None
+    breach_km_max: float | None = None
+    """Where the first and the last of them first reach it."""
+    worst_shortfall_kwh: float = 0.0
+    """The worst member's energy below the floor at its lowest, kWh."""
+    running_empty: int = 0
+    """Members whose pack would be empty before the finish (the car stops there)."""
+    lowest_soc: float | None = None
+    """The lowest SoC of the members that hold the floor (None: none does)."""
+    arrival_soc_p10: float | None = None
+    arrival_soc_p50: float | None = None
+    arrival_soc_p90: float | None = None
+    """The members' SoC at the finish: 10th, 50th and 90th percentiles, within [0, 1]."""
+
+
+@dataclass
 class RiskSummary:
     """How near the SoC floor the plan runs if the sun is worse than forecast
-    (strategist.controller.risk says how it is found)."""
+    (strategist.controller.risk says how it is found; with an ensemble forecast, also
+    under each member: ``members``). No SoC outside [0, 1] is stated: beyond the floor
+    the risk is the energy short of it (``shortfall_kwh``)."""
 
     method: str
-    """Where the P10 sun came from: 'forecast P10' (the forecast's quantiles) or 'error model'."""
+    """Where the P10 sun came from: 'forecast P10' (the forecast's quantiles; an
+    ensemble's: its members' 10th percentile period by period) or 'error model'."""
     p10_min_soc: float
-    """The lowest SoC of the plan under the P10 sun."""
+    """The lowest SoC of the plan under the P10 sun, within [0, 1] (an empty pack is 0;
+    what the P10 sun takes beyond the floor is ``shortfall_kwh``)."""
     p10_margin_soc: float
     """... less the floor, at the tightest point (negative: below the floor)."""
     p10_margin_km: float
@@ -180,6 +213,22 @@ class RiskSummary:
     error_scale: float = 1.0
     """The back-off's sigma against the forecast's stated one: how large the race's
     measured error has turned out (1: nothing measured yet, or calibration off)."""
+    statement: str = ""
+    """The risk in a strategist's words ("the floor holds in 27 of 30 members; ...")."""
+    first_breach_day: int | None = None
+    first_breach_km: float | None = None
+    """Where the floor is first reached (1-based driving day, km): by the first failing
+    member, or under the P10 sun where there are no members (None: it holds)."""
+    shortfall_kwh: float = 0.0
+    """The energy below the floor at the worst point (the worst member's, or the P10
+    sun's), kWh."""
+    members: MemberRiskSummary | None = None
+    """The plan under each member of an ensemble forecast (None: no ensemble)."""
+
+    def __post_init__(self):
+        floor = self.p10_min_soc - self.p10_margin_soc
+        self.p10_min_soc = float(np.clip(self.p10_min_soc, 0.0, 1.0))
+        self.p10_margin_soc = self.p10_min_soc - floor
 
 
 @dataclass
@@ -362,7 +411,7 @@ class Plan:
             d["camps"] = [CampPlan(**_known(CampPlan, c)) for c in d.get("camps", [])]
             d["totals"] = PlanTotals(**_known(PlanTotals, d["totals"])) if d.get("totals") else None
             d["baseline"] = BaselineSummary(**_known(BaselineSummary, d["baseline"])) if d.get("baseline") else None
-            d["risk"] = RiskSummary(**_known(RiskSummary, d["risk"])) if d.get("risk") else None
+            d["risk"] = _risk_from_dict(d["risk"]) if d.get("risk") else None
             return cls(**d)
         except InputError:
             raise
@@ -408,17 +457,26 @@ class Plan:
             out.append("constant-speed baseline: no constant speed finishes within the SoC bounds")
         r = self.risk
         if r is not None:
-            out.append(f"risk ({r.method}): under the P10 sun the lowest SoC is {r.p10_min_soc:.3f} at km "
-                       f"{r.p10_margin_km:.0f} (margin {r.p10_margin_soc:+.3f}); P(below the floor) "
-                       f"{r.probability_below_floor:.1%}" + (f"; floor raised by up to {r.max_backoff_soc:.3f} for "
-                                                              f"{r.confidence:.0%} confidence (nominal "
-                                                              f"{r.nominal_driving_time_h:.2f} h)"
-                                                              if r.confidence and r.nominal_driving_time_h else ""))
+            said = r.statement or (f"under the P10 sun the lowest SoC is {r.p10_min_soc:.3f} at km {r.p10_margin_km:.0f}"
+                                   f" (margin {r.p10_margin_soc:+.3f}); P(below the floor) "
+                                   f"{r.probability_below_floor:.1%}")
+            label = f"ensemble of {r.members.members} members" if r.members is not None else r.method
+            out.append(f"risk ({label}): {said}" + (f"; floor raised by up to {r.max_backoff_soc:.3f} for "
+                                                       f"{r.confidence:.0%} confidence (nominal "
+                                                       f"{r.nominal_driving_time_h:.2f} h)"
+                                                       if r.confidence and r.nominal_driving_time_h else ""))
         f = self.forward_check
         if f:
             out.append(f"forward check ({f.get('step_m', 0):g} m steps): clock error {f['clock_error_pct']:.3f} %, "
                        f"max SoC error {f['max_soc_error']:.4f}" + ("" if f.get("passed") else "  ** FAILED **"))
         return "\n".join(out)
+
+
+def _risk_from_dict(data: dict[str, Any]) -> RiskSummary:
+    d = _known(RiskSummary, data)
+    if d.get("members"):
+        d["members"] = MemberRiskSummary(**_known(MemberRiskSummary, d["members"]))
+    return RiskSummary(**d)
 
 
 def _short_time(iso: str | None) -> str:

@@ -110,15 +110,24 @@ class ForecastData:
         Where the data came from (a file name), for error messages.
     provider : str
         'solcast', 'open-meteo', ... (for the weather's name).
+    members : sequence of ForecastData
+        An ensemble's members (:mod:`strategist.iotools.ensemble_data`), on the same sites
+        and periods; the data itself is then their mean. Empty: a single forecast.
+    member_names : sequence of str
+        A name for each member ('icon_seamless member 07').
     """
 
     sites: tuple[ForecastSite, ...]
     source: str = "forecast"
     provider: str = "forecast"
     metadata: dict[str, Any] = field(default_factory=dict)
+    members: tuple["ForecastData", ...] = ()
+    member_names: tuple[str, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "sites", tuple(self.sites))
+        object.__setattr__(self, "members", tuple(self.members))
+        object.__setattr__(self, "member_names", tuple(self.member_names))
         if not self.sites:
             raise InputError("the forecast has no sites", source=self.source)
         for s in self.sites:

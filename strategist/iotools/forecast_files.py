@@ -1,7 +1,9 @@
 """Forecast files: which format a forecast is in, and its reading into :class:`ForecastData`.
 
 Solcast JSON (``forecasts``, ``estimated_actuals`` or ``sites``), Solcast CSV and
-Open-Meteo JSON, from a path, text or an already-parsed request body.
+Open-Meteo JSON, and the ensembles: Open-Meteo Ensemble JSON (``*_memberNN`` keys) and a
+table of members (CSV with a ``member`` column, or JSON ``{"members": [...]}``), from a
+path, text or an already-parsed request body.
 """
 
 from __future__ import annotations
@@ -13,17 +15,26 @@ from typing import Any
 from ..errors import InputError
 from . import read_text_file
 from .forecast_data import ForecastData
+from .member_table import is_member_json, looks_like_member_csv, parse_member_csv, parse_member_json
 from .openmeteo import parse_openmeteo
+from .openmeteo_ensemble import is_openmeteo_ensemble, parse_openmeteo_ensemble
 from .solcast import looks_like_solcast_csv, parse_solcast, parse_solcast_csv
 
 __all__ = ["detect_format", "forecast_body", "load_forecast_data", "read_solcast", "read_openmeteo"]
 
 
 def detect_format(obj) -> str:
-    """'solcast', 'solcast-csv', 'open-meteo' or 'unknown', from a parsed JSON object or CSV text."""
+    """'solcast', 'solcast-csv', 'open-meteo', 'open-meteo-ensemble', 'member-table',
+    'member-csv' or 'unknown', from a parsed JSON object or CSV text."""
     if isinstance(obj, str):
         head = next((ln for ln in obj.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
-        return "solcast-csv" if looks_like_solcast_csv(head) else "unknown"
+        if not looks_like_solcast_csv(head):
+            return "unknown"
+        return "member-csv" if looks_like_member_csv(head) else "solcast-csv"
+    if is_member_json(obj):
+        return "member-table"
+    if is_openmeteo_ensemble(obj):
+        return "open-meteo-ensemble"
     if isinstance(obj, dict):
         if "sites" in obj or "forecasts" in obj or "estimated_actuals" in obj:
             return "solcast"
@@ -83,14 +94,21 @@ def load_forecast_data(source, *, latitude: float | None = None, longitude: floa
         return parse_solcast_csv(obj, source=name, latitude=latitude, longitude=longitude)
     if fmt == "open-meteo":
         return parse_openmeteo(obj, source=name)
+    if fmt == "open-meteo-ensemble":
+        return parse_openmeteo_ensemble(obj, source=name)
+    if fmt == "member-table":
+        return parse_member_json(obj, source=name, latitude=latitude, longitude=longitude)
+    if fmt == "member-csv":
+        return parse_member_csv(obj, source=name, latitude=latitude, longitude=longitude)
     what = type(obj).__name__
     if isinstance(obj, dict):
         what = "a JSON object with keys " + ", ".join(repr(k) for k in list(obj)[:8])
     elif isinstance(obj, str):
         what = "text that is neither JSON nor a CSV with a period_end column"
     raise InputError(f"unknown forecast format ({what}); expected Solcast JSON ('forecasts', 'estimated_actuals' "
-                     "or 'sites'), Solcast CSV (period_end, period, ghi, ...) or Open-Meteo JSON ('hourly' or "
-                     "'minutely_15', or a list of such responses)", source=name)
+                     "or 'sites'), Solcast CSV (period_end, period, ghi, ...), Open-Meteo JSON ('hourly' or "
+                     "'minutely_15', or a list of such responses; an Ensemble API response with *_memberNN keys) "
+                     "or a table of members (CSV with a member column, or {\"members\": [...]})", source=name)
 
 
 def read_solcast(path, *, latitude: float | None = None, longitude: float | None = None) -> ForecastData:

@@ -34,8 +34,8 @@ import pandas as pd
 from ..errors import InputError
 from .forecast_data import PLAUSIBLE, ForecastData, ForecastSite, check_values
 
-__all__ = ["VARIABLE_MAP", "parse_solcast", "parse_solcast_records", "parse_solcast_csv",
-           "looks_like_solcast_csv"]
+__all__ = ["VARIABLE_MAP", "parse_solcast", "parse_solcast_records", "parse_solcast_csv", "parse_solcast_frame",
+           "read_csv_text", "looks_like_solcast_csv"]
 
 
 @dataclass(frozen=True)
@@ -261,10 +261,21 @@ def parse_solcast(obj, *, source: str = "forecast", latitude: float | None = Non
 def parse_solcast_csv(text: str, *, source: str = "forecast", latitude: float | None = None,
                       longitude: float | None = None) -> ForecastData:
     """Solcast CSV text (see the module docstring)."""
+    return parse_solcast_frame(read_csv_text(text, source), source=source, latitude=latitude, longitude=longitude)
+
+
+def read_csv_text(text: str, source: str) -> pd.DataFrame:
+    """A CSV's cells as text (an InputError if it is not a readable CSV)."""
     try:
-        df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, comment="#", skipinitialspace=True)
+        return pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, comment="#", skipinitialspace=True)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, ValueError) as exc:
         raise InputError(f"not a readable CSV: {exc}", source=source) from None
+
+
+def parse_solcast_frame(df: pd.DataFrame, *, source: str = "forecast", latitude: float | None = None,
+                        longitude: float | None = None) -> ForecastData:
+    """Solcast CSV cells (text, :func:`read_csv_text`) as ForecastData; the frame's index
+    is each row's position in the file's data (row ``index + 2`` in messages)."""
     rename = {}
     for c in df.columns:
         key = _CSV_ALIASES.get(_squash(c))
@@ -283,6 +294,7 @@ def parse_solcast_csv(text: str, *, source: str = "forecast", latitude: float | 
                              source=source, field="period")
     keep = [c for c in df.columns if c in _BY_NAME or c in ("period_end", "period", "latitude", "longitude")]
     records = df[keep].to_dict(orient="records")
+    row_of = [int(i) + 2 for i in df.index]
     for r in records:
         for k in list(r):
             if k in _BY_NAME and r[k] == "":
@@ -290,7 +302,7 @@ def parse_solcast_csv(text: str, *, source: str = "forecast", latitude: float | 
     has_loc = "latitude" in df.columns and "longitude" in df.columns
     if not has_loc:
         site = parse_solcast_records(records, source=source, latitude=latitude, longitude=longitude,
-                                     record_names=[f"row {i + 2}" for i in range(len(records))])
+                                     record_names=[f"row {r}" for r in row_of])
         return ForecastData((site,), source=source, provider="Solcast")
     groups: dict[tuple[str, str], list[int]] = {}
     for i, r in enumerate(records):
@@ -300,11 +312,11 @@ def parse_solcast_csv(text: str, *, source: str = "forecast", latitude: float | 
         try:
             lat, lon = float(la), float(lo)
         except ValueError:
-            raise InputError(f"row {rows[0] + 2}: latitude/longitude {la!r}, {lo!r} are not numbers", source=source,
+            raise InputError(f"row {row_of[rows[0]]}: latitude/longitude {la!r}, {lo!r} are not numbers", source=source,
                              field="latitude") from None
         recs = [records[i] for i in rows]
         site = parse_solcast_records(recs, source=source, latitude=lat, longitude=lon,
-                                     record_names=[f"row {i + 2}" for i in rows],
+                                     record_names=[f"row {row_of[i]}" for i in rows],
                                      site_label=f"site ({lat:g}, {lon:g})")
         sites.append(site)
     return ForecastData(tuple(sites), source=source, provider="Solcast")

@@ -116,6 +116,41 @@ def _distance_to_intervals(t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
     return np.clip(np.minimum(after_prev, before_next), 0.0, None)
 
 
+def _sky_of(k, kb, clear: dict, solar_position: pd.DataFrame) -> dict[str, np.ndarray]:
+    """GHI, DNI, DHI (W/m2) of the clear-sky and beam indices ``k``, ``kb`` (shape (n,)
+    or (members, n)) against the clear sky ``clear`` there: ``GHI = K GHI_clear``,
+    ``DNI = K_b DNI_clear`` capped so the beam never exceeds the global,
+    ``DHI = GHI - DNI cos(z)``."""
+    ghi_c = np.nan_to_num(np.asarray(clear["ghi"], dtype=float))
+    dni_c = np.nan_to_num(np.asarray(clear["dni"], dtype=float))
+    cosz = np.clip(np.cos(np.radians(solar_position["apparent_zenith"].to_numpy())), 0.0, None)
+    ghi = k * ghi_c
+    dni = kb * dni_c
+    over = dni * cosz > ghi
+    dni = np.where(over, np.where(cosz > 0, ghi / np.where(cosz > 0, cosz, 1.0), 0.0), dni)
+    dhi = np.clip(ghi - dni * cosz, 0.0, None)
+    return {"ghi": ghi, "dni": dni, "dhi": dhi}
+
+
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """:func:`numpy.interp` of ``x`` in each row of ``fp`` (shape (members, len(xp))) at once."""
+    if len(xp) == 1:
+        return np.repeat(fp[:, :1], len(x), axis=1)
+    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
+    f = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
+    return fp[:, j] * (1.0 - f) + fp[:, j + 1] * f
+
+
+@dataclass(frozen=True)
+class _MemberSeries:
+    """An ensemble's indices at one site, a row per member."""
+
+    k_t: np.ndarray
+    k: np.ndarray
+    kb_t: np.ndarray
+    kb: np.ndarray
+
+
 # ----------------------------------------------------------------------------- weather
 _SITE_WEIGHTS = PointMemo()
 """Each forecast's site weights by the places asked for (see ``ForecastWeather._space``)."""
@@ -274,13 +309,19 @@ class ForecastWeather:
         self.scenario = scenario
         self.decomposition = decomposition
         self._twins: dict[str, ForecastWeather] = {}  # with_scenario's, made on demand
-        self._sites = [self._prepare(s) for s in data.sites]
+        skies = [self._period_sky(s) for s in data.sites]
+        self._sites = [self._prepare(s, sky) for s, sky in zip(data.sites, skies)]
+        self._members = [self._member_series(i, sky) for i, sky in enumerate(skies)] if data.members else []
+        self._member_memo: tuple[bytes, dict[str, np.ndarray]] | None = None
+        self._member_weathers: dict[int, ForecastWeather] = {}
         self._lat = np.array([s.lat for s in self._sites])
         self._lon = np.array([s.lon for s in self._sites])
         self.has_wind = data.has_wind
         self.has_temperature = data.has_temperature
         fb = getattr(self.fallback, "name", type(self.fallback).__name__)
-        self.name = name or (f"{data.provider} forecast ({len(data.sites)} site{'s' if len(data.sites) > 1 else ''}, "
+        what = f"the mean of {self.n_members} members, " if self.n_members else ""
+        sites = f"{len(data.sites)} site{'s' if len(data.sites) > 1 else ''}"
+        self.name = name or (f"{data.provider} forecast ({what}{sites}, "
                              f"{_fmt_time(data.start)} to {_fmt_time(data.end)}; {fb} beyond)")
 
     def with_scenario(self, scenario: str) -> "ForecastWeather":
@@ -341,8 +382,7 @@ class ForecastWeather:
         sky = PeriodSky(t0, t1, first, n_sub, times, pos["zenith"].to_numpy(), ghi_c, dni_c, *([np.zeros(0)] * 3))
         return replace(sky, c_ghi=sky.mean(ghi_c), c_dni=sky.mean(dni_c), c_beam=sky.mean(dni_c * cosz))
 
-    def _prepare(self, s: ForecastSite) -> _SiteSeries:
-        sky = self._period_sky(s)
+    def _prepare(self, s: ForecastSite, sky: PeriodSky) -> _SiteSeries:
         t0, t1 = sky.t0, sky.t1
         ghi, dni, dhi = self._scenario_series(s)
         total = float(np.sum(ghi * (t1 - t0)))
@@ -429,22 +469,78 @@ class ForecastWeather:
         kb = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.kb_t, s.kb), one)
         return k, kb
 
+    # ------------------------------------------------------------ an ensemble's members
+    @property
+    def n_members(self) -> int:
+        """The ensemble's members (0: a single forecast)."""
+        return len(self.data.members)
+
+    @property
+    def member_names(self) -> tuple[str, ...]:
+        return self.data.member_names
+
+    def _member_series(self, i: int, sky: PeriodSky) -> _MemberSeries:
+        sites = [m.sites[i] for m in self.data.members]
+
+        def stack(attr):
+            vals = [getattr(s, attr) for s in sites]
+            return None if any(v is None for v in vals) else np.stack(vals)
+
+        return _MemberSeries(*site_indices(sky, stack("ghi"), stack("dni"), stack("dhi"), self.decomposition))
+
+    def member_irradiance(self, latitude, longitude, times, solar_position, rows=None) -> dict[str, np.ndarray]:
+        """Each member's GHI, DNI, DHI (W/m2, shape (members, n)) at the places and times,
+        as each member's own weather (:meth:`member`) gives them, all at once: the members
+        share the sites' weights and the clear sky, only their indices differ. ``rows``:
+        those members only (default all; then the last places asked for are remembered:
+        one member at a time asks for the same)."""
+        if not self.n_members:
+            raise ValueError("not an ensemble: the forecast has no members")
+        n = len(times)
+        lat = np.broadcast_to(np.asarray(latitude, dtype=float), (n,))
+        lon = np.broadcast_to(np.asarray(longitude, dtype=float), (n,))
+        key = None
+        if rows is None:
+            key = points_key(lat, lon, times.as_unit("ns").asi8)
+            memo = self._member_memo
+            if memo is not None and memo[0] == key:
+                return memo[1]
+        pick = np.arange(self.n_members) if rows is None else np.asarray(rows, dtype=int)
+        t = _epoch_s(times)
+        inv, lam_u, ws_u = self._space(lat, lon)
+        lam, ws = lam_u[inv], ws_u[inv]
+        k = np.zeros((len(pick), n))
+        kb = np.zeros((len(pick), n))
+        for i, (site, ms) in enumerate(zip(self._sites, self._members)):
+            sel = np.nonzero(lam[:, i] > 0)[0]
+            if sel.size == 0:
+                continue
+            tt = t[sel]
+            w = self._time_weight(site, tt)
+            inside, outside = lam[sel, i] * w, lam[sel, i] * (1.0 - w)  # the relaxation to the clear sky (K = 1)
+            k[:, sel] += inside * _interp_rows(tt, ms.k_t, ms.k[pick]) + outside
+            kb[:, sel] += inside * _interp_rows(tt, ms.kb_t, ms.kb[pick]) + outside
+        k, kb = ws * k + (1.0 - ws), ws * kb + (1.0 - ws)
+        out = _sky_of(k, kb, self.fallback.irradiance(lat, lon, times, solar_position), solar_position)
+        if key is not None:
+            self._member_memo = (key, out)
+        return out
+
+    def member(self, i: int) -> "ForecastWeather":
+        """Member ``i`` as a weather of its own (made once and kept)."""
+        if i not in self._member_weathers:
+            self._member_weathers[i] = ForecastWeather(
+                self.data.members[i], self.fallback, blend_hours=self.blend_s / 3600.0,
+                max_distance_km=self.max_distance_km, distance_blend_km=self.distance_blend_km,
+                decomposition=self.decomposition, name=f"{self.member_names[i]} of {self.data.provider}")
+        return self._member_weathers[i]
+
     def irradiance(self, latitude, longitude, times, solar_position):
         n = len(times)
         lat = np.broadcast_to(np.asarray(latitude, dtype=float), (n,))
         lon = np.broadcast_to(np.asarray(longitude, dtype=float), (n,))
-        cs = self.fallback.irradiance(lat, lon, times, solar_position)
-        ghi_c = np.nan_to_num(np.asarray(cs["ghi"], dtype=float))
-        dni_c = np.nan_to_num(np.asarray(cs["dni"], dtype=float))
-        k, kb = self.clear_sky_index(lat, lon, times)
-        cosz = np.clip(np.cos(np.radians(solar_position["apparent_zenith"].to_numpy())), 0.0, None)
-        ghi = k * ghi_c
-        dni = kb * dni_c
-        beam = dni * cosz
-        over = beam > ghi
-        dni = np.where(over, np.where(cosz > 0, ghi / np.where(cosz > 0, cosz, 1.0), 0.0), dni)
-        dhi = np.clip(ghi - dni * cosz, 0.0, None)
-        return {"ghi": ghi, "dni": dni, "dhi": dhi}
+        clear = self.fallback.irradiance(lat, lon, times, solar_position)
+        return _sky_of(*self.clear_sky_index(lat, lon, times), clear, solar_position)
 
     def wind(self, latitude, longitude, times):
         if not self.has_wind:

@@ -1,0 +1,181 @@
+"""A plan's risk from the members of an ensemble forecast, and its risk in a strategist's words.
+
+With an ensemble forecast the plan (made on the members' mean) is driven under every
+member (:func:`strategist.simulator.ensemble.simulate_members`): the members that go
+below the SoC floor, the first day and km where each does, how much energy it lacks
+there, and the SoC each arrives with. The share of members that fail is the
+probability of breaching the floor, as the members are equally likely weeks.
+
+Without members the risk stays the P10 sun's (:func:`strategist.controller.risk.assess`),
+said in the same terms: where the floor is first reached under the P10 sun, and the
+energy short of it. Neither says an SoC below 0 or above 1: beyond the floor the risk is
+a shortfall in kWh.
+
+For robust planning on the members (a floor that holds in a chosen share of them) and
+sweeps over members, :class:`MemberRisk` keeps each member's SoC at every node of the
+plan and the lowest in every segment (:attr:`MemberRisk.runs`), and
+:func:`member_backoff` turns them into the floor's raise per node that would have held
+the share of members along this plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from strategist.controller.plan import MemberRiskSummary, RiskSummary
+from strategist.controller.risk import Z10, PlanRisk
+from strategist.model.vehicle import usable_energy_j
+from strategist.simulator.ensemble import MemberRuns, simulate_members
+from strategist.simulator.forward import ForwardResult
+
+__all__ = ["MemberRisk", "member_risk", "member_backoff", "explain_risk", "AT_FLOOR_SOC"]
+
+J_PER_KWH = 3.6e6
+AT_FLOOR_SOC = 0.005
+"""A plan whose own lowest SoC is this close to the floor runs down to it."""
+
+
+@dataclass(frozen=True)
+class MemberRisk:
+    """A plan under each member of an ensemble forecast."""
+
+    runs: MemberRuns
+    """Each member's SoC along the plan (at its fine points, nodes and segments)."""
+    floor_soc: float
+    pack_j: float
+    """The pack's usable energy, J (a SoC of 1)."""
+    breach_state: np.ndarray
+    """Per member: the first state of :attr:`runs` below the floor (-1: it holds)."""
+    breach_km: np.ndarray
+    """Per member: where it first goes below the floor, km (NaN: it holds)."""
+    breach_day: np.ndarray
+    """... on which driving day, 1-based (0: it holds)."""
+    empty_km: np.ndarray
+    """Per member: where its pack would be empty, km (NaN: never)."""
+
+    @property
+    def failing(self) -> np.ndarray:
+        """The indices of the members that go below the floor."""
+        return np.flatnonzero(self.breach_state >= 0)
+
+    @property
+    def probability_below_floor(self) -> float:
+        return float(len(self.failing) / self.runs.n_members)
+
+    @property
+    def shortfall_kwh(self) -> np.ndarray:
+        """Per member: the energy below the floor at its lowest, kWh (0: it holds)."""
+        return np.maximum(self.floor_soc - self.runs.min_soc, 0.0) * self.pack_j / J_PER_KWH
+
+
+def member_risk(problem, fwd: ForwardResult, initial, ensemble) -> MemberRisk:
+    """The plan that ``fwd`` drove (from ``initial``, a :class:`strategist.nlp.ocp.InitialState`)
+    under each member of ``ensemble`` (a forecast with members)."""
+    runs = simulate_members(problem.route, problem.grid, problem.calendar, ensemble, problem.vehicle, fwd,
+                            start_soc=initial.soc, start_node=initial.node, start_distance_m=initial.distance_m,
+                            from_rest=initial.from_rest)
+    floor = problem.vehicle.battery.soc_min
+    state = runs.first_below(floor)
+    clock = runs.at_state(state, runs.clock_s)
+    day = np.where(state >= 0, problem.calendar.day_index(np.nan_to_num(clock), arrival=True) + 1, 0)
+    return MemberRisk(runs=runs, floor_soc=floor, pack_j=usable_energy_j(problem.vehicle), breach_state=state,
+                      breach_km=runs.at_state(state, runs.distance_m / 1000.0), breach_day=day,
+                      empty_km=runs.at_state(runs.first_below(0.0), runs.distance_m / 1000.0))
+
+
+def member_backoff(risk: MemberRisk, plan_node_soc: np.ndarray, share: float) -> np.ndarray:
+    """The raise of the floor per node of the plan (SoC, from its start node) that would
+    hold it in ``share`` of the members along this plan: at each node, how far the
+    members' ``1 - share`` quantile of the lowest SoC of the segment to it lies below
+    the plan's SoC there (0 at the start, where the SoC is measured; never negative)."""
+    if not 0.0 < share <= 1.0:
+        raise ValueError("share must be in (0, 1]")
+    low = np.quantile(risk.runs.segment_min_soc, 1.0 - share, axis=0)
+    out = np.concatenate([[0.0], np.maximum(np.asarray(plan_node_soc, dtype=float)[1:] - low, 0.0)])
+    return out
+
+
+def _days(days) -> str:
+    days = sorted({int(d) for d in days})
+    return f"day {days[0]}" if len(days) == 1 else f"days {days[0]}-{days[-1]}"
+
+
+def _km_span(lo: float, hi: float) -> str:
+    return f"at km {lo:.0f}" if round(lo) == round(hi) else f"between km {lo:.0f} and {hi:.0f}"
+
+
+def _members_summary(risk: MemberRisk) -> MemberRiskSummary:
+    runs, bad = risk.runs, risk.failing
+    holding = np.flatnonzero(risk.breach_state < 0)
+    arrival = np.clip(runs.final_soc, 0.0, 1.0)
+    p10, p50, p90 = (float(np.percentile(arrival, q)) for q in (10.0, 50.0, 90.0))
+    return MemberRiskSummary(
+        members=runs.n_members, holding=len(holding), probability_below_floor=risk.probability_below_floor,
+        failing=[runs.names[i] for i in bad], breach_days=sorted({int(d) for d in risk.breach_day[bad]}),
+        breach_km_min=float(np.min(risk.breach_km[bad])) if len(bad) else None,
+        breach_km_max=float(np.max(risk.breach_km[bad])) if len(bad) else None,
+        worst_shortfall_kwh=float(np.max(risk.shortfall_kwh)), running_empty=int(np.isfinite(risk.empty_km).sum()),
+        lowest_soc=float(np.clip(np.min(runs.min_soc[holding]), 0.0, 1.0)) if len(holding) else None,
+        arrival_soc_p10=p10, arrival_soc_p50=p50, arrival_soc_p90=p90)
+
+
+def _members_statement(s: MemberRiskSummary, risk: MemberRisk) -> str:
+    n, bad = s.members, risk.failing
+    if not len(bad):
+        said = f"the floor holds in all {n} members (the lowest SoC {s.lowest_soc:.3f})"
+    else:
+        who = f"the {len(bad)} that fail reach" if len(bad) > 1 else "the 1 that fails reaches"
+        said = (f"the floor holds in {s.holding} of {n} members; {who} it on {_days(s.breach_days)} "
+                f"{_km_span(s.breach_km_min, s.breach_km_max)} (the worst {s.worst_shortfall_kwh:.1f} kWh short of it)")
+        if s.running_empty:
+            first = float(np.nanmin(risk.empty_km))
+            said += f"; {s.running_empty} would empty the pack before the finish (the first at km {first:.0f})"
+    return said + f"; arrival SoC {s.arrival_soc_p10:.2f} to {s.arrival_soc_p90:.2f} (P10 to P90 of the members)"
+
+
+def _p10_terms(problem, rollout, initial, found: PlanRisk) -> tuple[str, int | None, float | None, float]:
+    """The P10 risk in the members' terms: the statement, the first day and km below the
+    floor under the P10 sun, and the energy short of it at the worst node, kWh."""
+    k0, floor = initial.node, problem.vehicle.battery.soc_min
+    soc = np.asarray(rollout.soc[k0:], dtype=float)
+    low = soc - Z10 * found.sigma_soc
+    km = problem.grid.node_m[k0:] / 1000.0
+    below = np.flatnonzero(low < floor - 1e-9)
+    chance = f"P(below the floor) {found.probability_below_floor:.0%}"
+    at_floor = ""
+    if float(np.min(soc)) - floor < AT_FLOOR_SOC:
+        i = int(np.argmin(soc))
+        at_floor = (f" (the plan itself runs down to the floor at km {km[i]:.0f}: any sun short of the forecast "
+                    "takes it below)")
+    if not len(below):
+        return (f"under the P10 sun the floor holds (the lowest SoC {found.p10_min_soc:.3f} at km "
+                f"{found.p10_margin_km:.0f}); {chance}{at_floor}", None, None, 0.0)
+    i = int(below[0])
+    day = int(problem.calendar.day_index(np.asarray(rollout.clock_s[k0 + i]), arrival=True)) + 1
+    short = float((floor - np.min(low)) * usable_energy_j(problem.vehicle) / J_PER_KWH)
+    return (f"under the P10 sun the floor is reached on day {day} at km {km[i]:.0f}, and the plan is "
+            f"{short:.1f} kWh short of it at km {km[int(np.argmin(low))]:.0f}; {chance}{at_floor}", day,
+            float(km[i]), short)
+
+
+def explain_risk(summary: RiskSummary, problem, rollout, initial, fwd: ForwardResult, found: PlanRisk,
+                 forecast) -> MemberRisk | None:
+    """Fill ``summary``'s readable fields (statement, first breach, shortfall; with an
+    ensemble ``forecast``, its members') for the plan ``rollout`` from ``initial``,
+    checked by ``fwd``, whose P10 risk is ``found``. Returns the members' risk (None:
+    the forecast has no members)."""
+    said, day, km, short = _p10_terms(problem, rollout, initial, found)
+    summary.statement, summary.first_breach_day, summary.first_breach_km, summary.shortfall_kwh = said, day, km, short
+    if not getattr(forecast, "n_members", 0):
+        return None
+    risk = member_risk(problem, fwd, initial, forecast)
+    members = _members_summary(risk)
+    bad = risk.failing
+    summary.members = members
+    summary.statement = _members_statement(members, risk)
+    summary.first_breach_day = int(np.min(risk.breach_day[bad])) if len(bad) else None
+    summary.first_breach_km = members.breach_km_min
+    summary.shortfall_kwh = members.worst_shortfall_kwh
+    return risk
