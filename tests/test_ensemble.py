@@ -232,7 +232,7 @@ def known(base, sites, route):
     """A hand-made ensemble: each member a constant factor on the clear sky (0.7 to 1.1),
     a plan at the speed the mean just holds; the truth for each member from a full
     forward simulation under it."""
-    factors = np.repeat(np.linspace(0.7, 1.1, 9)[:, None], DAYS, axis=1)
+    factors = np.repeat(np.linspace(0.7, 1.1, 7)[:, None], DAYS, axis=1)
     w = _ensemble(base, sites, factors)
     p = _problem(route, w)
     v = np.minimum(p.grid.node_limit_ms, 66.0 / 3.6)

@@ -53,11 +53,9 @@ def _match_sites(ref: ForecastData, member: ForecastData, name: str, ref_name: s
 
 
 def _check_periods(ref: ForecastSite, site: ForecastSite, name: str, ref_name: str, source: str) -> None:
-    a, b = _epoch_s(ref.period_end), _epoch_s(site.period_end)
-    same = len(a) == len(b) and np.array_equal(a, b) and np.array_equal(_epoch_s(ref.period_start),
-                                                                       _epoch_s(site.period_start))
-    if same:
+    if ref.period_end.equals(site.period_end) and ref.period_start.equals(site.period_start):
         return
+    a, b = _epoch_s(ref.period_end), _epoch_s(site.period_end)
     n = min(len(a), len(b))
     i = int(np.argmax(a[:n] != b[:n])) if np.any(a[:n] != b[:n]) else n
     at = f"period ending {_fmt_time(site.period_end[i])}" if i < len(b) else f"its end ({len(b)} periods for {len(a)})"
@@ -113,6 +111,7 @@ def ensemble_data(members: Sequence[ForecastData], names: Sequence[str], *, sour
             _check_periods(r, s, name, names[0], source)
         aligned.append(sites)
     mean = tuple(_mean_site([a[i] for a in aligned]) for i in range(len(ref.sites)))
-    ordered = tuple(ForecastData(tuple(a), source=m.source, provider=m.provider) for a, m in zip(aligned, members))
+    ordered = tuple(m if list(m.sites) == a else ForecastData(tuple(a), source=m.source, provider=m.provider)
+                    for a, m in zip(aligned, members))
     return ForecastData(mean, source=source, provider=provider, metadata={"members": len(members)}, members=ordered,
                         member_names=tuple(names))

@@ -8,6 +8,7 @@ weather by :class:`strategist.model.forecast.ForecastWeather`.
 
 from __future__ import annotations
 
+import datetime as dt
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,8 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
+
+_ZERO = dt.timedelta(0)
 
 __all__ = ["ForecastSite", "ForecastData", "check_values", "PLAUSIBLE"]
 
@@ -30,6 +33,8 @@ in the wrong units or wrong. The one table every reader and the checks below use
 
 
 def _utc_index(times) -> pd.DatetimeIndex:
+    if isinstance(times, pd.DatetimeIndex) and times.tz is not None and times.tz.utcoffset(None) == _ZERO:
+        return times  # UTC already (an ensemble's members share their times: no copy each)
     idx = pd.DatetimeIndex(times)
     return idx.tz_localize("UTC") if idx.tz is None else idx.tz_convert("UTC")
 

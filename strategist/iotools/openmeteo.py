@@ -82,6 +82,27 @@ YEARS = (1970, 2200)
 
 
 def _local_times(raw: list, loc: dict, block: str, unit: str | None, source: str, where: str) -> pd.DatetimeIndex:
+    """The block's times in UTC (the last few remembered: an ensemble's members at a
+    location share them)."""
+    try:
+        key = (tuple(raw), loc.get("timezone"), loc.get("utc_offset_seconds"), block, unit)
+        hash(key)
+    except TypeError:  # unhashable entries: bad times, reported by the parse
+        return _parse_times(raw, loc, block, unit, source, where)
+    hit = _TIMES.get(key)
+    if hit is None:
+        hit = _parse_times(raw, loc, block, unit, source, where)
+        _TIMES[key] = hit
+        while len(_TIMES) > _TIMES_KEPT:
+            _TIMES.pop(next(iter(_TIMES)))
+    return hit
+
+
+_TIMES: dict = {}
+_TIMES_KEPT = 64
+
+
+def _parse_times(raw: list, loc: dict, block: str, unit: str | None, source: str, where: str) -> pd.DatetimeIndex:
     if not raw:
         raise InputError(f"{where}: {block}.time is empty", source=source, field=f"{block}.time")
     if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in raw) or (unit or "").lower() == "unixtime":
@@ -269,7 +290,8 @@ def parse_openmeteo_location(loc: dict, *, source: str = "forecast", index: int 
         raise InputError(f"{where}: shortwave_radiation missing from one of the blocks", source=source,
                          field="shortwave_radiation")
     end = pd.DatetimeIndex(np.concatenate([p[1].as_unit("ns").asi8 for p in parts])).tz_localize("UTC")
-    start = pd.to_datetime(np.concatenate([p[2] for p in parts]), unit="s", utc=True)
+    start_ns = np.round(np.concatenate([p[2] for p in parts]) * 1e9).astype(np.int64)  # as ints: a fast path
+    start = pd.DatetimeIndex(start_ns, tz="UTC")
     vals = {k: np.concatenate([p[3][k] for p in parts]) for k in keys}
     ghi = vals["ghi"]
     dni = vals.get("dni")

@@ -312,7 +312,6 @@ class ForecastWeather:
         skies = [self._period_sky(s) for s in data.sites]
         self._sites = [self._prepare(s, sky) for s, sky in zip(data.sites, skies)]
         self._members = [self._member_series(i, sky) for i, sky in enumerate(skies)] if data.members else []
-        self._member_memo: tuple[bytes, dict[str, np.ndarray]] | None = None
         self._member_weathers: dict[int, ForecastWeather] = {}
         self._lat = np.array([s.lat for s in self._sites])
         self._lon = np.array([s.lon for s in self._sites])
@@ -492,19 +491,12 @@ class ForecastWeather:
         """Each member's GHI, DNI, DHI (W/m2, shape (members, n)) at the places and times,
         as each member's own weather (:meth:`member`) gives them, all at once: the members
         share the sites' weights and the clear sky, only their indices differ. ``rows``:
-        those members only (default all; then the last places asked for are remembered:
-        one member at a time asks for the same)."""
+        those members only (default all)."""
         if not self.n_members:
             raise ValueError("not an ensemble: the forecast has no members")
         n = len(times)
         lat = np.broadcast_to(np.asarray(latitude, dtype=float), (n,))
         lon = np.broadcast_to(np.asarray(longitude, dtype=float), (n,))
-        key = None
-        if rows is None:
-            key = points_key(lat, lon, times.as_unit("ns").asi8)
-            memo = self._member_memo
-            if memo is not None and memo[0] == key:
-                return memo[1]
         pick = np.arange(self.n_members) if rows is None else np.asarray(rows, dtype=int)
         t = _epoch_s(times)
         inv, lam_u, ws_u = self._space(lat, lon)
@@ -521,10 +513,7 @@ class ForecastWeather:
             k[:, sel] += inside * _interp_rows(tt, ms.k_t, ms.k[pick]) + outside
             kb[:, sel] += inside * _interp_rows(tt, ms.kb_t, ms.kb[pick]) + outside
         k, kb = ws * k + (1.0 - ws), ws * kb + (1.0 - ws)
-        out = _sky_of(k, kb, self.fallback.irradiance(lat, lon, times, solar_position), solar_position)
-        if key is not None:
-            self._member_memo = (key, out)
-        return out
+        return _sky_of(k, kb, self.fallback.irradiance(lat, lon, times, solar_position), solar_position)
 
     def member(self, i: int) -> "ForecastWeather":
         """Member ``i`` as a weather of its own (made once and kept)."""

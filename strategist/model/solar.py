@@ -32,7 +32,7 @@ from strategist.model.vehicle_tables import array_factor
 from strategist.model.weather import Weather
 
 __all__ = ["Sky", "sky_at", "solar_position", "array_power_driving", "array_power_sun_facing", "stored_charge_energy",
-           "parked_stored_energy", "parked_stored_energy_spans"]
+           "parked_stored_energy", "parked_stored_energy_spans", "parked_samples"]
 
 
 @dataclass(frozen=True)
@@ -200,22 +200,32 @@ def parked_stored_energy_spans(weather: Weather, vehicle: VehicleConfig, latitud
     A forward run's camps and control stops in one evaluation of the sky: one call per
     span cost a forward run most of its time in the sky's fixed costs.
     """
+    lat, lon, times, owner = parked_samples(latitude, longitude, start, end, step_s)
+    if not len(times):
+        return np.zeros(len(np.atleast_1d(latitude)))  # no sun in any span
+    sky = sky_at(weather, lat, lon, times)
+    stored = stored_charge_energy(array_power_sun_facing(sky, vehicle)[:, None], step_s, vehicle, axis=1)
+    return np.bincount(owner, weights=stored, minlength=len(np.atleast_1d(latitude)))
+
+
+def parked_samples(latitude, longitude, start, end, step_s: float = 300.0):
+    """The samples :func:`parked_stored_energy_spans` takes: the midpoints of ``step_s``
+    steps of each span at which the sun may be up there (with a sample's margin), as
+    (lat, lon, times, span of each sample)."""
     lat = np.atleast_1d(np.asarray(latitude, dtype=float))
     lon = np.atleast_1d(np.asarray(longitude, dtype=float))
-    out = np.zeros(len(lat))  # no sun in any span
+    none = (np.zeros(0), np.zeros(0), pd.DatetimeIndex([], tz="UTC"), np.zeros(0, dtype=int))
     # Every span's sample midpoints at once (as _sun_up_times takes them, span by span).
     start_ns = np.array([pd.Timestamp(t).value for t in start], dtype=np.int64)
     length_s = (np.array([pd.Timestamp(t).value for t in end], dtype=np.int64) - start_ns) / 1e9
     counts = np.maximum(np.ceil((length_s - step_s / 2) / step_s), 0).astype(int)
     if counts.sum() == 0:
-        return out
+        return none
     owner = np.repeat(np.arange(len(lat)), counts)
     first = np.concatenate([[0], np.cumsum(counts)[:-1]])
     offs_s = step_s / 2 + step_s * (np.arange(counts.sum()) - np.repeat(first, counts))
     times = pd.DatetimeIndex(start_ns[owner] + np.round(offs_s * 1e9).astype(np.int64), tz="UTC")
     up = _widen(_maybe_up(times, lat[owner], lon[owner]), owner)
     if not up.any():
-        return out
-    sky = sky_at(weather, lat[owner[up]], lon[owner[up]], times[up])
-    stored = stored_charge_energy(array_power_sun_facing(sky, vehicle)[:, None], step_s, vehicle, axis=1)
-    return np.bincount(owner[up], weights=stored, minlength=len(lat))
+        return none
+    return lat[owner[up]], lon[owner[up]], times[up], owner[up]

@@ -13,9 +13,10 @@ points together:
   from :func:`strategist.model.solar.array_power_driving` once (a sky of unit DNI, of
   unit DHI, of unit GHI), and each member's power is their sum with the member's
   irradiance (:meth:`strategist.model.forecast.ForecastWeather.member_irradiance`);
-- **parked:** each stop's and night's stored energy by the forward run's own function
-  (:func:`strategist.model.solar.parked_stored_energy_spans`), member by member (the
-  members' sky at those samples is computed once);
+- **parked:** each stop's and night's stored energy on the forward run's own samples
+  (:func:`strategist.model.solar.parked_samples`), the sun-facing array's power linear
+  in the sky likewise (:func:`strategist.model.solar.array_power_sun_facing`), stored
+  through the charging resistance per member (:func:`strategist.model.solar.stored_charge_energy`);
 - **the SoC:** ``soc <- min(soc + d, soc_max)`` for every increment ``d`` (a step's
   battery energy, a stop's charge, a night's) is a reflected walk: with ``S`` the
   cumulative sum, ``soc = S - max(0, running max of (S - soc_max))``, all members and
@@ -37,33 +38,15 @@ import pandas as pd
 from strategist.config import VehicleConfig
 from strategist.model.racetime import RaceCalendar
 from strategist.model.route import Route
-from strategist.model.solar import Sky, array_power_driving, parked_stored_energy_spans, solar_position
+from strategist.model.solar import (Sky, array_power_driving, array_power_sun_facing, parked_samples, solar_position,
+                                    stored_charge_energy)
 from strategist.model.vehicle import battery_internal_power, usable_energy_j
 from strategist.simulator.forward import ForwardResult
 
-__all__ = ["MemberRuns", "MemberSun", "simulate_members", "CHUNK_MEMBERS"]
+__all__ = ["MemberRuns", "simulate_members", "CHUNK_MEMBERS"]
 
 CHUNK_MEMBERS = 32
 """Members integrated together (the arrays are members x fine steps)."""
-
-
-class MemberSun:
-    """One member of an ensemble forecast as a weather's irradiance (the members' sky at
-    a set of places is computed once, for all of them); wind and air are the mean's."""
-
-    def __init__(self, ensemble, index: int):
-        self.ensemble, self.index = ensemble, index
-        self.name = ensemble.member_names[index]
-
-    def irradiance(self, latitude, longitude, times, solar_position):
-        irr = self.ensemble.member_irradiance(latitude, longitude, times, solar_position)
-        return {k: v[self.index] for k, v in irr.items()}
-
-    def wind(self, latitude, longitude, times):
-        return self.ensemble.wind(latitude, longitude, times)
-
-    def air_temperature(self, latitude, longitude, times):
-        return self.ensemble.air_temperature(latitude, longitude, times)
 
 
 @dataclass(frozen=True)
@@ -152,13 +135,36 @@ def _step_times(route: Route, calendar: RaceCalendar, fwd: ForwardResult):
     return lat, lon, times, route.heading_between(s[:-1], s[1:]), dt
 
 
-def _driving_coefficients(lat, lon, times, heading, vehicle: VehicleConfig) -> tuple[np.ndarray, ...]:
-    """Array power while driving per W/m2 of DNI, DHI and GHI at each step, W/(W/m2)."""
+def _coefficients(lat, lon, times, power) -> tuple[pd.DataFrame, tuple[np.ndarray, ...]]:
+    """The sun's position, and the array's power ``power(sky)`` per W/m2 of DNI, DHI and
+    GHI at each place and time, W/(W/m2)."""
     pos = solar_position(lat, lon, times)
     zen, az = pos["apparent_zenith"].to_numpy(), pos["azimuth"].to_numpy()
     one, zero = np.ones(len(times)), np.zeros(len(times))
     unit = ((one, zero, zero), (zero, one, zero), (zero, zero, one))  # (dni, dhi, ghi)
-    return pos, tuple(array_power_driving(Sky(zen, az, ghi=g, dni=b, dhi=d), vehicle, heading) for b, d, g in unit)
+    return pos, tuple(power(Sky(zen, az, ghi=g, dni=b, dhi=d)) for b, d, g in unit)
+
+
+def _member_power(ensemble, lat, lon, times, pos, coeff, rows=None) -> np.ndarray:
+    """The members' array power (shape (members, n)), W."""
+    irr = ensemble.member_irradiance(lat, lon, times, pos, rows=rows)
+    return coeff[0] * irr["dni"] + coeff[1] * irr["dhi"] + coeff[2] * irr["ghi"]
+
+
+def _parked_energy(ensemble, vehicle: VehicleConfig, spans) -> np.ndarray:
+    """Each member's stored energy over each parked span (shape (members, spans)), J."""
+    out = np.zeros((ensemble.n_members, len(spans)))
+    if not spans:
+        return out
+    step_s = 60.0
+    lat, lon, times, owner = parked_samples(*zip(*spans), step_s=step_s)
+    if not len(times):
+        return out
+    pos, coeff = _coefficients(lat, lon, times, lambda sky: array_power_sun_facing(sky, vehicle))
+    power = _member_power(ensemble, lat, lon, times, pos, coeff)
+    stored = stored_charge_energy(power[..., None], step_s, vehicle, axis=-1)
+    np.add.at(out.T, owner, stored.T)
+    return out
 
 
 def _parked_spans(grid, calendar: RaceCalendar, fwd: ForwardResult):
@@ -228,15 +234,11 @@ def simulate_members(route: Route, grid, calendar: RaceCalendar, ensemble, vehic
     s = fwd.distance_m
     n = len(s)
     lat, lon, times, heading, dt = _step_times(route, calendar, fwd)
-    pos, coeff = _driving_coefficients(lat, lon, times, heading, vehicle)
+    pos, coeff = _coefficients(lat, lon, times, lambda sky: array_power_driving(sky, vehicle, heading))
     p_motor = np.asarray(fwd.power_terms["motor_w"], dtype=float)
-
     spans, owner = _parked_spans(grid, calendar, fwd)
     m_count = ensemble.n_members
-    parked = np.zeros((m_count, len(spans)))
-    if spans:
-        for m in range(m_count):
-            parked[m] = parked_stored_energy_spans(MemberSun(ensemble, m), vehicle, *zip(*spans), step_s=60.0)
+    parked = _parked_energy(ensemble, vehicle, spans)
     kin_loss = 1.0 / vehicle.motor.efficiency - vehicle.motor.regen_efficiency
     pre, post = {}, {}  # fine point -> per-member energy, J
     for (kind, ev), e in zip(owner, parked.T):
@@ -254,8 +256,7 @@ def simulate_members(route: Route, grid, calendar: RaceCalendar, ensemble, vehic
     states, curtailed = np.empty((m_count, n_inc + 1)), np.empty(m_count)
     for lo in range(0, m_count, CHUNK_MEMBERS):
         rows = np.arange(lo, min(lo + CHUNK_MEMBERS, m_count))
-        irr = ensemble.member_irradiance(lat, lon, times, pos, rows=rows)
-        p_net = p_motor - (coeff[0] * irr["dni"] + coeff[1] * irr["dhi"] + coeff[2] * irr["ghi"])
+        p_net = p_motor - _member_power(ensemble, lat, lon, times, pos, coeff, rows=rows)
         inc = np.zeros((len(rows), n_inc))
         for point, e in pre.items():
             inc[:, col_pre[point]] = e[rows] / e_pack
