@@ -67,7 +67,8 @@ def test_the_risk_model_is_the_p10_forward_simulation(defaults, plans):
     assert np.max(drop[day1]) > 0.1  # the P10 sun matters
     assert np.abs(predicted[day1] - sim[day1]) == pytest.approx(0.0, abs=0.25 * np.max(drop[day1]))
     # The figures reported are the model's; hours apart partly cancel: a smaller sigma.
-    assert plan.risk.p10_min_soc == pytest.approx(float(np.min(plan.nodes.soc - Z10 * model.sigma_soc)))
+    # ... within [0, 1]: an SoC below an empty pack is stated as the energy short of the floor.
+    assert plan.risk.p10_min_soc == pytest.approx(float(np.clip(np.min(plan.nodes.soc - Z10 * model.sigma_soc), 0, 1)))
     full = assess(replace(p, settings=PlannerSettings(step_km=STEP_KM, sun_error_correlation_h=1e9)),
                   res.solution.rollout, res.initial, p.calendar.start)
     assert np.all(model.sigma_soc <= full.sigma_soc + 1e-12) and model.sigma_soc[-1] < 0.8 * full.sigma_soc[-1]
