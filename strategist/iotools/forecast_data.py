@@ -8,6 +8,7 @@ weather by :class:`strategist.model.forecast.ForecastWeather`.
 
 from __future__ import annotations
 
+import datetime as dt
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,8 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
+
+_ZERO = dt.timedelta(0)
 
 __all__ = ["ForecastSite", "ForecastData", "check_values", "PLAUSIBLE"]
 
@@ -30,6 +33,8 @@ in the wrong units or wrong. The one table every reader and the checks below use
 
 
 def _utc_index(times) -> pd.DatetimeIndex:
+    if isinstance(times, pd.DatetimeIndex) and times.tz is not None and times.tz.utcoffset(None) == _ZERO:
+        return times  # UTC already (an ensemble's members share their times: no copy each)
     idx = pd.DatetimeIndex(times)
     return idx.tz_localize("UTC") if idx.tz is None else idx.tz_convert("UTC")
 
@@ -47,8 +52,9 @@ def _opt(a) -> np.ndarray | None:
 class ForecastSite:
     """One forecast location: period-mean irradiance and instantaneous wind/temperature.
 
-    Irradiance values are means over ``[period_start[i], period_end[i]]``, W/m2. At least
-    one of ``dni`` and ``dhi`` must be given (the beam is ``ghi - dhi`` without ``dni``).
+    Irradiance values are means over ``[period_start[i], period_end[i]]``, W/m2. Without
+    ``dni`` the beam is ``ghi - dhi``; with neither, the weather splits the GHI by a
+    decomposition model (:mod:`strategist.model.decomposition`).
     Wind (10 m, m/s, direction it blows *from*, degrees from north) and air temperature
     (2 m, degC) describe the instants ``met_time`` (default: the period midpoints).
     """
@@ -109,15 +115,24 @@ class ForecastData:
         Where the data came from (a file name), for error messages.
     provider : str
         'solcast', 'open-meteo', ... (for the weather's name).
+    members : sequence of ForecastData
+        An ensemble's members (:mod:`strategist.iotools.ensemble_data`), on the same sites
+        and periods; the data itself is then their mean. Empty: a single forecast.
+    member_names : sequence of str
+        A name for each member ('icon_seamless member 07').
     """
 
     sites: tuple[ForecastSite, ...]
     source: str = "forecast"
     provider: str = "forecast"
     metadata: dict[str, Any] = field(default_factory=dict)
+    members: tuple["ForecastData", ...] = ()
+    member_names: tuple[str, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "sites", tuple(self.sites))
+        object.__setattr__(self, "members", tuple(self.members))
+        object.__setattr__(self, "member_names", tuple(self.member_names))
         if not self.sites:
             raise InputError("the forecast has no sites", source=self.source)
         for s in self.sites:
@@ -217,9 +232,6 @@ def _check_site(s: ForecastSite, source: str) -> None:
             raise InputError(f"{label}: {k} has {len(v)} values for {n} periods", source=source, field=k)
         lo, hi, unit = PLAUSIBLE[k]
         check_values(v, k, source, where, lo=lo, hi=hi, unit=unit, hint=hint)
-    if s.dni is None and s.dhi is None:
-        raise InputError(f"{label}: neither dni nor dhi given; the direct/diffuse split needs one of them",
-                         source=source, field="dni")
     if 0.0 < np.max(s.ghi) <= 1.5:
         raise InputError(f"{label}: ghi never exceeds {np.max(s.ghi):g}; that looks like kW/m2, expected W/m2",
                          source=source, field="ghi")

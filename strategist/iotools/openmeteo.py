@@ -8,7 +8,8 @@ A response (``/v1/forecast?latitude=..&longitude=..&hourly=shortwave_radiation,.
      "hourly": {"time": ["2025-08-24T00:00", ...], "shortwave_radiation": [0.0, ...], ...}}
 
 Used: ``shortwave_radiation`` (GHI), ``direct_normal_irradiance`` (DNI),
-``diffuse_radiation`` (DHI) or ``direct_radiation`` (beam on the horizontal), and
+``diffuse_radiation`` (DHI) or ``direct_radiation`` (beam on the horizontal; with none
+of the three the GHI is split by a decomposition model, :mod:`strategist.model.decomposition`), and
 optionally ``wind_speed_10m``, ``wind_direction_10m``, ``temperature_2m`` (also the
 older ``windspeed_10m``/``winddirection_10m`` spellings), from a ``minutely_15`` block,
 an ``hourly`` block, or both (then the 15-min values, continued by the hourly ones beyond
@@ -81,6 +82,27 @@ YEARS = (1970, 2200)
 
 
 def _local_times(raw: list, loc: dict, block: str, unit: str | None, source: str, where: str) -> pd.DatetimeIndex:
+    """The block's times in UTC (the last few remembered: an ensemble's members at a
+    location share them)."""
+    try:
+        key = (tuple(raw), loc.get("timezone"), loc.get("utc_offset_seconds"), block, unit)
+        hash(key)
+    except TypeError:  # unhashable entries: bad times, reported by the parse
+        return _parse_times(raw, loc, block, unit, source, where)
+    hit = _TIMES.get(key)
+    if hit is None:
+        hit = _parse_times(raw, loc, block, unit, source, where)
+        _TIMES[key] = hit
+        while len(_TIMES) > _TIMES_KEPT:
+            _TIMES.pop(next(iter(_TIMES)))
+    return hit
+
+
+_TIMES: dict = {}
+_TIMES_KEPT = 64
+
+
+def _parse_times(raw: list, loc: dict, block: str, unit: str | None, source: str, where: str) -> pd.DatetimeIndex:
     if not raw:
         raise InputError(f"{where}: {block}.time is empty", source=source, field=f"{block}.time")
     if all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in raw) or (unit or "").lower() == "unixtime":
@@ -268,17 +290,14 @@ def parse_openmeteo_location(loc: dict, *, source: str = "forecast", index: int 
         raise InputError(f"{where}: shortwave_radiation missing from one of the blocks", source=source,
                          field="shortwave_radiation")
     end = pd.DatetimeIndex(np.concatenate([p[1].as_unit("ns").asi8 for p in parts])).tz_localize("UTC")
-    start = pd.to_datetime(np.concatenate([p[2] for p in parts]), unit="s", utc=True)
+    start_ns = np.round(np.concatenate([p[2] for p in parts]) * 1e9).astype(np.int64)  # as ints: a fast path
+    start = pd.DatetimeIndex(start_ns, tz="UTC")
     vals = {k: np.concatenate([p[3][k] for p in parts]) for k in keys}
     ghi = vals["ghi"]
     dni = vals.get("dni")
     dhi = vals.get("dhi")
     if dhi is None and "direct_horizontal" in vals:
         dhi = np.clip(ghi - vals["direct_horizontal"], 0.0, None)
-    if dni is None and dhi is None:
-        raise InputError(f"{where}: needs direct_normal_irradiance, diffuse_radiation or direct_radiation besides "
-                         "shortwave_radiation (the direct/diffuse split)", source=source,
-                         field="direct_normal_irradiance")
     wind = "wind_speed" in keys and "wind_direction" in keys
     if ("wind_speed" in keys) != ("wind_direction" in keys):
         raise InputError(f"{where}: wind needs both wind_speed_10m and wind_direction_10m", source=source,

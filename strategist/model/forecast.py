@@ -32,7 +32,7 @@ latitude and longitude, each with a time series of *period means* (irradiance ov
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -40,6 +40,8 @@ import pandas as pd
 from strategist.errors import InputError
 from strategist.iotools.forecast_data import ForecastData, ForecastSite, _epoch_s, _fmt_time
 from strategist.iotools.forecast_files import detect_format, forecast_body, load_forecast_data
+from strategist.model.decomposition import MODELS as DECOMPOSITIONS
+from strategist.model.decomposition import split_dni
 from strategist.model.geodesy import geodesic_distance_nearest_m
 from strategist.model.memo import PointMemo, points_key
 from strategist.model.solarposition import spa_position
@@ -114,6 +116,41 @@ def _distance_to_intervals(t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
     return np.clip(np.minimum(after_prev, before_next), 0.0, None)
 
 
+def _sky_of(k, kb, clear: dict, solar_position: pd.DataFrame) -> dict[str, np.ndarray]:
+    """GHI, DNI, DHI (W/m2) of the clear-sky and beam indices ``k``, ``kb`` (shape (n,)
+    or (members, n)) against the clear sky ``clear`` there: ``GHI = K GHI_clear``,
+    ``DNI = K_b DNI_clear`` capped so the beam never exceeds the global,
+    ``DHI = GHI - DNI cos(z)``."""
+    ghi_c = np.nan_to_num(np.asarray(clear["ghi"], dtype=float))
+    dni_c = np.nan_to_num(np.asarray(clear["dni"], dtype=float))
+    cosz = np.clip(np.cos(np.radians(solar_position["apparent_zenith"].to_numpy())), 0.0, None)
+    ghi = k * ghi_c
+    dni = kb * dni_c
+    over = dni * cosz > ghi
+    dni = np.where(over, np.where(cosz > 0, ghi / np.where(cosz > 0, cosz, 1.0), 0.0), dni)
+    dhi = np.clip(ghi - dni * cosz, 0.0, None)
+    return {"ghi": ghi, "dni": dni, "dhi": dhi}
+
+
+def _interp_rows(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """:func:`numpy.interp` of ``x`` in each row of ``fp`` (shape (members, len(xp))) at once."""
+    if len(xp) == 1:
+        return np.repeat(fp[:, :1], len(x), axis=1)
+    j = np.clip(np.searchsorted(xp, x, side="right") - 1, 0, len(xp) - 2)
+    f = np.clip((x - xp[j]) / (xp[j + 1] - xp[j]), 0.0, 1.0)
+    return fp[:, j] * (1.0 - f) + fp[:, j + 1] * f
+
+
+@dataclass(frozen=True)
+class _MemberSeries:
+    """An ensemble's indices at one site, a row per member."""
+
+    k_t: np.ndarray
+    k: np.ndarray
+    kb_t: np.ndarray
+    kb: np.ndarray
+
+
 # ----------------------------------------------------------------------------- weather
 _SITE_WEIGHTS = PointMemo()
 """Each forecast's site weights by the places asked for (see ``ForecastWeather._space``)."""
@@ -138,11 +175,73 @@ class _SiteSeries:
 
 
 def _index_series(mid, value, clear, ok):
-    """Index ``value / clear`` at the period midpoints where ``ok`` (night: none)."""
+    """Index ``value / clear`` at the period midpoints where ``ok`` (night: none);
+    ``value`` of shape (n,) or (members, n)."""
     ok = ok & (clear > 1e-6)
+    value = np.asarray(value, dtype=float)
     if not ok.any():
-        return np.array([mid[0]]), np.array([1.0])
-    return mid[ok], np.clip(value[ok] / clear[ok], 0.0, INDEX_MAX)
+        return np.array([mid[0]]), np.ones(value.shape[:-1] + (1,))
+    return mid[ok], np.clip(value[..., ok] / clear[ok], 0.0, INDEX_MAX)
+
+
+@dataclass(frozen=True)
+class PeriodSky:
+    """A site's forecast periods against the clear sky: each period cut into substeps (at
+    least 6, at most ``SUBSTEP_S`` apart), the sun and the clear sky at each substep, and
+    the clear sky's means over each period (W/m2)."""
+
+    t0: np.ndarray
+    """Period starts, Unix s."""
+    t1: np.ndarray
+    """Period ends, Unix s."""
+    first: np.ndarray
+    """The index of each period's first substep."""
+    n_sub: np.ndarray
+    times: pd.DatetimeIndex
+    """The substeps' instants."""
+    zenith_deg: np.ndarray
+    """True solar zenith at each substep."""
+    ghi_clear: np.ndarray
+    dni_clear: np.ndarray
+    c_ghi: np.ndarray
+    c_dni: np.ndarray
+    c_beam: np.ndarray
+    """The period means of clear-sky GHI, DNI and DNI cos(z) (the beam on the horizontal)."""
+
+    @property
+    def mid(self) -> np.ndarray:
+        return 0.5 * (self.t0 + self.t1)
+
+    def mean(self, x) -> np.ndarray:
+        """Period means of substep values (the last axis)."""
+        x = np.nan_to_num(np.asarray(x, dtype=float))
+        return np.add.reduceat(x, self.first, axis=-1) / self.n_sub
+
+    def substeps(self, x) -> np.ndarray:
+        """Period values (the last axis) repeated at each of the period's substeps."""
+        return np.repeat(np.asarray(x, dtype=float), self.n_sub, axis=-1)
+
+
+def site_indices(sky: PeriodSky, ghi, dni, dhi, decomposition: str = "erbs"):
+    """The clear-sky and beam indices of one site's period means, at the period midpoints
+    where the sun is up: ``(k_t, k, kb_t, kb)``; ``ghi``, ``dni``, ``dhi`` (W/m2, None:
+    not given) of shape (n,) or (members, n). With neither DNI nor DHI the DNI is split
+    from the GHI by ``decomposition`` (:mod:`strategist.model.decomposition`), each
+    period's GHI spread over its substeps as the clear sky goes."""
+    day = sky.c_ghi >= CLEAR_MIN_W_M2
+    mid = sky.mid
+    k_t, k = _index_series(mid, ghi, sky.c_ghi, day)
+    if dni is None and dhi is None:
+        k_period = np.clip(np.where(sky.c_ghi > 1e-6, ghi / np.where(sky.c_ghi > 1e-6, sky.c_ghi, 1.0), 0.0), 0.0,
+                           INDEX_MAX)
+        ghi_sub = sky.substeps(k_period) * sky.ghi_clear
+        dni = sky.mean(split_dni(ghi_sub, sky.zenith_deg, sky.times, decomposition, ghi_clear_w_m2=sky.ghi_clear,
+                                 dni_clear_w_m2=sky.dni_clear))
+    if dni is not None:
+        kb_t, kb = _index_series(mid, dni, sky.c_dni, day)
+    else:  # the beam on the horizontal, against the clear sky's
+        kb_t, kb = _index_series(mid, np.clip(ghi - dhi, 0.0, None), sky.c_beam, day)
+    return k_t, k, kb_t, kb
 
 
 def _diurnal_profile(t_s: np.ndarray, temp: np.ndarray) -> np.ndarray:
@@ -184,32 +283,44 @@ class ForecastWeather:
     scenario : {'p50', 'p10', 'p90'}
         Which GHI to plan on: the median or Solcast's 10th/90th percentile (``ghi10``/
         ``ghi90``; ``dni10``/``dni90`` if given, else DNI scaled like GHI).
+    decomposition : {'erbs', 'dirint', 'dirindex'}
+        How a site with GHI alone (no DNI, no DHI) is split into direct and diffuse
+        (:func:`site_indices`).
     name : str, optional
     """
 
     def __init__(self, data: ForecastData, fallback: Weather | None = None, *, blend_hours: float = 2.0,
                  max_distance_km: float | None = 250.0, distance_blend_km: float = 100.0, scenario: str = "p50",
-                 name: str | None = None):
+                 decomposition: str = "erbs", name: str | None = None):
         if not isinstance(data, ForecastData):
             raise TypeError("ForecastWeather needs ForecastData (use read_forecast for files and JSON objects)")
         if scenario not in ("p50", "p10", "p90"):
             raise InputError(f"unknown scenario {scenario!r}; expected 'p50', 'p10' or 'p90'", field="scenario")
         if blend_hours <= 0:
             raise InputError("blend_hours must be positive", field="blend_hours")
+        if decomposition not in DECOMPOSITIONS:
+            raise InputError(f"unknown decomposition {decomposition!r}; expected one of {', '.join(DECOMPOSITIONS)}",
+                             field="decomposition")
         self.data = data
         self.fallback = fallback if fallback is not None else ClearSkyWeather()
         self.blend_s = float(blend_hours) * 3600.0
         self.max_distance_km = None if max_distance_km is None else float(max_distance_km)
         self.distance_blend_km = max(float(distance_blend_km), 1e-3)
         self.scenario = scenario
+        self.decomposition = decomposition
         self._twins: dict[str, ForecastWeather] = {}  # with_scenario's, made on demand
-        self._sites = [self._prepare(s) for s in data.sites]
+        skies = [self._period_sky(s) for s in data.sites]
+        self._sites = [self._prepare(s, sky) for s, sky in zip(data.sites, skies)]
+        self._members = [self._member_series(i, sky) for i, sky in enumerate(skies)] if data.members else []
+        self._member_weathers: dict[int, ForecastWeather] = {}
         self._lat = np.array([s.lat for s in self._sites])
         self._lon = np.array([s.lon for s in self._sites])
         self.has_wind = data.has_wind
         self.has_temperature = data.has_temperature
         fb = getattr(self.fallback, "name", type(self.fallback).__name__)
-        self.name = name or (f"{data.provider} forecast ({len(data.sites)} site{'s' if len(data.sites) > 1 else ''}, "
+        what = f"the mean of {self.n_members} members, " if self.n_members else ""
+        sites = f"{len(data.sites)} site{'s' if len(data.sites) > 1 else ''}"
+        self.name = name or (f"{data.provider} forecast ({what}{sites}, "
                              f"{_fmt_time(data.start)} to {_fmt_time(data.end)}; {fb} beyond)")
 
     def with_scenario(self, scenario: str) -> "ForecastWeather":
@@ -221,7 +332,8 @@ class ForecastWeather:
         if scenario not in twins:
             twins[scenario] = ForecastWeather(self.data, self.fallback, blend_hours=self.blend_s / 3600.0,
                                               max_distance_km=self.max_distance_km,
-                                              distance_blend_km=self.distance_blend_km, scenario=scenario)
+                                              distance_blend_km=self.distance_blend_km, scenario=scenario,
+                                              decomposition=self.decomposition)
         return twins[scenario]
 
     @property
@@ -249,7 +361,8 @@ class ForecastWeather:
             dhi = dhi * ratio
         return alt, dni, dhi
 
-    def _prepare(self, s: ForecastSite) -> _SiteSeries:
+    def _period_sky(self, s: ForecastSite) -> PeriodSky:
+        """The site's periods against the fallback's clear sky (see :class:`PeriodSky`)."""
         t0, t1 = _epoch_s(s.period_start), _epoch_s(s.period_end)
         length = t1 - t0
         n_sub = np.maximum(6, np.ceil(length / SUBSTEP_S)).astype(int)
@@ -263,25 +376,21 @@ class ForecastWeather:
         pos = spa_position(lat, lon, times)
         cs = self.fallback.irradiance(lat, lon, times, pos)
         cosz = np.clip(np.cos(np.radians(pos["apparent_zenith"].to_numpy())), 0.0, None)
+        ghi_c = np.nan_to_num(np.asarray(cs["ghi"], dtype=float))
+        dni_c = np.nan_to_num(np.asarray(cs["dni"], dtype=float))
+        sky = PeriodSky(t0, t1, first, n_sub, times, pos["zenith"].to_numpy(), ghi_c, dni_c, *([np.zeros(0)] * 3))
+        return replace(sky, c_ghi=sky.mean(ghi_c), c_dni=sky.mean(dni_c), c_beam=sky.mean(dni_c * cosz))
 
-        def mean(x):
-            return np.bincount(rep, weights=np.nan_to_num(np.asarray(x, dtype=float)), minlength=len(t0)) / n_sub
-
-        c_ghi, c_dni, c_beam = mean(cs["ghi"]), mean(cs["dni"]), mean(np.asarray(cs["dni"]) * cosz)
+    def _prepare(self, s: ForecastSite, sky: PeriodSky) -> _SiteSeries:
+        t0, t1 = sky.t0, sky.t1
         ghi, dni, dhi = self._scenario_series(s)
-        total = float(np.sum(ghi * length))
-        night = float(np.sum((ghi * length)[c_ghi < 1.0]))
+        total = float(np.sum(ghi * (t1 - t0)))
+        night = float(np.sum((ghi * (t1 - t0))[sky.c_ghi < 1.0]))
         if total > 0 and night > NIGHT_ENERGY_MAX_FRACTION * total:
             raise InputError(f"{s.label}: {100 * night / total:.0f} % of the forecast's irradiance falls while the sun "
                              "is down; the times are probably not what they claim (local time marked as UTC, or "
                              "period start taken for period end)", source=self.data.source, field="period_end")
-        mid = 0.5 * (t0 + t1)
-        day = c_ghi >= CLEAR_MIN_W_M2
-        k_t, k = _index_series(mid, ghi, c_ghi, day)
-        if dni is not None:
-            kb_t, kb = _index_series(mid, dni, c_dni, day)
-        else:  # the beam on the horizontal, against the clear sky's
-            kb_t, kb = _index_series(mid, np.clip(ghi - dhi, 0.0, None), c_beam, day)
+        k_t, k, kb_t, kb = site_indices(sky, ghi, dni, dhi, self.decomposition)
         lo, hi = _merge_intervals(t0, t1)
         met_t = _epoch_s(s.met_time)
         u = v = temp = prof = None
@@ -359,22 +468,68 @@ class ForecastWeather:
         kb = self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.kb_t, s.kb), one)
         return k, kb
 
+    # ------------------------------------------------------------ an ensemble's members
+    @property
+    def n_members(self) -> int:
+        """The ensemble's members (0: a single forecast)."""
+        return len(self.data.members)
+
+    @property
+    def member_names(self) -> tuple[str, ...]:
+        return self.data.member_names
+
+    def _member_series(self, i: int, sky: PeriodSky) -> _MemberSeries:
+        sites = [m.sites[i] for m in self.data.members]
+
+        def stack(attr):
+            vals = [getattr(s, attr) for s in sites]
+            return None if any(v is None for v in vals) else np.stack(vals)
+
+        return _MemberSeries(*site_indices(sky, stack("ghi"), stack("dni"), stack("dhi"), self.decomposition))
+
+    def member_irradiance(self, latitude, longitude, times, solar_position, rows=None) -> dict[str, np.ndarray]:
+        """Each member's GHI, DNI, DHI (W/m2, shape (members, n)) at the places and times,
+        as each member's own weather (:meth:`member`) gives them, all at once: the members
+        share the sites' weights and the clear sky, only their indices differ. ``rows``:
+        those members only (default all)."""
+        if not self.n_members:
+            raise ValueError("not an ensemble: the forecast has no members")
+        n = len(times)
+        lat = np.broadcast_to(np.asarray(latitude, dtype=float), (n,))
+        lon = np.broadcast_to(np.asarray(longitude, dtype=float), (n,))
+        pick = np.arange(self.n_members) if rows is None else np.asarray(rows, dtype=int)
+        t = _epoch_s(times)
+        inv, lam_u, ws_u = self._space(lat, lon)
+        lam, ws = lam_u[inv], ws_u[inv]
+        k = np.zeros((len(pick), n))
+        kb = np.zeros((len(pick), n))
+        for i, (site, ms) in enumerate(zip(self._sites, self._members)):
+            sel = np.nonzero(lam[:, i] > 0)[0]
+            if sel.size == 0:
+                continue
+            tt = t[sel]
+            w = self._time_weight(site, tt)
+            inside, outside = lam[sel, i] * w, lam[sel, i] * (1.0 - w)  # the relaxation to the clear sky (K = 1)
+            k[:, sel] += inside * _interp_rows(tt, ms.k_t, ms.k[pick]) + outside
+            kb[:, sel] += inside * _interp_rows(tt, ms.kb_t, ms.kb[pick]) + outside
+        k, kb = ws * k + (1.0 - ws), ws * kb + (1.0 - ws)
+        return _sky_of(k, kb, self.fallback.irradiance(lat, lon, times, solar_position), solar_position)
+
+    def member(self, i: int) -> "ForecastWeather":
+        """Member ``i`` as a weather of its own (made once and kept)."""
+        if i not in self._member_weathers:
+            self._member_weathers[i] = ForecastWeather(
+                self.data.members[i], self.fallback, blend_hours=self.blend_s / 3600.0,
+                max_distance_km=self.max_distance_km, distance_blend_km=self.distance_blend_km,
+                decomposition=self.decomposition, name=f"{self.member_names[i]} of {self.data.provider}")
+        return self._member_weathers[i]
+
     def irradiance(self, latitude, longitude, times, solar_position):
         n = len(times)
         lat = np.broadcast_to(np.asarray(latitude, dtype=float), (n,))
         lon = np.broadcast_to(np.asarray(longitude, dtype=float), (n,))
-        cs = self.fallback.irradiance(lat, lon, times, solar_position)
-        ghi_c = np.nan_to_num(np.asarray(cs["ghi"], dtype=float))
-        dni_c = np.nan_to_num(np.asarray(cs["dni"], dtype=float))
-        k, kb = self.clear_sky_index(lat, lon, times)
-        cosz = np.clip(np.cos(np.radians(solar_position["apparent_zenith"].to_numpy())), 0.0, None)
-        ghi = k * ghi_c
-        dni = kb * dni_c
-        beam = dni * cosz
-        over = beam > ghi
-        dni = np.where(over, np.where(cosz > 0, ghi / np.where(cosz > 0, cosz, 1.0), 0.0), dni)
-        dhi = np.clip(ghi - dni * cosz, 0.0, None)
-        return {"ghi": ghi, "dni": dni, "dhi": dhi}
+        clear = self.fallback.irradiance(lat, lon, times, solar_position)
+        return _sky_of(*self.clear_sky_index(lat, lon, times), clear, solar_position)
 
     def wind(self, latitude, longitude, times):
         if not self.has_wind:
