@@ -224,7 +224,8 @@ def route_index(route) -> RouteIndex:
         return hit[1]
     idx = RouteIndex(route)
     try:
-        ref = weakref.ref(route, lambda _r, k=key: _INDEX_CACHE.pop(k, None))
+        # The cache bound now: at the interpreter's exit the module's globals are gone first.
+        ref = weakref.ref(route, lambda _r, k=key, cache=_INDEX_CACHE: cache.pop(k, None))
     except TypeError:  # not weak-referenceable: do not cache
         return idx
     _INDEX_CACHE[key] = (ref, idx)
