@@ -46,7 +46,8 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
     warnings.filterwarnings("ignore", category=RuntimeWarning)
     from closed_loop_cases import FIRST_DAYS, car_with_errors, truth_and_forecast
     from strategist.config import PlannerSettings, load_event, load_vehicle
-    from strategist.controller.loop import SCHEDULES, MPCLoop
+    from strategist.controller.loop import MPCLoop
+    from strategist.controller.policy import schedule_named
     from strategist.model.route import load_route
     from strategist.model.vehicle import drive_power
     from strategist.simulator.car import SimulatedCar
@@ -62,7 +63,7 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
     true, errors = car_with_errors(toml, seed) if car_errors else (toml, {})
     settings = PlannerSettings(step_km=step_km, risk_confidence=risk, learn_car=learn, learn_sun=learn)
     t0 = time.perf_counter()
-    sched = event.replan if schedule == "event" else SCHEDULES[schedule]
+    sched = schedule_named(schedule, event.replan)
     loop = MPCLoop.for_race(event, toml, load_route(), forecast, settings, schedule=sched)
     controller = InProcessController(loop)
     controller.start()

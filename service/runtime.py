@@ -317,7 +317,7 @@ class ServiceRuntime:
             self.recorder.append_many(items)
         self.metrics.telemetry_accepted.inc(len(seen.fresh))
         self.metrics.telemetry_duplicates.inc(seen.duplicates)
-        jobs = [self.request_replan(reason)[1] for reason in seen.reasons]
+        jobs = [self.request_replan(str(reason))[1] for reason in seen.reasons]
         return IngestOutcome(len(seen.fresh), seen.duplicates, self.estimator.count, jobs)
 
     def state(self) -> StateRecord:
@@ -393,8 +393,9 @@ class ServiceRuntime:
             msg, busy = self._record_forecast(body)
         except StrategistError as exc:
             raise BadRecord([(["body"] + ([exc.field] if getattr(exc, "field", None) else []), str(exc))]) from None
-        if self.event.replan.on_forecast:
-            self.request_replan("forecast")
+        reason = self.loop.policy.forecast()
+        if reason is not None:
+            self.request_replan(str(reason))
         return {"forecast_id": msg.forecast_id, "format": msg.format, "sites": msg.sites,
                 "applies": "after the running re-plan" if busy else "now"}
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from strategist.controller.loop import SCHEDULES, MPCLoop
+from strategist.controller.loop import MPCLoop
+from strategist.controller.policy import SCHEDULE_CHOICES, schedule_named
 from strategist.controller.mpc import Strategist
 from strategist.controller.plan import Plan
 from strategist.config import PlannerSettings
@@ -167,8 +168,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     noise of its electrical readings; ``learn``: the loop learns the car and the sun's
     bias from the telemetry (False: the TOML and the forecast as they are).
     """
-    if replan != "event" and replan not in SCHEDULES:
-        raise ValueError(f"replan must be 'event' or one of {sorted(SCHEDULES)}")
+    if replan not in SCHEDULE_CHOICES:
+        raise ValueError(f"replan must be one of {', '.join(SCHEDULE_CHOICES)}")
     if url is not None and replan not in ("event", "never"):
         # A running service re-plans on its own event config's schedule: the car can follow
         # its plans or keep the first one, nothing in between.
@@ -178,7 +179,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     if risk_confidence is None:  # the service's default: a closed loop guards its floor
         risk_confidence = ServiceSettings.model_fields["risk_confidence"].default
     # "event": the event config's own [replan] schedule, as the service would run it.
-    event = inputs.event if replan == "event" else inputs.event.model_copy(update={"replan": SCHEDULES[replan]})
+    event = inputs.event.model_copy(update={"replan": schedule_named(replan, inputs.event.replan)})
     inputs = RaceInputs(event, inputs.vehicle, inputs.route, inputs.forecast_body)
     log_path = Path(log_path) if log_path else None
     if url is not None:

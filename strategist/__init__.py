@@ -23,7 +23,7 @@ _EXPORTS = {
     "Strategist": "strategist.controller.mpc",
     "Plan": "strategist.controller.plan",
     "MPCLoop": "strategist.controller.loop",
-    "SCHEDULES": "strategist.controller.loop",
+    "SCHEDULES": "strategist.controller.policy",
     "RaceEstimator": "strategist.estimator.state",
     "RaceState": "strategist.estimator.state",
     "simulate_profile": "strategist.simulator.forward",

@@ -69,7 +69,8 @@ def test_the_runtime_reads_the_current_plan_once(defaults, tmp_path, monkeypatch
     from service.routes.plan import get_plan
     from service.runtime import RaceInputs, ServiceRuntime
     from service.settings import ServiceSettings
-    from strategist.controller.loop import SCHEDULES, MPCLoop
+    from strategist.controller.loop import MPCLoop
+    from strategist.controller.policy import SCHEDULES
 
     rt = ServiceRuntime(ServiceSettings(log_dir=tmp_path, step_km=6.0), inputs=RaceInputs(*defaults),
                         require_tokens=False)

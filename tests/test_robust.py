@@ -109,8 +109,8 @@ def test_a_loop_that_replans_guards_only_between_its_replans(defaults, plans):
     sun's and wind's error of one segment, far below the plan's back-off without a loop);
     with deviation re-plans it is at most the deviation plus one interval's error; no
     schedule is as strict as none."""
-    from strategist.controller.loop import SCHEDULES
-    from strategist.controller.risk import assess, backoff, feedback_of
+    from strategist.controller.policy import SCHEDULES, ReplanPolicy
+    from strategist.controller.risk import assess, backoff
 
     st, res = plans[0.0]
     p = st.problem
@@ -118,7 +118,7 @@ def test_a_loop_that_replans_guards_only_between_its_replans(defaults, plans):
     found = assess(p, res.solution.rollout, res.initial, p.calendar.start)
     n = p.grid.n_segments + 1
     alone = backoff(found, n, s)
-    fb = {name: feedback_of(SCHEDULES[name], p.grid, p.calendar, found.clock_s, found.node0)
+    fb = {name: ReplanPolicy(SCHEDULES[name], p.calendar).feedback(p.grid, found.clock_s, found.node0)
           for name in ("never", "daily", "stops", "adaptive")}
     assert len(fb["never"].replan_nodes) == 0
     np.testing.assert_array_equal(backoff(found, n, s, feedback=fb["never"]), alone)

@@ -49,7 +49,7 @@ def _deviating(loop, t: dt.datetime, km: float, power: float = 900.0) -> Measure
 def test_batches_that_do_not_move_the_state_set_off_no_deviation_replan(loop):
     batch = [_deviating(loop, T0 + dt.timedelta(seconds=10 * k), 40.0 + 0.1 * k) for k in range(3)]
     first = loop.observe(batch, T0)
-    assert any(r.startswith("soc-deviation") for r in first.reasons)  # the check can fire
+    assert any(str(r).startswith("soc-deviation") for r in first.reasons)  # the check can fire
     again = loop.observe(batch, T0 + dt.timedelta(minutes=30))  # a retried batch
     assert again.duplicates == 3 and not again.fresh and again.reasons == []
     late = [dataclasses.replace(m, battery_power_w=1100.0) for m in batch]  # new readings, old times
@@ -57,15 +57,17 @@ def test_batches_that_do_not_move_the_state_set_off_no_deviation_replan(loop):
     assert len(seen.fresh) == 3 and seen.reasons == []  # kept (not duplicates), but no re-plan
 
 
-def test_an_infeasible_replan_does_not_replace_a_good_plan(loop):
+def test_one_low_reading_does_not_replace_a_good_plan(loop):
+    """A SoC of 0.02 in one reading: no plan keeps the floor from there, and the recovery
+    it sets off is not followed (one reading may be a glitch: docs/LEARNING.md)."""
     good = loop.plan
     loop.observe([Measurement(time=T0 + dt.timedelta(hours=1), speed_kmh=60.0, soc=0.02, distance_km=60.0)])
     out = loop.replan()
-    assert out.result is not None and out.result.plan.status == "infeasible"
+    assert out.result is not None and out.result.plan.status == "recovery"
     assert not out.accepted and out.plan is None and loop.plan is good
-    assert out.failure.startswith("infeasible")
+    assert out.failure.startswith("recovery")
     # With no good plan to keep, the least bad plan is followed (its status says so).
     loop.plan = None
     out = loop.replan()
-    assert out.accepted and loop.plan.status == "infeasible"
+    assert out.accepted and loop.plan.status == "recovery"
     loop.plan = good

@@ -8,6 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+from strategist.controller.policy import SCHEDULE_CHOICES
+
 from ._inputs import add_input_arguments, add_nowcast_arguments, load_inputs
 
 STEP_KM = 5.0
@@ -33,7 +35,7 @@ def add_parser(sub) -> None:
                    help="the car as it really is (a vehicle TOML): the simulated car drives with its physics while "
                         "the loop plans with --vehicle and learns the difference from the telemetry (default: "
                         "the car is as --vehicle says)")
-    p.add_argument("--replan", choices=("event", "daily", "stops", "adaptive", "never"), default="event",
+    p.add_argument("--replan", choices=SCHEDULE_CHOICES, default="event",
                    help="event (default): the event config's [replan] schedule, as the service runs it; daily: "
                         "07:30 each morning; stops: also on arriving at each control stop; adaptive: also "
                         "whenever the SoC strays 4 %% from the plan; never: open loop")

@@ -1,10 +1,12 @@
 """The MPC loop: measurements in through the estimator, re-plans out of the controller
-when the schedule says so (MODEL.md section 10).
+when the policy says so (MODEL.md section 10).
 
-:class:`MPCLoop` is the one place that decides *when* to re-plan (the daily times, a
-control-stop arrival, the SoC straying from the plan) and *which* plan to follow (a plan
-that failed its checks never replaces a good one). It is used as is by the closed-loop
-simulator and by replay, and wrapped by the service (threads, HTTP, the flight log)::
+:class:`MPCLoop` is the one place that runs the loop: the estimator reports facts, the
+:class:`~strategist.controller.policy.ReplanPolicy` says which of them set a re-plan off
+(the daily times, a control-stop arrival, the SoC straying from the plan), and the loop
+decides *which* plan to follow (a plan that failed its checks never replaces a good one).
+It is used as is by the closed-loop simulator and by replay, and wrapped by the service
+(threads, HTTP, the flight log)::
 
     loop = MPCLoop.for_race(event, vehicle, route, forecast)
     plan = loop.replan().plan
@@ -25,21 +27,12 @@ import pandas as pd
 from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.mpc import ReplanResult, Strategist
 from strategist.controller.plan import CLEAN_STATUSES, Plan
+from strategist.controller.policy import Reason, ReplanPolicy
 from strategist.estimator.state import RaceEstimator, RaceState
 from strategist.model.route import Route
 from strategist.model.weather import Weather
 
-__all__ = ["MPCLoop", "Observation", "ReplanOutcome", "SCHEDULES"]
-
-SCHEDULES = {
-    "never": ReplanSchedule(daily_times=[], on_control_stop_arrival=False, on_forecast=False),
-    "daily": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=False, on_forecast=False),
-    "stops": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False),
-    # Closing the loop tighter: also whenever the SoC strays 4 % from the plan.
-    "adaptive": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False,
-                               soc_deviation=0.04, min_interval_min=20.0),
-}
-"""Named re-plan schedules (``--replan``); "event" means the event config's own."""
+__all__ = ["MPCLoop", "Observation", "ReplanOutcome"]
 
 _NOW = object()
 
@@ -51,9 +44,9 @@ class Observation:
     fresh: list = field(default_factory=list)
     """The records that were new (duplicates of records already taken left out)."""
     duplicates: int = 0
-    reasons: list[str] = field(default_factory=list)
-    """Why a re-plan is due now ('schedule:07:30', 'control-stop:Katherine',
-    'soc-deviation:-0.052'); empty: none."""
+    reasons: list[Reason] = field(default_factory=list)
+    """Why a re-plan is due now (``schedule:07:30``, ``control-stop:Katherine``,
+    ``soc-deviation:-0.052``); empty: none."""
 
 
 @dataclass
@@ -79,9 +72,10 @@ class MPCLoop:
     strategist : Strategist
         The controller (the NLP, warm-started across re-plans).
     schedule : ReplanSchedule
-        When to re-plan by itself (the event config's ``[replan]``).
+        When to re-plan by itself (the event config's ``[replan]``), as the loop's
+        :attr:`policy` on the race's calendar.
     estimator : RaceEstimator, optional
-        Default: a new one on the strategist's problem, with the schedule's daily times.
+        Default: a new one on the strategist's problem.
 
     Thread safety: :meth:`observe` and :meth:`replan` may run on different threads (the
     service ingests while its worker solves); the caller serialises calls of each.
@@ -90,14 +84,13 @@ class MPCLoop:
     def __init__(self, strategist: Strategist, schedule: ReplanSchedule, *, estimator: RaceEstimator | None = None):
         self.strategist = strategist
         self.schedule = schedule
-        self.estimator = estimator or RaceEstimator(strategist.problem, replan_times=schedule.daily_times)
+        self.estimator = estimator or RaceEstimator(strategist.problem)
         self.plan: Plan | None = None
         """The plan the car follows (None: none yet)."""
         self.last_failure: str | None = None
         self.replans = 0
         """Re-plans solved (accepted or not)."""
         self._solving = threading.Event()
-        self._last_deviation: pd.Timestamp | None = None
 
     @classmethod
     def for_race(cls, event: EventConfig, vehicle: VehicleConfig, route: Route, weather: Weather | None = None,
@@ -107,14 +100,19 @@ class MPCLoop:
         return cls(Strategist(event, vehicle, route, weather, settings, check=check), schedule or event.replan)
 
     @property
-    def schedule(self) -> ReplanSchedule:
+    def policy(self) -> ReplanPolicy:
         """When the loop re-plans by itself. Its strategist's: a robust plan's back-off
         guards the floor only against the error between two of these re-plans."""
-        return self.strategist.schedule
+        return self.strategist.policy
+
+    @property
+    def schedule(self) -> ReplanSchedule:
+        """The policy's rules."""
+        return self.policy.schedule
 
     @schedule.setter
     def schedule(self, value: ReplanSchedule) -> None:
-        self.strategist.schedule = value
+        self.strategist.policy = ReplanPolicy(value, self.problem.calendar)
 
     @property
     def problem(self):
@@ -136,38 +134,34 @@ class MPCLoop:
         """
         out = Observation()
         advanced = False
+        policy, est = self.policy, self.estimator
         for rec in records:
-            res = self.estimator.ingest(rec)
+            before = est.time
+            res = est.ingest(rec)
             if res.duplicate:
                 out.duplicates += 1
                 continue
             out.fresh.append(rec)
-            advanced |= not res.late
-            for kind, detail in res.events:
-                if kind == "schedule" or (kind == "control-stop" and self.schedule.on_control_stop_arrival):
-                    out.reasons.append(f"{kind}:{detail}")
+            if res.late:
+                continue
+            advanced = True
+            out.reasons += policy.daily(before, est.time)
+            out.reasons += [r for name in res.arrivals if (r := policy.control_stop(name)) is not None]
         # Only a batch that moved the state on can reveal a new deviation (retries and
         # late records leave the state, and so the deviation, as it was).
-        if advanced:
-            deviation = self.soc_deviation(now)
-            if deviation is not None:
-                self._last_deviation = pd.Timestamp(now or self.estimator.time)
-                out.reasons.append(f"soc-deviation:{deviation:+.3f}")
+        if advanced and not self._solving.is_set():
+            reason = policy.soc_deviation(self.soc_deviation(), pd.Timestamp(now or est.time))
+            if reason is not None:
+                out.reasons.append(reason)
         return out
 
-    def soc_deviation(self, now: dt.datetime | None = None) -> float | None:
-        """Measured minus planned SoC at the car's place, if beyond the schedule's
-        threshold while driving and no deviation re-plan came lately (else None)."""
-        sched, plan, est = self.schedule, self.plan, self.estimator  # one plan throughout
-        if sched.soc_deviation is None or plan is None or self._solving.is_set():
+    def soc_deviation(self) -> float | None:
+        """Measured minus planned SoC at the car's place while driving (None: parked, no
+        plan, or off it)."""
+        plan, est = self.plan, self.estimator  # one plan throughout
+        if plan is None or est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
             return None
-        if est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
-            return None
-        now = pd.Timestamp(now or est.time)
-        if self._last_deviation is not None and (now - self._last_deviation).total_seconds() < 60.0 * sched.min_interval_min:
-            return None
-        dev = est.soc - plan.nodes.soc_at_km(est.distance_m / 1000.0)
-        return dev if abs(dev) > sched.soc_deviation else None  # NaN (off the plan) compares False
+        return est.soc - plan.nodes.soc_at_km(est.distance_m / 1000.0)
 
     # ---------------------------------------------------------------- controller
     def replan(self, state: RaceState | None = _NOW, *, max_wall_time_s: float | None = None,  # type: ignore[assignment]

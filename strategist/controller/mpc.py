@@ -18,13 +18,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pandas as pd
 
-from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
                                             remaining_driving_s, time_infeasibility)
 from strategist.controller.ensemble_risk import MemberRisk, explain_risk
 from strategist.controller.plan import Plan, RiskSummary
-from strategist.controller.risk import (ErrorCalibration, Feedback, PlanRisk, assess, backoff, feedback_of,
-                                       held_with)
+from strategist.controller.policy import ReplanPolicy
+from strategist.controller.risk import ErrorCalibration, Feedback, PlanRisk, assess, backoff, held_with
 from strategist.estimator.learning import LearnedModel
 from strategist.estimator.nowcast import nowcast_weather
 from strategist.estimator.state import RaceState
@@ -81,8 +81,8 @@ class Strategist:
         """The forecast's error as measured in this race (the robust back-off's scale)."""
         self.member_risk: MemberRisk | None = None
         """The last checked plan under each member of an ensemble forecast (None: no members)."""
-        self.schedule: ReplanSchedule | None = None
-        """The re-plan schedule of the loop this strategist plans for (None: no loop known):
+        self.policy: ReplanPolicy | None = None
+        """The re-plan policy of the loop this strategist plans for (None: no loop known):
         a robust plan guards the floor only against the error between two re-plans."""
 
     # ---------------------------------------------------------------- inputs
@@ -335,10 +335,9 @@ class Strategist:
 
     def _feedback(self, risk: PlanRisk) -> Feedback | None:
         """What the loop's schedule does about an error on the plan ``risk`` is of."""
-        if self.schedule is None:
+        if self.policy is None:
             return None
-        p = self.problem
-        return feedback_of(self.schedule, p.grid, p.calendar, risk.clock_s, risk.node0)
+        return self.policy.feedback(self.problem.grid, risk.clock_s, risk.node0)
 
     def _cold_backoff(self, p: PlanningProblem, ocp: RaceOCP, guess, initial: InitialState,
                       issued: pd.Timestamp, learned: LearnedModel | None = None) -> np.ndarray | None:

@@ -26,12 +26,14 @@ import datetime as dt
 from dataclasses import dataclass
 from enum import Enum
 
-import numpy as np
-import pandas as pd
+from typing import TYPE_CHECKING, Any
 
-from strategist.config import ReplanSchedule
-from strategist.controller.risk import Feedback
-from strategist.model.racetime import RaceCalendar
+if TYPE_CHECKING:  # the command line reads the names here: no pydantic, NumPy or risk model to start it
+    import pandas as pd
+
+    from strategist.config import ReplanSchedule
+    from strategist.controller.risk import Feedback
+    from strategist.model.racetime import RaceCalendar
 
 __all__ = ["Trigger", "Reason", "ReplanPolicy", "SCHEDULES", "SCHEDULE_CHOICES"]
 
@@ -58,17 +60,25 @@ class Reason:
         return f"{self.trigger.value}:{self.detail}" if self.detail else self.trigger.value
 
 
-SCHEDULES: dict[str, ReplanSchedule] = {
-    "never": ReplanSchedule(daily_times=[], on_control_stop_arrival=False, on_forecast=False),
-    "daily": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=False, on_forecast=False),
-    "stops": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False),
+_PRESETS: dict[str, dict[str, Any]] = {
+    "never": dict(daily_times=[], on_control_stop_arrival=False, on_forecast=False),
+    "daily": dict(daily_times=[dt.time(7, 30)], on_control_stop_arrival=False, on_forecast=False),
+    "stops": dict(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False),
     # Closing the loop tighter: also whenever the SoC strays 4 % from the plan.
-    "adaptive": ReplanSchedule(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False,
-                               soc_deviation=0.04, min_interval_min=20.0),
+    "adaptive": dict(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False,
+                     soc_deviation=0.04, min_interval_min=20.0),
 }
-"""Named re-plan schedules (``--replan``, a study's ``replan``)."""
-SCHEDULE_CHOICES = ("event", *SCHEDULES)
+SCHEDULE_CHOICES = ("event", *_PRESETS)
 """``event``: the event config's own ``[replan]``; or one of :data:`SCHEDULES`."""
+
+
+def __getattr__(name: str):
+    # SCHEDULES, the named ReplanSchedules, built on first use (a pydantic model each).
+    if name == "SCHEDULES":
+        from strategist.config import ReplanSchedule
+
+        return {k: ReplanSchedule(**v) for k, v in _PRESETS.items()}
+    raise AttributeError(name)
 
 
 class ReplanPolicy:
@@ -83,6 +93,9 @@ class ReplanPolicy:
     """
 
     def __init__(self, schedule: ReplanSchedule, calendar: RaceCalendar):
+        import numpy as np
+        import pandas as pd
+
         self.schedule = schedule
         self.calendar = calendar
         days = pd.date_range(calendar.opens[0].normalize() - pd.Timedelta(days=1),
@@ -103,6 +116,9 @@ class ReplanPolicy:
     # ------------------------------------------------------------------ the rules
     def daily(self, before: pd.Timestamp | None, now: pd.Timestamp) -> list[Reason]:
         """:attr:`Trigger.DAILY`: the daily times after ``before`` up to ``now``."""
+        import numpy as np
+        import pandas as pd
+
         if before is None:
             return []
         a = np.searchsorted(self._daily_epoch, pd.Timestamp(before).timestamp(), side="right")
@@ -117,6 +133,8 @@ class ReplanPolicy:
         """:attr:`Trigger.SOC_DEVIATION`: the measured SoC less the plan's at the car's place
         (None: not driving, no plan there), if beyond ``soc_deviation`` and no deviation
         re-plan came within ``min_interval_min``."""
+        import pandas as pd
+
         if self.deviation_due(deviation_soc, now):
             self._last_deviation = pd.Timestamp(now)
             return Reason(Trigger.SOC_DEVIATION, f"{deviation_soc:+.3f}")
@@ -124,6 +142,8 @@ class ReplanPolicy:
 
     def deviation_due(self, deviation_soc: float | None, now: pd.Timestamp) -> bool:
         """Whether :meth:`soc_deviation` would set a re-plan off (without noting it)."""
+        import pandas as pd
+
         sched = self.schedule
         if sched.soc_deviation is None or deviation_soc is None or not abs(deviation_soc) > sched.soc_deviation:
             return False  # NaN (off the plan) compares False
@@ -140,6 +160,10 @@ class ReplanPolicy:
         ``node0, node0 + 1, ...`` is ``clock_s``: each control-stop arrival and, with daily
         times, the first node of each driving day; and its deviation rule (the tube the
         robust back-off has to cover, :func:`strategist.controller.risk.backoff`)."""
+        import numpy as np
+
+        from strategist.controller.risk import Feedback
+
         sched = self.schedule
         nodes = [np.asarray(grid.stop_nodes, dtype=int)] if sched.on_control_stop_arrival else []
         if sched.daily_times:
@@ -151,8 +175,10 @@ class ReplanPolicy:
 
 def schedule_named(name: str, event_schedule: ReplanSchedule) -> ReplanSchedule:
     """The schedule a name means (:data:`SCHEDULE_CHOICES`; ``event``: ``event_schedule``)."""
+    from strategist.config import ReplanSchedule
+
     if name == "event":
         return event_schedule
-    if name not in SCHEDULES:
+    if name not in _PRESETS:
         raise ValueError(f"replan must be one of {', '.join(SCHEDULE_CHOICES)}, not {name!r}")
-    return SCHEDULES[name]
+    return ReplanSchedule(**_PRESETS[name])

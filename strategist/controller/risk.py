@@ -36,7 +36,7 @@ from strategist.config import PlannerSettings
 from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import Weather
 
-__all__ = ["PlanRisk", "Feedback", "feedback_of", "ErrorCalibration", "sun_ratio_p10", "assess", "backoff", "held_with", "Z10",
+__all__ = ["PlanRisk", "Feedback", "ErrorCalibration", "sun_ratio_p10", "assess", "backoff", "held_with", "Z10",
            "normal_quantile"]
 
 Z10 = 1.2815515655446004
@@ -242,18 +242,6 @@ class Feedback:
     """The loop also re-plans when the SoC strays this far from the plan (None: not)."""
     deviation_interval_h: float = 0.0
     """... at most this often: the error of that long comes on top of the deviation."""
-
-
-def feedback_of(schedule, grid, calendar, clock_s, node0: int = 0) -> Feedback:
-    """The :class:`Feedback` of a re-plan schedule (a :class:`strategist.config.ReplanSchedule`)
-    on a grid: its control-stop arrivals and, with daily times, the first node of each
-    day of a plan whose race clock at nodes ``node0, node0 + 1, ...`` is ``clock_s``."""
-    nodes = [np.asarray(grid.stop_nodes, dtype=int)] if schedule.on_control_stop_arrival else []
-    if schedule.daily_times:
-        day = calendar.day_index(np.asarray(clock_s, dtype=float), arrival=True)
-        nodes.append(node0 + np.nonzero(np.diff(day) > 0)[0] + 1)
-    points = np.unique(np.concatenate(nodes)).astype(int) if nodes else np.zeros(0, dtype=int)
-    return Feedback(points, schedule.soc_deviation, schedule.min_interval_min / 60.0)
 
 
 def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node: int | None = None,

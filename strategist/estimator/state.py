@@ -95,8 +95,8 @@ class IngestResult:
     late: bool = False
     """Older than the newest record: kept in the log, not used for the state."""
     position_rejected: str | None = None
-    events: list[tuple[str, str]] = field(default_factory=list)
-    """(kind, detail) of what this record set off: ('control-stop', name), ('schedule', '07:30')."""
+    arrivals: list[str] = field(default_factory=list)
+    """The control stops this record found the car arrived at (by name)."""
 
 
 class RaceEstimator:
@@ -113,30 +113,20 @@ class RaceEstimator:
     off_route_m : float
         A position farther than this from the route is bad input (the service answers
         422); nearer than this but implausible, the tracker rejects it quietly.
-    replan_times : list of datetime.time
-        Local times of day at which a scheduled re-plan is due.
     """
 
     def __init__(self, problem: PlanningProblem, *, stop_radius_m: float = 1500.0, parked_speed_kmh: float = 1.0,
-                 parked_after_s: float = 60.0, off_route_m: float = 5000.0, replan_times=()):
+                 parked_after_s: float = 60.0, off_route_m: float = 5000.0):
         self.problem = problem
         self.stop_radius_m = stop_radius_m
         self.parked_speed_kmh = parked_speed_kmh
         self.parked_after_s = parked_after_s
         self.off_route_m = off_route_m
-        self.replan_times = sorted(replan_times)
         self.tracker = RouteTracker(problem.route, noise_m=15.0, max_offset_m=300.0)
         cal = problem.calendar
-        # Epoch seconds of the driving windows and of the scheduled re-plans: the checks
-        # run for every record, so they are lookups, not calendar arithmetic.
+        # Epoch seconds of the driving windows: checked for every record, so a lookup.
         self._opens = np.array([o.timestamp() for o in cal.opens])
         self._closes = np.array([c.timestamp() for c in cal.closes])
-        days = pd.date_range(cal.opens[0].normalize() - pd.Timedelta(days=1), cal.closes[-1].normalize()
-                             + pd.Timedelta(days=1), freq="1D")
-        sched = [(pd.Timestamp(dt.datetime.combine(d.date(), tod), tz=cal.timezone), tod)
-                 for d in days for tod in self.replan_times]
-        self._sched_epoch = np.array([t.timestamp() for t, _ in sched])
-        self._sched_label = [tod.strftime("%H:%M") for _, tod in sched]
         self._stop_km = np.array([problem.grid.node_m[k] for k in problem.grid.stop_nodes]) / 1000.0
         self._seen: set = set()
         self._socs: deque[tuple[float, float]] = deque()
@@ -190,7 +180,6 @@ class RaceEstimator:
         if self.time is not None and t <= self.time:
             out.late = True
             return out
-        previous = self.time
         distance = self.distance_m
         if rec.distance_km is not None:
             distance = rec.distance_km * 1000.0
@@ -212,8 +201,6 @@ class RaceEstimator:
         self._record_array(t, rec)
         if self.learner is not None:
             self.learner.add(t.timestamp(), self.distance_m, rec, moving=not (self.parked or self.parked_for_night))
-        if previous is not None:
-            self._schedule(previous, t, out)
         return out
 
     def _update_stops(self, t: pd.Timestamp, out: IngestResult) -> None:
@@ -235,7 +222,7 @@ class RaceEstimator:
         if near and self.parked:
             if self.at_stop != j:
                 self.at_stop, self.stop_arrival = j, self._stopped_since
-                out.events.append(("control-stop", g.stop_names[j]))
+                out.arrivals.append(g.stop_names[j])
         elif self.at_stop is not None and not self.parked and km > self._stop_km[self.at_stop] + STOP_PASSED_KM:
             # It drove off past the stop: served (the MPC plans from its departure until
             # then). A car that only moves up to the stop (a camp short of it, at the close)
@@ -253,12 +240,6 @@ class RaceEstimator:
         self._array.append((now, self.distance_m, float(rec.array_power_w)))
         while self._array and self._array[0][0] < now - self._array_window_s:
             self._array.popleft()
-
-    def _schedule(self, previous: pd.Timestamp, now: pd.Timestamp, out: IngestResult) -> None:
-        a = np.searchsorted(self._sched_epoch, previous.timestamp(), side="right")
-        b = np.searchsorted(self._sched_epoch, now.timestamp(), side="right")
-        for i in range(a, b):
-            out.events.append(("schedule", self._sched_label[i]))
 
     # ------------------------------------------------------------ state
     @property

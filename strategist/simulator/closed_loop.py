@@ -1,7 +1,7 @@
 """The closed loop: a simulated car under a TRUTH weather, its measurements into an MPC
 loop, the loop's new plans back to the car (do-mpc's ``make_step`` loop)::
 
-    loop = MPCLoop.for_race(event, vehicle, route, forecast, schedule=SCHEDULES["daily"])
+    loop = MPCLoop.for_race(event, vehicle, route, forecast, schedule=SCHEDULES["daily"])  # policy.SCHEDULES
     car = SimulatedCar(loop.problem, truth)
     result = run_closed_loop(InProcessController(loop), car)
 

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from strategist.controller.policy import SCHEDULE_CHOICES
+
 from pydantic import ValidationError
 
 from strategist.config import (EventConfig, PlannerSettings, VehicleConfig, default_config, format_validation_error,
@@ -43,7 +45,7 @@ MODES = ("plan", "race")
 MAX_CASES = 100_000
 """More combinations than this is a mistake in the study file, not a study."""
 
-REPLAN_CHOICES = ("event", "daily", "stops", "adaptive", "never")
+REPLAN_CHOICES = SCHEDULE_CHOICES
 
 # option name -> (kind, modes it applies to); kinds: config and file (paths), number, int, choice
 OPTIONS: dict[str, tuple[str, tuple[str, ...]]] = {
