@@ -4,13 +4,16 @@
    with the SoC 5 % below the plan (MPC warm start from the previous solution), against a
    cold solve from that same state. Goals: under 1 s median, under 40 % of the cold
    iterations.
-2. Ingestion: a real uvicorn server takes 200 telemetry records/s for ``--seconds`` while
-   re-plans run back to back. Goals: p99 latency under 25 ms, zero records lost (all in
-   the state and in the flight log). Beside it, a forecast is posted every
-   ``--forecast-every`` seconds while a solve runs: its latency (p50/max; goal under
-   1 s: a forecast never waits for the solve, it is applied after it).
+2. Ingestion: a real uvicorn server takes telemetry from ``--posters`` clients at
+   ``--rate`` records/s in all (default 4 posters at 1 Hz each, as issue 26 measured)
+   for ``--seconds`` while re-plans run back to back (solved in the service's worker
+   process) and a forecast comes every ``--forecast-every`` seconds (10; read in the
+   reader process, each one also a new NLP to build). Goals: telemetry p99 <= 50 ms,
+   every forecast answered within 500 ms, zero records lost (all in the state and in
+   the flight log). ``--runs`` servers in a row: the medians of their figures, and
+   their spread (the machine's noise).
 
-    python benchmarks/service_bench.py [--repeats 5] [--seconds 60]
+    python benchmarks/service_bench.py [--repeats 5] [--seconds 60] [--runs 3]
 """
 
 from __future__ import annotations
@@ -90,14 +93,8 @@ def _forecast(route, sun: float) -> list[dict]:
     return sites
 
 
-def _solving(client) -> bool:
-    for line in client.get("/metrics").text.splitlines():
-        if line.startswith("strategist_replan_running "):
-            return float(line.split()[1]) == 1.0
-    return False
-
-
-def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_s: float = 3.0) -> dict:
+def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_s: float = 10.0,
+              posters: int = 4) -> dict:
     import httpx
 
     from strategist.model.route import load_route
@@ -138,20 +135,15 @@ def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_
         forecast_ms: list[float] = []
         forecast_codes: list[int] = []
 
-        def post_forecasts():  # a forecast now and then, timed only when a solve runs throughout
+        def post_forecasts():  # a forecast every forecast_every_s, each timed
             w = httpx.Client(base_url=url, headers={"Authorization": "Bearer " + "w" * 32}, timeout=120)
-            r = httpx.Client(base_url=url, headers=reader, timeout=30)
             k = 0
             while not stop.wait(forecast_every_s):
-                if not _solving(r):
-                    continue
                 body = _forecast(route, 0.6 + 0.1 * (k % 4))
                 a = time.perf_counter()
                 resp = w.post("/v1/forecast", json=body)
-                took = (time.perf_counter() - a) * 1e3
-                if _solving(r):
-                    forecast_ms.append(took)
-                    forecast_codes.append(resp.status_code)
+                forecast_ms.append((time.perf_counter() - a) * 1e3)
+                forecast_codes.append(resp.status_code)
                 k += 1
 
         if solving:
@@ -162,7 +154,7 @@ def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_
         n = int(seconds * rate)
         lat_ms, codes = [0.0] * n, [0] * n
         clients = [httpx.Client(base_url=url, headers={"Authorization": "Bearer " + "w" * 32}, timeout=30)
-                   for _ in range(4)]
+                   for _ in range(posters)]
         t0 = time.perf_counter()
 
         def send(k: int):  # open loop: record k is due at t0 + k / rate whatever the latency
@@ -180,7 +172,7 @@ def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_
 
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(max_workers=4) as pool:
+        with ThreadPoolExecutor(max_workers=posters) as pool:
             list(pool.map(send, range(n)))
         elapsed = time.perf_counter() - t0
         stop.set()
@@ -191,34 +183,50 @@ def ingestion(seconds: float, rate: float, solving: bool = True, forecast_every_
     logged = sum(1 for _ in read_log(tmp / "logs", topics=["/telemetry"]))
     lat = np.array(lat_ms)
     fc = np.array(forecast_ms) if forecast_ms else None
-    forecasts = {"forecast_posts_during_solve": len(forecast_ms),
+    forecasts = {"forecast_posts": len(forecast_ms),
                  "forecast_ok": int(sum(c == 200 for c in forecast_codes)),
                  "forecast_post_ms_p50": None if fc is None else float(np.percentile(fc, 50)),
-                 "forecast_post_ms_max": None if fc is None else float(fc.max()), "goal_forecast_ms": 1000.0}
+                 "forecast_post_ms_max": None if fc is None else float(fc.max()), "goal_forecast_ms": 500.0}
     return {**forecasts, "records_sent": n, "rate_per_s": n / elapsed, "ok_responses": int(sum(c == 200 for c in codes)),
             "in_state": state["telemetry_count"], "in_log": logged, "lost": n - logged,
             "latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99)),
             "latency_ms_max": float(lat.max()), "replans_during": len(solves),
-            "replan_wall_s_median": statistics.median(solves) if solves else None, "goal_p99_ms": 25.0}
+            "replan_wall_s_median": statistics.median(solves) if solves else None, "goal_p99_ms": 50.0}
+
+
+def repeated(runs: int, **kwargs) -> dict:
+    """``runs`` ingestion runs: each one's figures, their medians and their spread."""
+    each = [ingestion(**kwargs) for _ in range(runs)]
+    keys = ("latency_ms_p50", "latency_ms_p99", "latency_ms_max", "forecast_post_ms_p50", "forecast_post_ms_max")
+    out = {"runs": each, "lost_total": sum(r["lost"] for r in each)}
+    for k in keys:
+        vals = [r[k] for r in each if r[k] is not None]
+        if vals:
+            out[k + "_median"] = statistics.median(vals)
+            out[k + "_spread"] = [min(vals), max(vals)]
+    out["goal_p99_ms"], out["goal_forecast_ms"] = 50.0, 500.0
+    return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--rate", type=float, default=200.0)
+    ap.add_argument("--rate", type=float, default=4.0, help="records/s from all posters together")
+    ap.add_argument("--posters", type=int, default=4)
+    ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--skip-ingestion", action="store_true")
     ap.add_argument("--skip-warm", action="store_true")
     ap.add_argument("--no-solves", action="store_true", help="ingestion alone, no re-plans running (a baseline)")
-    ap.add_argument("--forecast-every", type=float, default=3.0,
-                    help="post a forecast every this many seconds while a solve runs (0: none)")
+    ap.add_argument("--forecast-every", type=float, default=10.0,
+                    help="post a forecast every this many seconds (0: none)")
     args = ap.parse_args(argv)
     out = {"benchmark": "service_bench", "cpus": os.cpu_count()}
     if not args.skip_warm:
         out["warm_replan"] = warm_replan(args.repeats)
     if not args.skip_ingestion:
-        out["ingestion"] = ingestion(args.seconds, args.rate, solving=not args.no_solves,
-                                     forecast_every_s=args.forecast_every)
+        out["ingestion"] = repeated(args.runs, seconds=args.seconds, rate=args.rate, solving=not args.no_solves,
+                                    forecast_every_s=args.forecast_every, posters=args.posters)
     json.dump(out, sys.stdout, indent=1)
     print()
     return 0

@@ -1,10 +1,11 @@
 """Keep tokens out of the access log.
 
 The service reads tokens only from the Authorization header, but a client may still put
-one in a query string (``?token=...``, a pasted dashboard link): uvicorn's access log
-writes the path with its query. This filter rewrites each access record's query values
-to ``[redacted]`` before any handler formats it: every value of a parameter whose name
-looks like a secret, and any value equal to one of the service's tokens.
+one in the URL (``?token=...``, a pasted dashboard link, ``/v1/plan/<token>``): uvicorn's
+access log writes the path with its query. This filter rewrites each access record's URL
+before any handler formats it: every query value of a parameter whose name looks like a
+secret, and every occurrence of one of the service's tokens anywhere in the URL (path
+too, raw or percent-encoded), becomes ``[redacted]``.
 """
 
 from __future__ import annotations
@@ -26,17 +27,19 @@ class RedactQueryTokens(logging.Filter):
 
     def redact(self, target: str) -> str:
         path, sep, query = target.partition("?")
-        if not sep:
-            return target
-        parts = []
-        for name, value in parse_qsl(query, keep_blank_values=True):
-            if _SECRET_NAME.search(name) or any(t in value for t in self.tokens):
-                value = REDACTED
-            parts.append(f"{quote(name, safe='')}={quote(value, safe='[]')}")
-        out = f"{path}?{'&'.join(parts)}"
-        # A token pasted without a name (``?TOKEN``) or in the path itself.
+        out = path
+        if sep:
+            parts = []
+            for name, value in parse_qsl(query, keep_blank_values=True):
+                if _SECRET_NAME.search(name) or any(t in value for t in self.tokens):
+                    value = REDACTED
+                parts.append(f"{quote(name, safe='')}={quote(value, safe='[]')}")
+            out = f"{path}?{'&'.join(parts)}"
+        # A token pasted without a name (``?TOKEN``) or in the path itself, as sent or
+        # percent-encoded (either way a client may spell it).
         for t in self.tokens:
-            out = out.replace(t, REDACTED).replace(quote(t, safe=""), REDACTED)
+            for spelled in {t, quote(t, safe=""), quote(t), quote(t, safe="").lower()}:
+                out = out.replace(spelled, REDACTED)
         return out
 
     def filter(self, record: logging.LogRecord) -> bool:

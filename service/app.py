@@ -9,10 +9,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .access_log import install_access_log_redaction
-from .limits import BodySizeLimit
+from .errors import BadRecord
+from .limits import RequestDeadline
 from .openapi import install_openapi
-from .routes import dashboard, forecast, plan, state, telemetry
-from .runtime import BadRecord, ServiceRuntime
+from .routes import dashboard, docs, forecast, plan, state, telemetry
+from .runtime import ServiceRuntime
 from .settings import ServiceSettings
 
 __all__ = ["create_app"]
@@ -30,10 +31,12 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
         yield
         runtime.close()
 
-    app = FastAPI(title="solar-strategist", version="1", lifespan=lifespan,
+    # /docs and /redoc from the package's own copies (routes/docs.py), not FastAPI's CDN pages.
+    app = FastAPI(title="solar-strategist", version="1", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Race strategist service: telemetry in, forecasts in, re-planned speed plan out.")
     app.state.runtime = runtime
-    for r in (telemetry.router, forecast.router, plan.router, state.router, dashboard.router):
+    routers = [telemetry.router, forecast.router, plan.router, state.router, dashboard.router]
+    for r in routers + ([docs.router] if runtime.settings.docs else []):
         app.include_router(r)
     install_openapi(app)
 
@@ -50,5 +53,7 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
         errors = [{k: v for k, v in e.items() if k in ("loc", "msg", "type")} for e in exc.errors()]
         return JSONResponse({"detail": errors}, status_code=422)
 
-    app.add_middleware(BodySizeLimit, max_bytes=runtime.settings.max_body_bytes)
+    # Bodies are read (and counted) only after the token is checked: service.body.raw_body.
+    app.add_middleware(RequestDeadline, deadline_s=runtime.settings.request_deadline_s,
+                       on_timeout=runtime.metrics.requests_timed_out.inc)
     return app

@@ -1,61 +1,59 @@
-"""Request body size limit (pure ASGI middleware: it counts bytes as they stream).
+"""Every request answered within a deadline (pure ASGI middleware).
 
-The body is read here, up to ``max_bytes``, before the app sees any of it, and handed on
-whole. Counting inside the app's ``receive`` instead (raising when the limit passed) let
-the app catch the error as a body it could not parse: a chunked body over the limit
-(no Content-Length to refuse it by) got 400, not 413.
+Under saturation a request could wait unanswered for minutes (issue 26: past 120-300 s),
+e.g. for a worker thread of a starved pool. Here each request runs as a task: when it has
+not begun its answer within ``deadline_s``, the client gets a 503 with Retry-After (and the
+connection closes); whatever the handler sends later is dropped. A response already begun
+(an event stream) is left to its own bound (``stream_lifetime_s``). Reading a body counts
+against the deadline too: a client trickling its body is cut off.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+from typing import Callable
 
-__all__ = ["BodySizeLimit"]
+__all__ = ["RequestDeadline"]
 
 
-class BodySizeLimit:
-    def __init__(self, app, max_bytes: int):
+class RequestDeadline:
+    def __init__(self, app, deadline_s: float, on_timeout: Callable[[], None] | None = None):
         self.app = app
-        self.max_bytes = max_bytes
+        self.deadline_s = deadline_s
+        self.on_timeout = on_timeout
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        headers = dict(scope.get("headers") or [])
-        length = headers.get(b"content-length")
-        if length is not None and length.isdigit() and int(length) > self.max_bytes:
-            return await self._reject(send)
-        chunks, seen = [], 0
-        while True:
-            message = await receive()
-            if message["type"] != "http.request":  # the client went away: let the app see it
-                return await self.app(scope, _replay([message], receive), send)
-            chunk = message.get("body", b"")
-            seen += len(chunk)
-            if seen > self.max_bytes:
-                return await self._reject(send)
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
-        whole = {"type": "http.request", "body": b"".join(chunks), "more_body": False}
-        await self.app(scope, _replay([whole], receive), send)
+        begun = gave_up = False
 
-    async def _reject(self, send):
-        body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes"}).encode()
-        await send({"type": "http.response.start", "status": 413,
+        async def guarded(message):
+            nonlocal begun
+            if gave_up:
+                return  # the client has its 503
+            if message["type"] == "http.response.start":
+                begun = True
+            await send(message)
+
+        task = asyncio.ensure_future(self.app(scope, receive, guarded))
+        done, _ = await asyncio.wait({task}, timeout=self.deadline_s)
+        if done or begun:
+            return await task
+        gave_up = True
+        task.add_done_callback(_retrieve)
+        task.cancel()  # awaits in it end; a handler on a thread finishes unheard
+        if self.on_timeout is not None:
+            self.on_timeout()
+        body = json.dumps({"detail": f"not answered within the request deadline ({self.deadline_s:g} s): "
+                                     "the service is saturated; retry"}).encode()
+        await send({"type": "http.response.start", "status": 503,
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+                                (b"retry-after", b"5"), (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
 
 
-def _replay(messages: list, receive):
-    """A ``receive`` that returns ``messages`` first, then the client's own (e.g. the
-    disconnect a streaming response waits for)."""
-    queue = list(messages)
-
-    async def replayed():
-        if queue:
-            return queue.pop(0)
-        return await receive()
-
-    return replayed
+def _retrieve(task: asyncio.Task) -> None:
+    """Collect an abandoned handler's outcome (no 'exception was never retrieved')."""
+    if not task.cancelled():
+        task.exception()

@@ -13,6 +13,8 @@ class Metrics:
         self.telemetry_accepted = Counter("strategist_telemetry_accepted", "Telemetry records accepted", registry=r)
         self.telemetry_duplicates = Counter("strategist_telemetry_duplicates", "Repeated telemetry records ignored",
                                             registry=r)
+        self.telemetry_refused = Counter("strategist_telemetry_refused",
+                                         "Telemetry records refused (in the future, off the route)", registry=r)
         self.requests_rejected = Counter("strategist_requests_rejected", "Requests refused as bad input",
                                          ["endpoint"], registry=r)
         self.ingest_seconds = Histogram("strategist_telemetry_ingest_seconds", "Time to validate, record and fsync",
@@ -24,6 +26,8 @@ class Metrics:
                                     registry=r)
         self.replan_pending = Gauge("strategist_replan_pending", "Re-plan requests waiting", registry=r)
         self.replan_running = Gauge("strategist_replan_running", "1 while a re-plan is solving", registry=r)
+        self.requests_timed_out = Counter("strategist_requests_timed_out",
+                                          "Requests answered 503 at their deadline (request_deadline_s)", registry=r)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -16,9 +16,10 @@ from pydantic import TypeAdapter
 
 from telemetry import TelemetryRecord
 
+from .forecast_schema import FORECAST_SCHEMA
 from .responses import ErrorMessage, ValidationErrors
 
-__all__ = ["errors", "TELEMETRY_BODY", "FORECAST_BODY", "install_openapi"]
+__all__ = ["errors", "TELEMETRY_BODY", "FORECAST_BODY", "SSE_EVENT", "MAX_BATCH", "install_openapi"]
 
 _REF = "#/components/schemas/{model}"
 _WHY = {
@@ -27,8 +28,7 @@ _WHY = {
     404: "Nothing to answer yet",
     413: "Request body larger than max_body_bytes (also when sent chunked)",
     422: "Bad input: each error names its place in the body (record index, field)",
-    503: "The service is stopping",
-    504: "The re-plan did not finish in time",
+    503: "The service is stopping, or the request was not answered within request_deadline_s (Retry-After)",
 }
 
 
@@ -46,25 +46,28 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
 AUTH = (401, 403)
 BODY = (413, 422)
 
+MAX_BATCH = 1000
+"""Records one telemetry request may carry (a quarter of an hour of a 1 Hz car)."""
+
 _RECORD = {"$ref": _REF.format(model="TelemetryRecord")}
 
 TELEMETRY_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-    "anyOf": [_RECORD, {"type": "array", "items": _RECORD}],
-    "description": "One record, or a batch (all or nothing; an empty one changes nothing)"}}}}}
+    "anyOf": [_RECORD, {"type": "array", "items": _RECORD, "maxItems": MAX_BATCH}],
+    "description": f"One record, or a batch of at most {MAX_BATCH}, answered per record (an empty one changes "
+                   "nothing). A request outside this schema is refused whole (422)"}}}}}
 
-# What read_forecast takes from an upload: a Solcast response (an object with 'forecasts',
-# 'estimated_actuals' or 'sites'), a list of Solcast periods, one Open-Meteo location (an
-# object with 'hourly' or 'minutely_15'), or a list of them. The parsers check the rest.
-FORECAST_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
-    "description": "A Solcast- or Open-Meteo-shaped forecast (format detected from the content)",
-    # Flat alternatives (no anyOf inside anyOf): simpler for readers and fuzzers alike.
-    "anyOf": [
-        *({"type": "object", "required": [key], "title": f"{provider} ({key})"}
-          for provider, key in (("Solcast", "forecasts"), ("Solcast", "estimated_actuals"), ("Solcast", "sites"),
-                                ("Open-Meteo location", "hourly"), ("Open-Meteo location", "minutely_15"))),
-        {"type": "array", "minItems": 1, "items": {"type": "object"},
-         "title": "Open-Meteo locations or Solcast periods"},
-    ]}}}}}
+FORECAST_BODY = {"requestBody": {"required": True, "content": {"application/json": {"schema": FORECAST_SCHEMA}}}}
+
+SSE_EVENT = {
+    "type": "object", "required": ["event", "data"],
+    "description": "One server-sent event: 'plan' (the plan's profile, when it changes), 'state' (the race state "
+                   "and plan summary, when telemetry, the plan or the last failure changes), 'reconnect' (the "
+                   "stream's end: {after_s}); comments (': heartbeat') every 10 s are not events",
+    "properties": {"event": {"type": "string", "enum": ["plan", "state", "reconnect"]},
+                   "data": {"type": "string", "contentMediaType": "application/json",
+                            "description": "A JSON object"},
+                   "id": {"type": "string"}, "retry": {"type": "integer"}}}
+"""The schema of each event of GET /v1/stream (OpenAPI 3.1: a stream's schema is its events')."""
 
 
 def _components() -> dict[str, Any]:

@@ -3,14 +3,14 @@ fuzzer checks every answer against it (tests/test_service_fuzz.py)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict
 
 from telemetry import PlanRecord
 
-__all__ = ["ErrorMessage", "ValidationErrors", "IngestAnswer", "ForecastAnswer", "ReplanQueued", "ReplanDone",
-           "LastReplan", "ServedPlan", "Advice", "Health", "RouteNotice"]
+__all__ = ["ErrorMessage", "ValidationErrors", "RecordResult", "IngestAnswer", "ForecastAnswer", "ReplanQueued",
+           "ReplanDone", "ReplanStatus", "LastReplan", "ServedPlan", "Advice", "Health", "RouteNotice"]
 
 
 class ErrorMessage(BaseModel):
@@ -32,26 +32,52 @@ class ValidationErrors(BaseModel):
     detail: list[FieldError]
 
 
+class RecordResult(BaseModel):
+    """What became of one record of a batch."""
+
+    index: int
+    """Its place in the batch (0 for a single record)."""
+    status: Literal["accepted", "duplicate", "refused"]
+    """accepted: in the flight log on disk and in the state; duplicate: a retry of a
+    record already taken (nothing changed); refused: not taken (``field``, ``reason``)."""
+    field: str | None = None
+    """The refused record's field at fault ('time': in the future by the server's clock;
+    'lat' or 'distance_km': off the route, past its end)."""
+    reason: str | None = None
+    note: str | None = None
+    """A taken record's flag, e.g. a fix placed on the approximate default route though
+    km off it."""
+
+
 class IngestAnswer(BaseModel):
+    """200 to every batch within the schema: each record taken or refused on its own (a
+    bad record never costs the good ones); only a request outside the schema is a 422."""
+
     accepted: int
     duplicates: int
+    refused: int
     telemetry_count: int
     replans_triggered: int
+    results: list[RecordResult]
+    """One per record, in the order sent."""
 
 
 class ForecastAnswer(BaseModel):
     forecast_id: str
     format: str
     sites: int
-    applies: str
-    """'now', or 'next re-plan' when it arrived while a solve ran (that solve finishes on
-    the forecast it started with; the next one uses this)."""
+    applies: Literal["at the next re-plan", "after the running re-plan"]
+    """When the planner uses it: at the next re-plan, or after the running one (that solve
+    finishes on the forecast it started with; the next one uses this)."""
 
 
 class ReplanQueued(BaseModel):
+    """202: the re-plan is queued or running; ``poll`` (GET) says when it is done."""
+
     request_id: str
-    status: str
-    """'queued'."""
+    status: Literal["queued", "running"]
+    poll: str
+    """GET this (``/v1/replans/{request_id}``) for its outcome."""
 
 
 class ReplanDone(BaseModel):
@@ -64,6 +90,20 @@ class ReplanDone(BaseModel):
     accepted: bool
     """Whether the service serves the new plan (else it kept ``current_plan_id``)."""
     current_plan_id: str | None
+
+
+class ReplanStatus(BaseModel):
+    """GET /v1/replans/{request_id}: where a re-plan request is, and its outcome once done."""
+
+    request_id: str
+    status: Literal["queued", "running", "done"]
+    plan_id: str | None = None
+    plan_status: str | None = None
+    """Done: the new plan's status, or 'error' when no plan was made."""
+    message: str | None = None
+    accepted: bool | None = None
+    """Done: whether the service serves the plan it made."""
+    current_plan_id: str | None = None
 
 
 class LastReplan(BaseModel):

@@ -1,12 +1,14 @@
 """The service's engine room: the library's MPC loop with a flight recorder, a lock and a
-re-plan worker thread.
+re-plan worker.
 
 Everything the HTTP layer does goes through :class:`ServiceRuntime`; when to re-plan and
 which plan to follow is the library's :class:`~strategist.controller.loop.MPCLoop`. Ingestion holds a
-short lock (validate, update the estimator, append to the flight log, fsync); the solver
-runs on its own thread and never holds that lock, so telemetry keeps flowing while a
-re-plan runs. A forecast never waits for a solve either: it is recorded at once and
-handed to the worker, which applies it between solves. On start the runtime finishes
+short lock (validate, update the estimator, append to the flight log, fsync) and answers
+per record (a bad record never costs the good ones). The solver runs in a worker
+process (:mod:`service.solver`; a thread in the library's closed loop), driven by a
+worker thread that never holds that lock, and forecasts are read in another
+(:mod:`service.forecast_reader`): neither stalls request handling. A forecast never
+waits for a solve: it is recorded at once and applied between solves. On start the runtime finishes
 the torn log a crash left (:mod:`telemetry.recovery`) and replays its log directory, so
 a restart loses nothing that was acknowledged and comes back with the same state and
 the plan it was serving. Stopping never waits for a running solve (it is abandoned).
@@ -19,6 +21,8 @@ import logging
 import os
 import threading
 import uuid
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -28,18 +32,23 @@ from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
 from strategist.controller.plan import CLEAN_STATUSES, Plan
 from strategist.errors import StrategistError
+from strategist.estimator.state import RaceEstimator
 from strategist.model.route import Route, load_route
 from strategist.model.weather import ClearSkyWeather
-from telemetry import FlightRecorder, ForecastMessage, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
+from telemetry import FlightRecorder, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
 from telemetry.schemas import EstimateRecord
 from telemetry.reader import LogReport
 from telemetry.recorder import RecorderClosed
 from telemetry.recovery import finalise_torn_logs
 from telemetry.session import session_info
 
+from .errors import BadRecord
+from .forecast_reader import READ_DEADLINE_S, CheckedForecast, ForecastReader, body_bytes
 from .metrics import Metrics
-from .responses import LastReplan, RouteNotice, ServedPlan
+from .responses import LastReplan, RecordResult, ReplanStatus, RouteNotice, ServedPlan
 from .settings import ServiceSettings
+from .solver import StrategistProcess, replan_deadline_s
+from .worker import WorkerFailed, WorkerStopped
 
 __all__ = ["ServiceRuntime", "BadRecord"]
 
@@ -51,20 +60,22 @@ FORECAST_MAX_OFF_ROUTE_KM = 100.0
 """A forecast none of whose sites is this close to the route is for somewhere else."""
 CLOSE_WAIT_S = 2.0
 """How long stopping waits for the re-plan worker before abandoning its solve."""
+APPROXIMATE_ROUTE_ACCURACY_M = 15000.0
+"""How far off the embedded default route a real road's fix may be: such a fix is placed on
+the route (and flagged), not refused. A surveyed route keeps RaceEstimator's 5 km."""
+APPROXIMATE_TRACKER_NOISE_M = 500.0
+"""The GPS tracker's position noise on the default route: its along-route error, not the GPS's."""
+PLACED_FLAG_M = 300.0
+"""A fix farther than this off the default route is flagged as placed on it (a surveyed
+route's tracker would reject it)."""
+REMEMBERED_REPLANS = 256
+"""Re-plan requests GET /v1/replans/{request_id} can still answer for."""
 
 APPROXIMATE_ROUTE_NOTE = (
     "the service runs on the embedded default route, built from town coordinates and great circles: "
-    "up to 10 km off the real road between towns, so a real car's GPS is often refused as off the route. "
-    "Race on a surveyed route: set route = \"FILE\" (GPX or CSV/TSV of lat, lon, alt_m) in the [service] "
-    "table of the --config file, or STRATEGIST_ROUTE=FILE")
-
-
-class BadRecord(Exception):
-    """A request the service refuses: carries (location, message) pairs for a 422."""
-
-    def __init__(self, errors: list[tuple[list, str]]):
-        super().__init__("; ".join(m for _, m in errors))
-        self.errors = errors
+    "often several km off the real road between towns. Fixes up to 15 km off it are placed on the route "
+    "and flagged, farther ones refused. Race on a surveyed route: set route = \"FILE\" (GPX or CSV/TSV "
+    "of lat, lon, alt_m) in the [service] table of the --config file, or STRATEGIST_ROUTE=FILE")
 
 
 def _lower_priority(niceness: int = 10) -> None:
@@ -88,6 +99,9 @@ class _Job:
     result: PlanRecord | None = None
     accepted: bool = False
     """Whether the service serves the plan this job made."""
+    running: bool = False
+    failure: str | None = None
+    """Why it made no plan (a failed or abandoned re-plan)."""
 
 
 @dataclass
@@ -130,15 +144,27 @@ class RaceInputs:
 
 @dataclass
 class IngestOutcome:
-    accepted: int
-    duplicates: int
+    results: list[RecordResult]
+    """One per record, in the order sent."""
     telemetry_count: int
     jobs: list = field(default_factory=list)
     """Re-plans this batch set off (control-stop arrival, schedule)."""
 
-    def to_json(self) -> dict[str, int]:
-        return {"accepted": self.accepted, "duplicates": self.duplicates, "telemetry_count": self.telemetry_count,
-                "replans_triggered": len(self.jobs)}
+    def count(self, status: str) -> int:
+        return sum(r.status == status for r in self.results)
+
+    @property
+    def accepted(self) -> int:
+        return self.count("accepted")
+
+    @property
+    def duplicates(self) -> int:
+        return self.count("duplicate")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"accepted": self.accepted, "duplicates": self.duplicates, "refused": self.count("refused"),
+                "telemetry_count": self.telemetry_count, "replans_triggered": len(self.jobs),
+                "results": [r.model_dump(exclude_none=True) for r in self.results]}
 
 
 class ServiceRuntime:
@@ -165,10 +191,29 @@ class ServiceRuntime:
         inputs = inputs or RaceInputs.from_settings(settings)
         self.event = inputs.event
         self.route_approximate = is_default_config("route", inputs.route.source)
-        self.strategist = Strategist(inputs.event, inputs.vehicle, inputs.route, ClearSkyWeather(),
-                                     PlannerSettings(step_km=settings.step_km, **settings.planner_overrides()),
-                                     check=settings.check_plans)
-        self.loop = MPCLoop(self.strategist, inputs.event.replan)
+        planner = PlannerSettings(step_km=settings.step_km, **settings.planner_overrides())
+        args = (inputs.event, inputs.vehicle, inputs.route, ClearSkyWeather(), planner)
+        # The service solves in a worker process (the API's GIL stays free); the library's
+        # closed loop, where nothing waits on an API, on a thread.
+        self.strategist: Strategist | StrategistProcess = (
+            StrategistProcess(*args, check=settings.check_plans,
+                              deadline_s=replan_deadline_s(settings.solve_time_limit_s))
+            if settings.solver_process else Strategist(*args, check=settings.check_plans))
+        # On the approximate default route a real road's fix is placed on it (within its
+        # accuracy); a surveyed route keeps the estimator's tight checks.
+        loose = (dict(off_route_m=APPROXIMATE_ROUTE_ACCURACY_M, tracker_offset_m=APPROXIMATE_ROUTE_ACCURACY_M,
+                      tracker_noise_m=APPROXIMATE_TRACKER_NOISE_M) if self.route_approximate else {})
+        estimator = RaceEstimator(self.strategist.problem, replan_times=inputs.event.replan.daily_times, **loose)
+        self.loop = MPCLoop(self.strategist, inputs.event.replan, estimator=estimator)
+        self.reader = ForecastReader(settings.forecast_scenario, process=settings.solver_process)
+        self._weather_steps = ThreadPoolExecutor(1, thread_name_prefix="forecast-weather")
+        """Step 2 of reading a forecast (its weather), after the upload is answered."""
+        self._jobs: OrderedDict[str, _Job] = OrderedDict()
+        """Recent re-plan requests by id (GET /v1/replans/{request_id})."""
+        self.refused = 0
+        self.last_refusal: str | None = None
+        self.placed = 0
+        """Fixes placed on the approximate route though off it (flagged in their answer)."""
         self._lock = threading.Lock()
         self._served: tuple[PlanRecord, Plan] | None = None
         self.last_replan: PlanRecord | None = None
@@ -184,8 +229,8 @@ class ServiceRuntime:
         self._cond = threading.Condition()
         self._pending: _Job | None = None
         self._running: _Job | None = None
-        self._next_forecast: tuple[Any, str] | None = None
-        """(weather, forecast id) waiting for the next solve."""
+        self._next_forecast: tuple[Future, str] | None = None
+        """(its weather to come, forecast id) waiting for the next solve."""
         self._stop = False
         self.closing = False
         self._restore()
@@ -195,7 +240,7 @@ class ServiceRuntime:
                                                       telemetry_count=self.estimator.count), self.clock())
         if inputs.forecast_body is not None and self.forecast_id is None:
             # A forecast given at start counts as uploaded then (so replay sees it).
-            self._record_forecast(inputs.forecast_body)
+            self._record_forecast(body_bytes(inputs.forecast_body))
         self._apply_next_forecast()  # no solve runs yet: the start-up forecast applies now
         self._thread = threading.Thread(target=self._work, name="replan-worker", daemon=True)
 
@@ -224,26 +269,35 @@ class ServiceRuntime:
         """Start the worker; returns the start-up re-plan job (or None if a plan was restored)."""
         if self.route_approximate:
             log.warning("%s", APPROXIMATE_ROUTE_NOTE[0].upper() + APPROXIMATE_ROUTE_NOTE[1:])
+        if isinstance(self.strategist, StrategistProcess):
+            self.strategist.start()
+        self.reader.start()
         self._thread.start()
         if self.settings.replan_on_start and self.plan is None:
             return self.request_replan("startup")[1]
         return None
 
     def close(self) -> None:
-        """Stop promptly: a running solve is abandoned (IPOPT cannot be interrupted from
-        outside; the worker is a daemon thread, and its late plan is refused by the closed
-        recorder), requests waiting for a plan are released, the log is finished."""
+        """Stop promptly: a running solve is abandoned (IPOPT cannot be interrupted: its
+        process is killed; on a thread, the worker is a daemon and its late plan is
+        refused by the closed recorder), requests waiting for a plan are released, the
+        log is finished."""
         self.closing = True
         with self._cond:
             self._stop = True
             abandoned = [j for j in (self._pending, self._running) if j is not None]
             self._pending = None
             self._cond.notify_all()
+        if isinstance(self.strategist, StrategistProcess):
+            self.strategist.close()
+        self.reader.close()
+        self._weather_steps.shutdown(wait=False, cancel_futures=True)
         if self._thread.is_alive():
             self._thread.join(timeout=CLOSE_WAIT_S)
             if self._thread.is_alive():
                 log.warning("stopping: a re-plan was still solving; abandoned")
         for job in abandoned:
+            job.failure = job.failure or "abandoned: the service stopped"
             job.done.set()
         self.recorder.close()
 
@@ -277,7 +331,7 @@ class ServiceRuntime:
                     self.last_failure = f"{rec.status}: {rec.message}"
         if forecast is not None:  # only the newest counts: parse that one alone
             try:
-                weather = self._read_forecast(forecast.body)
+                weather = self._weather_of(forecast.body)
             except (StrategistError, BadRecord) as exc:  # a log from before a check existed
                 log.warning("forecast %s in the log not used: %s", forecast.forecast_id, exc)
             else:
@@ -293,110 +347,136 @@ class ServiceRuntime:
             log.info("restored %d messages from %s (%s)", n, self.settings.log_dir, self.log_report.counts)
 
     # ------------------------------------------------------------------ telemetry
-    def ingest(self, records: list) -> IngestOutcome:
-        """Validate a batch (all or nothing), then record it durably and update the state."""
+    def _refusal(self, rec) -> tuple[str, str] | None:
+        """(field, reason) if a (schema-valid) record cannot be taken: in the future by the
+        server's clock, off the route or past its end."""
         now = self.clock()
-        limit = now + dt.timedelta(seconds=self.settings.max_future_s)
-        errors = []
+        if rec.time > now + dt.timedelta(seconds=self.settings.max_future_s):
+            return "time", f"{rec.time.isoformat()} is in the future (server time {now.isoformat()})"
+        bad = self.estimator.check(rec)
+        if bad and self.route_approximate and bad[0] in ("lat", "distance_km"):
+            return bad[0], f"{bad[1]} (note: {APPROXIMATE_ROUTE_NOTE})"
+        return bad
+
+    def _placement(self, rec) -> str | None:
+        """The flag of a fix placed on the approximate route though off it (None: on it)."""
+        if not self.route_approximate or rec.lat is None:
+            return None
+        index = self.estimator.tracker.index
+        if index.vertex_distance_m(rec.lat, rec.lon) <= PLACED_FLAG_M:
+            return None
+        off = index.nearest(rec.lat, rec.lon).offset_m
+        if off <= PLACED_FLAG_M:
+            return None
+        return (f"placed on the route: {off / 1000:.1f} km off the embedded default route, within its accuracy "
+                f"({APPROXIMATE_ROUTE_ACCURACY_M / 1000:.0f} km)")
+
+    def ingest(self, records: list) -> IngestOutcome:
+        """Take a batch record by record: each accepted one is recorded durably and updates
+        the state, each refused one says why (field, reason); a bad record never costs the
+        good ones."""
+        now = self.clock()
+        results: list[RecordResult | None] = [None] * len(records)
+        good = []
         for i, rec in enumerate(records):
-            if rec.time > limit:
-                errors.append(([i, "time"], f"{rec.time.isoformat()} is in the future (server time {now.isoformat()})"))
-                continue
-            bad = self.estimator.check(rec)
-            if bad:
-                msg = bad[1]
-                if self.route_approximate and bad[0] in ("lat", "distance_km"):
-                    msg += f" (note: {APPROXIMATE_ROUTE_NOTE})"
-                errors.append(([i, bad[0]], msg))
-        if errors:
-            raise BadRecord(errors)
+            bad = self._refusal(rec)
+            if bad is None:
+                good.append((i, rec))
+            else:
+                results[i] = RecordResult(index=i, status="refused", field=bad[0], reason=bad[1])
         with self._lock:
-            seen = self.loop.observe(records, now)
+            seen = self.loop.observe([r for _, r in good], now)
             items = [("/telemetry", r, now) for r in seen.fresh]
             items += [("/gps", LocationFix.from_record(r), now) for r in seen.fresh if r.lat is not None]
             self.recorder.append_many(items)
+        fresh = {id(r) for r in seen.fresh}
+        for i, rec in good:
+            note = self._placement(rec)
+            self.placed += note is not None
+            results[i] = RecordResult(index=i, status="accepted" if id(rec) in fresh else "duplicate", note=note)
+        refused = [r for r in results if r.status == "refused"]
+        if refused:
+            self.refused += len(refused)
+            self.last_refusal = f"{records[refused[-1].index].time.isoformat()}: {refused[-1].field}: " \
+                                f"{refused[-1].reason}"
+            self.metrics.telemetry_refused.inc(len(refused))
         self.metrics.telemetry_accepted.inc(len(seen.fresh))
         self.metrics.telemetry_duplicates.inc(seen.duplicates)
         jobs = [self.request_replan(reason)[1] for reason in seen.reasons]
-        return IngestOutcome(len(seen.fresh), seen.duplicates, self.estimator.count, jobs)
+        return IngestOutcome(results, self.estimator.count, jobs)
 
     def state(self) -> StateRecord:
         with self._lock:
-            return StateRecord(**self.estimator.snapshot())
+            return StateRecord(**self.estimator.snapshot(), refused_count=self.refused, last_refusal=self.last_refusal,
+                               placed_count=self.placed)
 
     # ------------------------------------------------------------------ forecasts
-    def _read_forecast(self, body: Any):
-        """The weather of a forecast body; StrategistError (or BadRecord) if it is bad."""
-        from strategist.model.forecast import read_forecast
+    def _weather_of(self, body: Any):
+        """The weather of a forecast body, read here (a restart's newest forecast);
+        StrategistError or BadRecord if it is bad."""
+        from .forecast_reader import check_upload, forecast_weather
 
-        if not isinstance(body, (dict, list)):
-            # read_forecast would take a string for a file name: never from the network.
-            raise BadRecord([(["body"], "body: a forecast is a JSON object (Solcast, one Open-Meteo location) "
-                                        "or a list (Open-Meteo locations, Solcast periods)")])
-        try:
-            weather = read_forecast(body, scenario=self.settings.forecast_scenario)
-        except StrategistError:
-            raise
-        except (ValueError, TypeError, KeyError, IndexError, OverflowError, AttributeError) as exc:
-            # A reader that should have named the field but did not (as Open-Meteo times in
-            # year 1 once did, overflowing pandas): still the sender's bad input, never a 500.
-            log.warning("forecast reader failed on its input: %s: %s", type(exc).__name__, exc)
-            raise BadRecord([(["body"], f"body: not a forecast this service can read ({type(exc).__name__}: "
-                                        f"{str(exc)[:200]})")]) from None
-        self._check_forecast_sites(weather)
-        return weather
+        checked = check_upload(body_bytes(body), "restored", self.clock(), self.settings.forecast_scenario)
+        self._check_forecast_sites(checked.sites)
+        return forecast_weather(checked.data, self.settings.forecast_scenario)
 
-    def _check_forecast_sites(self, weather) -> None:
+    def _check_forecast_sites(self, sites: list[tuple[float, float]]) -> None:
         """Refuse a forecast none of whose sites is near the route (e.g. Sydney's): it
         would replace a good forecast with the sun of somewhere else."""
-        sites = list(getattr(getattr(weather, "data", None), "sites", None) or [])
         if not sites:
             return
         index = self.estimator.tracker.index
-        offsets = [(index.nearest(s.latitude, s.longitude).offset_m / 1000.0, s) for s in sites]
-        nearest_km, site = min(offsets, key=lambda o: o[0])
+        offsets = [(index.nearest(lat, lon).offset_m / 1000.0, (lat, lon)) for lat, lon in sites]
+        nearest_km, (lat, lon) = min(offsets, key=lambda o: o[0])
         if nearest_km > FORECAST_MAX_OFF_ROUTE_KM:
             raise BadRecord([(["body", "latitude"], (
                 f"latitude/longitude: none of the forecast's {len(sites)} site(s) is within "
-                f"{FORECAST_MAX_OFF_ROUTE_KM:.0f} km of the route (nearest ({site.latitude:.4f}, {site.longitude:.4f}), "
+                f"{FORECAST_MAX_OFF_ROUTE_KM:.0f} km of the route (nearest ({lat:.4f}, {lon:.4f}), "
                 f"{nearest_km:,.0f} km away): a forecast for another place? The forecast in use is kept"))])
 
     def _apply_next_forecast(self) -> None:
-        """Give the strategist the forecast waiting for it (call only while no solve runs:
-        set_weather waits for a running solve)."""
+        """Give the strategist the forecast waiting for it, once its weather is read (call
+        only while no solve runs: set_weather waits for a running solve)."""
         with self._cond:
             nxt, self._next_forecast = self._next_forecast, None
-        if nxt is not None:
-            weather, fid = nxt
-            self.loop.set_weather(weather)
-            self.forecast_id = fid
+        if nxt is None:
+            return
+        future, fid = nxt
+        try:
+            weather = future.result(timeout=READ_DEADLINE_S + 10.0)
+        except Exception as exc:  # noqa: BLE001 - a forecast that cannot be read is not used
+            self.last_failure = f"forecast {fid} not used: {exc}"
+            log.warning("%s", self.last_failure)
+            return
+        self.loop.set_weather(weather)
+        self.forecast_id = fid
 
-    def _record_forecast(self, body: Any) -> tuple[ForecastMessage, bool]:
-        """Parse, check and record a forecast, and queue it for the next solve (raises
-        StrategistError or BadRecord on a bad one). Never waits for a running solve.
-        Returns the message and whether a solve was running (the forecast applies after it)."""
-        weather = self._read_forecast(body)
-        fid = uuid.uuid4().hex[:12]
-        data = getattr(weather, "data", None)
-        msg = ForecastMessage(forecast_id=fid, received_at=self.clock(), format=getattr(data, "provider", "forecast"),
-                              body=body, sites=len(getattr(data, "sites", []) or []))
+    def _record_forecast(self, raw: bytes) -> tuple[CheckedForecast, str, bool]:
+        """Read, check and record a forecast upload, and queue it for the next solve
+        (BadRecord on a bad one). Never waits for a running solve. Returns what was read,
+        its id and whether a solve was running (the forecast applies after it)."""
+        fid, received = uuid.uuid4().hex[:12], self.clock()
+        checked = self.reader.check(raw, fid, received)
+        self._check_forecast_sites(checked.sites)
         with self._lock:
-            self.recorder.append("/forecast", msg, self.clock())
+            self.recorder.append_encoded("/forecast", checked.record, received)
+        if self.reader.worker is None:  # in process: read at once
+            weather: Future = Future()
+            weather.set_result(self.reader.weather(checked))
+        else:
+            weather = self._weather_steps.submit(self.reader.weather, checked)
         with self._cond:
-            self._next_forecast = (weather, fid)  # parsed once: the worker only hands it over
+            self._next_forecast = (weather, fid)
             busy = self._running is not None
             self._cond.notify_all()
-        return msg, busy
+        return checked, fid, busy
 
-    def upload_forecast(self, body: Any) -> dict[str, Any]:
-        try:
-            msg, busy = self._record_forecast(body)
-        except StrategistError as exc:
-            raise BadRecord([(["body"] + ([exc.field] if getattr(exc, "field", None) else []), str(exc))]) from None
+    def upload_forecast(self, raw: bytes) -> dict[str, Any]:
+        checked, fid, busy = self._record_forecast(raw)
         if self.event.replan.on_forecast:
             self.request_replan("forecast")
-        return {"forecast_id": msg.forecast_id, "format": msg.format, "sites": msg.sites,
-                "applies": "after the running re-plan" if busy else "now"}
+        return {"forecast_id": fid, "format": checked.provider, "sites": len(checked.sites),
+                "applies": "after the running re-plan" if busy else "at the next re-plan"}
 
     # ------------------------------------------------------------------ re-plans
     def request_replan(self, reason: str = "api") -> tuple[str, _Job]:
@@ -411,12 +491,30 @@ class ServiceRuntime:
             self._pending.request_ids.append(rid)
             self._pending.reasons.append(reason)
             job = self._pending
+            self._jobs[rid] = job
+            while len(self._jobs) > REMEMBERED_REPLANS:
+                self._jobs.popitem(last=False)
             self.metrics.replan_pending.set(len(job.request_ids))
             self._cond.notify_all()
         return rid, job
 
+    def replan_status(self, rid: str) -> ReplanStatus | None:
+        """Where a re-plan request is (None: no such request, or long forgotten)."""
+        job = self._jobs.get(rid)
+        if job is None:
+            return None
+        if not job.done.is_set():
+            return ReplanStatus(request_id=rid, status="running" if job.running else "queued")
+        rec, current = job.result, self.plan
+        return ReplanStatus(request_id=rid, status="done", plan_id=rec.plan_id if rec else None,
+                            plan_status=rec.status if rec else "error",
+                            message=rec.message if rec else (job.failure or self.last_failure or "re-plan failed"),
+                            accepted=bool(rec and current and rec.plan_id == current.plan_id),
+                            current_plan_id=current.plan_id if current else None)
+
     def _work(self) -> None:
-        _lower_priority()
+        if not isinstance(self.strategist, StrategistProcess):
+            _lower_priority()
         while True:
             with self._cond:
                 while self._pending is None and self._next_forecast is None and not self._stop:
@@ -432,15 +530,19 @@ class ServiceRuntime:
                 if job is None:
                     continue
                 self._running = job
+                job.running = True
                 self.metrics.replan_pending.set(0)
                 self.metrics.replan_running.set(1)
             try:
                 job.result = self._replan(job)
-            except RecorderClosed:  # stopped while solving: the plan is abandoned
+            except (RecorderClosed, WorkerStopped):  # stopped while solving: the plan is abandoned
                 return
+            except WorkerFailed as exc:  # the solver process crashed or overran: it is restarted
+                self.last_failure = job.failure = str(exc)
+                log.error("re-plan failed: %s", exc)
             except Exception as exc:  # noqa: BLE001 - a failed solve must not kill the worker
                 log.exception("re-plan failed")
-                self.last_failure = f"{type(exc).__name__}: {exc}"
+                self.last_failure = job.failure = f"{type(exc).__name__}: {exc}"
             finally:
                 with self._cond:
                     self._running = None
@@ -461,6 +563,7 @@ class ServiceRuntime:
             with self._lock:
                 self.recorder.append("/plan", rec, self.clock())
             self.last_replan, self.last_failure = rec, out.failure
+            job.failure = out.failure
             return rec
         plan = res.plan
         # Which plan to serve is the loop's rule (MPCLoop.replan): a plan that failed its

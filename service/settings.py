@@ -53,6 +53,16 @@ class ServiceSettings(BaseSettings):
     max_future_s: Annotated[float, Field(ge=0)] = 300.0
     """Records timed further in the future than this (server clock) are refused."""
     rotate_bytes: Annotated[int, Field(gt=1024)] = 256 * 1024 * 1024
+    request_deadline_s: Annotated[float, Field(gt=0)] = 30.0
+    """Every request is answered within this (503 with Retry-After when its handler has not
+    answered by then; a stream's own lifetime bounds it once it has begun)."""
+    stream_lifetime_s: Annotated[float, Field(gt=0, le=3600)] = 60.0
+    """A GET /v1/stream ends after this (the dashboard reconnects)."""
+    docs: bool = True
+    """Serve /docs and /redoc (from the package's own copies of Swagger UI and ReDoc)."""
+    solver_process: bool = True
+    """Solve in a worker process and read forecasts in another (the API stays responsive
+    while they run); False: in the service's own process (the library's closed loop)."""
     replan_on_start: bool = True
     check_plans: bool = True
     """Forward-simulate every plan (adds about half a second per re-plan)."""

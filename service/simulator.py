@@ -79,6 +79,9 @@ class _HttpLoop:
         self.w = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=600)
         self.r = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {read_token or token}"}, timeout=60)
         self.n = 0
+        self.refused = 0
+        """Records the service refused (each answered per record)."""
+        self.last_refusal: str | None = None
 
     def _call(self, what: str, fn):
         """One request; a network or HTTP failure becomes a StrategistError (a message)."""
@@ -103,9 +106,15 @@ class _HttpLoop:
 
     def upload_forecast(self, body) -> None:
         """Give the service the forecast the planner is to believe, and wait for its plan
-        on it (the service re-plans on a forecast only if its schedule says so)."""
+        on it (the service re-plans on a forecast only if its schedule says so): wait=true
+        answers within the solve time limit, else 202 and where to look."""
         self._post("/v1/forecast", json=body)
-        self._post("/v1/replan", params={"wait": "true"})
+        r = self._post("/v1/replan", params={"wait": "true"})
+        if r.status_code == 202:  # still solving: its outcome is at `poll`
+            poll, deadline = r.json()["poll"], time.time() + 600
+            while time.time() < deadline and self._call(f"GET {poll}", lambda: self.r.get(poll)).json()["status"] \
+                    != "done":
+                time.sleep(0.5)
 
     def current(self):
         r = self._call("GET /v1/plan", lambda: self.r.get("/v1/plan"))
@@ -122,7 +131,14 @@ class _HttpLoop:
     def post(self, measurements):
         before, before_replan = self.current(), self._last_replan()
         r = self._post("/v1/telemetry", json=[_record(m).model_dump(mode="json") for m in measurements])
-        if not r.json().get("replans_triggered", 0):
+        answer = r.json()
+        # Answered per record: a refused one (off the route, in the future) costs the
+        # others nothing, and is said here.
+        self.refused += answer.get("refused", 0)
+        for res in answer.get("results", []):
+            if res["status"] == "refused":
+                self.last_refusal = f"record {res['index']}: {res['field']}: {res['reason']}"
+        if not answer.get("replans_triggered", 0):
             return None
         deadline = time.time() + 600
         while time.time() < deadline:  # the service re-plans in the background
@@ -194,7 +210,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     elif log_path is not None:
         settings = ServiceSettings(log_dir=log_path.parent, step_km=step_km, nowcast_window_h=nowcast_window_h,
                                    nowcast_decay_h=nowcast_decay_h, risk_confidence=risk_confidence,
-                                   forecast_scenario=scenario, check_plans=True, replan_on_start=True, learn=learn)
+                                   forecast_scenario=scenario, check_plans=True, replan_on_start=True, learn=learn,
+                                   solver_process=False)
         clock_ref = [(pd.Timestamp(event.localize(event.start)).tz_convert("UTC") - pd.Timedelta(minutes=5))
                      .to_pydatetime()]
         runtime = ServiceRuntime(settings, clock=lambda: clock_ref[0], inputs=inputs, log_file=log_path.name,

@@ -109,11 +109,18 @@ class FlightRecorder:
         """Append one message and make it durable."""
         self.append_many([(topic, message, log_time)])
 
-    def append_many(self, items: Iterable[tuple[str, BaseModel, dt.datetime]]) -> int:
-        """Append messages (one fsync for all of them); returns how many."""
+    def append_encoded(self, topic: str, data: bytes, log_time: dt.datetime) -> None:
+        """Append one message already encoded as its topic's JSON (e.g. a big forecast
+        encoded in a worker process, off the service's GIL), and make it durable."""
+        self.append_many([(topic, data, log_time)])
+
+    def append_many(self, items: Iterable[tuple[str, BaseModel | bytes, dt.datetime]]) -> int:
+        """Append messages (models, or their JSON already encoded; one fsync for all of
+        them); returns how many."""
         # Serialise everything before writing anything: a message that cannot be written
         # (raises here) leaves the log as it was, never half a batch.
-        encoded = [(topic, message.model_dump_json().encode(), log_time) for topic, message, log_time in items]
+        encoded = [(topic, message if isinstance(message, bytes) else message.model_dump_json().encode(), log_time)
+                   for topic, message, log_time in items]
         if not encoded:
             return 0
         with self._lock:

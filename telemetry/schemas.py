@@ -8,6 +8,7 @@ NaN and infinities are refused with an error naming the field.
 from __future__ import annotations
 
 import datetime as dt
+import re
 from typing import Annotated, Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -23,10 +24,25 @@ __all__ = [
     "SessionInfo",
     "RouteData",
     "TOPICS",
+    "TIME_PATTERN",
+    "MAX_DISTANCE_KM",
 ]
 
 
 _EPOCH = dt.datetime(1970, 1, 1, tzinfo=dt.timezone.utc)
+
+TIME_PATTERN = (r"^(197[1-9]|19[89][0-9]|20[0-9][0-9])-(0[1-9]|1[0-2])-(0[1-9]|[12][0-9]|3[01])"
+                r"T([01][0-9]|2[0-3]):[0-5][0-9]:[0-5][0-9](\.[0-9]{1,6})?"
+                r"(Z|[+-](0[0-9]|1[0-3]):(00|15|30|45)|[+-]14:00)$")
+"""A telemetry time as the schema states it and the service enforces it: RFC 3339 with an
+offset that real zones use (|offset| <= 14 h, a multiple of 15 min: ``+23:59`` is no
+zone's), years 1971-2099 (before: no such record; the future is refused per record
+against the server's clock). As plain regex syntax, for JSON Schema's ECMA-262 too."""
+_TIME_RE = re.compile(TIME_PATTERN)
+
+MAX_DISTANCE_KM = 10000.0
+"""The schema's bound on distance along the route (no route is longer); past the route's
+own end a record is refused per record (its length is the route's, not the schema's)."""
 
 
 class _Message(BaseModel):
@@ -47,11 +63,12 @@ class TelemetryRecord(_Message):
 
     model_config = ConfigDict(json_schema_extra=_POSITION_SCHEMA)
 
-    time: AwareDatetime
-    """When the car measured it (ISO 8601 with offset; stored in UTC)."""
+    time: Annotated[AwareDatetime, Field(json_schema_extra={"pattern": TIME_PATTERN})]
+    """When the car measured it (RFC 3339 with its offset, a real zone's: |offset| <= 14 h in
+    steps of 15 min; years 1971-2099; stored in UTC)."""
     lat: Annotated[float, Field(ge=-90, le=90)] | None = None
     lon: Annotated[float, Field(ge=-180, le=180)] | None = None
-    distance_km: Annotated[float, Field(ge=0, le=10000)] | None = None
+    distance_km: Annotated[float, Field(ge=0, le=MAX_DISTANCE_KM)] | None = None
     """Distance along the route, if the car knows it (else matched from lat/lon)."""
     speed_kmh: Annotated[float, Field(ge=0, le=250)]
     soc: Annotated[float, Field(ge=0, le=1)]
@@ -69,9 +86,26 @@ class TelemetryRecord(_Message):
     air_speed_kmh: Annotated[float, Field(ge=0, le=400)] | None = None
     """The car's speed through the air, head-on (a pitot or anemometer on the car), km/h."""
 
+    @field_validator("time", mode="before")
+    @classmethod
+    def _spelled(cls, v: Any) -> Any:
+        if isinstance(v, str) and not _TIME_RE.match(v):
+            raise ValueError(f"{v!r} is not an RFC 3339 time with a real zone's offset (YYYY-MM-DDTHH:MM:SS[.ffffff] "
+                             "then Z or +HH:MM, |offset| <= 14:00 in steps of 15 min), years 1971-2099")
+        if isinstance(v, str):
+            # Parsed here: a strict model takes a datetime from a validator, not its text.
+            try:
+                return dt.datetime.fromisoformat(v)
+            except ValueError as exc:
+                raise ValueError(f"{v!r} is not a date and time: {exc}") from None
+        return v
+
     @field_validator("time")
     @classmethod
     def _utc(cls, v: dt.datetime) -> dt.datetime:
+        off = v.utcoffset()
+        if off is not None and (abs(off) > dt.timedelta(hours=14) or off % dt.timedelta(minutes=15)):
+            raise ValueError(f"{v.isoformat()}: offset {off} is no real zone's (|offset| <= 14 h, in steps of 15 min)")
         # Year 1 or 9999 with an offset has no UTC equivalent a datetime can hold (and a
         # record before 1970 has no Unix time for the log): a bad-input error, not a crash.
         try:
@@ -131,7 +165,14 @@ class StateRecord(_Message):
     race_clock_h: float | None = None
     telemetry_count: int = 0
     rejected_count: int = 0
+    """Fixes the GPS tracker did not use (kept in the log, the position left as it was)."""
     last_rejection: str | None = None
+    refused_count: int = 0
+    """Records the service refused since it started (in the future, off the route: each
+    answered as refused in its batch's answer)."""
+    last_refusal: str | None = None
+    placed_count: int = 0
+    """Fixes off the approximate default route placed on it (flagged in their answer)."""
     learned: dict[str, Any] | None = None
     """What the telemetry so far teaches of the car and the sun, each with its 1-sigma and
     whether the data identify it (strategist.estimator.learning.LearnedModel.to_json);

@@ -49,12 +49,11 @@ def test_auth(server):
     ({"speed_kmh": float("nan")}, "speed_kmh"),
     ({"soc": 1.5}, "soc"),
     ({"soc": float("inf")}, "soc"),
-    ({"lat": 30.5}, "lat"),  # far off the route
-    ({"time": "2099-01-01T00:00:00Z"}, "time"),
+    ({"time": "2025-08-24T09:30:00+23:59"}, "time"),  # an offset no zone has
     ({"colour": "red"}, "colour"),
     ({"lat": None, "lon": None}, "position"),
 ])
-def test_bad_input_is_422_naming_the_field(server, route, record, field):
+def test_a_request_outside_the_schema_is_422_naming_the_field(server, route, record, field):
     good = drive(route, 0.0, 5)[0]
     with server.client() as c:
         before = c.get("/v1/state").json()["telemetry_count"]
@@ -62,10 +61,33 @@ def test_bad_input_is_422_naming_the_field(server, route, record, field):
         r = c.post("/v1/telemetry", content=body, headers={"content-type": "application/json"})
         assert r.status_code == 422, r.text
         assert field in json.dumps(r.json()["detail"])
-        # A batch with one bad record is refused whole: nothing of it is kept.
+        # A batch outside the schema is the sender's bug: refused whole, the bad record named.
         batch = json.dumps([good, {**good, **record}], allow_nan=True)
-        assert c.post("/v1/telemetry", content=batch, headers={"content-type": "application/json"}).status_code == 422
+        r = c.post("/v1/telemetry", content=batch, headers={"content-type": "application/json"})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][:2] == ["body", 1]
         assert c.get("/v1/state").json()["telemetry_count"] == before
+
+
+# Changed by issue 26 (was: 422, the batch refused whole): what the schema allows and the
+# server still cannot take is refused per record, and costs the good records nothing.
+@pytest.mark.parametrize("record, field", [
+    ({"lat": 30.5}, "lat"),  # far off the route
+    ({"time": "2099-01-01T00:00:00Z"}, "time"),  # in the future by the server's clock
+    ({"distance_km": 3500.0, "lat": None, "lon": None}, "distance_km"),  # past the route's end
+])
+def test_a_bad_record_is_refused_alone_naming_the_field(server, route, record, field):
+    records = drive(route, 10e3, 20, t0=START_UTC + dt.timedelta(hours=1, minutes=len(field)))
+    with server.client() as c:
+        before = c.get("/v1/state").json()["telemetry_count"]
+        r = c.post("/v1/telemetry", json=[records[0], {**records[1], **record}, records[2]])
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert (out["accepted"], out["refused"]) == (2, 1)
+        assert [x["status"] for x in out["results"]] == ["accepted", "refused", "accepted"]
+        assert out["results"][1]["field"] == field and out["results"][1]["reason"]
+        state = c.get("/v1/state").json()
+        assert state["telemetry_count"] == before + 2 and state["refused_count"] >= 1
+        assert field in state["last_refusal"]
 
 
 def test_body_size_limit(server):

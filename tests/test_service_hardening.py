@@ -4,6 +4,7 @@ document complete, and the embedded default route saying it is approximate."""
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import time
 
@@ -149,13 +150,22 @@ def test_healthz_shows_details_only_with_a_token(server):
         assert body["route"]["approximate"] is True and "STRATEGIST_ROUTE" in body["route"]["note"]
 
 
-def test_default_route_says_it_is_approximate(server, route):
+def test_default_route_places_a_near_fix_and_refuses_a_far_one(server, route):
+    # Changed by issue 26 (was: 422 for a fix ~9 km off): the embedded route is only known to
+    # some km, so a fix within its accuracy (15 km) is placed on it and flagged; farther
+    # is refused, per record, saying the route is approximate.
     lat, lon = route.position_at(400e3)
+    t = START_UTC + dt.timedelta(hours=6)
     with server.client() as c:
-        r = c.post("/v1/telemetry", json=good_record(route, lat=lat + 0.08, lon=lon + 0.02))  # ~9 km off
-    assert r.status_code == 422
-    msg = r.json()["detail"][0]["msg"]
-    assert "from the route" in msg and "embedded default route" in msg and "STRATEGIST_ROUTE" in msg
+        near = good_record(route, lat=lat + 0.08, lon=lon + 0.02, time=t.isoformat())  # ~9 km off
+        far = good_record(route, lat=lat + 0.25, lon=lon + 0.05, time=(t + dt.timedelta(seconds=5)).isoformat())
+        r = c.post("/v1/telemetry", json=[near, far])
+    assert r.status_code == 200, r.text
+    placed, refused = r.json()["results"]
+    assert placed["status"] == "accepted" and "placed on the route" in placed["note"], placed
+    assert refused["status"] == "refused" and refused["field"] == "lat"
+    assert "from the route" in refused["reason"] and "embedded default route" in refused["reason"]
+    assert "STRATEGIST_ROUTE" in refused["reason"]
     assert "embedded default route" in server.log_text()  # said at start-up too
 
 

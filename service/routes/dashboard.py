@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 
 from ..auth import require_read
-from ..openapi import AUTH, errors
+from ..openapi import AUTH, SSE_EVENT, errors
 from ..dashboard import ASSETS, STATIC_DIR, MeasuredTrace, RouteGeometry, dashboard_for, event_stream
 
 router = APIRouter(tags=["dashboard"])
@@ -51,12 +51,15 @@ def get_trace(request: Request) -> MeasuredTrace:
 
 @router.get("/v1/stream", dependencies=[Depends(require_read)],
             summary="Server-sent events (text/event-stream): 'plan' when the plan changes, 'state' when "
-                    "telemetry arrives; ends after a minute (reconnect)",
+                    "telemetry arrives, 'reconnect' at its end after stream_lifetime_s (a minute)",
             response_class=StreamingResponse,
-            responses={200: {"content": {"text/event-stream": {"schema": {"type": "string"}}},
-                             "description": "Server-sent events"}, **errors(*AUTH)})
+            responses={200: {"content": {"text/event-stream": {"schema": SSE_EVENT}},
+                             "description": "Server-sent events; the schema is each event's (OpenAPI 3.1: a "
+                                            "stream's schema describes one event): its name and its data, a JSON "
+                                            "text"}, **errors(*AUTH)})
 def get_stream(request: Request) -> StreamingResponse:
     rt = request.app.state.runtime
     dashboard_for(request.app)  # the trace starts sampling with the first viewer, if not before
-    return StreamingResponse(event_stream(request, rt), media_type="text/event-stream",
+    return StreamingResponse(event_stream(request, rt, lifetime_s=rt.settings.stream_lifetime_s),
+                             media_type="text/event-stream",
                              headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})

@@ -115,17 +115,22 @@ class RaceEstimator:
         422); nearer than this but implausible, the tracker rejects it quietly.
     replan_times : list of datetime.time
         Local times of day at which a scheduled re-plan is due.
+    tracker_noise_m, tracker_offset_m : float
+        The GPS tracker's position noise and the offset beyond which it rejects a fix
+        (:class:`~strategist.estimator.tracker.RouteTracker`); a route only known to some
+        km (the embedded default) takes fixes that far off.
     """
 
     def __init__(self, problem: PlanningProblem, *, stop_radius_m: float = 1500.0, parked_speed_kmh: float = 1.0,
-                 parked_after_s: float = 60.0, off_route_m: float = 5000.0, replan_times=()):
+                 parked_after_s: float = 60.0, off_route_m: float = 5000.0, replan_times=(),
+                 tracker_noise_m: float = 15.0, tracker_offset_m: float = 300.0):
         self.problem = problem
         self.stop_radius_m = stop_radius_m
         self.parked_speed_kmh = parked_speed_kmh
         self.parked_after_s = parked_after_s
         self.off_route_m = off_route_m
         self.replan_times = sorted(replan_times)
-        self.tracker = RouteTracker(problem.route, noise_m=15.0, max_offset_m=300.0)
+        self.tracker = RouteTracker(problem.route, noise_m=tracker_noise_m, max_offset_m=tracker_offset_m)
         cal = problem.calendar
         # Epoch seconds of the driving windows and of the scheduled re-plans: the checks
         # run for every record, so they are lookups, not calendar arithmetic.

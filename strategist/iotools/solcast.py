@@ -114,11 +114,12 @@ def _times(values, source, where) -> pd.DatetimeIndex:
         idx = pd.to_datetime(pd.Series(values, dtype=object), utc=True, format="ISO8601")
         if idx.isna().any():
             raise ValueError
-        return pd.DatetimeIndex(idx)
+        # In nanoseconds here: a time pandas cannot hold so (year 1) is this field's error.
+        return pd.DatetimeIndex(idx).as_unit("ns")
     except (ValueError, TypeError):
         for i, v in enumerate(values):
             try:
-                if pd.isna(pd.to_datetime(v, utc=True, format="ISO8601")):
+                if pd.isna(pd.to_datetime(v, utc=True, format="ISO8601").as_unit("ns")):
                     raise ValueError
             except (ValueError, TypeError):
                 raise InputError(f"{where(i)}: period_end {v!r} is not an ISO 8601 time such as "
