@@ -194,7 +194,8 @@ def test_openapi_documents_what_the_service_answers(server):
         op = paths[path]["post"]
         assert {"200", "413", "422"} <= set(op["responses"]), path
         assert op["requestBody"]["content"]["application/json"]["schema"] != {}, path
-    assert {"200", "202", "503", "504"} <= set(paths["/v1/replan"]["post"]["responses"])
+    # Changed by issue 26: wait=true answers 202 (and where to look) past its bound, not 504.
+    assert {"200", "202", "503"} <= set(paths["/v1/replan"]["post"]["responses"])
     assert list(paths["/metrics"]["get"]["responses"]["200"]["content"]) == ["text/plain"]
     with server.client(READ) as c:
         assert c.get("/metrics").headers["content-type"].startswith("text/plain")
