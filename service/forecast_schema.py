@@ -20,7 +20,8 @@ MAX_SITES = 200
 _LAT = {"type": "number", "minimum": -90, "maximum": 90}
 _LON = {"type": "number", "minimum": -180, "maximum": 180}
 _IRRADIANCE = {"type": "number", "minimum": 0, "maximum": 1500}
-_FORECAST_TIME = {"type": "string", "pattern": r"^(19[7-9][0-9]|20[0-9][0-9])-[01][0-9]-[0-3][0-9]T[0-2][0-9]:[0-5][0-9]"}
+_FORECAST_TIME = {"type": "string",
+                  "pattern": r"^(19[7-9][0-9]|20[0-9][0-9])-[01][0-9]-[0-3][0-9]T[0-2][0-9]:[0-5][0-9]"}
 _SOLCAST_PERIOD = {
     "type": "object", "required": ["period_end", "period", "ghi"],
     "anyOf": [{"required": ["dni"]}, {"required": ["dhi"]}],
@@ -39,7 +40,8 @@ _SERIES = {"type": "array", "minItems": 1, "maxItems": MAX_STEPS, "items": {"typ
 _BLOCK = {"type": "object", "required": ["time", "shortwave_radiation"],
           "anyOf": [{"required": [k]} for k in ("direct_normal_irradiance", "diffuse_radiation", "direct_radiation")],
           "properties": {"time": {"type": "array", "minItems": 1, "maxItems": MAX_STEPS,
-                                  "items": {**_FORECAST_TIME, "description": "ISO 8601 local time (utc_offset_seconds)"}},
+                                  "items": {**_FORECAST_TIME,
+                                            "description": "ISO 8601 local time (utc_offset_seconds)"}},
                          **{k: _SERIES for k in ("shortwave_radiation", "direct_normal_irradiance", "diffuse_radiation",
                                                  "direct_radiation", "temperature_2m", "wind_speed_10m",
                                                  "wind_direction_10m")}}}

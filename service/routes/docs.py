@@ -18,8 +18,9 @@ from ..dashboard import STATIC_DIR
 router = APIRouter(include_in_schema=False)
 
 DOCS_DIR = STATIC_DIR / "docs"
-_ASSETS = {"swagger-ui-bundle.js": "text/javascript; charset=utf-8", "swagger-init.js": "text/javascript; charset=utf-8",
-           "swagger-ui.css": "text/css; charset=utf-8", "redoc.standalone.js": "text/javascript; charset=utf-8"}
+_JS = "text/javascript; charset=utf-8"
+_ASSETS = {"swagger-ui-bundle.js": _JS, "swagger-init.js": _JS,
+           "swagger-ui.css": "text/css; charset=utf-8", "redoc.standalone.js": _JS}
 HEADERS = {
     "Content-Security-Policy": "default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
                                "img-src 'self' data:; font-src 'self'; connect-src 'self'; worker-src 'self' blob:; "
@@ -43,4 +44,5 @@ def redoc() -> FileResponse:
 def asset(name: str) -> FileResponse:
     if name not in _ASSETS:
         raise HTTPException(status.HTTP_404_NOT_FOUND, "no such file")
-    return FileResponse(DOCS_DIR / name, media_type=_ASSETS[name], headers={**HEADERS, "Cache-Control": "max-age=86400"})
+    return FileResponse(DOCS_DIR / name, media_type=_ASSETS[name],
+                        headers={**HEADERS, "Cache-Control": "max-age=86400"})

@@ -24,7 +24,8 @@ _POLL_S = 0.1  # how often a waiting re-plan request looks whether it is done, o
 WAIT_MARGIN_S = 2.0
 """wait=true waits for the solve time limit plus this (the forward check), at most."""
 
-_STATUS_LINK = {"replan_status": {"operationId": "get_replan", "parameters": {"request_id": "$response.body#/request_id"},
+_STATUS_LINK = {"replan_status": {"operationId": "get_replan",
+                                  "parameters": {"request_id": "$response.body#/request_id"},
                                   "description": "Where the re-plan is, and its outcome once done"}}
 
 
