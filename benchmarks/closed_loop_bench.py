@@ -51,7 +51,9 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
     from strategist.model.route import load_route
     from strategist.model.vehicle import drive_power
     from strategist.simulator.car import SimulatedCar
-    from strategist.simulator.closed_loop import InProcessController, clairvoyant_driving_time_h, run_closed_loop
+    from strategist.controller.clairvoyant import clairvoyant_driving_time_h
+    from strategist.controller.loop import InProcessController
+    from strategist.simulator.closed_loop import run_closed_loop
 
     first = FIRST_DAYS[month]
     event = load_event()

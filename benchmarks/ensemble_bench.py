@@ -42,7 +42,7 @@ def main() -> None:
     from forecast_fixtures import SyntheticWeather, openmeteo_multi, route_sites
     import strategist as ss
     from strategist.config import PlannerSettings
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
     from strategist.model.forecast import read_forecast
     from strategist.simulator.ensemble import simulate_members
     from strategist.simulator.forward import simulate_profile

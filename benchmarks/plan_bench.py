@@ -51,7 +51,7 @@ def _weather(case: str, event, route):
 
 def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
     from strategist.config import PlannerSettings, default_config, load_event, load_vehicle
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
     from strategist.model.route import load_route
     from strategist.model.tables import build_tables
     from strategist.nlp.ocp import InitialState, RaceOCP

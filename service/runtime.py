@@ -30,7 +30,7 @@ from typing import Any, Callable
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config, load_event, load_vehicle
 from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
-from strategist.controller.plan import CLEAN_STATUSES, Plan
+from strategist.plan import CLEAN_STATUSES, Plan
 from strategist.errors import StrategistError
 from strategist.estimator.state import RaceEstimator
 from strategist.model.route import Route, load_route

@@ -15,14 +15,15 @@ import pandas as pd
 from strategist.controller.loop import MPCLoop
 from strategist.controller.policy import SCHEDULE_CHOICES, schedule_named
 from strategist.controller.mpc import Strategist
-from strategist.controller.plan import Plan
+from strategist.plan import Plan
 from strategist.config import PlannerSettings
 from strategist.errors import InputError, StrategistError
 from strategist.estimator.state import Measurement
 from strategist.model.weather import Weather
 from strategist.simulator.car import SimulatedCar
-from strategist.simulator.closed_loop import (InProcessController, SimulationResult, run_closed_loop,
-                                              start_clairvoyant)
+from strategist.controller.clairvoyant import start_clairvoyant
+from strategist.controller.loop import InProcessController
+from strategist.simulator.closed_loop import SimulationResult, run_closed_loop
 from telemetry import TelemetryRecord
 
 from .runtime import RaceInputs, ServiceRuntime
@@ -199,7 +200,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     inputs = RaceInputs(event, inputs.vehicle, inputs.route, inputs.forecast_body)
     log_path = Path(log_path) if log_path else None
     if url is not None:
-        from strategist.controller.pipeline import prepare
+        from strategist.model.problem import prepare
 
         loop = _HttpLoop(url, token or "", read_token)
         if inputs.forecast_body is not None:

@@ -21,7 +21,7 @@ _EXPORTS = {
     "ClearSkyWeather": "strategist.model.weather",
     "plan_race": "strategist.controller.mpc",
     "Strategist": "strategist.controller.mpc",
-    "Plan": "strategist.controller.plan",
+    "Plan": "strategist.plan",
     "MPCLoop": "strategist.controller.loop",
     "SCHEDULES": "strategist.controller.policy",
     "RaceEstimator": "strategist.estimator.state",
@@ -30,7 +30,7 @@ _EXPORTS = {
     "PerturbedWeather": "strategist.simulator.perturbed",
     "SimulatedCar": "strategist.simulator.car",
     "run_closed_loop": "strategist.simulator.closed_loop",
-    "InProcessController": "strategist.simulator.closed_loop",
+    "InProcessController": "strategist.controller.loop",
     "Measurement": "strategist.estimator.state",
 }
 

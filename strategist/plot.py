@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from strategist.controller.plan import Plan
+from strategist.plan import Plan
 
 __all__ = ["plot_plan"]
 

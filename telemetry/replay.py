@@ -212,7 +212,7 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
 
 
 def _replan(loop, recorded: PlanRecord) -> ReplanComparison:
-    from strategist.controller.plan import Plan
+    from strategist.plan import Plan
 
     estimator = loop.estimator
     out = loop.replan()
@@ -291,7 +291,7 @@ def plot_replay(report: ReplayReport, plans: dict, out_dir: str | Path) -> list[
 
 def recorded_plans(paths) -> dict:
     """plan_id -> Plan (None: nothing was solved) of every recorded plan (for plots)."""
-    from strategist.controller.plan import Plan
+    from strategist.plan import Plan
 
     return {m.message.plan_id: Plan.from_dict(m.message.plan) if m.message.plan else None
             for m in read_log(paths, topics=["/plan"])}

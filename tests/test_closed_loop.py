@@ -209,7 +209,7 @@ def test_simulate_rejects_bad_input(tmp_path):
 
 
 def _speed_plan(km, speed_kmh, step_km):
-    from strategist.controller.plan import Plan
+    from strategist.plan import Plan
 
     return Plan.from_dict({"status": "optimal", "message": "", "event": "e", "vehicle": "v", "route": "r",
                            "weather": "w", "timezone": "Australia/Darwin", "step_km": step_km,
@@ -226,7 +226,7 @@ def test_a_service_plan_on_another_grid_is_followed_by_distance(defaults):
 
     from strategist.simulator.car import grid_speeds
     from strategist.config import PlannerSettings
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
 
     car = prepare(*defaults, settings=PlannerSettings(step_km=3.0)).grid
     service = prepare(*defaults, settings=PlannerSettings(step_km=6.0)).grid

@@ -47,7 +47,7 @@ class _Swapped:
 
 
 def _served(plan_id: str, speed_kmh: float, soc: float):
-    from strategist.controller.plan import Plan
+    from strategist.plan import Plan
     from telemetry import PlanRecord
 
     km = [0.0, 1500.0, 3000.0]
@@ -130,7 +130,7 @@ def test_a_car_that_camps_short_of_a_control_stop_still_has_its_stop_to_serve(de
     there; only driving off past it serves it."""
     import pandas as pd
 
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
     from strategist.estimator.state import RaceEstimator
     from telemetry import TelemetryRecord
 

@@ -23,8 +23,8 @@ from forecast_fixtures import (SyntheticWeather, openmeteo_location, openmeteo_m
                                solcast_records)
 from strategist.config import PlannerSettings
 from strategist.controller.ensemble_risk import explain_risk, member_backoff, member_risk
-from strategist.controller.pipeline import prepare
-from strategist.controller.plan import Plan, RiskSummary
+from strategist.model.problem import prepare
+from strategist.plan import Plan, RiskSummary
 from strategist.controller.risk import Z10, PlanRisk
 from strategist.errors import InputError
 from strategist.model.forecast import read_forecast
@@ -300,7 +300,7 @@ def test_the_risk_said_in_members_terms(known):
 
 
 def _plan_with(risk: RiskSummary) -> Plan:
-    from strategist.controller.plan import PlanNodes, PlanSegments, PlanStart
+    from strategist.plan import PlanNodes, PlanSegments, PlanStart
 
     return Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w", timezone="UTC",
                 step_km=10.0, start=PlanStart(0.0, 0.95, 0.0), nodes=PlanNodes.empty(), segments=PlanSegments.empty(),

@@ -11,7 +11,7 @@ import pytest
 
 from strategist.cli._inputs import add_input_arguments, load_inputs
 from strategist.config import EventConfig, default_config, load_event, load_vehicle
-from strategist.controller.pipeline import prepare
+from strategist.model.problem import prepare
 from strategist.errors import InputError
 from strategist.iotools.places import Place, read_places
 from strategist.model.geodesy import geodesic_distance_m

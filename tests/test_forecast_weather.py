@@ -277,7 +277,7 @@ def test_along_track_wind_in_the_planner_tables(defaults):
     """The planner's own tables, from a uniform 8 m/s wind from the south-east (135 deg):
     the along-track component (tailwind positive) of every segment is
     ``-8 cos(heading - 135)``: -5.66 m/s driving south (a head wind), +8 driving north-west."""
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
     from strategist.model.tables import build_tables
 
     event, vehicle, route = defaults

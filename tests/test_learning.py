@@ -16,7 +16,7 @@ import pytest
 
 from closed_loop_cases import car_with_errors
 from strategist.config import PlannerSettings, load_event, load_vehicle
-from strategist.controller.pipeline import prepare
+from strategist.model.problem import prepare
 from strategist.estimator.learning import ModelLearner
 from strategist.estimator.state import RaceEstimator
 from strategist.model.route import load_route

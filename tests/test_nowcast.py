@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from strategist.controller.pipeline import prepare
+from strategist.model.problem import prepare
 from strategist.estimator.nowcast import NowcastWeather, nowcast_weather, sun_factor
 from strategist.estimator.state import RaceEstimator
 from strategist.model.weather import ClearSkyWeather

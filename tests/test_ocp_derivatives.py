@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from strategist.config import PlannerSettings, load_event, load_vehicle
-from strategist.controller.pipeline import prepare
+from strategist.model.problem import prepare
 from strategist.model.route import load_route
 from strategist.model.tables import build_tables
 from strategist.nlp.ocp import InitialState, RaceOCP

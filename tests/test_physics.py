@@ -145,7 +145,7 @@ def test_overnight_impulse_delivers_the_night_energy(default_plan, defaults):
 
 def test_night_ramp_telescopes_to_the_full_energy(defaults):
     event, vehicle, route = defaults
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
 
     problem = prepare(event, vehicle, route)
     tables = build_tables(problem.grid, problem.calendar, problem.weather, vehicle, problem.settings)

@@ -12,7 +12,7 @@ import pytest
 from strategist.config import PlannerSettings
 from strategist.controller.mpc import plan_race
 from strategist.controller.pipeline import FORWARD_CLOCK_TOL_PCT, FORWARD_SOC_TOL
-from strategist.controller.plan import Plan
+from strategist.plan import Plan
 from strategist.model.route import load_route
 
 
@@ -68,7 +68,7 @@ def test_the_plan_is_typed_and_its_json_versioned(default_plan, tmp_path):
     """The plan's parts are typed (arrays by name, totals and stops as fields), its JSON
     carries a schema version: fields a newer writer added are ignored, a newer version is
     refused naming the field, and a file that is no plan is an InputError naming it."""
-    from strategist.controller.plan import PLAN_SCHEMA_VERSION, PlanNodes, PlanTotals
+    from strategist.plan import PLAN_SCHEMA_VERSION, PlanNodes, PlanTotals
     from strategist.errors import InputError
 
     plan = default_plan

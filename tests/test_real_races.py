@@ -197,7 +197,8 @@ def test_never_behind_the_constant_speed(defaults, monkeypatch):
     plan is that constant speed, labelled ``baseline`` and saying why. Forced here by an
     NLP whose speeds are capped at 60 km/h (a real, optimal answer to a narrower problem)."""
     from strategist.controller.mpc import Strategist
-    from strategist.nlp.ocp import E_SCALE, RaceOCP
+    from strategist.nlp.ocp import RaceOCP
+    from strategist.nlp.segment import E_SCALE
 
     event, vehicle, route = defaults
     real = RaceOCP.bounds

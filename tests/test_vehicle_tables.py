@@ -21,7 +21,7 @@ import pytest
 
 from forecast_fixtures import SyntheticWeather
 from strategist.config import PlannerSettings, VehicleConfig, default_config, load_event, load_vehicle
-from strategist.controller.pipeline import prepare
+from strategist.model.problem import prepare
 from strategist.errors import InputError
 from strategist.model import vehicle as phys
 from strategist.model import vehicle_tables as vt

@@ -72,7 +72,7 @@ def run(args) -> int:
 def _export_power(inputs, plan, path: Path) -> None:
     """The plan's speeds driven forward (the check's simulation, from the start) and
     its power balance per step written to ``path``."""
-    from strategist.controller.pipeline import prepare
+    from strategist.model.problem import prepare
     from strategist.simulator.car import grid_speeds
     from strategist.simulator.forward import power_frame, simulate_profile
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from strategist.controller.plan import MemberRiskSummary, RiskSummary
+from strategist.plan import MemberRiskSummary, RiskSummary
 from strategist.controller.risk import Z10, PlanRisk
 from strategist.model.vehicle import usable_energy_j
 from strategist.simulator.ensemble import MemberRuns, simulate_members

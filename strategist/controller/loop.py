@@ -26,13 +26,13 @@ import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.mpc import ReplanResult, Strategist
-from strategist.controller.plan import CLEAN_STATUSES, Plan
+from strategist.plan import CLEAN_STATUSES, Plan
 from strategist.controller.policy import Reason, ReplanPolicy
 from strategist.estimator.state import RaceEstimator, RaceState
 from strategist.model.route import Route
 from strategist.model.weather import Weather
 
-__all__ = ["MPCLoop", "Observation", "ReplanOutcome"]
+__all__ = ["MPCLoop", "Observation", "ReplanOutcome", "InProcessController"]
 
 _NOW = object()
 
@@ -204,3 +204,48 @@ class MPCLoop:
             self.plan = plan
         self.last_failure = failure
         return ReplanOutcome(res, accepted, failure)
+
+
+class InProcessController:
+    """The library's :class:`MPCLoop` as the closed loop's controller: a re-plan that a
+    batch sets off is solved at once, in the loop's thread."""
+
+    def __init__(self, loop: MPCLoop, *, max_wall_time_s: float | None = None):
+        self.loop = loop
+        self.max_wall_time_s = max_wall_time_s
+        self._id = 0
+
+    def start(self) -> tuple[str, Plan] | None:
+        """The first plan, from the race start."""
+        self._made(self.loop.replan(None, max_wall_time_s=self.max_wall_time_s))
+        return self.current()
+
+    def _made(self, outcome) -> None:
+        if outcome.accepted:
+            self._id += 1
+
+    def current(self) -> tuple[str, Plan] | None:
+        plan = self.loop.plan
+        return None if plan is None else (str(self._id), plan)
+
+    def post(self, measurements: list) -> tuple[str, Plan] | None:
+        if not self.loop.observe(measurements).reasons:
+            return None
+        outcome = self.loop.replan(max_wall_time_s=self.max_wall_time_s)
+        self._made(outcome)
+        return self.current() if outcome.accepted else None
+
+    def replans(self) -> int:
+        return self.loop.replans
+
+    def learned(self) -> dict | None:
+        """What the loop's estimator learned of the car and the sun so far (None: nothing)."""
+        model = self.loop.estimator.learned()
+        return None if model is None else model.to_json()
+
+    @property
+    def last_failure(self) -> str | None:
+        return self.loop.last_failure
+
+    def close(self) -> None:
+        pass

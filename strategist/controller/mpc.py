@@ -19,10 +19,10 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
-from strategist.controller.pipeline import (PlanningProblem, Progress, build_plan, plan_without_solution, prepare,
-                                            remaining_driving_s, time_infeasibility)
+from strategist.model.problem import PlanningProblem, prepare
+from strategist.controller.pipeline import (Progress, build_plan, plan_without_solution, remaining_driving_s, time_infeasibility)
 from strategist.controller.ensemble_risk import MemberRisk, explain_risk
-from strategist.controller.plan import Plan, RiskSummary
+from strategist.plan import Plan, RiskSummary
 from strategist.controller.policy import ReplanPolicy
 from strategist.controller.risk import ErrorCalibration, Feedback, PlanRisk, assess, backoff, held_with
 from strategist.estimator.learning import LearnedModel

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from strategist.controller.pipeline import PlanningProblem
+from strategist.model.problem import PlanningProblem
 from strategist.estimator.learning import LearnedModel, ModelLearner
 from strategist.estimator.nowcast import ArraySamples
 from strategist.estimator.tracker import RouteTracker

@@ -66,7 +66,6 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass, field, replace
-from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
@@ -76,47 +75,16 @@ from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
 from strategist.model.sun_scale import NEUTRAL, NIGHT_FAMILY, SunScale, either, night_window, sun_weight
 from strategist.model.tables import DEGREE, EnvironmentTables
-from strategist.model.vehicle import (
-    REGEN_CAP_SMOOTHING_W,
-    aero_drag_coefficient,
-    auxiliary_power_w,
-    battery_internal_power,
-    crosswind_share,
-    grade_and_rolling_accel,
-    has_motor_tables,
-    max_drag_area_m2,
-    motor_loss_power,
-    propulsion_power,
-    usable_energy_j,
-    yaw_angle_rad,
-)
+from strategist.model.vehicle import aero_drag_coefficient, grade_and_rolling_accel, max_drag_area_m2, usable_energy_j
 from strategist.nlp.compiled import compiled
+from strategist.nlp.segment import (CORRECTION_FIELDS, E_SCALE, F_SCALE, N_SEG_G, NU, NX, ROW, T_SCALE, SegmentContext,
+                                    battery, correction_of, correction_values, segment_bounds, segment_equations,
+                                    softplus)
 
 __all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
 
-# Scales: decision variables are O(1).
-T_SCALE = 3600.0  # race clock in hours
-E_SCALE = 100.0  # kinetic energy per unit mass in hJ/kg
-F_SCALE = 100.0  # drag in hN
-V_REF = 20.0  # m/s, scales the clock equation
-NX, NU = 5, 3  # node states, segment controls
-N_SEG_G = 8  # constraints per segment
-BATTERY_SWITCH_W = 50.0  # width of the smooth R_dis / R_chg switch
 COARSE_STEP_M = 3000.0  # grids finer than about half this start cold solves from one this coarse
 SLACK_FALLBACK_MAX_ITER = 400  # the least-violating plan after a proven-infeasible hard solve
-CORRECTION_FIELDS = ("drag_scale", "rolling_scale", "rolling_per_kmh_delta", "auxiliary_power_delta_w", "energy_scale",
-                     "resistance_scale")
-"""The car's corrections the NLP takes as parameters (the array's is in the sun's gain)."""
-
-
-def correction_values(correction: CorrectionConfig) -> tuple[float, ...]:
-    """A correction as the NLP's parameters (:data:`CORRECTION_FIELDS`)."""
-    return tuple(float(getattr(correction, name)) for name in CORRECTION_FIELDS)
-
-
-def _correction(values) -> SimpleNamespace:
-    """The NLP's correction parameters (numbers or symbols) as the physics takes them."""
-    return SimpleNamespace(**dict(zip(CORRECTION_FIELDS, values)))
 
 
 @dataclass(frozen=True)
@@ -231,175 +199,6 @@ class OCPSolution:
     @property
     def max_slack(self) -> float:
         return float(max(self.slack_lo.max(initial=0.0), self.slack_hi.max(initial=0.0)))
-
-
-def _battery(p_net, vehicle: VehicleConfig, soc=None, correction=None):
-    """Battery root of eq. 6 with the smooth R_dis/R_chg switch the NLP needs (R and V_oc
-    at ``soc`` where the car has a battery table; None: at its reference SoC)."""
-    return battery_internal_power(p_net, vehicle, switch_w=BATTERY_SWITCH_W, soc=soc, correction=correction)
-
-
-# Three-point rule (exact to the fourth moment of a normal law) for the slope spread
-# inside a segment: offsets in standard deviations and their weights.
-GRADE_NODES = (-np.sqrt(3.0), 0.0, np.sqrt(3.0))
-GRADE_WEIGHTS = (1.0 / 6.0, 2.0 / 3.0, 1.0 / 6.0)
-TRACTION_SPLIT_M_S2 = 0.005  # width of the smooth drive/regen split at the grade points
-
-
-def softplus(x, width: float, lib):
-    """``width * log(1 + exp(x / width))``, overflow-free: max(x, 0) smoothed over about
-    ``width`` (C-infinity; below zero it vanishes like ``exp(x / width)``)."""
-    if lib is ca:
-        return ca.fmax(x, 0.0) + width * ca.log(1.0 + ca.exp(-ca.fabs(x) / width))
-    x = np.asarray(x, dtype=float)
-    return np.maximum(x, 0.0) + width * np.log1p(np.exp(-np.abs(x) / width))
-
-
-def segment_equations(vehicle: VehicleConfig, outputs: tuple[str, ...], xk, uk, xk1, h, slope, grade_std, dur, jump,
-                      y0, y1, camp_step, cap, spill_width: float, lib, camp_min=0.0, corr=None):
-    """The equations of one segment (SX scalars) or of all segments (NumPy arrays).
-
-    ``xk``, ``xk1``: node states (t, E, soc, eps_lo, eps_hi) at both ends (scaled);
-    ``uk``: controls (a+, a-, F_drag scaled); ``grade_std``: slope spread inside the
-    segment (the battery sees the hills' power swings, and its losses are convex in
-    power, so it is charged at three powers, not at the mean); ``dur``: stop time at node k, s; ``jump``:
-    SoC added at node k (stop charge, standing start); ``y0``, ``y1``: table outputs at the
-    segment's departure and arrival clocks; ``cap``: the SoC above which a full pack
-    spills on leaving node k (on arrival: soc_max); ``spill_width``: the spill's smoothing,
-    SoC; ``camp_min``: with the night smoothed (``camp_step`` 0), 1 holds the minimum at a
-    camp inside the segment too; ``corr``: the car's corrections (the NLP's parameters,
-    :func:`_correction`; None: the vehicle's own). Returns residuals (N_SEG_G, bounds in
-    :data:`SEGMENT_BOUNDS`) and the physical quantities.
-    """
-    veh = vehicle
-    sqrt = ca.sqrt if lib is ca else np.sqrt
-    io = {name: i for i, name in enumerate(outputs)}
-    t0, e0, q0, _, eps_hi0 = (xk[i] for i in range(NX))
-    t1, e1, q1, eps_lo1, _ = (xk1[i] for i in range(NX))
-    ap, am, fd = (uk[i] for i in range(NU))
-    v0, v1 = sqrt(2.0 * E_SCALE * e0), sqrt(2.0 * E_SCALE * e1)
-    vbar = 0.5 * (v0 + v1)
-    dt = h / vbar
-    t_dep = T_SCALE * t0 + dur
-    d = lambda name: y1[io[name]] - y0[io[name]]  # noqa: E731
-    wind = d("wind") / dt if "wind" in io else 0.0 * dt
-    rho = d("density") / dt if "density" in io else veh.body.air_density_kg_m3 + 0.0 * dt
-    p_solar = d("solar") / dt
-    e_pack = usable_energy_j(veh, corr)
-    # Overnight energy the car has but the ramp has not released (near-step minus ramp):
-    # counted late for the minimum and early for the maximum, so both bounds are safe.
-    # On arrival at node k+1 the lag is that of row k+1 (the correction's telescoping).
-    lag_dep = (y0[io["night_early"]] - y0[io["night"]]) / e_pack
-    lead_dep = camp_step * lag_dep
-    # Curtailment: a full pack spills what it cannot take (the SoC it has on leaving, with
-    # the overnight charge it holds, above the cap: soc_max, or a higher measured start).
-    spill_dep = softplus(q0 + jump + lead_dep - cap, spill_width, lib)
-    q_dep = q0 + jump - spill_dep
-    p_motor = (propulsion_power(vbar, ap, am, veh, REGEN_CAP_SMOOTHING_W) + motor_loss_power(ap, am, veh)
-               + auxiliary_power_w(veh, corr))
-    p_batt = 0.0
-    a_net = ap + am
-    traction = lambda a: softplus(a, TRACTION_SPLIT_M_S2, lib)  # noqa: E731 (a smooth max(a, 0))
-    lossless = veh.motor.efficiency == 1.0 and veh.motor.regen_efficiency == 1.0 and not has_motor_tables(veh)
-    for z, w in zip(GRADE_NODES, GRADE_WEIGHTS):
-        # The hills a segment's mean slope hides: at each grade point the net force is
-        # driven through the motor while it pulls and regenerated once it brakes (a
-        # smooth split), so a small hill that only eases the motor is not charged regen's
-        # losses (with mu_e = 0.9, mu_r = 0.8 that overcharged a surveyed route by 0.07
-        # SoC over 1700 km). With mu_e = mu_r = 1 this is the plain swing m g v sigma z.
-        a_z = a_net + z * veh.body.gravity_m_s2 * grade_std
-        if lossless:  # the same, written so IPOPT sees no split at all
-            scale = 1.0 / veh.motor.efficiency if z > 0 else veh.motor.regen_efficiency
-            swing = z * scale * (veh.body.mass_kg * veh.body.gravity_m_s2 * vbar * grade_std)
-        else:
-            swing = (propulsion_power(vbar, traction(a_z), a_z - traction(a_z), veh, REGEN_CAP_SMOOTHING_W)
-                     - propulsion_power(vbar, traction(a_net), a_net - traction(a_net), veh, REGEN_CAP_SMOOTHING_W))
-        # A battery table reads R and V_oc at the SoC on leaving the node (eq. 6 by SoC).
-        p_batt = p_batt + w * _battery(p_motor - p_solar + swing, veh, q_dep, corr)
-    # The ramp's overnight energy, made the camp's own by the next-row correction
-    # (tables.night_next; with the bounds' near-steps, camp_step 1).
-    d_night = d("night") + camp_step * y1[io["night_next"]]
-    d_soc = (-p_batt * dt + d_night) / e_pack
-    lag_arr = (y1[io["night_late"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
-    # ... and on arrival, where a camp inside the segment filled it: the pack spills at the
-    # camp, so the drive after the camp (share ``after`` of the segment) comes out of a
-    # full pack, not out of the surplus (the cap is checked as if at the camp). The night
-    # is seen on the centred step here (where the camp is), not early: counted early on
-    # arriving at a node just before the camp, the spill was out of the pack before the
-    # segment that holds the camp, whose minimum then took the whole night back from a
-    # pack short of the spill (a false dip of 0.21 SoC, late October); counted late, the
-    # drive from the camp to a node inside the late step came out of the surplus.
-    after_share = d("time_after_nights") / dt - y0[io["nights_begun"]]
-    after = camp_step * after_share
-    drain = p_batt * dt / e_pack
-    lag_camp_arr = (y1[io["night_centred"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
-    spill_arr = softplus(q_dep + d_soc + camp_step * lag_camp_arr + after * drain - veh.battery.soc_max,
-                         spill_width, lib)
-    spill = spill_dep + spill_arr
-    # The SoC the car has on arrival counts the night late: a node just after the camp
-    # has only part of it, so it sees the part of the spill that part makes.
-    spill_late = softplus(q_dep + d_soc + camp_step * lag_arr + after * drain - veh.battery.soc_max, spill_width, lib)
-    soc_arr = q1 + spill_arr - spill_late + camp_step * lag_arr
-    lead_arr = (y1[io["night_early"]] - y1[io["night"]] - y1[io["night_next"]]) / e_pack
-    soc_arr_hi = q1 + camp_step * lead_arr
-    # The minimum holds *at* a camp inside the segment, before the night's charge (the
-    # arrival already has it): the arrival's SoC (on the centred step) taken back to the
-    # camp: less the night's charge the segment received there, plus the spills on the
-    # way (the departure's too: the early view's share of this night spills there), plus
-    # the drive after the camp. That is the SoC on leaving before any spill, less the
-    # drive to the camp; where no camp falls inside, the arrival's SoC (the spills add
-    # only where the pack is full). With the night smoothed (stage one) the arrival's,
-    # or (``camp_min``, the middle stage) at the camp too, the ramp's share counted only
-    # where no camp falls inside: held at the camp from the start, IPOPT wandered on
-    # plans that cannot keep the minimum (1000 iterations instead of an infeasibility);
-    # not held before stage two, it stalled there with slack.
-    in_camp = y1[io["nights_begun"]] - y0[io["nights_begun"]]
-    smoothed = q_dep - (1.0 - after_share) * drain + (1.0 - in_camp) * d_night / e_pack
-    at_camp = q1 + lag_camp_arr + spill - d("night_centred") / e_pack + after_share * drain
-    soc_min_point = (camp_step * at_camp
-                     + (1.0 - camp_step) * ((1.0 - camp_min) * (soc_arr + spill_late) + camp_min * smoothed))
-    # Mean of v_rel^2 over the segment's distance with E linear in s (v^2 = 2E): a
-    # speed that changes inside a segment costs more drag than its mean speed says,
-    # which also leaves the NLP no free zig-zag between node speeds.
-    aw = veh.body.wind_altitude_coefficient * wind
-    mean_v2 = 0.5 * (v0 * v0 + v1 * v1)
-    mean_v = (2.0 / 3.0) * (v0 * v0 + v0 * v1 + v1 * v1) / (v0 + v1)
-    if veh.body.yaw_table is None:
-        drag_sq = aero_drag_coefficient(veh, rho, correction=corr) * (mean_v2 - 2.0 * aw * mean_v + aw * aw) / F_SCALE
-    else:
-        # Drag area by the apparent wind's yaw (at the segment's mean speed), and with
-        # yaw_reference "apparent" the crosswind's dynamic pressure (vehicle.drag_force).
-        cross = d("crosswind") / dt if "crosswind" in io else 0.0 * dt
-        yaw = yaw_angle_rad(vbar, wind, cross, veh)
-        awc = veh.body.wind_altitude_coefficient * cross
-        drag_sq = aero_drag_coefficient(veh, rho, yaw, corr) * (mean_v2 - 2.0 * aw * mean_v + aw * aw
-                                                          + crosswind_share(veh) * awc * awc) / F_SCALE
-    m = veh.body.mass_kg
-    residuals = [
-        (T_SCALE * t1 - t_dep) * V_REF / h - V_REF / vbar,  # eq. 15a, O(1)
-        10.0 * ((e1 - e0) * E_SCALE / h  # eq. 15b
-                - (ap + am - F_SCALE * fd / m - grade_and_rolling_accel(slope, veh, mean_v, corr))),
-        (q1 - q_dep - d_soc + spill_arr) * 1e5 / h,  # eq. 15c with 6, SoC per 100 km
-        fd - drag_sq,  # eq. 8a, an equality (module docstring)
-        fd + drag_sq,  # eq. 8b
-        m * ap * vbar / veh.motor.peak_power_w,  # motor peak power
-        soc_min_point + eps_lo1,  # eq. 13, minimum, on arrival at node k+1 (or at the camp before it)
-        q_dep + lead_dep - eps_hi0,  # eq. 13, maximum, on leaving node k (kept by the spill)
-    ]
-    return residuals, dict(v0=v0, v1=v1, vbar=vbar, dt=dt, t_dep=t_dep, p_solar=p_solar, p_motor=p_motor,
-                           p_batt=p_batt, d_soc=d_soc, d_night=d_night, q_dep=q_dep, soc_arr=soc_arr,
-                           soc_arr_hi=soc_arr_hi, spill=spill, spill_dep=spill_dep, spill_arr=spill_arr,
-                           lead_dep=lead_dep,
-                           arrival_lead=camp_step * lag_camp_arr + after * drain, after_drain=after * drain,
-                           drag_sq=drag_sq * F_SCALE, wind=wind, mean_v=mean_v, rho=rho, night0=y0[io["night"]],
-                           night1=y1[io["night"]])
-
-
-def segment_bounds(vehicle: VehicleConfig) -> tuple[list[float], list[float]]:
-    bat = vehicle.battery
-    lo = [0.0, 0.0, 0.0, 0.0, 0.0, -np.inf, bat.soc_min, -np.inf]
-    hi = [0.0, 0.0, 0.0, 0.0, np.inf, 1.0, np.inf, bat.soc_max]
-    return lo, hi
 
 
 def _derivative_spline(knots: np.ndarray, coeffs: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
@@ -519,7 +318,7 @@ class RaceOCP:
 
     def _e_pack(self, setup: Setup) -> float:
         """The pack's usable energy the solve believes, J."""
-        return float(usable_energy_j(self.vehicle, _correction(setup.correction)))
+        return float(usable_energy_j(self.vehicle, correction_of(setup.correction)))
 
     def night_energy_j(self) -> np.ndarray:
         """The tables' overnight energy per row and night (J) with the learned gain and
@@ -578,7 +377,7 @@ class RaceOCP:
         fmax = ca.fmax if lib is ca else np.maximum
         start = m * E_SCALE * e_scaled / veh.motor.efficiency / e_pack
         solar = (z1[io["solar"]] - z0[io["solar"]]) / fmax(dur, 1.0)
-        stored = -_battery(-solar, veh, correction=corr) * dur + z1[io["night"]] - z0[io["night"]]
+        stored = -battery(-solar, veh, correction=corr) * dur + z1[io["night"]] - z0[io["night"]]
         gain = stop_on * (stored - m * E_SCALE * e_scaled * kin_loss)
         return -start_mask * start + gain / e_pack, stored
 
@@ -611,7 +410,7 @@ class RaceOCP:
         table = [ca.SX.sym(f"table_d{i}", m, 4) for i in range(3)]
         xk, uk, xk1 = z[:NX], z[NX:NX + NU], z[NX + NU:]
         h, slope, grade_std, dur, start, stop_on, camp, cap, camp_min, ratio, *rest = ca.vertsplit(q)
-        sun, corr = rest[:len(NEUTRAL)], _correction(rest[len(NEUTRAL):])
+        sun, corr = rest[:len(NEUTRAL)], correction_of(rest[len(NEUTRAL):])
         y = []
         clocks = self._clocks(T_SCALE * xk[0], T_SCALE * xk1[0], dur, ca)
         for j, clock in enumerate(clocks):
@@ -619,9 +418,10 @@ class RaceOCP:
             y.append(table[0][:, j] + d * (table[1][:, j] + 0.5 * d * table[2][:, j]))
         y, _ = self._sun_scaled(y, clocks, ratio, sun, ca)
         jump, _ = self._node_jumps(xk[1], dur, start, stop_on, y[2], y[3], ca, corr)
-        res, aux = segment_equations(veh, tab.outputs, xk, uk, xk1, h, slope, grade_std, dur, jump, y[0], y[1], camp,
-                                     cap, self.settings.spill_smoothing_soc, ca, camp_min=camp_min, corr=corr)
-        out = ca.vertcat(*res, aux["soc_arr_hi"] - xk1[4])
+        ctx = SegmentContext(veh, {name: i for i, name in enumerate(tab.outputs)}, h, slope, grade_std, dur, jump, y[0],
+                             y[1], camp, cap, self.settings.spill_smoothing_soc, ca, camp_min=camp_min, corr=corr)
+        res, quantities = segment_equations(ctx, xk, uk, xk1)
+        out = ca.vertcat(*res, quantities.soc_arr_hi - xk1[4])
         lam = ca.SX.sym("lam", out.numel())
         args = [z, q, c, *table]
         return (ca.Function("segment", args, [out]),
@@ -835,18 +635,20 @@ class RaceOCP:
         (constraint tightening, strategist.controller.risk)."""
         lbg, ubg = self._lbg.copy(), self._ubg.copy()
         if floor_backoff is not None:
-            rows = N_SEG_G * np.arange(self.n) + 6  # eq. 13's minimum on arrival at node k + 1
+            rows = N_SEG_G * np.arange(self.n) + ROW["soc_min"]  # eq. 13's minimum on arrival at node k + 1
             lbg[rows] += np.asarray(floor_backoff, dtype=float)[1:]
         off = np.arange(N_SEG_G * setup.k0)
         lbg[off], ubg[off] = -np.inf, np.inf
         if start_soc is not None:
-            row = N_SEG_G * setup.k0 + 7  # maximum on leaving the start node
+            row = N_SEG_G * setup.k0 + ROW["soc_max"]  # maximum on leaving the start node
             ubg[row] = max(ubg[row], start_soc + 1e-6)
         return lbg, ubg
 
     # ------------------------------------------------------------------ numpy side
     def evaluate(self, x: np.ndarray, setup: Setup):
-        """The NLP's equations at a point, in NumPy: (residuals (N_SEG_G, N), aux, stored)."""
+        """The NLP's equations at a point, in NumPy: residuals (N_SEG_G, N), the segments'
+        quantities (:class:`~strategist.nlp.segment.SegmentQuantities`), the stop energies (J)
+        and the night columns' factor."""
         ix, n = self._ix, self.n
         X = np.stack([x[ix[k][:n]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
         X1 = np.stack([x[ix[k][1:]] for k in ("t", "E", "soc", "eps_lo", "eps_hi")])
@@ -864,17 +666,17 @@ class RaceOCP:
         (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
                                                          setup.night_ratio, setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
-        corr = _correction(setup.correction)
+        corr = correction_of(setup.correction)
         jump, stored = self._node_jumps(x[ix["E"]][:n], setup.dur, setup.start_mask, stop_on, z0, z1, np, corr)
         # Reported: the sun's charge at the stop (the night ramp's share running through a
         # morning stop is the camp's, reported there).
         i_night = self.tables.output_index("night")
         stored = (stored - (z1[i_night] - z0[i_night]))[k_idx]
-        res, aux = segment_equations(self.vehicle, self.tables.outputs, X, U, X1, setup.h, setup.slope,
-                                     self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
-                                     self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min, corr=corr)
-        aux["night_scale"] = night_scale
-        return np.array(res), aux, stored
+        ctx = SegmentContext(self.vehicle, {name: i for i, name in enumerate(self.tables.outputs)}, setup.h,
+                             setup.slope, self.grid.seg_grade_std, setup.dur, jump, y0, y1, setup.camp_step, setup.cap,
+                             self.settings.spill_smoothing_soc, np, camp_min=setup.camp_min, corr=corr)
+        res, quantities = segment_equations(ctx, X, U, X1)
+        return np.array(res), quantities, stored, night_scale
 
     def rollout_speeds(self, speed_ms, initial: InitialState) -> Rollout:
         """Run node speeds through the NLP's equations from the start node (the initial
@@ -891,34 +693,34 @@ class RaceOCP:
         x = self._behind_reference(initial)
         x[ix["t"]] = t / T_SCALE
         x[ix["E"][k0:]] = v[k0:] ** 2 / 2 / E_SCALE
-        _, aux, _ = self.evaluate(x, setup)
+        _, aux, _, _ = self.evaluate(x, setup)
         # Controls: the force that gives these speeds against drag, grade and rolling.
-        drag = np.sign(aux["vbar"] - veh.body.wind_altitude_coefficient * aux["wind"]) * aux["drag_sq"]
+        drag = np.sign(aux.vbar - veh.body.wind_altitude_coefficient * aux.wind) * aux.drag_sq
         e = x[ix["E"]]
         need = ((e[1:] - e[:-1]) * E_SCALE / setup.h + drag / veh.body.mass_kg
-                + grade_and_rolling_accel(setup.slope, veh, aux["mean_v"], _correction(setup.correction)))
+                + grade_and_rolling_accel(setup.slope, veh, aux.mean_v, correction_of(setup.correction)))
         sel = slice(k0, None)
         x[ix["ap"][sel]], x[ix["am"][sel]] = np.maximum(need, 0.0)[sel], np.minimum(need, 0.0)[sel]
         x[ix["fd"][sel]] = (drag / F_SCALE)[sel]
         # SoC: the NLP's recursion, node by node (d_soc does not depend on the SoC; the
         # spill of a full pack does, so this runs node after node).
-        _, aux, _ = self.evaluate(x, setup)
-        jump = aux["q_dep"] + aux["spill_dep"] - x[ix["soc"]][:-1]
+        _, aux, _, _ = self.evaluate(x, setup)
+        jump = aux.q_dep + aux.spill_dep - x[ix["soc"]][:-1]
         soc0 = self.start_soc_state(initial)
         soc = np.full(n + 1, soc0)
         width, soc_max = self.settings.spill_smoothing_soc, veh.battery.soc_max
         for k in range(k0, n):
             raw = soc[k] + jump[k]
-            dep = raw - softplus(raw + aux["lead_dep"][k] - setup.cap[k], width, np)
-            arr = dep + aux["d_soc"][k]
-            soc[k + 1] = arr - softplus(arr + aux["arrival_lead"][k] - soc_max, width, np)
+            dep = raw - softplus(raw + aux.lead_dep[k] - setup.cap[k], width, np)
+            arr = dep + aux.d_soc[k]
+            soc[k + 1] = arr - softplus(arr + aux.arrival_lead[k] - soc_max, width, np)
         x[ix["soc"]] = soc
         return self.rollout(x, setup)
 
     def rollout(self, x: np.ndarray, setup: Setup) -> Rollout:
         """Physical quantities of a point ``x`` (a solution or a guess)."""
         ix, n = self._ix, self.n
-        res, aux, stored = self.evaluate(x, setup)
+        res, aux, stored, night_scale = self.evaluate(x, setup)
         e_pack = self._e_pack(setup)
         t = T_SCALE * x[ix["t"]]
         soc = x[ix["soc"]]
@@ -929,22 +731,22 @@ class RaceOCP:
             nu = self._night_factor(setup, nxt, t[1:])
             lag_arr = self._exact_lag(nxt, t[1:], nu * night_next[:, self.tables.output_index("night")], nu) / e_pack
         else:
-            lag_arr = self._exact_lag(rows, t[1:], aux["night1"], aux["night_scale"]) / e_pack
-        lag_dep = self._exact_lag(rows, aux["t_dep"], aux["night0"], aux["night_scale"]) / e_pack
+            lag_arr = self._exact_lag(rows, t[1:], aux.night1, night_scale) / e_pack
+        lag_dep = self._exact_lag(rows, aux.t_dep, aux.night0, night_scale) / e_pack
         # On arrival, the spill as the car makes it: at the camp itself (the NLP's spill
         # sees the night on the centred step, a node just before the camp would otherwise
         # show a spill the car has not made yet, and one just after it part of one).
-        before = soc[1:] + aux["spill_arr"] + lag_arr
+        before = soc[1:] + aux.spill_arr + lag_arr
         width = self.settings.spill_smoothing_soc
-        arrival = before - softplus(before + aux["after_drain"] - self.vehicle.battery.soc_max, width, np)
-        v = np.concatenate([aux["v0"], aux["v1"][-1:]])
+        arrival = before - softplus(before + aux.after_drain - self.vehicle.battery.soc_max, width, np)
+        v = np.concatenate([aux.v0, aux.v1[-1:]])
         bc = lambda a: np.broadcast_to(a, (n,)).copy()  # noqa: E731
         return Rollout(clock_s=t, speed_ms=v, soc=np.concatenate([[soc[0]], arrival]),
-                       soc_departure=aux["q_dep"] + lag_dep, soc_state=soc, accel_plus=x[ix["ap"]],
-                       accel_minus=x[ix["am"]], drag_n=x[ix["fd"]] * F_SCALE, solar_power_w=aux["p_solar"],
-                       battery_power_w=aux["p_batt"], motor_power_w=aux["p_motor"], night_energy_j=aux["d_night"],
-                       stop_energy_j=np.asarray(stored, dtype=float), wind_along_ms=bc(aux["wind"]),
-                       air_density=bc(aux["rho"]), spill=np.asarray(aux["spill"], dtype=float).copy())
+                       soc_departure=aux.q_dep + lag_dep, soc_state=soc, accel_plus=x[ix["ap"]],
+                       accel_minus=x[ix["am"]], drag_n=x[ix["fd"]] * F_SCALE, solar_power_w=aux.p_solar,
+                       battery_power_w=aux.p_batt, motor_power_w=aux.p_motor, night_energy_j=aux.d_night,
+                       stop_energy_j=np.asarray(stored, dtype=float), wind_along_ms=bc(aux.wind),
+                       air_density=bc(aux.rho), spill=np.asarray(aux.spill, dtype=float).copy())
 
     def _exact_lag(self, segments, clock_s, night_ramp_j, scale=1.0) -> np.ndarray:
         """Overnight energy the car has at ``clock_s`` but the ramped dynamics have not
@@ -1064,9 +866,9 @@ class RaceOCP:
         """Whether a point (stage one's) goes below the SoC minimum at a camp inside a
         segment, with the night smoothed: only then is the middle stage worth solving."""
         setup = self.setup(initial, camp_step=0.0, camp_min=1.0)
-        res, _, _ = self.evaluate(x, setup)
+        res, _, _, _ = self.evaluate(x, setup)
         eps = x[self._ix["eps_lo"]][1:]
-        return bool(np.any(res[6][setup.k0:] + eps[setup.k0:] < self.vehicle.battery.soc_min - 1e-6))
+        return bool(np.any(res[ROW["soc_min"]][setup.k0:] + eps[setup.k0:] < self.vehicle.battery.soc_min - 1e-6))
 
     def polish(self, initial: InitialState, sol: OCPSolution, *, max_wall_time_s: float | None = None,
                floor_backoff: np.ndarray | None = None) -> OCPSolution:
@@ -1118,13 +920,13 @@ class RaceOCP:
         """How far below soc_min (on arrival) and above soc_max (on leaving) the car's
         SoC is at each node of a point ``x``, slacks left out; shapes (N+1,). Nodes
         behind the start count as zero."""
-        res, aux, _ = self.evaluate(x, setup)
+        res, aux, _, _ = self.evaluate(x, setup)
         bat, ix, k0 = self.vehicle.battery, self._ix, setup.k0
         lo = np.zeros(self.n + 1)
         hi = np.zeros(self.n + 1)
-        lo[1:] = np.maximum(bat.soc_min - (res[6] - x[ix["eps_lo"]][1:]), 0.0)
-        hi[:-1] = np.maximum((res[7] + x[ix["eps_hi"]][:-1]) - bat.soc_max, 0.0)
-        hi[-1] = max(aux["soc_arr_hi"][-1] - bat.soc_max, 0.0)
+        lo[1:] = np.maximum(bat.soc_min - (res[ROW["soc_min"]] - x[ix["eps_lo"]][1:]), 0.0)
+        hi[:-1] = np.maximum((res[ROW["soc_max"]] + x[ix["eps_hi"]][:-1]) - bat.soc_max, 0.0)
+        hi[-1] = max(aux.soc_arr_hi[-1] - bat.soc_max, 0.0)
         lo[: k0 + 1] = 0.0
         hi[:k0] = 0.0
         return lo, hi
@@ -1214,11 +1016,11 @@ class RaceOCP:
         x[ix["t"][k0 + 1:]] += (new_dep - old_dep) / T_SCALE
         x[ix["t"][k0]] = initial.clock_s / T_SCALE
         # SoC: compare departures, the old plan's stop charge included.
-        _, aux_old, _ = self.evaluate(x_old, old_setup)
+        _, aux_old, _, _ = self.evaluate(x_old, old_setup)
         new_soc0 = self.start_soc_state(initial)
         x[ix["soc"][k0]] = new_soc0
-        _, aux_new, _ = self.evaluate(x, setup)
-        x[ix["soc"][k0 + 1:]] += aux_new["q_dep"][k0] - aux_old["q_dep"][k0]
+        _, aux_new, _, _ = self.evaluate(x, setup)
+        x[ix["soc"][k0 + 1:]] += aux_new.q_dep[k0] - aux_old.q_dep[k0]
         if initial.speed_ms is not None:
             x[ix["E"][k0]] = initial.speed_ms**2 / 2 / E_SCALE
         return x

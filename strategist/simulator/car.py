@@ -18,8 +18,8 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
-from strategist.controller.pipeline import PlanningProblem
-from strategist.controller.plan import Plan
+from strategist.model.problem import PlanningProblem
+from strategist.plan import Plan
 from strategist.errors import StrategistError
 from strategist.estimator.state import Measurement
 from strategist.model.solar import array_power_sun_facing, sky_at, stored_charge_energy

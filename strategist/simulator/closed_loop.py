@@ -1,36 +1,31 @@
 """The closed loop: a simulated car under a TRUTH weather, its measurements into an MPC
 loop, the loop's new plans back to the car (do-mpc's ``make_step`` loop)::
 
-    loop = MPCLoop.for_race(event, vehicle, route, forecast, schedule=SCHEDULES["daily"])  # policy.SCHEDULES
+    loop = MPCLoop.for_race(event, vehicle, route, forecast, schedule=SCHEDULES["daily"])
     car = SimulatedCar(loop.problem, truth)
     result = run_closed_loop(InProcessController(loop), car)
 
-:func:`run_closed_loop` drives any controller with the small interface of
-:class:`InProcessController` (``current``, ``post``, ``replans``, ``close``): the
-library's own loop, the service's runtime (which records the flight log) or a service
-over HTTP.
+:func:`run_closed_loop` drives any :class:`Controller` (``current``, ``post``,
+``replans``, ``close``): the library's own loop
+(:class:`strategist.controller.loop.InProcessController`), the service's runtime (which
+records the flight log) or a service over HTTP. The simulator knows the controller by
+this interface only.
 """
 
 from __future__ import annotations
 
-import multiprocessing
-import os
-import pickle
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import numpy as np
 import pandas as pd
 
-from strategist.controller.loop import MPCLoop
-from strategist.controller.plan import CLEAN_STATUSES, Plan
 from strategist.errors import InfeasibleError, SolverError
+from strategist.plan import Plan
 from strategist.simulator.car import SimulatedCar
 
-__all__ = ["run_closed_loop", "clairvoyant_driving_time_h", "start_clairvoyant", "InProcessController", "Controller",
-           "SimulationResult"]
+__all__ = ["run_closed_loop", "Controller", "SimulationResult"]
 
 
 @dataclass
@@ -90,51 +85,6 @@ class Controller(Protocol):
     def replans(self) -> int: ...
 
     def close(self) -> None: ...
-
-
-class InProcessController:
-    """The library's :class:`MPCLoop` as the closed loop's controller: a re-plan that a
-    batch sets off is solved at once, in the loop's thread."""
-
-    def __init__(self, loop: MPCLoop, *, max_wall_time_s: float | None = None):
-        self.loop = loop
-        self.max_wall_time_s = max_wall_time_s
-        self._id = 0
-
-    def start(self) -> tuple[str, Plan] | None:
-        """The first plan, from the race start."""
-        self._made(self.loop.replan(None, max_wall_time_s=self.max_wall_time_s))
-        return self.current()
-
-    def _made(self, outcome) -> None:
-        if outcome.accepted:
-            self._id += 1
-
-    def current(self) -> tuple[str, Plan] | None:
-        plan = self.loop.plan
-        return None if plan is None else (str(self._id), plan)
-
-    def post(self, measurements: list) -> tuple[str, Plan] | None:
-        if not self.loop.observe(measurements).reasons:
-            return None
-        outcome = self.loop.replan(max_wall_time_s=self.max_wall_time_s)
-        self._made(outcome)
-        return self.current() if outcome.accepted else None
-
-    def replans(self) -> int:
-        return self.loop.replans
-
-    def learned(self) -> dict | None:
-        """What the loop's estimator learned of the car and the sun so far (None: nothing)."""
-        model = self.loop.estimator.learned()
-        return None if model is None else model.to_json()
-
-    @property
-    def last_failure(self) -> str | None:
-        return self.loop.last_failure
-
-    def close(self) -> None:
-        pass
 
 
 def run_closed_loop(controller: Controller, car: SimulatedCar, *, batch_s: float = 60.0, follow_replans: bool = True,
@@ -202,49 +152,6 @@ def _explain_floor(res: SimulationResult, car: SimulatedCar, followed: list) -> 
     res.below_floor_reason = (f"the car followed the {plan.status} plan {made}, which expected SoC {expected:.3f} at km "
                               f"{km:.0f} where the car had {res.min_soc:.3f}: an error of {expected - res.min_soc:.3f} "
                               "that the plan's back-off did not cover before the next re-plan")
-
-
-def clairvoyant_driving_time_h(problem, truth) -> float | None:
-    """The driving time of the plan made at the start knowing ``truth`` (the nominal
-    plan: nothing is uncertain), None if it finds none."""
-    from strategist.controller.mpc import Strategist
-
-    p = problem
-    settings = p.settings.model_copy(update={"risk_confidence": 0.0})
-    res = Strategist(p.event, p.vehicle, p.route, truth, settings, check=False).replan(None)
-    if res is None or res.plan.status not in CLEAN_STATUSES:
-        return None
-    return res.plan.driving_time_h
-
-
-def _clairvoyant_of(payload: bytes) -> float | None:
-    return clairvoyant_driving_time_h(*pickle.loads(payload))
-
-
-def start_clairvoyant(problem, truth) -> Callable[[], float | None]:
-    """Start :func:`clairvoyant_driving_time_h` in a process of its own, beside the race
-    (which plans on one core: on two, the comparison then costs no wall time); returns
-    the function that waits for its answer. Where no second process can take it (one
-    core, inputs that do not pickle, a failed start), that function plans it here."""
-    here = lambda: clairvoyant_driving_time_h(problem, truth)  # noqa: E731
-    if (os.cpu_count() or 1) < 2:
-        return here
-    try:
-        payload = pickle.dumps((problem, truth))
-        pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-        future = pool.submit(_clairvoyant_of, payload)
-    except Exception:  # noqa: BLE001 - not picklable, no process: plan it here instead
-        return here
-
-    def wait() -> float | None:
-        try:
-            return future.result()
-        except Exception:  # noqa: BLE001 - the process died: plan it here
-            return here()
-        finally:
-            pool.shutdown(wait=False, cancel_futures=True)
-
-    return wait
 
 
 def _result(car: SimulatedCar, replans: int, wall_s: float) -> SimulationResult:
