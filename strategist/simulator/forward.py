@@ -18,7 +18,7 @@ losses change by far less than a percent from one pass to the next).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -141,18 +141,29 @@ def _fine_points(start_m: float, end_m: float, step_m: float, must: np.ndarray) 
     return np.unique(np.concatenate([pts, must]))
 
 
-def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather,
-                     vehicle: VehicleConfig, node_speed_ms, *, start_node: int = 0, start_clock_s: float = 0.0,
-                     start_soc: float = 0.95, from_rest: bool = True, step_m: float = 100.0,
-                     start_distance_m: float | None = None, stop_done: bool = False) -> ForwardResult:
-    """Drive the speed profile given at the grid's nodes (kinetic energy linear in
-    distance between nodes, as the NLP assumes) from ``start_node`` to the finish.
+@dataclass
+class _Drive:
+    """A speed profile on the fine points: where, how fast, when (the stops' pauses in)."""
 
-    ``start_distance_m`` starts part way along segment ``start_node`` (the speed given at
-    the node is the speed there); ``stop_done`` skips a control stop at the start node.
-    """
-    veh, bat = vehicle, vehicle.battery
-    e_pack = usable_energy_j(veh)
+    s: np.ndarray
+    v: np.ndarray
+    ds: np.ndarray
+    vbar: np.ndarray
+    dt: np.ndarray
+    pause: np.ndarray
+    """Stop time at each point, s (the stop's time runs after its point)."""
+    clock: np.ndarray
+    nodes: np.ndarray
+    e_start: float
+    """Kinetic energy per unit mass at the start, J/kg."""
+    stops: list[tuple[int, int]]
+    """(stop, point) of the control stops ahead."""
+
+
+def _drive(grid: PlanningGrid, node_speed_ms, start_node: int, start_clock_s: float, step_m: float,
+           start_distance_m: float | None, stop_done: bool) -> _Drive:
+    """The profile on points ``step_m`` apart (and at every node and stop), kinetic energy
+    linear in distance between nodes as the NLP assumes."""
     nodes = grid.node_m[start_node:].copy()
     if start_distance_m is not None:
         nodes[0] = start_distance_m
@@ -165,21 +176,36 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
     ds = np.diff(s)
     vbar = 0.5 * (v[:-1] + v[1:])
     dt = ds / vbar
-    mid = 0.5 * (s[:-1] + s[1:])
     stop_idx = np.searchsorted(s, stop_m)
     pause = np.zeros(len(s))
     for (j, _), i in zip(stops, stop_idx):
         pause[i] += grid.stop_duration_s[j]
-    # Race clock at each point: driving time plus the stops already made (a stop's time
-    # runs after its point).
+    # Race clock at each point: driving time plus the stops already made.
     clock = start_clock_s + np.concatenate([[0.0], np.cumsum(dt + pause[:-1])])
-    # Weather along the drive, at each step's midpoint and mid-time.
+    return _Drive(s, v, ds, vbar, dt, pause, clock, nodes, float(e_nodes[0]),
+                  [(j, int(i)) for (j, _), i in zip(stops, stop_idx)])
+
+
+@dataclass
+class _Conditions:
+    """What the road and the weather ask of each step."""
+
+    p_sun: np.ndarray
+    wind_along: np.ndarray
+    wind_cross: np.ndarray | None
+    rho: np.ndarray | None
+    slope: np.ndarray
+    accel: np.ndarray
+
+
+def _conditions(route: Route, calendar: RaceCalendar, weather: Weather, veh: VehicleConfig, d: _Drive) -> _Conditions:
+    """The weather along the drive, at each step's midpoint and mid-time; the grade and
+    the acceleration of each step."""
+    mid = 0.5 * (d.s[:-1] + d.s[1:])
     lat, lon = route.position_at(mid)
-    t_mid = clock[:-1] + pause[:-1] + 0.5 * dt
-    times = calendar.wall_time(t_mid)
-    heading = route.heading_between(s[:-1], s[1:])
-    sky = sky_at(weather, lat, lon, times)
-    p_sun = array_power_driving(sky, veh, heading)
+    times = calendar.wall_time(d.clock[:-1] + d.pause[:-1] + 0.5 * d.dt)
+    heading = route.heading_between(d.s[:-1], d.s[1:])
+    p_sun = array_power_driving(sky_at(weather, lat, lon, times), veh, heading)
     w = weather.wind(lat, lon, times)
     wind_cross = None
     if w is None:
@@ -190,62 +216,90 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
             wind_cross = crosswind(*wind_components(*w), heading)
     temp = weather.air_temperature(lat, lon, times)
     rho = None if temp is None else air_density(np.asarray(temp, dtype=float), route.altitude_at(mid))
-    slope = np.diff(route.altitude_at(s)) / ds
-    accel = (v[1:] ** 2 - v[:-1] ** 2) / (2.0 * ds)
+    return _Conditions(p_sun, wind_along, wind_cross, rho, np.diff(route.altitude_at(d.s)) / d.ds,
+                       (d.v[1:] ** 2 - d.v[:-1] ** 2) / (2.0 * d.ds))
 
-    def motor_power(u, sel=slice(None)):
-        """Electrical power of steps ``sel`` driven at mean speed ``u`` (the steps' own
-        change of kinetic energy and grade), W; and their traction per unit mass."""
-        pick = lambda a: None if a is None else np.broadcast_to(a, accel.shape)[sel]  # noqa: E731
-        return drive_power(u, accel[sel], slope[sel], veh, wind_along_ms=pick(wind_along), air_density_kg_m3=pick(rho),
-                           wind_cross_ms=pick(wind_cross))
 
-    p_motor, ap = motor_power(vbar)
-    over = veh.body.mass_kg * ap * vbar > veh.motor.peak_power_w * (1 + 1e-6)
-    # A demand beyond what the pack delivers is limited, as the motor controller does:
-    # the step is driven at the (lower) mean speed at which motor power minus array
-    # power equals the pack's maximum, found by bisection (the power rises with speed
-    # wherever the pack discharges). The step keeps its change of kinetic energy and
-    # takes longer; the clock behind it moves on (the weather stays the one sampled at
-    # the profile's own times, a shift of seconds to minutes).
+def _motor_power(veh: VehicleConfig, c: _Conditions, u, sel=slice(None)):
+    """Electrical power of steps ``sel`` driven at mean speed ``u`` (the steps' own change
+    of kinetic energy and grade), W; and their traction per unit mass."""
+    pick = lambda a: None if a is None else np.broadcast_to(a, c.accel.shape)[sel]  # noqa: E731
+    return drive_power(u, c.accel[sel], c.slope[sel], veh, wind_along_ms=pick(c.wind_along),
+                       air_density_kg_m3=pick(c.rho), wind_cross_ms=pick(c.wind_cross))
+
+
+def _limit_by_pack(veh: VehicleConfig, d: _Drive, c: _Conditions, p_motor: np.ndarray) -> tuple[_Drive, np.ndarray,
+                                                                                                 np.ndarray]:
+    """A demand beyond what the pack delivers is limited, as the motor controller does: the
+    step is driven at the (lower) mean speed at which motor power minus array power equals
+    the pack's maximum, found by bisection (the power rises with speed wherever the pack
+    discharges). The step keeps its change of kinetic energy and takes longer; the clock
+    behind it moves on (the weather stays the one sampled at the profile's own times, a
+    shift of seconds to minutes). Returns the drive as driven, the motor power and the
+    limited steps."""
     p_avail = max_battery_output_w(veh)
-    limited = p_motor - p_sun > p_avail
-    if limited.any():
-        idx = np.flatnonzero(limited)
-        sun_idx = np.broadcast_to(p_sun, accel.shape)[idx]
-        lo, hi = np.zeros(len(idx)), vbar[idx].copy()
-        for _ in range(50):
-            u = 0.5 * (lo + hi)
-            ok = motor_power(u, idx)[0] - sun_idx <= p_avail
-            lo, hi = np.where(ok, u, lo), np.where(ok, hi, u)
-        # Where not even a crawl fits (an auxiliary load beyond the pack): 0.1 m/s.
-        vbar = vbar.copy()
-        vbar[idx] = np.maximum(lo, 0.1)
-        delay = ds / vbar - dt
-        dt = dt + delay
-        clock = clock + np.concatenate([[0.0], np.cumsum(delay)])
-        p_motor = p_motor.copy()
-        p_motor[idx] = motor_power(vbar[idx], idx)[0]
-    battery_limited_m = float(ds[limited].sum())
-    p_batt = battery_internal_power(p_motor - p_sun, veh)  # at the reference SoC; see below
+    limited = p_motor - c.p_sun > p_avail
+    if not limited.any():
+        return d, p_motor, limited
+    idx = np.flatnonzero(limited)
+    sun_idx = np.broadcast_to(c.p_sun, c.accel.shape)[idx]
+    lo, hi = np.zeros(len(idx)), d.vbar[idx].copy()
+    for _ in range(50):
+        u = 0.5 * (lo + hi)
+        ok = _motor_power(veh, c, u, idx)[0] - sun_idx <= p_avail
+        lo, hi = np.where(ok, u, lo), np.where(ok, hi, u)
+    # Where not even a crawl fits (an auxiliary load beyond the pack): 0.1 m/s.
+    vbar = d.vbar.copy()
+    vbar[idx] = np.maximum(lo, 0.1)
+    delay = d.ds / vbar - d.dt
+    d = replace(d, vbar=vbar, dt=d.dt + delay, clock=d.clock + np.concatenate([[0.0], np.cumsum(delay)]))
+    p_motor = p_motor.copy()
+    p_motor[idx] = _motor_power(veh, c, vbar[idx], idx)[0]
+    return d, p_motor, limited
 
-    # Discrete events: standing start, control stops, nights (the car parks where the
-    # race clock reaches each night's T_d).
+
+@dataclass(frozen=True)
+class _Start:
+    """A standing start: the first speed's kinetic energy drawn, J."""
+
+    energy_j: float
+
+
+@dataclass(frozen=True)
+class _StopCharge:
+    """A control stop's parked charge (the stop-and-go kinetic loss taken off), J."""
+
+    energy_j: float
+    stop: int
+
+
+@dataclass(frozen=True)
+class _Night:
+    """A camp: the night's parked charge, J, where the car parks when the clock reaches the
+    night (inside a control stop, or on the road)."""
+
+    energy_j: float
+    day: int
+    distance_m: float
+    lat: float
+    lon: float
+    in_stop: bool
+
+
+def _parked_events(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, veh: VehicleConfig,
+                   d: _Drive, from_rest: bool) -> dict[int, list]:
+    """The drive's discrete events by fine point: a standing start, the control stops and
+    the nights (the car parks where the race clock reaches each night's T_d). What the
+    parked array stores at each camp and stop comes from one evaluation of the sky: a span
+    (place, start, end) per camp, then one per stop and day it covers."""
     events: dict[int, list] = {}
     if from_rest:
-        events.setdefault(0, []).append(("start", -veh.body.mass_kg * e_nodes[0] / veh.motor.efficiency))
+        events.setdefault(0, []).append(_Start(-veh.body.mass_kg * d.e_start / veh.motor.efficiency))
     kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
-    stop_of_point = {}
-    for (j, k), i in zip(stops, stop_idx):
-        stop_of_point[int(i)] = j
-    nights = calendar.nights()
-    finish_clock = clock[-1]
-    finished = finish_clock <= calendar.total_s + 1e-6
-    # What the parked array stores at each camp and control stop, all in one evaluation
-    # of the sky: a span (place, start, end) per camp, then one per stop and day it covers.
-    camp_list, stop_list, stop_of_span = [], [], []
+    clock, pause, s = d.clock, d.pause, d.s
+    camps, stops, stop_of_span = [], [], []
     spans = []  # (lat, lon, start, end)
-    for n in nights:
+    for n in calendar.nights():
         if not clock[0] < n.clock_s < clock[-1]:
             continue
         # Point i is reached at clock[i]; the car pauses there (a control stop), then
@@ -256,11 +310,11 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
             at, s_camp = i, s[i]
         else:
             at = i + 1
-            s_camp = s[i] + (n.clock_s - clock[i] - pause[i]) / dt[i] * ds[i]
-        la, lo = (float(c) for c in route.position_at(s_camp))
+            s_camp = s[i] + (n.clock_s - clock[i] - pause[i]) / d.dt[i] * d.ds[i]
+        la, lo = (float(x) for x in route.position_at(s_camp))
         spans.append((la, lo, n.start, n.end))
-        camp_list.append((at, n.day, float(s_camp), la, lo, bool(in_pause)))
-    for i, j in stop_of_point.items():
+        camps.append((at, n.day, float(s_camp), la, lo, bool(in_pause)))
+    for j, i in d.stops:
         # Sun-facing charge over the stop, minute by minute in race clock (a stop that
         # runs into the evening continues next morning; the night itself is a camp).
         sub = clock[i] + np.arange(30.0, grid.stop_duration_s[j], 60.0)
@@ -270,111 +324,158 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
             for day in np.unique(day_of):
                 tt = calendar.wall_time(sub[day_of == day])
                 spans.append((la, lo, tt[0] - pd.Timedelta(seconds=30), tt[-1] + pd.Timedelta(seconds=30)))
-                stop_of_span.append(len(stop_list))
-        stop_list.append((i, j))
+                stop_of_span.append(len(stops))
+        stops.append((i, j))
     stored = parked_stored_energy_spans(weather, veh, *zip(*spans), step_s=60.0) if spans else np.zeros(0)
-    stop_gain = np.bincount(np.asarray(stop_of_span, dtype=int), weights=stored[len(camp_list):], minlength=len(stop_list))
-    for (at, day, s_camp, la, lo, in_pause), e in zip(camp_list, stored[:len(camp_list)]):
-        events.setdefault(at, []).append(("camp", float(e), day, s_camp, la, lo, in_pause))
-    for (i, j), e in zip(stop_list, stop_gain):
-        events.setdefault(i, []).append(("stop", float(e) - veh.body.mass_kg * 0.5 * v[i] ** 2 * kin_loss, j))
+    stop_gain = np.bincount(np.asarray(stop_of_span, dtype=int), weights=stored[len(camps):], minlength=len(stops))
+    for (at, day, s_camp, la, lo, in_pause), e in zip(camps, stored[:len(camps)]):
+        events.setdefault(at, []).append(_Night(float(e), day, s_camp, la, lo, in_pause))
+    for (i, j), e in zip(stops, stop_gain):
+        events.setdefault(i, []).append(_StopCharge(float(e) - veh.body.mass_kg * 0.5 * d.v[i] ** 2 * kin_loss, j))
+    return events
 
-    def integrate(p_batt):
-        """The SoC along the drive for the steps' battery powers ``p_batt``, with the
-        events (start, stops, camps) and curtailment; returns what it recorded."""
-        # Integrate the state of charge; charge beyond soc_max is curtailed (a full pack).
-        soc = np.empty(len(s))
-        soc_now, curtailed = start_soc, 0.0
-        visits, camps = [], []
-        spilled_at = np.zeros(len(s))
-        spill_clock, spill_j = [], []
-        point = 0  # the fine point being integrated (where a curtailment happens)
 
-        def charge(energy_j: float) -> float:
-            nonlocal soc_now, curtailed
-            cap = max(bat.soc_max, soc_now)
-            new = min(soc_now + energy_j / e_pack, cap) if energy_j > 0 else soc_now + energy_j / e_pack
-            lost = max(0.0, soc_now + energy_j / e_pack - new) * e_pack
-            if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
-                curtailed += lost
-                spill_clock.append(float(clock[point]))
-                spill_j.append(lost)
-                spilled_at[point] += lost
-            soc_now = new
-            return new
+@dataclass
+class _Integration:
+    """The SoC along a drive and what happened to the pack on the way."""
 
-        def visit(i: int) -> None:
-            nonlocal point
-            point = i
-            evs = events.get(i, [])
-            for ev in evs:
-                if ev[0] == "camp" and not ev[6]:
-                    evening = soc_now
-                    camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, False))
-            soc[i] = soc_now  # on arrival at point i
-            for ev in evs:
-                if ev[0] == "start":  # a standing start draws the first speed's kinetic energy
-                    charge(ev[1])
-            for ev in evs:
-                if ev[0] == "stop":
-                    j = ev[2]
-                    arrival = soc_now
-                    visits.append(StopVisit(grid.stop_names[j], float(s[i]), float(clock[i]),
-                                            float(clock[i] + pause[i]), float(arrival), float(charge(ev[1])),
-                                            float(ev[1]), i))
-            for ev in evs:
-                if ev[0] == "camp" and ev[6]:  # the night falls inside a control stop
-                    evening = soc_now
-                    camps.append(Camp(ev[2], ev[3], ev[4], ev[5], evening, charge(ev[1]), ev[1], i, True))
-            if i < len(dt):
-                charge(-p_batt[i] * dt[i])
+    soc: np.ndarray
+    curtailed_j: float
+    spill_clock_s: list[float]
+    spill_j: list[float]
+    visits: list[StopVisit]
+    camps: list[Camp]
+    spilled_at: np.ndarray
+    """Curtailed energy at each fine point, J."""
 
-        # Between events, a run of steps whose SoC stays below soc_max curtails nothing: its
-        # SoC is a cumulative sum (30 000 steps of Python were a third of a forward run).
-        marks = np.array(sorted(events) + [len(s)], dtype=int)
+
+class _Pack:
+    """The SoC integrated along a drive, event by event: charge beyond soc_max is
+    curtailed (a full pack)."""
+
+    def __init__(self, grid: PlanningGrid, veh: VehicleConfig, d: _Drive, events: dict[int, list], start_soc: float):
+        self.grid, self.d, self.events = grid, d, events
+        self.soc_max, self.e_pack = veh.battery.soc_max, usable_energy_j(veh)
+        self.out = _Integration(np.empty(len(d.s)), 0.0, [], [], [], [], np.zeros(len(d.s)))
+        self.soc_now = start_soc
+        self.point = 0  # the fine point being integrated (where a curtailment happens)
+
+    def charge(self, energy_j: float) -> float:
+        soc_now, e_pack = self.soc_now, self.e_pack
+        cap = max(self.soc_max, soc_now)
+        new = min(soc_now + energy_j / e_pack, cap) if energy_j > 0 else soc_now + energy_j / e_pack
+        lost = max(0.0, soc_now + energy_j / e_pack - new) * e_pack
+        if lost > 0.0:  # curtailed: where and when, for the plan's per-day comparison
+            self.out.curtailed_j += lost
+            self.out.spill_clock_s.append(float(self.d.clock[self.point]))
+            self.out.spill_j.append(lost)
+            self.out.spilled_at[self.point] += lost
+        self.soc_now = new
+        return new
+
+    def visit(self, i: int, p_batt: np.ndarray) -> None:
+        """Point ``i``: a night on the road, the arrival, a standing start, a control stop
+        (and a night inside it), then step ``i``'s drain."""
+        self.point = i
+        d, out = self.d, self.out
+        evs = self.events.get(i, [])
+        for ev in evs:
+            if isinstance(ev, _Night) and not ev.in_stop:
+                self._camp(ev, i)
+        out.soc[i] = self.soc_now  # on arrival at point i
+        for ev in evs:
+            if isinstance(ev, _Start):  # a standing start draws the first speed's kinetic energy
+                self.charge(ev.energy_j)
+        for ev in evs:
+            if isinstance(ev, _StopCharge):
+                arrival = self.soc_now
+                out.visits.append(StopVisit(self.grid.stop_names[ev.stop], float(d.s[i]), float(d.clock[i]),
+                                            float(d.clock[i] + d.pause[i]), float(arrival), float(self.charge(ev.energy_j)),
+                                            float(ev.energy_j), i))
+        for ev in evs:
+            if isinstance(ev, _Night) and ev.in_stop:  # the night falls inside a control stop
+                self._camp(ev, i)
+        if i < len(d.dt):
+            self.charge(-p_batt[i] * d.dt[i])
+
+    def _camp(self, ev: _Night, i: int) -> None:
+        evening = self.soc_now
+        self.out.camps.append(Camp(ev.day, ev.distance_m, ev.lat, ev.lon, evening, self.charge(ev.energy_j), ev.energy_j,
+                                   i, ev.in_stop))
+
+    def integrate(self, p_batt: np.ndarray) -> _Integration:
+        """Between events, a run of steps whose SoC stays below soc_max curtails nothing:
+        its SoC is a cumulative sum (30 000 steps of Python were a third of a forward run)."""
+        d, soc = self.d, self.out.soc
+        n = len(d.s)
+        marks = np.array(sorted(self.events) + [n], dtype=int)
         i = 0
-        while i < len(s):
-            if i in events:
-                visit(i)
+        while i < n:
+            if i in self.events:
+                self.visit(i, p_batt)
                 i += 1
                 continue
             end = int(marks[np.searchsorted(marks, i)])
-            steps = np.arange(i, min(end, len(dt)))
-            path = soc_now - np.concatenate([[0.0], np.cumsum(p_batt[steps] * dt[steps] / e_pack)])
-            if path[1:].max(initial=-np.inf) <= bat.soc_max:
+            steps = np.arange(i, min(end, len(d.dt)))
+            path = self.soc_now - np.concatenate([[0.0], np.cumsum(p_batt[steps] * d.dt[steps] / self.e_pack)])
+            if path[1:].max(initial=-np.inf) <= self.soc_max:
                 soc[i:end] = path[: end - i]
-                soc_now = float(path[-1])
+                self.soc_now = float(path[-1])
             else:  # a full pack somewhere in the run: step by step, curtailing
                 for k in range(i, end):
-                    visit(k)
+                    self.visit(k, p_batt)
             i = end
-        return soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at
+        return self.out
 
-    soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at = integrate(p_batt)
-    if bat.table is not None:  # R and V_oc by SoC: again with the first pass's SoC at each step
-        p_batt = battery_internal_power(p_motor - p_sun, veh, soc=np.clip(soc[:-1], 0.0, 1.0))
-        soc, curtailed, spill_clock, spill_j, visits, camps, spilled_at = integrate(p_batt)
-    terms = _power_terms(veh, vbar, accel, slope, wind_along, wind_cross, rho, p_motor, p_sun, p_batt, spilled_at)
-    # An empty pack stops the car: where the SoC first falls below 0 it ran flat.
-    ran_flat_m = None
+
+def _ran_flat_m(soc: np.ndarray, d: _Drive) -> float | None:
+    """Where the SoC first falls below 0 (the pack ran empty and the car stopped), m."""
     empty = np.flatnonzero(soc < 0.0)
-    if len(empty):
-        i = int(empty[0])
-        ran_flat_m = float(s[i])
-        if i > 0 and soc[i - 1] > 0.0 and soc[i - 1] - soc[i] > 0:  # inside step i - 1
-            ran_flat_m = float(s[i - 1] + ds[i - 1] * soc[i - 1] / (soc[i - 1] - soc[i]))
-        finished = False
-    node_idx = np.searchsorted(s, nodes)
-    total_pause = float(pause[:-1].sum())
+    if not len(empty):
+        return None
+    i = int(empty[0])
+    if i > 0 and soc[i - 1] > 0.0 and soc[i - 1] - soc[i] > 0:  # inside step i - 1
+        return float(d.s[i - 1] + d.ds[i - 1] * soc[i - 1] / (soc[i - 1] - soc[i]))
+    return float(d.s[i])
+
+
+def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, weather: Weather,
+                     vehicle: VehicleConfig, node_speed_ms, *, start_node: int = 0, start_clock_s: float = 0.0,
+                     start_soc: float = 0.95, from_rest: bool = True, step_m: float = 100.0,
+                     start_distance_m: float | None = None, stop_done: bool = False) -> ForwardResult:
+    """Drive the speed profile given at the grid's nodes (kinetic energy linear in
+    distance between nodes, as the NLP assumes) from ``start_node`` to the finish.
+
+    ``start_distance_m`` starts part way along segment ``start_node`` (the speed given at
+    the node is the speed there); ``stop_done`` skips a control stop at the start node.
+    """
+    veh = vehicle
+    d = _drive(grid, node_speed_ms, start_node, start_clock_s, step_m, start_distance_m, stop_done)
+    c = _conditions(route, calendar, weather, veh, d)
+    p_motor, ap = _motor_power(veh, c, d.vbar)
+    over = veh.body.mass_kg * ap * d.vbar > veh.motor.peak_power_w * (1 + 1e-6)
+    d, p_motor, limited = _limit_by_pack(veh, d, c, p_motor)
+    finished = d.clock[-1] <= calendar.total_s + 1e-6
+    events = _parked_events(route, grid, calendar, weather, veh, d, from_rest)
+    p_batt = battery_internal_power(p_motor - c.p_sun, veh)  # at the reference SoC; see below
+    run = _Pack(grid, veh, d, events, start_soc).integrate(p_batt)
+    if veh.battery.table is not None:  # R and V_oc by SoC: again with the first pass's SoC at each step
+        p_batt = battery_internal_power(p_motor - c.p_sun, veh, soc=np.clip(run.soc[:-1], 0.0, 1.0))
+        run = _Pack(grid, veh, d, events, start_soc).integrate(p_batt)
+    terms = _power_terms(veh, d.vbar, c.accel, c.slope, c.wind_along, c.wind_cross, c.rho, p_motor, c.p_sun, p_batt,
+                         run.spilled_at)
+    ran_flat_m = _ran_flat_m(run.soc, d)
+    node_idx = np.searchsorted(d.s, d.nodes)
+    finish_clock = float(d.clock[-1])
     return ForwardResult(
-        distance_m=s, clock_s=clock, soc=soc, speed_ms=v, solar_power_w=p_sun, battery_power_w=p_batt,
-        node_clock_s=clock[node_idx], node_soc=soc[node_idx], finished=bool(finished),
-        finish_clock_s=float(finish_clock), driving_time_s=float(finish_clock - start_clock_s - total_pause),
-        stops=tuple(visits), camps=tuple(sorted(camps, key=lambda c: c.day)), curtailed_j=float(curtailed),
-        power_limit_exceeded_m=float(ds[over].sum()), battery_limited_m=battery_limited_m,
-        battery_limited=limited, step_speed_ms=vbar, ran_flat_m=ran_flat_m,
-        curtailed_clock_s=np.asarray(spill_clock), curtailed_event_j=np.asarray(spill_j), power_terms=terms,
-        wind_along_ms=np.broadcast_to(np.asarray(wind_along, dtype=float), vbar.shape).copy(),
+        distance_m=d.s, clock_s=d.clock, soc=run.soc, speed_ms=d.v, solar_power_w=c.p_sun, battery_power_w=p_batt,
+        node_clock_s=d.clock[node_idx], node_soc=run.soc[node_idx], finished=bool(finished and ran_flat_m is None),
+        finish_clock_s=finish_clock, driving_time_s=float(finish_clock - start_clock_s - d.pause[:-1].sum()),
+        stops=tuple(run.visits), camps=tuple(sorted(run.camps, key=lambda x: x.day)), curtailed_j=float(run.curtailed_j),
+        power_limit_exceeded_m=float(d.ds[over].sum()), battery_limited_m=float(d.ds[limited].sum()),
+        battery_limited=limited, step_speed_ms=d.vbar, ran_flat_m=ran_flat_m,
+        curtailed_clock_s=np.asarray(run.spill_clock_s), curtailed_event_j=np.asarray(run.spill_j), power_terms=terms,
+        wind_along_ms=np.broadcast_to(np.asarray(c.wind_along, dtype=float), d.vbar.shape).copy(),
     )
 
 
