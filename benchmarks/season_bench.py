@@ -66,12 +66,12 @@ def _case(args: tuple) -> dict:
     plan = plan_race(event, vehicle, route, w, PlannerSettings(step_km=step_km))
     fc = plan.forward_check
     return {"start": str(begin.date()), "route": route_name, "weather": weather, "status": plan.status,
-            "message": plan.message[:160], "iterations": plan.solver.get("iterations"),
-            "solve_time_s": plan.solver.get("solve_time_s"), "wall_s": time.perf_counter() - t0,
+            "message": plan.message[:160], "iterations": plan.solver.iterations,
+            "solve_time_s": plan.solver.solve_time_s, "wall_s": time.perf_counter() - t0,
             "driving_time_h": plan.driving_time_h, "baseline_h": plan.baseline and plan.baseline.driving_time_h,
-            "max_soc_error": fc.get("max_soc_error"), "fwd_min_soc": fc.get("min_soc"),
-            "curtailed_plan_j": plan.totals and plan.totals.energy_curtailed_j, "curtailed_fwd_j": fc.get("curtailed_j"),
-            "check_passed": fc.get("passed")}
+            "max_soc_error": (fc and fc.max_soc_error), "fwd_min_soc": (fc and fc.min_soc),
+            "curtailed_plan_j": plan.totals and plan.totals.energy_curtailed_j, "curtailed_fwd_j": (fc and fc.curtailed_j),
+            "check_passed": (fc and fc.passed)}
 
 
 def _markdown(rows: list[dict]) -> str:

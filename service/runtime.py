@@ -572,7 +572,7 @@ class ServiceRuntime:
         # it was served, so a restart serves the same plan (_restore).
         rec = PlanRecord(plan_id=uuid.uuid4().hex[:12], created_at=self.clock(), request_id=job.request_ids[-1],
                          status=plan.status, message=plan.message, warm_start=res.warm,
-                         solve_time_s=plan.solver.get("solve_time_s"), iterations=plan.solver.get("iterations"),
+                         solve_time_s=plan.solver.solve_time_s, iterations=plan.solver.iterations,
                          started_from=started, forecast_id=self.forecast_id, plan=plan.to_dict(),
                          served=out.accepted)
         with self._lock:
@@ -582,8 +582,8 @@ class ServiceRuntime:
                                                                  learned=state.model.to_json(), filter_state=learned),
                                      self.clock())
         self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
-        if plan.solver.get("solve_time_s") is not None:
-            self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])
+        if plan.solver.solve_time_s is not None:
+            self.metrics.solve_seconds.observe(plan.solver.solve_time_s)
         if out.accepted:
             self._serve(rec, plan)
             self.metrics.plan_driving_h.set(plan.driving_time_h)

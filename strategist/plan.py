@@ -21,7 +21,7 @@ import numpy as np
 
 from strategist.errors import InputError
 
-__all__ = ["Plan", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
+__all__ = ["Plan", "SolverStats", "ForwardCheck", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
            "MemberRiskSummary", "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
 
 CLEAN_STATUSES = ("optimal", "baseline")
@@ -268,6 +268,54 @@ class CampPlan:
     energy_kwh: float
 
 
+@dataclass
+class SolverStats:
+    """How the plan was solved (IPOPT's figures and what the re-plan believed)."""
+
+    iterations: int | None = None
+    solve_time_s: float | None = None
+    build_time_s: float | None = None
+    """Building the NLP (tables and derivatives), s; 0 where it was built before."""
+    return_status: str | None = None
+    max_slack: float | None = None
+    objective: float | None = None
+    planning_time_s: float | None = None
+    """The whole re-plan, s (the checks included)."""
+    variables: int | None = None
+    constraints: int | None = None
+    warm_start: bool | None = None
+    sun_factor: float | None = None
+    """The nowcast's factor on the (learned) sun (None: no nowcast)."""
+    sun_gain: float | None = None
+    """The learned array and forecast bias, on the forecast's array energy (1: none)."""
+    nlp_driving_time_h: float | None = None
+    """Where the constant speed beat the NLP: the NLP's own plan's driving time."""
+    nlp_status: str | None = None
+
+
+@dataclass
+class ForwardCheck:
+    """The forward simulation of the plan (100 m steps, the physics without the NLP's
+    devices) against the plan's own clock and SoC."""
+
+    step_m: float
+    finish_clock_h: float
+    clock_error_pct: float
+    max_soc_error: float
+    max_soc_error_km: float
+    min_soc: float
+    final_soc: float
+    curtailed_j: float
+    power_limit_exceeded_m: float
+    """Where the speeds asked more than the motor's peak power, m."""
+    battery_limited_m: float
+    """... or than the pack could deliver (the simulated car drove slower there), m."""
+    curtailed_by_day_j: dict[str, float] = field(default_factory=dict)
+    curtailed_error_pct: float | None = None
+    passed: bool = True
+    failures: list[str] = field(default_factory=list)
+
+
 def _clean(v):
     """JSON-ready: arrays as lists, NaN and infinities as None."""
     if isinstance(v, (np.floating, float)):
@@ -303,10 +351,11 @@ class Plan:
     camps: list[CampPlan]
     totals: PlanTotals | None
     """None: nothing was solved (the message says why)."""
-    solver: dict[str, Any]
+    solver: SolverStats
     """IPOPT's figures: iterations, solve_time_s, build_time_s, return_status, ..."""
-    forward_check: dict[str, Any] = field(default_factory=dict)
-    """The forward simulation of the plan against its own SoC and clock (empty: not checked)."""
+    forward_check: ForwardCheck | None = None
+    """The forward simulation of the plan against its own SoC and clock (None: not checked;
+    ``{}`` in the JSON)."""
     baseline: BaselineSummary | None = None
     risk: RiskSummary | None = None
     """The plan's risk under the sun's error (None: not assessed, e.g. no forward check)."""
@@ -361,8 +410,8 @@ class Plan:
             "min_soc": t and t.min_soc,
             "min_soc_km": t and t.min_soc_km,
             "final_soc": t and t.final_soc,
-            "solve_time_s": s.get("solve_time_s"),
-            "iterations": s.get("iterations"),
+            "solve_time_s": s.solve_time_s,
+            "iterations": s.iterations,
             "step_km": self.step_km,
             "segments": len(self.segments),
             "control_stops": [{"name": c.name, "km": c.km, "arrival": c.arrival, "departure": c.departure,
@@ -371,7 +420,7 @@ class Plan:
                       for c in self.camps],
             "constant_speed_baseline_h": b and b.driving_time_h,
             "constant_speed_baseline_kmh": b and b.cruise_speed_kmh,
-            "forward_check": self.forward_check,
+            "forward_check": {} if self.forward_check is None else asdict(self.forward_check),
             "risk": asdict(self.risk) if self.risk is not None else None,
             "event": self.event,
             "vehicle": self.vehicle,
@@ -385,6 +434,7 @@ class Plan:
         d = asdict(self)
         d["totals"] = d["totals"] or {}
         d["baseline"] = d["baseline"] or {}
+        d["forward_check"] = d["forward_check"] or {}
         return _clean(d)
 
     def to_json(self, indent: int | None = None) -> str:
@@ -412,6 +462,9 @@ class Plan:
             d["totals"] = PlanTotals(**_known(PlanTotals, d["totals"])) if d.get("totals") else None
             d["baseline"] = BaselineSummary(**_known(BaselineSummary, d["baseline"])) if d.get("baseline") else None
             d["risk"] = _risk_from_dict(d["risk"]) if d.get("risk") else None
+            d["solver"] = SolverStats(**_known(SolverStats, d.get("solver") or {}))
+            d["forward_check"] = ForwardCheck(**_known(ForwardCheck, d["forward_check"])) if d.get("forward_check") \
+                else None
             return cls(**d)
         except InputError:
             raise
@@ -436,8 +489,9 @@ class Plan:
                 f"driving time {t.driving_time_h:.2f} h (race clock {t.race_clock_h:.2f} h), "
                 f"average {t.average_speed_kmh:.1f} km/h, finish {_short_time(t.finish_time)}")
             out.append(f"SoC: min {t.min_soc:.3f} at km {t.min_soc_km:.0f}, final {t.final_soc:.3f}")
-        out.append(f"solver: {s.get('iterations')} IPOPT iterations, {s.get('solve_time_s', float('nan')):.2f} s "
-                   f"(build {s.get('build_time_s', float('nan')):.2f} s)")
+        nan = float("nan")
+        out.append(f"solver: {s.iterations} IPOPT iterations, {nan if s.solve_time_s is None else s.solve_time_s:.2f} s "
+                   f"(build {nan if s.build_time_s is None else s.build_time_s:.2f} s)")
         if self.control_stops:
             out.append("control stops:")
             for c in self.control_stops:
@@ -466,9 +520,9 @@ class Plan:
                                                        f"{r.nominal_driving_time_h:.2f} h)"
                                                        if r.confidence and r.nominal_driving_time_h else ""))
         f = self.forward_check
-        if f:
-            out.append(f"forward check ({f.get('step_m', 0):g} m steps): clock error {f['clock_error_pct']:.3f} %, "
-                       f"max SoC error {f['max_soc_error']:.4f}" + ("" if f.get("passed") else "  ** FAILED **"))
+        if f is not None:
+            out.append(f"forward check ({f.step_m:g} m steps): clock error {f.clock_error_pct:.3f} %, "
+                       f"max SoC error {f.max_soc_error:.4f}" + ("" if f.passed else "  ** FAILED **"))
         return "\n".join(out)
 
 

@@ -218,7 +218,7 @@ def _replan(loop, recorded: PlanRecord) -> ReplanComparison:
     out = loop.replan()
     if out.result is not None:
         plan = out.result.plan
-        status, warm, solve, iters = plan.status, out.result.warm, plan.solver.get("solve_time_s"), plan.solver.get("iterations")
+        status, warm, solve, iters = plan.status, out.result.warm, plan.solver.solve_time_s, plan.solver.iterations
         error = None
     else:  # e.g. the car had finished
         plan, status, warm, solve, iters = None, "error", False, None, None

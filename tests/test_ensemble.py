@@ -24,7 +24,7 @@ from forecast_fixtures import (SyntheticWeather, openmeteo_location, openmeteo_m
 from strategist.config import PlannerSettings
 from strategist.controller.ensemble_risk import explain_risk, member_backoff, member_risk
 from strategist.model.problem import prepare
-from strategist.plan import Plan, RiskSummary
+from strategist.plan import Plan, RiskSummary, SolverStats
 from strategist.controller.risk import Z10, PlanRisk
 from strategist.errors import InputError
 from strategist.model.forecast import read_forecast
@@ -304,7 +304,7 @@ def _plan_with(risk: RiskSummary) -> Plan:
 
     return Plan(status="optimal", message="", event="e", vehicle="v", route="r", weather="w", timezone="UTC",
                 step_km=10.0, start=PlanStart(0.0, 0.95, 0.0), nodes=PlanNodes.empty(), segments=PlanSegments.empty(),
-                control_stops=[], camps=[], totals=None, solver={}, risk=risk)
+                control_stops=[], camps=[], totals=None, solver=SolverStats(), risk=risk)
 
 
 def test_the_p10_risk_said_in_the_same_terms(route):

@@ -50,7 +50,7 @@ def test_config_is_the_seed_car_plus_losses(defaults, lossy_car):
 def test_losses_slow_the_plan_down(default_plan, lossy_plan):
     plain, lossy = default_plan, lossy_plan
     assert plain.status == lossy.status == "optimal"
-    assert plain.forward_check["passed"] and lossy.forward_check["passed"]
+    assert plain.forward_check.passed and lossy.forward_check.passed
     # Longer driving time, lower average and top speeds ...
     assert lossy.driving_time_h > plain.driving_time_h
     assert lossy.totals.average_speed_kmh < plain.totals.average_speed_kmh

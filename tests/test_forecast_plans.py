@@ -126,13 +126,13 @@ def test_halved_sun_plan_passes_forward_check(halved_plan, defaults):
     # SoC maximum (the forward check then curtailed the excess); the maximum now counts
     # the night's charge from just before the camp.
     _, vehicle, _ = defaults
-    assert halved_plan.forward_check["passed"], halved_plan.forward_check
-    assert halved_plan.forward_check["min_soc"] >= vehicle.battery.soc_min - FORWARD_SOC_TOL
+    assert halved_plan.forward_check.passed, halved_plan.forward_check
+    assert halved_plan.forward_check.min_soc >= vehicle.battery.soc_min - FORWARD_SOC_TOL
 
 
 def test_head_wind_on_a_stretch_lowers_speed_there(headwind_plan, default_plan):
     assert headwind_plan.status == "optimal", headwind_plan.message
-    assert headwind_plan.forward_check["passed"], headwind_plan.forward_check
+    assert headwind_plan.forward_check.passed, headwind_plan.forward_check
     a, b = WIND_FROM_KM + 20.0, WIND_TO_KM - 20.0
     start = headwind_plan.segments.start_km
     wind = headwind_plan.segments.wind_along_ms

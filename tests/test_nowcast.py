@@ -169,8 +169,8 @@ def test_a_replan_under_measured_haze_slows_the_car(defaults, problem):
                        if c < problem.calendar.day_lengths_s[0] / 3600]
     assert np.mean(today(seen)) < np.mean(today(blind)) - 2.0
     assert seen.plan.driving_time_h > blind.plan.driving_time_h
-    assert seen.plan.forward_check["clock_error_pct"] < 0.5
-    assert seen.plan.forward_check["max_soc_error"] < 0.02
+    assert seen.plan.forward_check.clock_error_pct < 0.5
+    assert seen.plan.forward_check.max_soc_error < 0.02
 
 
 def test_the_factor_ends_when_the_next_day_opens():

@@ -18,13 +18,13 @@ from strategist.model.route import load_route
 
 def _assert_good_plan(plan: Plan, vehicle):
     assert plan.status == "optimal", plan.message
-    assert plan.solver["max_slack"] <= 1e-6
+    assert plan.solver.max_slack <= 1e-6
     assert 40.0 <= plan.driving_time_h <= 48.0
     f = plan.forward_check
-    assert f["clock_error_pct"] <= FORWARD_CLOCK_TOL_PCT
-    assert f["max_soc_error"] <= FORWARD_SOC_TOL
+    assert f.clock_error_pct <= FORWARD_CLOCK_TOL_PCT
+    assert f.max_soc_error <= FORWARD_SOC_TOL
     # The independent simulation keeps the pack inside its bounds too (within the tolerance).
-    assert f["min_soc"] >= vehicle.battery.soc_min - FORWARD_SOC_TOL
+    assert f.min_soc >= vehicle.battery.soc_min - FORWARD_SOC_TOL
     # At least 1 % faster than the best constant cruise speed under the same constraints.
     assert plan.driving_time_h <= 0.99 * plan.baseline.driving_time_h
     soc = plan.nodes.soc
@@ -141,4 +141,4 @@ def test_grid_refinement_3km_vs_1km(default_plan, defaults):
     fine = plan_race(event, vehicle, route, settings=PlannerSettings(step_km=1.0), baseline=False)
     assert fine.status == "optimal"
     assert fine.driving_time_h == pytest.approx(default_plan.driving_time_h, rel=0.01)
-    assert fine.forward_check["max_soc_error"] <= FORWARD_SOC_TOL
+    assert fine.forward_check.max_soc_error <= FORWARD_SOC_TOL

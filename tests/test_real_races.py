@@ -35,12 +35,12 @@ def assert_checked(plan, vehicle):
     """Optimal, and the forward simulation of its speeds agrees (clock, SoC, floor)."""
     fc = plan.forward_check
     assert plan.status == "optimal", plan.message
-    assert fc["passed"], fc["failures"]
-    assert fc["clock_error_pct"] <= 0.5
-    assert fc["max_soc_error"] <= FORWARD_SOC_TOL
+    assert fc.passed, fc.failures
+    assert fc.clock_error_pct <= 0.5
+    assert fc.max_soc_error <= FORWARD_SOC_TOL
     # The simulated car's lowest SoC, every 100 m (the NLP's minimum holds at its nodes
     # and at a camp inside a segment).
-    assert fc["min_soc"] >= vehicle.battery.soc_min - FORWARD_MIN_SOC_TOL
+    assert fc.min_soc >= vehicle.battery.soc_min - FORWARD_MIN_SOC_TOL
 
 
 @pytest.fixture(scope="module")
@@ -60,11 +60,11 @@ def test_full_pack_curtails_as_the_car_does(october_clear):
     pack step by step) spills the same within 5 %."""
     plan, _ = october_clear
     spilled = plan.totals.energy_curtailed_j
-    simulated = plan.forward_check["curtailed_j"]
+    simulated = plan.forward_check.curtailed_j
     assert simulated > 3e5, "October clear sky should fill the pack overnight"
     assert abs(spilled - simulated) <= 0.05 * simulated
     # Per day: where the plan spills, the simulated car spills on the same date.
-    assert set(plan.totals.curtailed_by_day_j) & set(plan.forward_check["curtailed_by_day_j"])
+    assert set(plan.totals.curtailed_by_day_j) & set(plan.forward_check.curtailed_by_day_j)
 
 
 def late_october(base, start: str = "2025-10-26"):
@@ -170,7 +170,7 @@ def test_a_warm_replan_keeps_the_polish(defaults, tmp_path):
     again = st.replan(state)
     assert again.warm and again.solution.soc_reward == first.solution.soc_reward
     assert again.solution.iterations == again.solution.stats["iter_count"]  # one solve
-    assert again.plan.status == "optimal" and again.plan.forward_check["passed"], again.plan.message
+    assert again.plan.status == "optimal" and again.plan.forward_check.passed, again.plan.message
 
 
 def test_a_failed_forward_check_is_not_optimal(defaults, monkeypatch, tmp_path, capsys):
@@ -213,8 +213,8 @@ def test_never_behind_the_constant_speed(defaults, monkeypatch):
     plan = st.replan(baseline=True).plan
     base = st.baseline
     assert plan.status == "baseline", plan.message
-    assert plan.solver["nlp_status"] in ("optimal", "check_failed")
-    assert plan.solver["nlp_driving_time_h"] > plan.totals.driving_time_h
+    assert plan.solver.nlp_status in ("optimal", "check_failed")
+    assert plan.solver.nlp_driving_time_h > plan.totals.driving_time_h
     assert plan.totals.driving_time_h == pytest.approx(base.driving_time_s / 3600.0, rel=5e-3)
     assert "constant speed" in plan.message
     speeds, limits = plan.nodes.speed_kmh, plan.nodes.speed_limit_kmh

@@ -84,7 +84,7 @@ def test_the_robust_plan_holds_its_backed_off_floor(defaults, plans):
     _, nominal = plans[0.0]
     st, robust = plans[0.9]
     n, r = nominal.plan, robust.plan
-    assert r.status == "optimal" and r.forward_check["passed"]
+    assert r.status == "optimal" and r.forward_check.passed
     assert r.risk.confidence == pytest.approx(0.9) and r.risk.max_backoff_soc > 0.02
     assert n.driving_time_h < r.driving_time_h < 1.05 * n.driving_time_h
     assert r.totals.min_soc > n.totals.min_soc + 0.02

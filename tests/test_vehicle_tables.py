@@ -270,8 +270,8 @@ def test_plan_with_every_table_passes_its_check_and_beats_constant_speed(tables_
     plan = plan_race(p.event, p.vehicle, p.route, p.weather, p.settings)
     assert plan.status == "optimal", plan.message
     fc = plan.forward_check
-    assert fc["passed"], fc["failures"]
-    assert fc["max_soc_error"] < 0.02 and abs(fc["clock_error_pct"]) < 0.5
+    assert fc.passed, fc.failures
+    assert fc.max_soc_error < 0.02 and abs(fc.clock_error_pct) < 0.5
     assert plan.totals.driving_time_h < plan.baseline.driving_time_h
 
     fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, grid_speeds(plan, p.grid, 0.0, None),

@@ -213,44 +213,8 @@ class Strategist:
                 say(f"building the sun tables ({p.weather.name}) and the NLP")
             rebuilt = self._ensure_ocp()
             tables, ocp = self._tables, self._ocp
-            # The sun the car measured lately overrides the forecast until the day's end: a
-            # factor on the forecast's sun, among the NLP's parameters (no new tables).
-            weather, factor = (p.weather, None) if state is None else nowcast_weather(
-                p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time,
-                until=p.calendar.next_open(issued))
-            ocp.sun, ocp.correction = None, p.vehicle.correction
-            if weather is not p.weather:
-                ocp.sun = sun_scale(weather, tables, p.grid, p.calendar, p.vehicle, issued, gain)
-                if ocp.sun is not None:
-                    say(f"nowcast: {weather.name}")
-                    p = replace(p, weather=weather)
-                else:
-                    weather = p.weather
-            if ocp.sun is None and gain != 1.0:
-                ocp.sun = SunScale.constant(gain, tables.n_segment_rows)
-            sol = None
-            used_warm = False
-            if warm and self._last is not None:
-                # A robust loop re-plans with the floor backed off at once, the back-off cut
-                # from the last plan's errors (the next check finds this plan's own).
-                b = self._warm_backoff(initial)
-                sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s, floor_backoff=b)
-                if b is not None and sol.status != "optimal":
-                    sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s)
-                used_warm = True
-                if sol.status not in ("optimal", "slack"):
-                    sol = None
-            if sol is None:
-                guess = self._last.rollout.speed_ms if self._last is not None else None
-                if guess is None:
-                    say("baseline: searching the best constant speed (the cold guess)")
-                    guess = self._cold_guess(initial, precise=baseline)
-                say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
-                b = self._cold_backoff(p, ocp, guess, initial, issued, learned)
-                sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s, floor_backoff=b)
-                if b is not None and sol.status != "optimal":  # the raised floor cannot be held: the nominal
-                    sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
-                used_warm = False
+            p, factor = self._believe_sun(p, state, issued, gain, say)
+            sol, used_warm = self._solve(p, initial, issued, learned, warm, baseline, max_wall_time_s, say)
             fwd = risk = None
             if self.check and sol.status in ("optimal", "slack"):
                 say("check: forward simulation of the plan; its risk under the P10 sun")
@@ -269,10 +233,53 @@ class Strategist:
                 # Never behind what a team gets with one speed: follow the constant speed,
                 # labelled, and say why (the NLP's plan is kept in the solver block).
                 plan = self._baseline_plan(p, tables, ocp, sol, initial, base, plan, time.perf_counter() - t0)
-            plan.solver["warm_start"] = used_warm
-            plan.solver["sun_factor"] = factor
-            plan.solver["sun_gain"] = gain
+            plan.solver.warm_start, plan.solver.sun_factor, plan.solver.sun_gain = used_warm, factor, gain
             return ReplanResult(plan, sol, initial, used_warm, rebuilt, factor)
+
+    def _believe_sun(self, p: PlanningProblem, state: RaceState | None, issued: pd.Timestamp, gain: float,
+                     say) -> tuple[PlanningProblem, float | None]:
+        """Set the NLP's sun and car parameters for a re-plan at ``issued``: the learned
+        car, the learned gain on the tables' array energy, and the sun the car measured
+        lately on top until the day's end (a factor among the NLP's parameters: no new
+        tables). Returns the problem as the checks see it and the nowcast's factor."""
+        tables, ocp = self._tables, self._ocp
+        weather, factor = (p.weather, None) if state is None else nowcast_weather(
+            p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time,
+            until=p.calendar.next_open(issued))
+        ocp.sun, ocp.correction = None, p.vehicle.correction
+        if weather is not p.weather:
+            ocp.sun = sun_scale(weather, tables, p.grid, p.calendar, p.vehicle, issued, gain)
+            if ocp.sun is not None:
+                say(f"nowcast: {weather.name}")
+                p = replace(p, weather=weather)
+        if ocp.sun is None and gain != 1.0:
+            ocp.sun = SunScale.constant(gain, tables.n_segment_rows)
+        return p, factor
+
+    def _solve(self, p: PlanningProblem, initial: InitialState, issued: pd.Timestamp, learned: LearnedModel | None,
+               warm: bool, baseline: bool, max_wall_time_s, say) -> tuple[OCPSolution, bool]:
+        """The NLP solved from ``initial``: warm from the last solution where there is one
+        (a robust loop with the floor backed off at once, the back-off cut from the last
+        plan's errors: the next check finds this plan's own), else cold from the last
+        plan's speeds or the best constant speed. Returns the solution and whether warm."""
+        ocp = self._ocp
+        if warm and self._last is not None:
+            b = self._warm_backoff(initial)
+            sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s, floor_backoff=b)
+            if b is not None and sol.status != "optimal":
+                sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s)
+            if sol.status in ("optimal", "slack"):
+                return sol, True
+        guess = self._last.rollout.speed_ms if self._last is not None else None
+        if guess is None:
+            say("baseline: searching the best constant speed (the cold guess)")
+            guess = self._cold_guess(initial, precise=baseline)
+        say(f"nlp: solving ({ocp.n_x} variables, {ocp.n_g} constraints)")
+        b = self._cold_backoff(p, ocp, guess, initial, issued, learned)
+        sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s, floor_backoff=b)
+        if b is not None and sol.status != "optimal":  # the raised floor cannot be held: the nominal
+            sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
+        return sol, False
 
     def _drive(self, p: PlanningProblem, sol: OCPSolution, initial: InitialState, weather: Weather):
         """The solution's speeds driven forward under ``weather`` (the plan's check)."""
@@ -376,8 +383,7 @@ class Strategist:
                         f"({base.driving_time_s / 3600:.2f} h of driving): the NLP's plan took "
                         f"{nlp_plan.totals.driving_time_h:.2f} h ({why}"
                         + (f": {nlp_plan.message}" if nlp_plan.message else "") + ")")
-        plan.solver["nlp_driving_time_h"] = nlp_plan.totals.driving_time_h
-        plan.solver["nlp_status"] = nlp_plan.status
+        plan.solver.nlp_driving_time_h, plan.solver.nlp_status = nlp_plan.totals.driving_time_h, nlp_plan.status
         return plan
 
     def _cold_guess(self, initial: InitialState, precise: bool) -> np.ndarray | None:

@@ -17,8 +17,8 @@ from strategist.model.problem import PlanningProblem
 from strategist.model.tables import EnvironmentTables
 from strategist.model.vehicle import usable_energy_j
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
-from strategist.plan import (BaselineSummary, CampPlan, ControlStopPlan, Plan, PlanNodes, PlanSegments, PlanStart,
-                             PlanTotals)
+from strategist.plan import (BaselineSummary, CampPlan, ControlStopPlan, ForwardCheck, Plan, PlanNodes, PlanSegments,
+                             PlanStart, PlanTotals, SolverStats)
 from strategist.simulator.forward import BaselineResult, ForwardResult
 
 __all__ = ["build_plan", "plan_without_solution", "time_infeasibility", "remaining_driving_s", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
@@ -107,37 +107,39 @@ def remaining_driving_s(ocp: RaceOCP, rollout, initial: InitialState) -> float:
     return float(rollout.clock_s[-1] - rollout.clock_s[k0] - ocp.setup(initial).dur[k0:].sum())
 
 
-def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP, sol: OCPSolution,
-               initial: InitialState, fwd: ForwardResult | None, base: BaselineResult | None,
-               wall_s: float, recovery: bool = False) -> Plan:
-    """Assemble the Plan value object from a solution and its checks. ``recovery``: the
-    plan starts from a measured state, so one that cannot keep the SoC bounds is the
-    recovery (status ``recovery``: the least shortfall), not merely ``infeasible``."""
-    g, cal, veh = problem.grid, problem.calendar, problem.vehicle
-    r = sol.rollout
-    k0 = initial.node
-    sl = slice(k0, None)
-    km = g.node_m / 1000.0
-    node_lat, node_lon = g.node_lat.copy(), g.node_lon.copy()
-    if initial.distance_m is not None:  # the plan starts where the car is, inside segment k0
+def _place_km(problem: PlanningProblem, initial: InitialState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(km, lat, lon) of the grid's nodes, the start node where the car is (inside its
+    segment, where the plan starts part way along it)."""
+    g = problem.grid
+    km, lat, lon = g.node_m / 1000.0, g.node_lat.copy(), g.node_lon.copy()
+    if initial.distance_m is not None:
         km = km.copy()
-        km[k0] = initial.distance_m / 1000.0
-        node_lat[k0], node_lon[k0] = problem.route.position_at(initial.distance_m)
-    status, message = _status_message(problem, sol, recovery)
-    wall = cal.wall_time(r.clock_s, arrival=True)
+        km[initial.node] = initial.distance_m / 1000.0
+        lat[initial.node], lon[initial.node] = problem.route.position_at(initial.distance_m)
+    return km, lat, lon
+
+
+def _nodes_and_segments(problem: PlanningProblem, r, k0: int, km, lat, lon) -> tuple[PlanNodes, PlanSegments]:
+    g, cal = problem.grid, problem.calendar
+    sl = slice(k0, None)
     seg_p = lambda a: np.concatenate([a, a[-1:]])  # noqa: E731 (segment value at its start node)
     nodes = PlanNodes(
-        distance_km=km[sl], lat=node_lat[sl], lon=node_lon[sl], speed_kmh=r.speed_ms[sl] * 3.6,
+        distance_km=km[sl], lat=lat[sl], lon=lon[sl], speed_kmh=r.speed_ms[sl] * 3.6,
         speed_limit_kmh=g.node_limit_ms[sl] * 3.6, soc=r.soc[sl], race_clock_h=r.clock_s[sl] / 3600.0,
-        wall_time=_iso_all(wall[sl]), solar_power_w=seg_p(r.solar_power_w)[sl],
+        wall_time=_iso_all(cal.wall_time(r.clock_s, arrival=True)[sl]), solar_power_w=seg_p(r.solar_power_w)[sl],
         battery_power_w=seg_p(r.battery_power_w)[sl])
     vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])
-    ss = slice(k0, None)
     segments = PlanSegments(
-        start_km=km[:-1][ss], end_km=km[1:][ss], mean_speed_kmh=vbar[ss] * 3.6,
-        speed_limit_kmh=g.seg_limit_ms[ss] * 3.6, slope_pct=g.seg_slope[ss] * 100.0,
-        solar_power_w=r.solar_power_w[ss], battery_power_w=r.battery_power_w[ss],
-        motor_power_w=r.motor_power_w[ss], wind_along_ms=r.wind_along_ms[ss])
+        start_km=km[:-1][sl], end_km=km[1:][sl], mean_speed_kmh=vbar[sl] * 3.6,
+        speed_limit_kmh=g.seg_limit_ms[sl] * 3.6, slope_pct=g.seg_slope[sl] * 100.0,
+        solar_power_w=r.solar_power_w[sl], battery_power_w=r.battery_power_w[sl],
+        motor_power_w=r.motor_power_w[sl], wind_along_ms=r.wind_along_ms[sl])
+    return nodes, segments
+
+
+def _control_stops(problem: PlanningProblem, r, initial: InitialState, km) -> list[ControlStopPlan]:
+    """The control stops still ahead: arrival, departure, SoC and the charge collected."""
+    g, cal, k0 = problem.grid, problem.calendar, initial.node
     stops = []
     for j, node in enumerate(g.stop_nodes):
         if node < k0 or (node == k0 and initial.stop_done):
@@ -149,64 +151,88 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
             soc_departure=float(r.soc_departure[node]) if node < g.n_segments else float(r.soc[node]),
             energy_kwh=float(r.stop_energy_j[j]) / 3.6e6,
             closes=_iso(cal.wall_time(close, arrival=True)[0]) if np.isfinite(close) else None))
-    camps = _camps(problem, tables, ocp.night_energy_j(), r, k0)
+    return stops
+
+
+def _totals(problem: PlanningProblem, ocp: RaceOCP, r, initial: InitialState, km, camps: list[CampPlan]) -> PlanTotals:
+    g, cal, veh, k0 = problem.grid, problem.calendar, problem.vehicle, initial.node
+    sl = slice(k0, None)
+    vbar = 0.5 * (r.speed_ms[:-1] + r.speed_ms[1:])
     dt = np.diff(km) * 1000.0 / np.maximum(vbar, 1e-9)
     race_clock = float(r.clock_s[-1])
     driving = remaining_driving_s(ocp, r, initial)
     dist = km[-1] - km[k0]
     i_min = k0 + int(np.argmin(r.soc[sl]))
-    totals = PlanTotals(
+    return PlanTotals(
         distance_km=float(dist), driving_time_h=driving / 3600.0, race_clock_h=race_clock / 3600.0,
         finish_time=_iso(cal.wall_time(race_clock, arrival=True)[0]),
         average_speed_kmh=float(dist / (driving / 3600.0)) if driving > 0 else None,
         min_soc=float(r.soc[i_min]), min_soc_km=float(km[i_min]), final_soc=float(r.soc[-1]),
         max_soc=float(max(r.soc[sl].max(), r.soc_departure[k0:].max(initial=0.0))),
         soc_min_bound=veh.battery.soc_min, soc_max_bound=veh.battery.soc_max,
-        energy_solar_driving_j=float(np.sum(r.solar_power_w[ss] * dt[ss])),
+        energy_solar_driving_j=float(np.sum(r.solar_power_w[sl] * dt[sl])),
         energy_solar_stops_j=float(sum(r.stop_energy_j[j] for j, n in enumerate(g.stop_nodes) if n >= k0)),
         energy_solar_nights_j=float(sum(c.energy_kwh for c in camps) * 3.6e6),
-        energy_motor_j=float(np.sum(r.motor_power_w[ss] * dt[ss])),
-        energy_battery_out_j=float(np.sum(np.maximum(r.battery_power_w[ss], 0.0) * dt[ss])),
-        energy_battery_in_j=float(np.sum(np.maximum(-r.battery_power_w[ss], 0.0) * dt[ss])),
+        energy_motor_j=float(np.sum(r.motor_power_w[sl] * dt[sl])),
+        energy_battery_out_j=float(np.sum(np.maximum(r.battery_power_w[sl], 0.0) * dt[sl])),
+        energy_battery_in_j=float(np.sum(np.maximum(-r.battery_power_w[sl], 0.0) * dt[sl])),
         energy_curtailed_j=float(np.sum(r.spill[k0:]) * usable_energy_j(veh)),
         curtailed_by_day_j=_spill_by_day(problem, r, k0))
-    solver = {"iterations": sol.iterations, "solve_time_s": sol.solve_time_s, "build_time_s": ocp.build_time_s,
-              "return_status": sol.return_status, "max_slack": sol.max_slack, "objective": sol.objective,
-              "planning_time_s": wall_s, "variables": ocp.n_x, "constraints": ocp.n_g}
-    check = {}
-    if fwd is not None:
-        elapsed = race_clock - r.clock_s[k0]
-        soc_err = np.abs(fwd.node_soc - r.soc[sl])
-        worst = int(np.argmax(soc_err))
-        check = {
-            "step_m": problem.settings.forward_step_m,
-            "finish_clock_h": fwd.finish_clock_s / 3600.0,
-            "clock_error_pct": 100.0 * abs(fwd.finish_clock_s - race_clock) / elapsed,
-            "max_soc_error": float(soc_err[worst]), "max_soc_error_km": float(km[sl][worst]),
-            "min_soc": fwd.min_soc, "final_soc": float(fwd.soc[-1]), "curtailed_j": fwd.curtailed_j,
-            # Where the speeds asked more than the motor's peak power, or than the pack
-            # could deliver (the simulated car drove slower there), m.
-            "power_limit_exceeded_m": fwd.power_limit_exceeded_m, "battery_limited_m": fwd.battery_limited_m,
-        }
-        check["curtailed_by_day_j"] = _energy_by_date(problem, fwd.curtailed_clock_s, fwd.curtailed_event_j)
-        check["curtailed_error_pct"] = (100.0 * abs(totals.energy_curtailed_j - fwd.curtailed_j) / fwd.curtailed_j
-                                        if fwd.curtailed_j > 1e4 else None)
-        failures = []
-        if check["clock_error_pct"] > FORWARD_CLOCK_TOL_PCT:
-            failures.append(f"finish clock {check['clock_error_pct']:.2f} % off (allowed {FORWARD_CLOCK_TOL_PCT} %)")
-        if check["max_soc_error"] > FORWARD_SOC_TOL:
-            failures.append(f"SoC {check['max_soc_error']:.3f} off at km {check['max_soc_error_km']:.0f} "
-                            f"(allowed {FORWARD_SOC_TOL})")
-        if fwd.min_soc < veh.battery.soc_min - FORWARD_MIN_SOC_TOL:
-            i = int(np.argmin(fwd.soc))
-            failures.append(f"the simulated car goes down to SoC {fwd.min_soc:.3f} at km {fwd.distance_m[i] / 1000:.0f} "
-                            f"(minimum {veh.battery.soc_min:.2f}, allowed {FORWARD_MIN_SOC_TOL} below)")
-        check["passed"] = not failures
-        check["failures"] = failures
-        if failures and status == "optimal":
-            # The solver's optimum is not what the car would do: never report it as optimal.
-            status = "check_failed"
-            message = "the forward simulation disagrees with the plan: " + "; ".join(failures)
+
+
+def forward_check(problem: PlanningProblem, r, initial: InitialState, km, totals: PlanTotals,
+                  fwd: ForwardResult) -> ForwardCheck:
+    """The plan against its forward simulation: the finish clock within
+    FORWARD_CLOCK_TOL_PCT, the SoC at every node within FORWARD_SOC_TOL, the simulated
+    car's lowest SoC at most FORWARD_MIN_SOC_TOL below the floor."""
+    veh, k0 = problem.vehicle, initial.node
+    sl = slice(k0, None)
+    race_clock = float(r.clock_s[-1])
+    soc_err = np.abs(fwd.node_soc - r.soc[sl])
+    worst = int(np.argmax(soc_err))
+    check = ForwardCheck(
+        step_m=problem.settings.forward_step_m, finish_clock_h=fwd.finish_clock_s / 3600.0,
+        clock_error_pct=100.0 * abs(fwd.finish_clock_s - race_clock) / (race_clock - r.clock_s[k0]),
+        max_soc_error=float(soc_err[worst]), max_soc_error_km=float(km[sl][worst]), min_soc=fwd.min_soc,
+        final_soc=float(fwd.soc[-1]), curtailed_j=fwd.curtailed_j, power_limit_exceeded_m=fwd.power_limit_exceeded_m,
+        battery_limited_m=fwd.battery_limited_m,
+        curtailed_by_day_j=_energy_by_date(problem, fwd.curtailed_clock_s, fwd.curtailed_event_j),
+        curtailed_error_pct=(100.0 * abs(totals.energy_curtailed_j - fwd.curtailed_j) / fwd.curtailed_j
+                             if fwd.curtailed_j > 1e4 else None))
+    if check.clock_error_pct > FORWARD_CLOCK_TOL_PCT:
+        check.failures.append(f"finish clock {check.clock_error_pct:.2f} % off (allowed {FORWARD_CLOCK_TOL_PCT} %)")
+    if check.max_soc_error > FORWARD_SOC_TOL:
+        check.failures.append(f"SoC {check.max_soc_error:.3f} off at km {check.max_soc_error_km:.0f} "
+                              f"(allowed {FORWARD_SOC_TOL})")
+    if fwd.min_soc < veh.battery.soc_min - FORWARD_MIN_SOC_TOL:
+        i = int(np.argmin(fwd.soc))
+        check.failures.append(f"the simulated car goes down to SoC {fwd.min_soc:.3f} at km "
+                              f"{fwd.distance_m[i] / 1000:.0f} (minimum {veh.battery.soc_min:.2f}, allowed "
+                              f"{FORWARD_MIN_SOC_TOL} below)")
+    check.passed = not check.failures
+    return check
+
+
+def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP, sol: OCPSolution,
+               initial: InitialState, fwd: ForwardResult | None, base: BaselineResult | None,
+               wall_s: float, recovery: bool = False) -> Plan:
+    """Assemble the Plan value object from a solution and its checks. ``recovery``: the
+    plan starts from a measured state, so one that cannot keep the SoC bounds is the
+    recovery (status ``recovery``: the least shortfall), not merely ``infeasible``."""
+    cal, veh, r, k0 = problem.calendar, problem.vehicle, sol.rollout, initial.node
+    km, lat, lon = _place_km(problem, initial)
+    status, message = _status_message(problem, sol, recovery)
+    nodes, segments = _nodes_and_segments(problem, r, k0, km, lat, lon)
+    camps = _camps(problem, tables, ocp.night_energy_j(), r, k0)
+    totals = _totals(problem, ocp, r, initial, km, camps)
+    solver = SolverStats(iterations=sol.iterations, solve_time_s=sol.solve_time_s, build_time_s=ocp.build_time_s,
+                         return_status=sol.return_status, max_slack=sol.max_slack, objective=sol.objective,
+                         planning_time_s=wall_s, variables=ocp.n_x, constraints=ocp.n_g)
+    check = None if fwd is None else forward_check(problem, r, initial, km, totals, fwd)
+    if check is not None and check.failures and status == "optimal":
+        # The solver's optimum is not what the car would do: never report it as optimal.
+        status = "check_failed"
+        message = "the forward simulation disagrees with the plan: " + "; ".join(check.failures)
     bl = None
     if base is not None:
         found = base.result is not None
@@ -218,8 +244,8 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
                       time=_iso(cal.wall_time(r.clock_s[k0])[0]))
     return Plan(status=status, message=message, event=problem.event.name, vehicle=veh.name, route=problem.route.name,
                 weather=problem.weather.name, timezone=cal.timezone, step_km=problem.settings.step_km, start=start,
-                nodes=nodes, segments=segments, control_stops=stops, camps=camps, totals=totals, solver=solver,
-                forward_check=check, baseline=bl)
+                nodes=nodes, segments=segments, control_stops=_control_stops(problem, r, initial, km), camps=camps,
+                totals=totals, solver=solver, forward_check=check, baseline=bl)
 
 
 def _energy_by_date(problem: PlanningProblem, clock_s, energy_j, floor_j: float = 0.0) -> dict[str, float]:
@@ -280,4 +306,4 @@ def plan_without_solution(problem: PlanningProblem, message: str, wall_s: float)
                 route=problem.route.name, weather=problem.weather.name, timezone=problem.calendar.timezone,
                 step_km=problem.settings.step_km, start=PlanStart(race_clock_h=0.0, soc=problem.start_soc, km=0.0),
                 nodes=PlanNodes.empty(), segments=PlanSegments.empty(), control_stops=[], camps=[], totals=None,
-                solver={"planning_time_s": wall_s})
+                solver=SolverStats(planning_time_s=wall_s))

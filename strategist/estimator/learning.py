@@ -202,6 +202,30 @@ class _Scalar:
         self.n += 1
 
 
+@dataclass
+class _Driving:
+    """Driving intervals as the rows see them (one entry per interval; the measured powers
+    at both ends, shape (2, n))."""
+
+    t0: np.ndarray
+    dt: np.ndarray
+    due: dict[str, np.ndarray]
+    f0: np.ndarray
+    """The model's electrical power at the prior car, W..."""
+    jac: np.ndarray
+    """... and its change for a unit step of each car state, W (n, 4)."""
+    aux0: float
+    pulling: np.ndarray
+    term: np.ndarray
+    arr: np.ndarray
+    mot: np.ndarray
+    has_term: np.ndarray
+    has_arr: np.ndarray
+    has_mot: np.ndarray
+    sun: np.ndarray | None
+    """The model's array power for the forecast's sky, W (None: not needed)."""
+
+
 def _base_correction(vehicle: VehicleConfig) -> CorrectionConfig:
     return vehicle.correction
 
@@ -345,28 +369,29 @@ class ModelLearner:
             self._correct(kind, h, y, f0, r)
 
     def _drive_rows(self, a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1) -> list:
-        veh, settings = self.vehicle, self.settings
+        """The rows of the driving intervals ``drive`` whose bins are ``due``: drive power,
+        array and (where no power is measured) SoC."""
         sel = np.flatnonzero(drive & (due["drive_power"] | due["array"] | due["soc"]))
-        due = {k: m[sel] for k, m in due.items()}
+        iv = self._driving(a, b, sel, {k: m[sel] for k, m in due.items()}, t0, dt, s0, s1, v0, v1, u)
+        out = self._power_rows(iv) + self._array_rows(iv)
+        no_power = ~(iv.has_term | iv.has_mot) & iv.due["soc"]
+        if no_power.any():
+            out += self._soc_rows(sel, no_power, iv.has_arr, iv.arr, iv.sun, iv.f0, iv.jac, t0, dt, q0, q1)
+        return out
+
+    def _driving(self, a, b, sel, due, t0, dt, s0, s1, v0, v1, u) -> _Driving:
+        """The model of the intervals ``sel``: its electrical power at the prior car and its
+        Jacobian in the car's states, where it pulls, the measured powers, the sun."""
+        veh, settings = self.vehicle, self.settings
         ds = u[sel] * dt[sel]  # the wheel's distance: the speed sensor, not the GPS
         accel = (v1[sel] ** 2 - v0[sel] ** 2) / (2.0 * ds)
-        mid = 0.5 * (s0[sel] + s1[sel])
         span = np.maximum(s1[sel] - s0[sel], 1.0)
         slope = np.clip((self.route.altitude_at(s1[sel]) - self.route.altitude_at(s0[sel])) / span,
                         -settings.max_grade, settings.max_grade)
         heading = self.route.heading_between(s0[sel], s1[sel])
-        t_mid = t0[sel] + 0.5 * dt[sel]
-        times = pd.DatetimeIndex(pd.to_datetime(t_mid, unit="s", utc=True))
-        lat, lon = self.route.position_at(mid)
-        air = np.array([np.nan if (a[i].air_speed_ms is None or b[i].air_speed_ms is None)
-                        else 0.5 * (a[i].air_speed_ms + b[i].air_speed_ms) for i in sel])
-        alpha = max(veh.body.wind_altitude_coefficient, 1e-6)
-        wind = np.zeros(len(sel))
-        w = self.weather.wind(lat, lon, times) if np.isnan(air).any() else None
-        if w is not None:
-            wind = tailwind(*wind_components(*w), heading)
-        measured_air = ~np.isnan(air)
-        wind = np.where(measured_air, (u[sel] - np.nan_to_num(air)) / alpha, wind)
+        times = pd.DatetimeIndex(pd.to_datetime(t0[sel] + 0.5 * dt[sel], unit="s", utc=True))
+        lat, lon = self.route.position_at(0.5 * (s0[sel] + s1[sel]))
+        wind = self._tailwind(a, b, sel, u, lat, lon, times, heading)
         base = _base_correction(veh)
         f0, traction = drive_power(u[sel], accel, slope, veh, wind_along_ms=wind, correction=base)
         aux0 = veh.motor.auxiliary_power_w + base.auxiliary_power_delta_w
@@ -376,64 +401,78 @@ class ModelLearner:
             jac[:, j] = fj - f0
         pull = (f0 - aux0) > 0.0
         share = np.where(pull, jac[:, DRAG] + jac[:, ROLL], 0.0)  # how much of the drive the resistances are
-        pulling = pull & (traction > 0.0) & ((f0 - aux0) >= MIN_TRACTION_SHARE * np.abs(f0 - aux0))
-        pulling &= share > 0
-        # Measured: terminal + array (motor and standing load), else the motor's own power.
-        term = np.array([[np.nan if r.terminal_w is None else r.terminal_w for r in rs] for rs in (a, b)])[:, sel]
-        arr = np.array([[np.nan if r.array_w is None else r.array_w for r in rs] for rs in (a, b)])[:, sel]
-        mot = np.array([[np.nan if r.motor_w is None else r.motor_w for r in rs] for rs in (a, b)])[:, sel]
+        pulling = pull & (traction > 0.0) & ((f0 - aux0) >= MIN_TRACTION_SHARE * np.abs(f0 - aux0)) & (share > 0)
+        term, arr, mot = (np.array([[np.nan if getattr(r, name) is None else getattr(r, name) for r in rs]
+                                    for rs in (a, b)])[:, sel] for name in ("terminal_w", "array_w", "motor_w"))
         has_term, has_arr, has_mot = (~np.isnan(x).any(axis=0) for x in (term, arr, mot))
         sun = None
         if (has_arr.any() and self.enabled["sun"]) or (has_term & ~has_arr).any() or not (has_term | has_mot).all():
             sun = array_power_driving(sky_at(self.weather, lat, lon, times), veh, heading)
+        return _Driving(t0[sel], dt[sel], due, f0, jac, aux0, pulling, term, arr, mot, has_term, has_arr, has_mot, sun)
+
+    def _tailwind(self, a, b, sel, u, lat, lon, times, heading) -> np.ndarray:
+        """The wind along the road, m/s: from the measured air speed where the car sends it,
+        else the forecast's (calm without one)."""
+        air = np.array([np.nan if (a[i].air_speed_ms is None or b[i].air_speed_ms is None)
+                        else 0.5 * (a[i].air_speed_ms + b[i].air_speed_ms) for i in sel])
+        alpha = max(self.vehicle.body.wind_altitude_coefficient, 1e-6)
+        wind = np.zeros(len(sel))
+        w = self.weather.wind(lat, lon, times) if np.isnan(air).any() else None
+        if w is not None:
+            wind = tailwind(*wind_components(*w), heading)
+        return np.where(~np.isnan(air), (u[sel] - np.nan_to_num(air)) / alpha, wind)
+
+    def _power_rows(self, iv: _Driving) -> list:
+        """Drive power per bin: terminal + array (the car's draw, kind 1), the motor's own
+        (no standing load, 2), or the pack's alone (the drive less the array, 3)."""
         out = []
-        bins = np.floor(t0[sel] / POWER_BIN_S)
-        # Drive power: terminal + array (the car's draw) or the motor's (no standing load).
-        kind = np.where(has_term & has_arr, 1, np.where(has_mot, 2, np.where(has_term, 3, 0)))
+        bins = np.floor(iv.t0 / POWER_BIN_S)
+        kind = np.where(iv.has_term & iv.has_arr, 1, np.where(iv.has_mot, 2, np.where(iv.has_term, 3, 0)))
+        term, arr, mot = iv.term, iv.arr, iv.mot
         for k in (1, 2, 3):
-            use = pulling & (kind == k) & due["drive_power"]
+            use = iv.pulling & (kind == k) & iv.due["drive_power"]
             if not use.any() or not (self.enabled["car"] or (k == 3 and self.enabled["sun"])):
                 continue
             y = {1: 0.5 * (term[0] + term[1] + arr[0] + arr[1]), 2: 0.5 * (mot[0] + mot[1]),
                  3: 0.5 * (term[0] + term[1])}[k]
             for bin_id in np.unique(bins[use]):
                 m = use & (bins == bin_id)
-                w_dt = dt[sel][m]
+                w_dt = iv.dt[m]
                 tot = w_dt.sum()
                 h = np.zeros(len(STATES))
-                h[CAR] = (jac[m] * w_dt[:, None]).sum(axis=0) / tot
-                model = float((f0[m] * w_dt).sum() / tot)
+                h[CAR] = (iv.jac[m] * w_dt[:, None]).sum(axis=0) / tot
+                model = float((iv.f0[m] * w_dt).sum() / tot)
                 if k == 2:  # the motor's own power has no standing load in it
                     h[AUX] = 0.0
-                    model -= aux0
+                    model -= iv.aux0
                 if k == 3:
                     # The pack's power is the drive less the array: the sun's states too,
                     # linearised at their estimate (model = f0 + J x_car - g S).
                     g = math.exp(self.x[ARRAY] + self.x[BIAS] + self.x[NOW])
-                    s_mean = float((sun[m] * w_dt).sum() / tot)
+                    s_mean = float((iv.sun[m] * w_dt).sum() / tot)
                     h[SUN] = -g * s_mean
                     model -= g * s_mean + float(h[SUN] @ self.x[SUN])
                 ym = float((y[m] * w_dt).sum() / tot)
                 r = (POWER_REL_NOISE * abs(ym) + POWER_ABS_NOISE_W) ** 2
                 out.append((float((bin_id + 1) * POWER_BIN_S), "drive_power", (h, ym, model, r)))
-        # The array: measured over modelled energy per bin (log).
-        if sun is not None and has_arr.any() and self.enabled["sun"]:
-            abins = np.floor(t0[sel] / ARRAY_BIN_S)
-            e_meas = 0.5 * (arr[0] + arr[1]) * dt[sel]
-            e_model = sun * dt[sel]
-            for bin_id in np.unique(abins[has_arr & due["array"]]):
-                m = has_arr & due["array"] & (abins == bin_id)
-                em, eo = float(e_meas[m].sum()), float(e_model[m].sum())
-                if eo < MIN_MODEL_ARRAY_J * (dt[sel][m].sum() / ARRAY_BIN_S) or em <= 0:
-                    continue
-                h = np.zeros(len(STATES))
-                h[SUN] = 1.0
-                out.append((float((bin_id + 1) * ARRAY_BIN_S), "array",
-                            (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2)))
-        # The SoC's fall, where no power is measured at all.
-        no_power = ~(has_term | has_mot) & due["soc"]
-        if no_power.any():
-            out += self._soc_rows(sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1)
+        return out
+
+    def _array_rows(self, iv: _Driving) -> list:
+        """The array per bin: log of the measured over the modelled energy."""
+        if iv.sun is None or not iv.has_arr.any() or not self.enabled["sun"]:
+            return []
+        out = []
+        abins = np.floor(iv.t0 / ARRAY_BIN_S)
+        e_meas = 0.5 * (iv.arr[0] + iv.arr[1]) * iv.dt
+        e_model = iv.sun * iv.dt
+        for bin_id in np.unique(abins[iv.has_arr & iv.due["array"]]):
+            m = iv.has_arr & iv.due["array"] & (abins == bin_id)
+            em, eo = float(e_meas[m].sum()), float(e_model[m].sum())
+            if eo < MIN_MODEL_ARRAY_J * (iv.dt[m].sum() / ARRAY_BIN_S) or em <= 0:
+                continue
+            h = np.zeros(len(STATES))
+            h[SUN] = 1.0
+            out.append((float((bin_id + 1) * ARRAY_BIN_S), "array", (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2)))
         return out
 
     def _soc_rows(self, sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1) -> list:

@@ -284,58 +284,83 @@ def _station_indices(n_segments: int, every: int) -> np.ndarray:
     return idx
 
 
-def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, vehicle: VehicleConfig,
-                 settings: PlannerSettings) -> EnvironmentTables:
-    """Evaluate the weather along the grid and build the NLP's cumulative tables."""
-    coarse, full = _day_knots(calendar, settings.table_time_step_s, settings.night_ramp_s, settings.night_step_s)
-    coarse, full = _with_breakpoints(coarse, full, calendar, weather, settings.table_time_step_s)
-    knots = np.unique(np.concatenate(full))
+@dataclass(frozen=True)
+class _Places:
+    """Where the tables sample the weather: a station every ``table_station_km`` (segment
+    midpoints), then each control stop (the sun-facing array's row)."""
+
+    stations: np.ndarray
+    lat: np.ndarray
+    lon: np.ndarray
+    heading_deg: np.ndarray
+    alt_m: np.ndarray
+
+    def grid_of(self, times: pd.DatetimeIndex):
+        """Every place at every time, place-major: results reshape to (places, times)."""
+        n = len(self.lat)
+        tt = times[np.tile(np.arange(len(times)), n)]
+        return np.repeat(self.lat, len(times)), np.repeat(self.lon, len(times)), tt
+
+
+def _places(grid: PlanningGrid, settings: PlannerSettings) -> _Places:
     n_seg = grid.n_segments
     every = max(1, int(round(settings.table_station_km * 1000.0 / max(grid.step_m, 1.0))))
     st = _station_indices(n_seg, every)  # stations: a subset of segment midpoints
     stops = np.asarray(grid.stop_nodes, dtype=int)
-    n_st, n_stop = len(st), len(stops)
-    lat_all = np.concatenate([grid.seg_mid_lat[st], grid.node_lat[stops]])
-    lon_all = np.concatenate([grid.seg_mid_lon[st], grid.node_lon[stops]])
-    heading_all = np.concatenate([grid.seg_heading_deg[st], np.zeros(n_stop)])
-    alt_all = np.concatenate([grid.seg_alt_m[st], grid.seg_alt_m[np.minimum(stops, n_seg - 1)]])
-    n_places = len(lat_all)
+    return _Places(st, np.concatenate([grid.seg_mid_lat[st], grid.node_lat[stops]]),
+                   np.concatenate([grid.seg_mid_lon[st], grid.node_lon[stops]]),
+                   np.concatenate([grid.seg_heading_deg[st], np.zeros(len(stops))]),
+                   np.concatenate([grid.seg_alt_m[st], grid.seg_alt_m[np.minimum(stops, n_seg - 1)]]))
 
-    def grid_of(times: pd.DatetimeIndex):
-        # Every place at every time, place-major: results reshape to (n_places, n_times).
-        tt = times[np.tile(np.arange(len(times)), n_places)]
-        return np.repeat(lat_all, len(times)), np.repeat(lon_all, len(times)), tt
 
-    solar_days, u_days, v_days, rho_days = [], [], [], []
-    has_wind = has_temp = None
+@dataclass
+class _Samples:
+    """The weather at the places, day by day on the coarse knots: array power (driving at
+    the stations, sun-facing at the stops), the air's velocity and density where given."""
+
+    solar: list[np.ndarray]
+    u: list[np.ndarray]
+    v: list[np.ndarray]
+    rho: list[np.ndarray]
+    has_wind: bool
+    has_temp: bool
+
+
+def _sample(weather: Weather, vehicle: VehicleConfig, calendar: RaceCalendar, coarse: list[np.ndarray],
+            places: _Places) -> _Samples:
+    out = _Samples([], [], [], [], False, False)
+    n_st, n_places = len(places.stations), len(places.lat)
     for d, k in enumerate(coarse):
-        la, lo, tt = grid_of(calendar.wall_time_in_day(d, k))
+        la, lo, tt = places.grid_of(calendar.wall_time_in_day(d, k))
         n_t = len(k)
         sky = sky_at(weather, la, lo, tt)
-        p_drive = array_power_driving(sky, vehicle, np.repeat(heading_all, n_t)).reshape(n_places, n_t)
+        p_drive = array_power_driving(sky, vehicle, np.repeat(places.heading_deg, n_t)).reshape(n_places, n_t)
         p_stop = array_power_sun_facing(sky, vehicle).reshape(n_places, n_t)
-        solar_days.append(np.concatenate([p_drive[:n_st], p_stop[n_st:]], axis=0))
+        out.solar.append(np.concatenate([p_drive[:n_st], p_stop[n_st:]], axis=0))
         w = weather.wind(la, lo, tt)
         temp = weather.air_temperature(la, lo, tt)
-        if has_wind is None:
-            has_wind, has_temp = w is not None, temp is not None
-        if (w is not None) != has_wind or (temp is not None) != has_temp:
+        if d == 0:
+            out.has_wind, out.has_temp = w is not None, temp is not None
+        if (w is not None) != out.has_wind or (temp is not None) != out.has_temp:
             raise ValueError(f"weather {weather.name!r} gave wind or temperature for some days only")
-        if has_wind:
+        if out.has_wind:
             u, v = wind_components(*w)
-            u_days.append(u.reshape(n_places, n_t))
-            v_days.append(v.reshape(n_places, n_t))
-        if has_temp:
-            rho_days.append(air_density(np.asarray(temp, dtype=float), np.repeat(alt_all, n_t)).reshape(n_places, n_t))
+            out.u.append(u.reshape(n_places, n_t))
+            out.v.append(v.reshape(n_places, n_t))
+        if out.has_temp:
+            out.rho.append(air_density(np.asarray(temp, dtype=float), np.repeat(places.alt_m, n_t))
+                           .reshape(n_places, n_t))
+    return out
 
-    def to_rows(per_place: np.ndarray) -> np.ndarray:
-        return _to_rows(grid, per_place, st)
 
-    outputs, columns = ["solar"], [to_rows(_cumulative(coarse, solar_days, full))]
-
-    nights = calendar.nights()
-    night_clock = np.array([n.clock_s for n in nights])
+def _night_columns(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, vehicle: VehicleConfig,
+                   settings: PlannerSettings, knots: np.ndarray) -> tuple[list[str], list[np.ndarray], np.ndarray,
+                                                                          np.ndarray]:
+    """The overnight charge's columns (night, its near-steps, the camp's step), the nights' clocks and each
+    row's energy per night (J)."""
+    night_clock = np.array([n.clock_s for n in calendar.nights()])
     e_rows = night_energy_rows(grid, calendar, weather, vehicle)
+    outputs, columns = [], []
     for name, width, lead in (("night", settings.night_ramp_s, 0.0), ("night_late", settings.night_step_s, 0.0),
                               ("night_early", settings.night_step_s, settings.night_step_s)):
         outputs.append(name)
@@ -355,25 +380,39 @@ def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, v
     outputs.append("night_centred")
     columns.append(e_rows @ night_ramp(x).T)
     outputs.append("night_next")
-    columns.append(_next_row_difference(columns[outputs.index("night")] - columns[-1], n_seg))
+    columns.append(_next_row_difference(columns[0] - columns[-1], grid.n_segments))
+    return outputs, columns, night_clock, e_rows
 
-    if has_wind:
-        cu, cv = to_rows(_cumulative(coarse, u_days, full)), to_rows(_cumulative(coarse, v_days, full))
-        heading = np.concatenate([grid.seg_heading_deg, np.zeros(n_stop)])[:, None]
+
+def build_tables(grid: PlanningGrid, calendar: RaceCalendar, weather: Weather, vehicle: VehicleConfig,
+                 settings: PlannerSettings) -> EnvironmentTables:
+    """Evaluate the weather along the grid and build the NLP's cumulative tables."""
+    coarse, full = _day_knots(calendar, settings.table_time_step_s, settings.night_ramp_s, settings.night_step_s)
+    coarse, full = _with_breakpoints(coarse, full, calendar, weather, settings.table_time_step_s)
+    knots = np.unique(np.concatenate(full))
+    places = _places(grid, settings)
+    sampled = _sample(weather, vehicle, calendar, coarse, places)
+    to_rows = lambda per_place: _to_rows(grid, per_place, places.stations)  # noqa: E731
+    outputs, columns = ["solar"], [to_rows(_cumulative(coarse, sampled.solar, full))]
+    night_outputs, night_cols, night_clock, e_rows = _night_columns(grid, calendar, weather, vehicle, settings, knots)
+    outputs += night_outputs
+    columns += night_cols
+    if sampled.has_wind:
+        cu, cv = to_rows(_cumulative(coarse, sampled.u, full)), to_rows(_cumulative(coarse, sampled.v, full))
+        heading = np.concatenate([grid.seg_heading_deg, np.zeros(len(grid.stop_nodes))])[:, None]
         columns.append(tailwind(cu, cv, heading))  # the air's velocity along the heading, integrated
         outputs.append("wind")
         if vehicle.body.yaw_table is not None:
             columns.append(crosswind(cu, cv, heading))
             outputs.append("crosswind")
-    if has_temp:
-        columns.append(to_rows(_cumulative(coarse, rho_days, full)))
+    if sampled.has_temp:
+        columns.append(to_rows(_cumulative(coarse, sampled.rho, full)))
         outputs.append("density")
-
     values = np.stack(columns, axis=2)
     spline_knots, coeffs, span = _concatenated_spline(knots, values, settings.table_time_step_s,
                                                       interpolate=[name in INTERPOLATED for name in outputs])
     return EnvironmentTables(
-        outputs=tuple(outputs), clock_knots_s=knots, values=values, n_segment_rows=n_seg,
+        outputs=tuple(outputs), clock_knots_s=knots, values=values, n_segment_rows=grid.n_segments,
         night_clock_s=night_clock, night_energy_j=e_rows, night_ramp_s=settings.night_ramp_s,
         weather_name=getattr(weather, "name", type(weather).__name__), span_s=span,
         spline_knots=spline_knots, spline_coeffs=coeffs,
