@@ -167,6 +167,20 @@ class IngestOutcome:
                 "results": [r.model_dump(exclude_none=True) for r in self.results]}
 
 
+class TelemetryClock:
+    """A clock that follows the telemetry: the newest record's time (a simulated race
+    through the runtime, where the server's own time has no meaning)."""
+
+    def __init__(self, start: dt.datetime):
+        self.now = start
+
+    def __call__(self) -> dt.datetime:
+        return self.now
+
+    def follow(self, records: list) -> None:
+        self.now = max(self.now, max(r.time for r in records))
+
+
 class ServiceRuntime:
     """The MPC service without HTTP.
 
@@ -218,6 +232,8 @@ class ServiceRuntime:
         self._served: tuple[PlanRecord, Plan] | None = None
         self.last_replan: PlanRecord | None = None
         """The newest re-plan's record, served or not."""
+        self.replans_made = 0
+        """Re-plans solved since the start (served or refused)."""
         self.forecast_id: str | None = None
         """The forecast the strategist plans with now."""
         self.last_failure: str | None = None
@@ -582,6 +598,7 @@ class ServiceRuntime:
                                                                  learned=state.model.to_json(), filter_state=learned),
                                      self.clock())
         self.metrics.replans.labels(status=plan.status, warm=str(res.warm).lower()).inc()
+        self.replans_made += 1
         if plan.solver.solve_time_s is not None:
             self.metrics.solve_seconds.observe(plan.solver.solve_time_s)
         if out.accepted:
@@ -615,6 +632,34 @@ class ServiceRuntime:
                                                        status=last.status, message=last.message or "",
                                                        served=not refused)
         return stale, warnings, summary
+
+    # ------------------------------------------------------------------ the closed loop's controller
+    def current(self) -> tuple[str, Plan] | None:
+        """The plan served now, with its id (None: none yet)."""
+        served = self._served
+        return None if served is None else (served[0].plan_id, served[1])
+
+    def post(self, measurements: list) -> tuple[str, Plan] | None:
+        """Take a batch of measurements as ``POST /v1/telemetry`` does (validated, recorded)
+        and wait for the re-plans it sets off; the plan served after them if any (the
+        closed loop's :class:`~strategist.simulator.closed_loop.Controller`). A
+        :class:`TelemetryClock` follows the batch's time."""
+        from .client import telemetry_record
+
+        if isinstance(self.clock, TelemetryClock):
+            self.clock.follow(measurements)
+        jobs = self.ingest([telemetry_record(m) for m in measurements]).jobs
+        for job in jobs:
+            job.done.wait()
+        return self.current() if jobs else None
+
+    def replans(self) -> int:
+        """Re-plans solved (served or refused)."""
+        return self.replans_made
+
+    def learned(self) -> dict | None:
+        """What the estimator learned of the car and the sun (GET /v1/state's ``learned``)."""
+        return self.state().learned
 
     def served_plan(self) -> ServedPlan | None:
         """GET /v1/plan: the served plan with its warnings (None: no plan yet)."""

@@ -279,7 +279,7 @@ def test_simulate_against_a_service_uploads_the_forecast(defaults, monkeypatch):
         def close(self):
             pass
 
-    monkeypatch.setattr(sim, "_HttpLoop", FakeService)
+    monkeypatch.setattr(sim, "ServiceClient", FakeService)
     body = {"hourly": {}}
     with pytest.raises(SolverError, match="no usable speeds"):
         sim.simulate_race(RaceInputs(*defaults, body), ClearSkyWeather(), replan="event", url="http://service")
