@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 
 from .access_log import install_access_log_redaction
 from .limits import BodySizeLimit
+from .mqtt import MqttPublisher
 from .openapi import install_openapi
 from .routes import dashboard, forecast, plan, state, telemetry
 from .runtime import BadRecord, ServiceRuntime
@@ -20,6 +21,8 @@ __all__ = ["create_app"]
 
 def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRuntime | None = None) -> FastAPI:
     runtime = runtime or ServiceRuntime(settings or ServiceSettings())
+    runtime.metrics.watch(runtime)
+    publisher = MqttPublisher(runtime) if runtime.settings.mqtt else None
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -27,7 +30,11 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
         tokens = [t.get_secret_value() for t in (runtime.settings.write_token, runtime.settings.read_token) if t]
         install_access_log_redaction(tokens)
         runtime.start()
+        if publisher is not None:
+            publisher.start()
         yield
+        if publisher is not None:
+            publisher.close()
         runtime.close()
 
     app = FastAPI(title="solar-strategist", version="1", lifespan=lifespan,

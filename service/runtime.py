@@ -170,6 +170,8 @@ class ServiceRuntime:
         self.loop = MPCLoop(self.strategist, inputs.event.replan)
         self._lock = threading.Lock()
         self._served: tuple[PlanRecord, Plan] | None = None
+        self.plan_listeners: list[Callable[[PlanRecord], None]] = []
+        """Called with each plan record served (service.mqtt publishes it)."""
         self.last_replan: PlanRecord | None = None
         """The newest re-plan's record, served or not."""
         self.forecast_id: str | None = None
@@ -212,6 +214,11 @@ class ServiceRuntime:
     def _serve(self, rec: PlanRecord, plan: Plan) -> None:
         self._served = (rec, plan)
         self.loop.plan = plan
+        for listener in self.plan_listeners:
+            try:
+                listener(rec)
+            except Exception:  # noqa: BLE001 - a display's trouble must not stop serving the plan
+                log.exception("plan listener failed")
 
     # ------------------------------------------------------------------ lifecycle
     def route_notice(self) -> RouteNotice:
@@ -465,7 +472,7 @@ class ServiceRuntime:
             self.metrics.solve_seconds.observe(plan.solver["solve_time_s"])
         if out.accepted:
             self._serve(rec, plan)
-            self.metrics.plan_driving_h.set(plan.driving_time_h)
+            self.metrics.plan_driving_s.set(plan.driving_time_h * 3600.0)
         job.accepted = out.accepted
         self.last_replan, self.last_failure = rec, out.failure
         return rec

@@ -52,6 +52,20 @@ class ServiceSettings(BaseSettings):
     replan_on_start: bool = True
     check_plans: bool = True
     """Forward-simulate every plan (adds about half a second per re-plan)."""
+    mqtt: str | None = None
+    """The team's MQTT broker, HOST:PORT: the service publishes its advice and plans there,
+    retained, QoS 1 (service.mqtt, docs/MQTT.md)."""
+    mqtt_prefix: str = "solar"
+    mqtt_advice_topic: str | None = None
+    """Default PREFIX/advice (GET /v1/advice's body)."""
+    mqtt_plan_topic: str | None = None
+    """Default PREFIX/plan (the served plan: id, status, totals, stops, speed and SoC by km)."""
+    mqtt_username: str | None = None
+    mqtt_password: SecretStr | None = None
+    mqtt_cafile: Path | None = None
+    """TLS to the broker, its certificate checked against this CA."""
+    mqtt_advice_period_s: Annotated[float, Field(gt=0)] = 5.0
+    """How often the advice is published (also at once when a plan is served)."""
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings: PydanticBaseSettingsSource,
@@ -82,7 +96,7 @@ def load_settings(path: str | Path | None = None, **overrides: Any) -> ServiceSe
         raw = read_toml(path)
         data = dict(raw.get("service", raw))
         base = Path(path).resolve().parent
-        for key in ("event", "vehicle", "route", "stops", "speed_limits", "forecast", "log_dir"):
+        for key in ("event", "vehicle", "route", "stops", "speed_limits", "forecast", "log_dir", "mqtt_cafile"):
             if key in data and not Path(data[key]).is_absolute():
                 data[key] = str(base / data[key])  # relative to the config file
     data.update(EnvSettingsSource(ServiceSettings)())

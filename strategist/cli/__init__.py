@@ -12,11 +12,11 @@ import sys
 import warnings
 
 from strategist.errors import StrategistError
-from . import _evpcm, _plan, _replay, _serve, _simulate, _sweep
+from . import _evpcm, _ingest, _plan, _replay, _serve, _simulate, _sweep
 
 __all__ = ["main"]
 
-_COMMANDS = (_plan, _evpcm, _serve, _replay, _simulate, _sweep)
+_COMMANDS = (_plan, _evpcm, _serve, _replay, _simulate, _sweep, _ingest)
 
 
 def build_parser() -> argparse.ArgumentParser:

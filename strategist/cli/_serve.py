@@ -20,6 +20,9 @@ def add_parser(sub) -> None:
                    help="probability with which plans keep the SoC floor under the sun's error (default 0: nominal)")
     p.add_argument("--scenario", choices=("p50", "p10", "p90"), default=None,
                    help="which sun of uploaded forecasts to plan on (default p50)")
+    p.add_argument("--mqtt", metavar="HOST:PORT", help="publish advice and plans to this MQTT broker (retained, "
+                                                       "QoS 1; docs/MQTT.md)")
+    p.add_argument("--mqtt-prefix", help="topic prefix of --mqtt (default solar: solar/advice, solar/plan)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(run=run)
 
@@ -49,4 +52,4 @@ def settings_from_args(args):
 
     return load_settings(args.config, log_dir=args.log_dir, nowcast_window_h=args.nowcast_window_h,
                          nowcast_decay_h=args.nowcast_decay_h, risk_confidence=args.risk_confidence,
-                         forecast_scenario=args.scenario)
+                         forecast_scenario=args.scenario, mqtt=args.mqtt, mqtt_prefix=args.mqtt_prefix)
