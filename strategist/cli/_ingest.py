@@ -106,7 +106,8 @@ def _open_sink(args):
     if args.out:
         stream = sys.stdout if str(args.out) == "-" else open(args.out, "w")
         return JsonLinesSink(stream), (lambda: None) if stream is sys.stdout else stream.close
-    from service import ServiceRuntime, load_settings
+    from service import load_settings
+    from service.runtime import ServiceRuntime
 
     runtime = ServiceRuntime(load_settings(args.config, log_dir=args.log_dir), require_tokens=False)
     runtime.start()

@@ -30,6 +30,16 @@ Frame = tuple[float, int, bytes]
 
 _CAN_ERR_FLAG = 0x20000000  # linux/can.h: an error frame's id
 _ID_MASK = 0x1FFFFFFF
+_ERROR = -1  # the frame key of an error frame
+_UNSEEN = -2  # not (yet) a frame key
+
+
+def _ident_key(ident: bytes) -> int:
+    """The frame key of an id as candump writes it (ValueError if it is not hex)."""
+    key = int(ident, 16)
+    if len(ident) > 3:  # candump writes 29-bit ids with 8 digits
+        return _ERROR if key & _CAN_ERR_FLAG else (key & _ID_MASK) | EXTENDED
+    return key
 
 
 def read_candump(path: str | Path, tally: Tally, wanted: Collection[int] | None = None) -> Iterator[Frame]:
@@ -39,30 +49,42 @@ def read_candump(path: str | Path, tally: Tally, wanted: Collection[int] | None 
     ``undecodable`` with its line number. With ``wanted`` (frame keys), other frames are
     only counted (``tally.counts["skipped"]``): their time and data are never parsed,
     which more than halves the cost of the frames a map does not use."""
+    keys: dict[bytes, int | None] = {}
+    """The id as written -> its frame key (None: not wanted), parsed once per id."""
     skipped = 0
     with open(path, "rb") as f:
         for number, line in enumerate(f, 1):
-            parts = line.split()
-            if not parts:
+            head, sep, tail = line.partition(b"#")
+            ident = head[head.rfind(b" ") + 1:]
+            key = keys.get(ident, _UNSEEN)
+            if key is _UNSEEN:
+                try:
+                    key = _ident_key(ident) if sep else _UNSEEN
+                except ValueError:
+                    key = _UNSEEN
+                if key is _UNSEEN:
+                    if line.strip():
+                        text = line.decode("ascii", "replace").strip()[:80]
+                        tally.note("undecodable", "log line", f"{path}:{number}: not a candump frame: {text!r}")
+                    continue
+                if wanted is not None and key not in wanted and key != _ERROR:
+                    key = None
+                keys[ident] = key
+            if key is None:
+                skipped += 1
+                continue
+            if key == _ERROR:
+                tally.note("error_frames", "bus", f"{path}:{number}: an error frame ({ident.decode()})")
+                continue
+            first = tail[:1]
+            if first in (b"R", b"r"):
+                tally.counts["remote_frames"] += 1
                 continue
             try:
-                ident, _, data = parts[2].partition(b"#")
-                key = int(ident, 16)
-                if len(ident) > 3:  # candump writes 29-bit ids with 8 digits
-                    if key & _CAN_ERR_FLAG:
-                        tally.note("error_frames", "bus", f"{path}:{number}: an error frame ({ident.decode()})")
-                        continue
-                    key = (key & _ID_MASK) | EXTENDED
-                if wanted is not None and key not in wanted:
-                    skipped += 1
-                    continue
-                t_s = float(parts[0][1:-1])
-                if data[:1] == b"#":  # CAN FD: a flags digit, then the data
-                    data = data[2:]
-                elif data[:1] in (b"R", b"r"):
-                    tally.counts["remote_frames"] += 1
-                    continue
-                payload = unhexlify(data)
+                t_s = float(head[1:head.index(b")")])
+                if first == b"#":  # CAN FD: a flags digit, then the data
+                    tail = tail[2:]
+                payload = b"" if first in (b" ", b"\n", b"\r", b"") else unhexlify(tail.split()[0])
             except (IndexError, ValueError):  # binascii.Error is a ValueError
                 text = line.decode("ascii", "replace").strip()[:80]
                 tally.note("undecodable", "log line", f"{path}:{number}: not a candump frame: {text!r}")

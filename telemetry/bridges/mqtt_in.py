@@ -7,7 +7,9 @@ Two shapes of traffic:
   a list), forwarded as it is;
 - a map (:mod:`telemetry.bridges.mapping`, ``kind="mqtt"``): one signal per topic (the
   payload a plain number) or several per message (a JSON object, each signal's ``key`` a
-  dotted path into it), assembled into records as the CAN bridge does.
+  dotted path into it), assembled into records as the CAN bridge does. With
+  ``[time] source = "payload"`` the JSON messages' own time is the records' clock, and a
+  plain value is timed on that clock at its arrival.
 
 Nothing acknowledged is lost: the session is persistent (the broker keeps it a week), and
 a message is acknowledged only when the records it went into are on the service's disk
@@ -96,6 +98,8 @@ class MqttBridge:
         self.connected = threading.Event()
         self.error: InputError | None = None
         self._generation = 0
+        self._payload_offset_s = 0.0
+        """Payload clock minus ours, from the newest message that carried its time."""
         self.client = make_client(opts, client_id, manual_ack=True)
         self.client.on_connect = self._on_connect
         self.client.on_disconnect = self._on_disconnect
@@ -179,14 +183,18 @@ class MqttBridge:
                 parsed = json.loads(payload) if payload is not None else None
             except ValueError:
                 parsed = None
-        t_s = time.time()
+        t_s = time.time() + self._payload_offset_s
+        stamped = None
         if self.map.time_source == "payload" and isinstance(parsed, dict) and self.map.time_key in parsed:
-            t_s = _unix_time(parsed[self.map.time_key])
-            if t_s is None:
+            stamped = _unix_time(parsed[self.map.time_key])
+            if stamped is None:
                 self.tally.note("undecodable", topic, f"{topic}: {self.map.time_key} = "
                                                       f"{parsed[self.map.time_key]!r} is no time (ISO 8601 with offset, "
                                                       "or Unix seconds)")
                 return []
+            # Messages without a time (plain values) are put on the payloads' clock.
+            self._payload_offset_s = stamped - time.time()
+            t_s = stamped
         for i, key in routes:
             if key is None:
                 try:
@@ -200,6 +208,9 @@ class MqttBridge:
                                 f"{topic}{f' [{key}]' if key else ''}: no number in {str(payload)[:80]!r}")
                 continue
             self.assembler.put(i, t_s, raw)
+        # On the payloads' clock, only a message carrying its time may complete a record.
+        if self.map.time_source == "payload" and stamped is None:
+            return []
         # A tenth of a period as slack: messages once a period, a little early, each make one.
         if self.assembler.due(t_s + 0.1 * self.map.period_s):
             rec = self.assembler.emit(t_s)
