@@ -105,7 +105,7 @@ class MqttPublisher:
                 continue
             try:
                 self._publish()
-            except Exception:  # noqa: BLE001 - the displays' feed must outlive one bad publish
+            except Exception:
                 log.exception("MQTT publish failed")
 
     def _publish(self) -> None:

@@ -12,9 +12,20 @@ import time
 
 import can
 import pytest
+from can_fixtures import (
+    CAN_MAP,
+    DBC,
+    HEADWIND_MS,
+    MOTOR_W,
+    MPPT_W,
+    PACK_CURRENT_A,
+    RATES_HZ,
+    UNMAPPED,
+    Drive,
+    drive_frames,
+    write_log,
+)
 
-from can_fixtures import CAN_MAP, DBC, HEADWIND_MS, MOTOR_W, MPPT_W, PACK_CURRENT_A, RATES_HZ, UNMAPPED, Drive, \
-    drive_frames, write_log
 from strategist.cli import main
 from strategist.errors import InputError
 from strategist.model.route import load_route

@@ -11,8 +11,8 @@ import sys
 import time
 
 import pytest
-
 from mqtt_helpers import Broker, Client, need_mosquitto
+
 from strategist.model.route import load_route
 from telemetry.bridges import Delivery, Tally, parse_map
 from telemetry.bridges.broker import BrokerOptions

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import httpx
 import pytest
-
 from can_fixtures import CAN_MAP, DBC, Drive, drive_frames, write_log
 from mqtt_helpers import Broker, Client, need_mosquitto
 from service_helpers import DEFAULT_CONFIG, READ, START_UTC, WRITE, Server, drive
+
 from strategist.model.route import load_route
 from telemetry import read_log
 

@@ -37,7 +37,7 @@ def load_dbc(path: str | Path) -> cantools.database.can.Database:
         db = cantools.database.load_file(str(path), strict=True)
     except FileNotFoundError:
         raise InputError("file not found", source=str(path)) from None
-    except Exception as exc:  # noqa: BLE001 - cantools raises many parser errors; all are bad input
+    except Exception as exc:
         raise InputError(f"not a CAN database cantools can read ({type(exc).__name__}: {exc})",
                          source=str(path)) from None
     if not isinstance(db, cantools.database.can.Database):

@@ -188,9 +188,8 @@ class MqttBridge:
         if self.map.time_source == "payload" and isinstance(parsed, dict) and self.map.time_key in parsed:
             stamped = _unix_time(parsed[self.map.time_key])
             if stamped is None:
-                self.tally.note("undecodable", topic, f"{topic}: {self.map.time_key} = "
-                                                      f"{parsed[self.map.time_key]!r} is no time (ISO 8601 with offset, "
-                                                      "or Unix seconds)")
+                self.tally.note("undecodable", topic, f"{topic}: {self.map.time_key} = {parsed[self.map.time_key]!r}"
+                                                      " is no time (ISO 8601 with offset, or Unix seconds)")
                 return []
             # Messages without a time (plain values) are put on the payloads' clock.
             self._payload_offset_s = stamped - time.time()
