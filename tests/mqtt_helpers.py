@@ -31,13 +31,13 @@ def need_mosquitto() -> str:
 class Broker:
     """``mosquitto -c`` on 127.0.0.1:``port`` with persistence in ``directory``."""
 
-    def __init__(self, directory: Path, extra: str = ""):
+    def __init__(self, directory: Path, extra: str = "", *, anonymous: bool = True):
         self.binary = need_mosquitto()
         self.dir = directory
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = _free_port()
         self.conf = self.dir / "mosquitto.conf"
-        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous {'false' if extra else 'true'}\n"
+        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous {'true' if anonymous else 'false'}\n"
                              f"persistence true\npersistence_location {self.dir}/\nmax_queued_messages 100000\n"
                              f"log_dest file {self.dir}/mosquitto.log\n{extra}"
                              # as root mosquitto drops to user mosquitto, who cannot write the test's directory

@@ -243,3 +243,50 @@ def test_frames_from_log_unknown_format(tmp_path):
     path.write_text("nothing")
     with pytest.raises(InputError, match="frames.xyz"):
         list(frames_from_log(path, Tally()))
+
+
+def test_log_into_the_service_in_process(tmp_path, frames, capsys):
+    """No --url, no --out: the service's runtime in this process records the records in
+    its flight log (--log-dir), as strategist serve would."""
+    from telemetry import read_log
+
+    log = write_log(frames, tmp_path / "drive.log")
+    config = tmp_path / "service.toml"
+    config.write_text("[service]\nstep_km = 6.0\nreplan_on_start = false\n")
+    assert main(["ingest", "can", "--dbc", str(DBC), "--map", str(CAN_MAP), "--log", str(log), "--config",
+                 str(config), "--log-dir", str(tmp_path / "logs")]) == 0
+    counts = _counts(capsys.readouterr().err)
+    logged = [m.message for m in read_log(tmp_path / "logs") if m.topic == "/telemetry"]
+    assert counts["accepted"] == counts["records"] == len(logged) >= SECONDS - 3
+    assert logged[0].time == T0 + dt.timedelta(seconds=1)
+
+
+class _SmallService:
+    """Takes at most ``limit`` records a request (a 413 above), like a service with a small max_body_bytes."""
+
+    def __init__(self, limit: int):
+        self.limit, self.requests, self.records = limit, [], []
+
+    def send(self, records):
+        from telemetry.bridges.sink import TooLarge
+
+        self.requests.append(len(records))
+        if len(records) > self.limit:
+            raise TooLarge("too large")
+        self.records.extend(records)
+        return {"accepted": len(records), "duplicates": 0}
+
+
+def test_delivery_splits_a_batch_the_service_finds_too_large(frames, drive):
+    from telemetry.bridges import Delivery
+
+    decoder = CanDecoder(load_dbc(DBC), read_map(CAN_MAP, "can"), Tally(), str(DBC))
+    records = [r for m in frames if (r := decoder.feed(m.timestamp, m.arbitration_id | ((1 << 29) if m.is_extended_id
+                                                                                         else 0), bytes(m.data)))]
+    sink = _SmallService(limit=4)
+    delivery = Delivery(sink, Tally(), batch_records=len(records), flush_s=0.05)
+    acks = []
+    delivery.put(records, ack=lambda: acks.append(1))
+    delivery.close(drain=True, timeout_s=10)
+    assert sink.records == records  # all of them, in order
+    assert max(n for n in sink.requests if n <= 4) == 4 and acks == [1]

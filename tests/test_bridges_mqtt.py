@@ -6,6 +6,7 @@ mid-race: tests/test_bridges_service.py.)"""
 from __future__ import annotations
 
 import datetime as dt
+import shutil
 import subprocess
 import sys
 import time
@@ -129,20 +130,56 @@ def test_refused_login_is_exit_2(tmp_path):
     need_mosquitto()
     passwords = tmp_path / "passwd"
     subprocess.run(["mosquitto_passwd", "-b", "-c", str(passwords), "crew", "s3cret"], check=True)
-    broker = Broker(tmp_path / "broker", extra=f"password_file {passwords}\n")
+    broker = Broker(tmp_path / "broker", extra=f"password_file {passwords}\n", anonymous=False)
     try:
         base = [sys.executable, "-m", "strategist.cli", "ingest", "mqtt", "--broker", broker.address,
                 "--username", "crew", "--out", "-"]
         bad = subprocess.run(base + ["--password", "wrong"], capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2, bad.stderr
         assert "refused the login" in bad.stderr and "Traceback" not in bad.stderr
-        good = subprocess.Popen(base + ["--password", "s3cret"], stderr=subprocess.PIPE, text=True)
+        log = tmp_path / "good.log"
+        good = subprocess.Popen(base + ["--password", "s3cret"], stderr=open(log, "w"))
         try:
-            time.sleep(4)
+            assert _wait(lambda: "subscribed to" in log.read_text(), timeout_s=60), log.read_text()
             assert good.poll() is None  # logged in and running
         finally:
             good.terminate()
-            err = good.communicate(timeout=30)[1]
-        assert good.returncode == 0 and '"connections": 1' in err, err
+            good.wait(30)
+        assert good.returncode == 0 and '"connections": 1' in log.read_text()
     finally:
+        broker.stop()
+
+
+def test_tls(tmp_path):
+    """A TLS listener (a CA and a server certificate made by openssl): the bridge connects
+    with --cafile's CA, and not with the system's CAs (the broker's is not among them)."""
+    need_mosquitto()
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        pytest.skip("openssl is not installed (to make the test's certificates)")
+
+    def run(*args):
+        subprocess.run([openssl, *args], check=True, capture_output=True, cwd=tmp_path)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.crt", "-days", "1",
+        "-subj", "/CN=test CA")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=broker")
+    (tmp_path / "san.ext").write_text("subjectAltName=IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "server.csr", "-CA", "ca.crt", "-CAkey", "ca.key", "-CAcreateserial", "-out",
+        "server.crt", "-days", "1", "-extfile", "san.ext")
+    broker = Broker(tmp_path / "broker", extra=f"cafile {tmp_path}/ca.crt\ncertfile {tmp_path}/server.crt\n"
+                                              f"keyfile {tmp_path}/server.key\n")
+    bridges = []
+    try:
+        for name, kwargs in (("trusted", {"cafile": tmp_path / "ca.crt"}), ("untrusted", {"tls": True})):
+            tally = Tally()
+            bridge = MqttBridge(BrokerOptions.parse(broker.address, **kwargs), Delivery(ListSink(), tally), tally,
+                                client_id=f"tls-{name}")
+            bridge.start()
+            bridges.append(bridge)
+        assert bridges[0].connected.wait(15)
+        assert not bridges[1].connected.wait(2)  # its certificate check fails: no connection
+    finally:
+        for b in bridges:
+            b.stop()
         broker.stop()

@@ -44,7 +44,9 @@ def broker(tmp_path_factory):
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, broker):
     tmp = tmp_path_factory.mktemp("svc")
-    srv = Server(tmp, tmp / "logs", {**DEFAULT_CONFIG, "mqtt": broker.address, "mqtt_advice_period_s": 1.0})
+    # The nominal plan, unchecked: these tests need a plan to publish, not its quality (a faster start).
+    srv = Server(tmp, tmp / "logs", {**DEFAULT_CONFIG, "mqtt": broker.address, "mqtt_advice_period_s": 1.0,
+                                     "risk_confidence": 0.0, "check_plans": False})
     yield srv
     srv.stop()
 

@@ -25,7 +25,7 @@ from strategist.errors import InputError
 from ..schemas import TelemetryRecord
 from .records import Tally
 
-__all__ = ["Sink", "Refused", "Unavailable", "HttpSink", "JsonLinesSink", "Delivery", "dumps_counts"]
+__all__ = ["Sink", "Refused", "Unavailable", "TooLarge", "HttpSink", "JsonLinesSink", "Delivery", "dumps_counts"]
 
 log = logging.getLogger("strategist.bridge")
 
@@ -42,10 +42,14 @@ class Unavailable(Exception):
     """The service cannot take the batch now (down, restarting, overloaded): retry."""
 
 
+class TooLarge(Exception):
+    """The batch is larger than the service takes in one request (413): send it in parts."""
+
+
 class Sink(Protocol):
     def send(self, records: list[TelemetryRecord]) -> dict:
         """Deliver the batch durably; returns the service's answer (``accepted``,
-        ``duplicates``); raises Refused, Unavailable or InputError (not retried)."""
+        ``duplicates``); raises Refused, Unavailable, TooLarge or InputError (not retried)."""
 
 
 def _body(records: list[TelemetryRecord]) -> str:
@@ -70,6 +74,8 @@ class HttpSink:
         if r.status_code in (401, 403):
             raise InputError(f"the service at {self.url} refused the write token (HTTP {r.status_code}): give it "
                              "with --token or STRATEGIST_WRITE_TOKEN", field="token")
+        if r.status_code == 413:
+            raise TooLarge(f"{len(records)} records are more than {self.url} takes in one request")
         if r.status_code == 422:
             errors = []
             for item in r.json().get("detail", []):
@@ -234,6 +240,12 @@ class Delivery:
                     self.tally.note("refused", "service", f"the service refused record {i}: {reason}")
                 records = [r for i, r in enumerate(records) if i not in bad]
                 continue
+            except TooLarge:
+                if len(records) == 1:
+                    self.tally.note("refused", "service", "the service refused a record as too large")
+                    return True
+                half = len(records) // 2
+                return self._deliver(records[:half]) and self._deliver(records[half:])
             except Unavailable as exc:
                 self.retries += 1
                 log.warning("service unavailable (%s); retrying in %.1f s", exc, wait_s)
