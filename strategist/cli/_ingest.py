@@ -125,16 +125,19 @@ def _stop_on_signals(stop: threading.Event) -> None:
         pass
 
 
-def _setup(args):
-    from telemetry.bridges import Delivery, Tally
+def _setup(args, tally):
+    """(delivery, closer of its sink); call once the inputs are checked (it may start a runtime)."""
+    from telemetry.bridges import Delivery
 
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.batch < 1 or not args.flush_s > 0:
         raise InputError("--batch must be >= 1 and --flush-s > 0", field="batch" if args.batch < 1 else "flush_s")
-    tally = Tally()
     sink, close_sink = _open_sink(args)
-    return tally, Delivery(sink, tally, batch_records=args.batch, flush_s=args.flush_s), close_sink
+    return Delivery(sink, tally, batch_records=args.batch, flush_s=args.flush_s), close_sink
+
+
+def _logging(args) -> None:
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
 def _finish(delivery, close_sink, *counts: dict, drain: bool = True, timeout_s: float | None = None) -> None:
@@ -150,14 +153,14 @@ def _finish(delivery, close_sink, *counts: dict, drain: bool = True, timeout_s: 
 
 
 def run_can(args) -> int:
-    from telemetry.bridges import read_map
+    from telemetry.bridges import Tally, read_map
     from telemetry.bridges.canbus import CanDecoder, load_dbc
     from telemetry.bridges.canlog import frames_from_bus, frames_from_log
 
-    bmap = read_map(args.map, "can")
-    db = load_dbc(args.dbc)
-    tally, delivery, close_sink = _setup(args)
-    decoder = CanDecoder(db, bmap, tally, dbc_path=str(args.dbc))
+    _logging(args)
+    tally = Tally()
+    decoder = CanDecoder(load_dbc(args.dbc), read_map(args.map, "can"), tally, dbc_path=str(args.dbc))
+    delivery, close_sink = _setup(args, tally)
     stop = threading.Event()
     drain = True
     try:
@@ -194,19 +197,25 @@ def run_can(args) -> int:
 
 
 def run_mqtt(args) -> int:
-    from telemetry.bridges import read_map
+    from telemetry.bridges import Tally, read_map
     from telemetry.bridges.broker import BrokerOptions
     from telemetry.bridges.mqtt_in import MqttBridge
 
+    _logging(args)
     bmap = read_map(args.map, "mqtt") if args.map else None
     opts = BrokerOptions.parse(args.broker, username=args.username,
                                password=args.password or os.environ.get("STRATEGIST_MQTT_PASSWORD"), tls=args.tls,
                                cafile=args.cafile, certfile=args.certfile, keyfile=args.keyfile,
                                insecure=args.insecure)
-    tally, delivery, close_sink = _setup(args)
+    tally = Tally()
+    delivery, close_sink = _setup(args, tally)
     stop = threading.Event()
     _stop_on_signals(stop)
-    bridge = MqttBridge(opts, delivery, tally, bmap=bmap, prefix=args.prefix, client_id=args.client_id)
+    try:
+        bridge = MqttBridge(opts, delivery, tally, bmap=bmap, prefix=args.prefix, client_id=args.client_id)
+    except BaseException:
+        _finish(delivery, close_sink, {}, drain=False)
+        raise
     bridge.start()
     try:
         while not stop.wait(0.2):
