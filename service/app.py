@@ -9,8 +9,13 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .access_log import install_access_log_redaction
+<<<<<<< HEAD
 from .errors import BadRecord
 from .limits import RequestDeadline
+=======
+from .limits import BodySizeLimit
+from .mqtt import MqttPublisher
+>>>>>>> bridges
 from .openapi import install_openapi
 from .routes import dashboard, docs, forecast, plan, state, telemetry
 from .runtime import ServiceRuntime
@@ -21,6 +26,8 @@ __all__ = ["create_app"]
 
 def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRuntime | None = None) -> FastAPI:
     runtime = runtime or ServiceRuntime(settings or ServiceSettings())
+    runtime.metrics.watch(runtime)
+    publisher = MqttPublisher(runtime) if runtime.settings.mqtt else None
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -28,7 +35,11 @@ def create_app(settings: ServiceSettings | None = None, *, runtime: ServiceRunti
         tokens = [t.get_secret_value() for t in (runtime.settings.write_token, runtime.settings.read_token) if t]
         install_access_log_redaction(tokens)
         runtime.start()
+        if publisher is not None:
+            publisher.start()
         yield
+        if publisher is not None:
+            publisher.close()
         runtime.close()
 
     # /docs and /redoc from the package's own copies (routes/docs.py), not FastAPI's CDN pages.
