@@ -9,13 +9,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from .access_log import install_access_log_redaction
-<<<<<<< HEAD
 from .errors import BadRecord
 from .limits import RequestDeadline
-=======
-from .limits import BodySizeLimit
 from .mqtt import MqttPublisher
->>>>>>> bridges
 from .openapi import install_openapi
 from .routes import dashboard, docs, forecast, plan, state, telemetry
 from .runtime import ServiceRuntime

@@ -36,10 +36,8 @@ class Metrics:
                                     registry=r)
         self.replan_pending = Gauge("strategist_replan_pending", "Re-plan requests waiting", registry=r)
         self.replan_running = Gauge("strategist_replan_running", "1 while a re-plan is solving", registry=r)
-<<<<<<< HEAD
         self.requests_timed_out = Counter("strategist_requests_timed_out",
                                           "Requests answered 503 at their deadline (request_deadline_s)", registry=r)
-=======
         self._watched = False
 
     def watch(self, runtime) -> None:
@@ -47,7 +45,6 @@ class Metrics:
         if not self._watched:
             self.registry.register(_RaceCollector(runtime))
             self._watched = True
->>>>>>> bridges
 
     def render(self) -> bytes:
         return generate_latest(self.registry)
