@@ -27,13 +27,14 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 
-from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config, load_event, load_vehicle
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config
 from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
 from strategist.plan import CLEAN_STATUSES, Plan
 from strategist.errors import StrategistError
 from strategist.estimator.state import RaceEstimator
-from strategist.model.route import Route, load_route
+from strategist.model.problem import load_race
+from strategist.model.route import Route
 from strategist.model.weather import ClearSkyWeather
 from telemetry import FlightRecorder, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
 from telemetry.schemas import EstimateRecord
@@ -116,30 +117,15 @@ class RaceInputs:
 
     @classmethod
     def from_settings(cls, settings: ServiceSettings) -> "RaceInputs":
-        event = load_event(settings.event)
-        route = load_route(settings.route)
-        if settings.speed_limits:
-            from strategist.iotools.speed_limits import apply_speed_limits, read_speed_limits
-
-            route = apply_speed_limits(route, read_speed_limits(settings.speed_limits))
-        if settings.stops:
-            from strategist.iotools.places import read_places
-            from strategist.model.matching import event_with_places
-
-            # A stops file's last place may be the timed finish (as for `strategist plan`).
-            event = event_with_places(event, route, read_places(settings.stops), str(settings.stops))
-        elif not is_default_config("route", settings.route):
-            from strategist.model.matching import event_on_route
-
-            # The event's km belong to the embedded route; on a team's survey its stops go
-            # where the route passes their coordinates.
-            event = event_on_route(event, route, str(settings.event or "event"))
+        """The files the settings name, as ``strategist plan`` takes them (load_race)."""
+        event, vehicle, route = load_race(settings.event, settings.vehicle, settings.route, stops=settings.stops,
+                                          speed_limits=settings.speed_limits)
         body = None
         if settings.forecast:
             from strategist.model.forecast import forecast_body
 
             body = forecast_body(settings.forecast)
-        return cls(event, load_vehicle(settings.vehicle), route, body)
+        return cls(event, vehicle, route, body)
 
 
 @dataclass

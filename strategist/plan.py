@@ -21,7 +21,7 @@ import numpy as np
 
 from strategist.errors import InputError
 
-__all__ = ["Plan", "SolverStats", "ForwardCheck", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
+__all__ = ["Plan", "SolverStats", "ForwardCheck", "RiskHeadline", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
            "MemberRiskSummary", "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
 
 CLEAN_STATUSES = ("optimal", "baseline")
@@ -186,24 +186,31 @@ class MemberRiskSummary:
 
 
 @dataclass
-class RiskSummary:
-    """How near the SoC floor the plan runs if the sun is worse than forecast
-    (strategist.controller.risk says how it is found; with an ensemble forecast, also
-    under each member: ``members``). No SoC outside [0, 1] is stated: beyond the floor
-    the risk is the energy short of it (``shortfall_kwh``)."""
+class RiskHeadline:
+    """How near the SoC floor a plan runs if the sun is worse than forecast: what the risk
+    model (strategist.controller.risk) finds and the plan reports."""
 
     method: str
     """Where the P10 sun came from: 'forecast P10' (the forecast's quantiles; an
-    ensemble's: its members' 10th percentile period by period) or 'error model'."""
+    ensemble's: its members' 10th percentile period by period), 'error model' or
+    'learned' (the race's own measured error)."""
     p10_min_soc: float
-    """The lowest SoC of the plan under the P10 sun, within [0, 1] (an empty pack is 0;
-    what the P10 sun takes beyond the floor is ``shortfall_kwh``)."""
+    """The lowest SoC of the plan under the P10 sun (in a plan's report within [0, 1]: an
+    empty pack is 0; what the P10 sun takes beyond the floor is ``shortfall_kwh``)."""
     p10_margin_soc: float
     """... less the floor, at the tightest point (negative: below the floor)."""
     p10_margin_km: float
     probability_below_floor: float
     """Of going below the floor somewhere if the plan is followed with no re-plan, from
     the forecast's spread."""
+
+
+@dataclass
+class RiskSummary(RiskHeadline):
+    """The plan's risk as it reports it (with an ensemble forecast, also under each
+    member: ``members``). No SoC outside [0, 1] is stated: beyond the floor the risk is
+    the energy short of it (``shortfall_kwh``)."""
+
     confidence: float = 0.0
     """The confidence the plan's floor was raised for (0: the nominal plan)."""
     max_backoff_soc: float = 0.0
@@ -229,6 +236,11 @@ class RiskSummary:
         floor = self.p10_min_soc - self.p10_margin_soc
         self.p10_min_soc = float(np.clip(self.p10_min_soc, 0.0, 1.0))
         self.p10_margin_soc = self.p10_min_soc - floor
+
+    @classmethod
+    def of(cls, headline: RiskHeadline, **more: Any) -> "RiskSummary":
+        """The summary of a risk model's ``headline`` (its own fields), with ``more``."""
+        return cls(**{f.name: getattr(headline, f.name) for f in fields(RiskHeadline)}, **more)
 
 
 @dataclass

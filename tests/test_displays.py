@@ -12,7 +12,7 @@ import types
 import typing
 from pathlib import Path
 
-from strategist.controller.plan import Plan
+from strategist.plan import Plan
 from telemetry.schemas import TOPICS
 
 LAYOUT = Path(__file__).resolve().parents[1] / "configs" / "foxglove" / "strategist-flight-log.json"

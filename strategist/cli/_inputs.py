@@ -58,23 +58,11 @@ class Inputs:
 
 
 def load_inputs(args) -> Inputs:
-    """Everything a plan needs, from the command line (bad input raises InputError).
-
-    The event's control stops are at its km on the route, except:
-
-    - ``--stops``: the stops file's places replace them, put on the route by coordinates
-      (within 3 km); its last place is the finish (the event's ``finish_km``) when it lies
-      within 50 km of the route's end or its name says so (see
-      :func:`strategist.model.matching.stops_and_finish_from_places`);
-    - ``--route`` other than the embedded default, and every stop of the event has
-      ``lat``/``lon`` (the shipped ``configs/events/bwsc-*.toml``): each stop is moved to
-      where that route passes its coordinates (within 3 km), keeping its duration and
-      closing time (:func:`strategist.model.matching.event_on_route`).
-
-    A ``finish_lat``/``finish_lon`` in the event is placed on the route by ``prepare``.
-    """
-    from strategist.config import is_default_config, load_event, load_planner_settings, load_vehicle
-    from strategist.model.route import load_route
+    """Everything a plan needs, from the command line (bad input raises InputError): the
+    event, car and route as :func:`strategist.model.problem.load_race` takes them, the
+    forecast and the planner settings the flags give."""
+    from strategist.config import load_planner_settings
+    from strategist.model.problem import load_race
     from strategist.model.weather import ClearSkyWeather
 
     given = {name: getattr(args, name, None) for name in ("step_km", "nowcast_window_h", "nowcast_decay_h",
@@ -83,23 +71,8 @@ def load_inputs(args) -> Inputs:
     if getattr(args, "no_learning", False):
         overrides.update(learn_car=False, learn_sun=False)
     settings = load_planner_settings(overrides, source=", ".join("--" + n.replace("_", "-") for n in overrides))
-    event = load_event(args.event)
-    vehicle = load_vehicle(args.vehicle)
-    route = load_route(args.route)
-    if args.speed_limits:
-        from strategist.iotools.speed_limits import apply_speed_limits, read_speed_limits
-
-        route = apply_speed_limits(route, read_speed_limits(args.speed_limits))
-    if args.stops:
-        from strategist.iotools.places import read_places
-        from strategist.model.matching import event_with_places
-
-        event = event_with_places(event, route, read_places(args.stops), source=str(args.stops))
-    elif not is_default_config("route", args.route):
-        from strategist.config import default_config
-        from strategist.model.matching import event_on_route
-
-        event = event_on_route(event, route, source=str(args.event or default_config("event")))
+    event, vehicle, route = load_race(args.event, args.vehicle, args.route, stops=args.stops,
+                                      speed_limits=args.speed_limits)
     weather = ClearSkyWeather()
     scenario = getattr(args, "scenario", "p50")
     if args.forecast:

@@ -311,9 +311,7 @@ class Strategist:
                                    nominal_driving_time_h=nominal_h)
                     break
         fwd = self._drive(p, sol, initial, p.weather)
-        risk = RiskSummary(method=found.method, p10_min_soc=found.p10_min_soc, p10_margin_soc=found.p10_margin_soc,
-                           p10_margin_km=found.p10_margin_km, probability_below_floor=found.probability_below_floor,
-                           error_scale=self._error_scale(), **summary)
+        risk = RiskSummary.of(found, error_scale=self._error_scale(), **summary)
         self.member_risk = explain_risk(risk, p, sol.rollout, initial, fwd, found, self.problem.weather)
         return sol, fwd, risk, found
 

@@ -35,6 +35,7 @@ import pandas as pd
 from strategist.config import PlannerSettings
 from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import Weather
+from strategist.plan import RiskHeadline
 
 __all__ = ["PlanRisk", "Feedback", "ErrorCalibration", "sun_ratio_p10", "assess", "backoff", "held_with", "Z10",
            "normal_quantile"]
@@ -84,19 +85,10 @@ def _has_quantiles(weather: Weather) -> bool:
 
 
 @dataclass
-class PlanRisk:
-    """How near the floor a plan runs if the sun is worse than forecast."""
+class PlanRisk(RiskHeadline):
+    """How near the floor a plan runs if the sun is worse than forecast (its headline, the
+    model's P10 SoC unclipped), and the errors its back-offs are cut from."""
 
-    method: str
-    """Where the P10 sun came from: 'forecast P10' or 'error model'."""
-    p10_min_soc: float
-    """The lowest SoC of the plan under the P10 sun."""
-    p10_margin_soc: float
-    """... less the SoC floor (negative: below it)."""
-    p10_margin_km: float
-    """Where that lowest SoC is."""
-    probability_below_floor: float
-    """Of going below the floor somewhere, the tightest node's (see the module)."""
     sigma_soc: np.ndarray
     """Per node of the plan: the 1-sigma SoC error the sun and wind can make by then."""
     node0: int = 0

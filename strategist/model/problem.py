@@ -14,7 +14,7 @@ from strategist.model.racetime import RaceCalendar
 from strategist.model.route import PlanningGrid, Route, build_grid
 from strategist.model.weather import ClearSkyWeather, Weather
 
-__all__ = ["PlanningProblem", "prepare"]
+__all__ = ["PlanningProblem", "prepare", "load_race"]
 
 
 @dataclass
@@ -75,3 +75,41 @@ def prepare(event: EventConfig, vehicle: VehicleConfig, route: Route, weather: W
     close = np.array([calendar.clock_at(event.localize(s.closes)) if s.closes is not None else np.inf
                       for s in event.control_stops])
     return PlanningProblem(event, vehicle, route, weather, settings, calendar, grid, close)
+
+
+def load_race(event=None, vehicle=None, route=None, *, stops=None, speed_limits=None
+              ) -> tuple[EventConfig, VehicleConfig, Route]:
+    """The event, car and route from their files (None: the embedded defaults), as
+    ``strategist plan`` and the service take them.
+
+    The event's control stops are at its km on the route, except:
+
+    - ``stops``: the stops file's places replace them, put on the route by coordinates
+      (within 3 km); its last place is the finish (the event's ``finish_km``) when it lies
+      within 50 km of the route's end or its name says so (see
+      :func:`strategist.model.matching.stops_and_finish_from_places`);
+    - a ``route`` other than the embedded default, where every stop of the event has
+      ``lat``/``lon`` (the shipped ``configs/events/bwsc-*.toml``): each stop is moved to
+      where that route passes its coordinates (within 3 km), keeping its duration and
+      closing time (:func:`strategist.model.matching.event_on_route`).
+
+    ``speed_limits``: a table of ``from_km, to_km, limit_kmh`` written onto the route.
+    """
+    from strategist.config import default_config, is_default_config, load_event, load_vehicle
+    from strategist.model.route import load_route
+
+    ev, car, road = load_event(event), load_vehicle(vehicle), load_route(route)
+    if speed_limits:
+        from strategist.iotools.speed_limits import apply_speed_limits, read_speed_limits
+
+        road = apply_speed_limits(road, read_speed_limits(speed_limits))
+    if stops:
+        from strategist.iotools.places import read_places
+        from strategist.model.matching import event_with_places
+
+        ev = event_with_places(ev, road, read_places(stops), source=str(stops))
+    elif not is_default_config("route", route):
+        from strategist.model.matching import event_on_route
+
+        ev = event_on_route(ev, road, source=str(event or default_config("event")))
+    return ev, car, road

@@ -17,6 +17,7 @@ import numpy as np
 
 from strategist.config import VehicleConfig
 from strategist.model import vehicle_tables as vt
+from strategist.model.smooth import is_symbolic, smooth_min, sqrt, tanh
 
 __all__ = [
     "aero_drag_coefficient",
@@ -43,46 +44,10 @@ __all__ = [
 ]
 
 
-def _is_symbolic(x) -> bool:
-    return type(x).__module__.startswith("casadi")
-
-
 def _correction(vehicle: VehicleConfig, correction):
     """The correction in force: ``correction`` (the NLP passes its parameters, anything
     with CorrectionConfig's attributes) or the vehicle's own ``[correction]``."""
     return vehicle.correction if correction is None else correction
-
-
-def _sqrt(x):
-    if _is_symbolic(x):
-        import casadi
-
-        return casadi.sqrt(x)
-    return np.sqrt(x)
-
-
-def _tanh(x):
-    if _is_symbolic(x):
-        import casadi
-
-        return casadi.tanh(x)
-    return np.tanh(x)
-
-
-def _smooth_min(x, cap: float, width: float):
-    """``min(x, cap)``; ``width > 0``: smoothed over about ``width`` (a softplus, for the NLP)."""
-    if width <= 0:
-        if _is_symbolic(x):
-            import casadi
-
-            return casadi.fmin(x, cap)
-        return np.minimum(x, cap)
-    y = x - cap
-    if _is_symbolic(x):
-        import casadi
-
-        return x - (casadi.fmax(y, 0.0) + width * casadi.log(1.0 + casadi.exp(-casadi.fabs(y) / width)))
-    return x - (np.maximum(y, 0.0) + width * np.log1p(np.exp(-np.abs(y) / width)))
 
 
 # ------------------------------------------------------------------------------- aero
@@ -114,7 +79,7 @@ def yaw_angle_rad(speed_ms, wind_along_ms, wind_cross_ms, vehicle: VehicleConfig
     """Yaw of the apparent wind, rad: ``atan2(a w_c, v - a w_t)`` (``a`` = alpha_w of
     eq. 5; signed, the drag-area fit is even in it)."""
     a = vehicle.body.wind_altitude_coefficient
-    if _is_symbolic(speed_ms) or _is_symbolic(wind_cross_ms) or _is_symbolic(wind_along_ms):
+    if is_symbolic(speed_ms) or is_symbolic(wind_cross_ms) or is_symbolic(wind_along_ms):
         import casadi
 
         return casadi.atan2(a * wind_cross_ms, speed_ms - a * wind_along_ms)
@@ -158,7 +123,7 @@ def rolling_coefficient(vehicle: VehicleConfig, speed_ms=None, correction=None):
     curve = vt.rolling_curve(vehicle)
     extra = c.rolling_per_kmh_delta
     if speed_ms is None:
-        if curve is not None or _is_symbolic(extra) or extra != 0.0:
+        if curve is not None or is_symbolic(extra) or extra != 0.0:
             raise ValueError(f"vehicle {vehicle.name!r} has a speed-dependent rolling resistance: give the speed")
         return vehicle.body.rolling_resistance * c.rolling_scale
     base = vehicle.body.rolling_resistance if curve is None else curve(speed_ms)
@@ -166,7 +131,7 @@ def rolling_coefficient(vehicle: VehicleConfig, speed_ms=None, correction=None):
 
 
 def _cos_slope(slope):
-    return 1.0 / _sqrt(1.0 + slope * slope)
+    return 1.0 / sqrt(1.0 + slope * slope)
 
 
 def grade_accel(slope, vehicle: VehicleConfig):
@@ -221,7 +186,7 @@ def propulsion_power(speed_ms, accel_plus, accel_minus, vehicle: VehicleConfig, 
     eta_r = mot.regen_efficiency if regen is None else regen(speed_ms)
     back = -m * accel_minus * speed_ms * eta_r
     if mot.regen_max_power_w is not None:
-        back = _smooth_min(back, mot.regen_max_power_w, cap_smoothing_w)
+        back = smooth_min(back, mot.regen_max_power_w, cap_smoothing_w)
     return drive - back
 
 
@@ -321,11 +286,11 @@ def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float 
     """
     r_dis, r_chg, v_oc = battery_parameters(vehicle, soc, correction)
     v2 = v_oc**2
-    symbolic = _is_symbolic(net_power_w)
+    symbolic = is_symbolic(net_power_w)
     if not symbolic:
         net_power_w = np.asarray(net_power_w, dtype=float)
     if switch_w > 0:  # a logistic, written with tanh so it never overflows
-        r = r_chg + (r_dis - r_chg) * 0.5 * (1.0 + _tanh(0.5 * net_power_w / switch_w))
+        r = r_chg + (r_dis - r_chg) * 0.5 * (1.0 + tanh(0.5 * net_power_w / switch_w))
     else:
         r = np.where(np.asarray(net_power_w) > 0, r_dis, r_chg)
     if symbolic:
@@ -334,7 +299,7 @@ def battery_internal_power(net_power_w, vehicle: VehicleConfig, switch_w: float 
         disc = 1.0 - 4.0 * r * net_power_w / v2
         # Guarded for the NLP: only iterates at absurd powers come near it.
         disc = casadi.fmax(disc, 1e-3)
-        return 2.0 * net_power_w / (1.0 + _sqrt(disc))
+        return 2.0 * net_power_w / (1.0 + sqrt(disc))
     # (4 R / V^2) first: no overflow for any finite demand.
     disc = np.maximum(1.0 - (4.0 * r / v2) * net_power_w, 0.0)
     with np.errstate(over="ignore"):

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
 from strategist.errors import InputError
+from strategist.model.smooth import clip, is_symbolic
 
 __all__ = ["SmoothCurve", "MotorLossFit", "ArrayFactor", "fit_curve", "fit_motor_losses", "rolling_curve",
            "tyre_coefficients", "drag_area_curve", "motor_loss_fit", "regen_curve", "battery_curve", "array_factor",
@@ -43,18 +44,6 @@ __all__ = ["SmoothCurve", "MotorLossFit", "ArrayFactor", "fit_curve", "fit_motor
 MAX_FIT_ERROR = 0.03
 """Largest relative miss of a fit at a table's points (of the column's largest value;
 efficiency maps: absolute, in efficiency)."""
-
-
-def _is_symbolic(x) -> bool:
-    return type(x).__module__.startswith("casadi")
-
-
-def _clip(x, lo: float, hi: float):
-    if _is_symbolic(x):
-        import casadi
-
-        return casadi.fmin(casadi.fmax(x, lo), hi)
-    return np.clip(x, lo, hi)
 
 
 @dataclass(frozen=True)
@@ -70,10 +59,10 @@ class SmoothCurve:
 
     def __call__(self, x):
         if self.even:
-            u = _clip(x * x, 0.0, self.hi * self.hi) / (self.hi * self.hi)
+            u = clip(x * x, 0.0, self.hi * self.hi) / (self.hi * self.hi)
         else:
             mid, half = 0.5 * (self.lo + self.hi), 0.5 * (self.hi - self.lo)
-            u = (_clip(x, self.lo, self.hi) - mid) / half
+            u = (clip(x, self.lo, self.hi) - mid) / half
         y = 0.0 * u + self.coeffs[-1]
         for c in self.coeffs[-2::-1]:
             y = y * u + c
@@ -121,12 +110,12 @@ class MotorLossFit:
     f_max: float
 
     def load_dependent(self, force_n, speed_ms):
-        f = _clip(force_n, 0.0, np.inf)
-        v = _clip(speed_ms, 0.0, np.inf)
+        f = clip(force_n, 0.0, np.inf)
+        v = clip(speed_ms, 0.0, np.inf)
         return f * (self.coeffs[3] * v + self.coeffs[4] * f)
 
     def no_load(self, speed_ms):
-        v = _clip(speed_ms, 0.0, np.inf)
+        v = clip(speed_ms, 0.0, np.inf)
         return self.coeffs[0] + v * (self.coeffs[1] + self.coeffs[2] * v)
 
     def efficiency(self, force_n, speed_ms):

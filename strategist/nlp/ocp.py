@@ -77,9 +77,9 @@ from strategist.model.sun_scale import NEUTRAL, NIGHT_FAMILY, SunScale, either, 
 from strategist.model.tables import DEGREE, EnvironmentTables
 from strategist.model.vehicle import aero_drag_coefficient, grade_and_rolling_accel, max_drag_area_m2, usable_energy_j
 from strategist.nlp.compiled import compiled
+from strategist.model.smooth import softplus
 from strategist.nlp.segment import (CORRECTION_FIELDS, E_SCALE, F_SCALE, N_SEG_G, NU, NX, ROW, T_SCALE, SegmentContext,
-                                    battery, correction_of, correction_values, segment_bounds, segment_equations,
-                                    softplus)
+                                    battery, correction_of, correction_values, segment_bounds, segment_equations)
 
 __all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
 

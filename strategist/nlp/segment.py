@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from strategist.config import CorrectionConfig, VehicleConfig
+from strategist.model.smooth import softplus
 from strategist.model.vehicle import (
     REGEN_CAP_SMOOTHING_W,
     aero_drag_coefficient,
@@ -38,7 +39,7 @@ from strategist.model.vehicle import (
     yaw_angle_rad,
 )
 
-__all__ = ["SegmentContext", "SegmentQuantities", "segment_equations", "segment_bounds", "softplus", "ROWS", "ROW",
+__all__ = ["SegmentContext", "SegmentQuantities", "segment_equations", "segment_bounds", "ROWS", "ROW",
            "N_SEG_G", "NX", "NU", "T_SCALE", "E_SCALE", "F_SCALE", "V_REF", "CORRECTION_FIELDS", "correction_values",
            "correction_of", "battery"]
 
@@ -75,15 +76,6 @@ def correction_values(correction: CorrectionConfig) -> tuple[float, ...]:
 def correction_of(values) -> SimpleNamespace:
     """The NLP's correction parameters (numbers or symbols) as the physics takes them."""
     return SimpleNamespace(**dict(zip(CORRECTION_FIELDS, values)))
-
-
-def softplus(x, width: float, lib):
-    """``width * log(1 + exp(x / width))``, overflow-free: max(x, 0) smoothed over about
-    ``width`` (C-infinity; below zero it vanishes like ``exp(x / width)``)."""
-    if lib is ca:
-        return ca.fmax(x, 0.0) + width * ca.log(1.0 + ca.exp(-ca.fabs(x) / width))
-    x = np.asarray(x, dtype=float)
-    return np.maximum(x, 0.0) + width * np.log1p(np.exp(-np.abs(x) / width))
 
 
 def battery(p_net, vehicle: VehicleConfig, soc=None, correction=None):
@@ -172,7 +164,7 @@ class SegmentQuantities:
 def speeds(xk, xk1, h, lib):
     """(v0, v1, vbar, dt): the node speeds, the segment's mean and its time (exact for a
     constant acceleration)."""
-    sqrt = ca.sqrt if lib is ca else np.sqrt
+    sqrt = ca.sqrt if lib is ca else np.sqrt  # a node's kinetic energy may be a number in an SX graph
     v0, v1 = sqrt(2.0 * E_SCALE * xk[1]), sqrt(2.0 * E_SCALE * xk1[1])
     vbar = 0.5 * (v0 + v1)
     return v0, v1, vbar, h / vbar
