@@ -7,7 +7,7 @@ is the timed finish); weathers: clear sky and a seeded half-hourly cloud field (
 0.3-1 by latitude band and half hour, measured as a Solcast multi-site forecast; the
 generator of ``tests/forecast_fixtures.py``). Each plan is checked by the forward
 simulation as in ``strategist plan``. Prints one JSON object (``--markdown`` also prints
-the README's table to stderr).
+the table of docs/PERFORMANCE.md to stderr).
 
     python benchmarks/season_bench.py [--every-days 7] [--workers 2] [--step-km 3]
 """

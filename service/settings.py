@@ -41,7 +41,7 @@ class ServiceSettings(BaseSettings):
     """Confidence with which the closed loop's plans keep the SoC floor under the error of
     sun and wind (PlannerSettings.risk_confidence; 0: the nominal plan). A race re-plans
     from what the car measures: it needs the floor held until then, not the fastest plan
-    on paper (README: closed loop)."""
+    on paper (docs/CLOSED_LOOP.md)."""
     learn: bool = True
     """The loop learns the car and the forecast's sun bias from the telemetry and plans with
     them (PlannerSettings.learn_car, learn_sun); False: the vehicle TOML and the forecast

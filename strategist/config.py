@@ -46,7 +46,7 @@ class StrictModel(BaseModel):
 
 # --------------------------------------------------------------------------- vehicle
 class TableData(StrictModel):
-    """A measured table of the car (README "Vehicle tables"): its columns in canonical
+    """A measured table of the car (docs/PLANNING.md, "Vehicle tables"): its columns in canonical
     units (:data:`strategist.iotools.vehicle_tables.QUANTITIES`), as :func:`load_vehicle`
     reads them from the CSV the vehicle TOML names. Kept as data in the config, so a
     config dumped and validated again (studies, the flight log) is the same car; the
@@ -416,6 +416,11 @@ class PlannerSettings(StrictModel):
     (by simultaneous drive and brake)."""
     slack_tolerance: Positive = 1e-4
     """Slack (SoC units) above which a plan counts as violating the SoC bounds."""
+    refuse_shortfall_soc: Annotated[float, Field(gt=0, le=1)] = 0.2
+    """A race's first plan is refused (``infeasible``, nothing solved) when the slowest
+    constant speed that finishes in time ends this far below the floor, SoC: no speed
+    profile of the same driving time wins back that much (the drive's energy is convex in
+    its speed), so IPOPT would only run to its iteration limit."""
     max_iterations: Annotated[int, Field(ge=10)] = 1000
     tolerance: Positive = 1e-8
     max_grade: Annotated[float, Field(gt=0, le=0.3)] = 0.12

@@ -74,4 +74,6 @@ def test_energy_infeasible_exits_3_and_says_where(tmp_path):
     assert r.returncode == 3, r.stderr
     d = json.loads(r.stdout)
     assert d["status"] == "infeasible"
-    assert "SoC below minimum 0.15 from km" in d["message"]
+    # Refused before IPOPT (the slowest drive in time is far below the floor), saying where.
+    assert "below the floor 0.15 from km" in d["message"] and "h of driving windows remain" in d["message"]
+    assert d["solver"]["iterations"] == 0

@@ -142,3 +142,30 @@ def test_grid_refinement_3km_vs_1km(default_plan, defaults):
     assert fine.status == "optimal"
     assert fine.driving_time_h == pytest.approx(default_plan.driving_time_h, rel=0.01)
     assert fine.forward_check.max_soc_error <= FORWARD_SOC_TOL
+
+
+def test_a_race_without_the_energy_to_finish_is_refused_before_ipopt(defaults):
+    """Four days late with the same last day: the speed limits would finish in time, the
+    energy cannot. Refused by the pre-check (nothing solved: IPOPT ran 1000 iterations on
+    it before), naming the driving hours left and the average speed they need, each
+    checked here against the calendar by hand."""
+    import datetime as dt
+    import re
+
+    event, vehicle, route = defaults
+    late = event.model_copy(update={"start": event.start + dt.timedelta(days=4)})
+    plan = plan_race(late, vehicle, route, None, PlannerSettings(step_km=10.0), baseline=False, check=False)
+    assert plan.status == "infeasible" and plan.solver.iterations is None, plan.message
+    # Driving windows from the (late) start to the last day's close, by hand.
+    open_h = event.driving_window.open.hour + event.driving_window.open.minute / 60.0
+    close_h = event.driving_window.close.hour + event.driving_window.close.minute / 60.0
+    start = late.start
+    days = (late.last_day - start.date()).days
+    windows_h = (close_h - (start.hour + start.minute / 60.0)) + days * (close_h - open_h)
+    got = float(re.search(r"([\d.]+) h of driving windows remain", plan.message).group(1))
+    assert got == pytest.approx(windows_h, abs=0.05)
+    # The average it needs is at least the distance over those hours (the stops take more).
+    need = float(re.search(r"needs at least ([\d.]+) km/h", plan.message).group(1))
+    left_km = float(re.search(r"the (\d+) km left", plan.message).group(1))
+    assert left_km > 2900.0 and need >= left_km / windows_h - 0.5
+    assert "kWh short" in plan.message and "below the floor" in plan.message

@@ -18,7 +18,7 @@ re-plans from the measured state every stretch, so the grid's resolution matters
 than in one plan: at 5 km a 5-day race takes about 30 s, at 3 km about 45 s."""
 TELEMETRY_HZ = 0.1
 """The simulated car's telemetry rate while driving (``--telemetry-hz``). The loop
-decides nothing differently at 1 Hz (README, closed-loop table), and a 1 Hz race spends
+decides nothing differently at 1 Hz (docs/CLOSED_LOOP.md, its table), and a 1 Hz race spends
 about a minute more on the car and the estimator."""
 
 

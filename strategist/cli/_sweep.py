@@ -14,7 +14,7 @@ def add_parser(sub) -> None:
                                    "them on a Dask cluster and write DIR/results.parquet (one row per case) and "
                                    "DIR/summary.png. Rerunning with the same --out skips the cases already there.")
     p.add_argument("study", type=Path, metavar="STUDY.toml",
-                   help="the study file (see the README: mode, [base], [vary])")
+                   help="the study file (see docs/STUDIES.md: mode, [base], [vary])")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="directory of results.parquet and summary.png")
     where = p.add_mutually_exclusive_group()

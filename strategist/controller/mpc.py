@@ -20,7 +20,8 @@ import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.model.problem import PlanningProblem, prepare
-from strategist.controller.pipeline import (Progress, build_plan, plan_without_solution, remaining_driving_s, time_infeasibility)
+from strategist.controller.pipeline import (Progress, build_plan, energy_infeasibility, plan_without_solution,
+                                            remaining_driving_s, time_infeasibility)
 from strategist.controller.ensemble_risk import MemberRisk, explain_risk
 from strategist.plan import Plan, RiskSummary
 from strategist.controller.policy import ReplanPolicy
@@ -193,8 +194,10 @@ class Strategist:
         """Plan from ``state`` (None: the race start) to the finish.
 
         Returns None (with ``last_infeasibility`` set) when even the fastest drive
-        breaks a time constraint (a control stop's closing time, the last day's close):
-        there is nothing to solve.
+        breaks a time constraint (a control stop's closing time, the last day's close),
+        or, for the race's first plan, when no drive that finishes in time has the
+        energy (:func:`energy_infeasibility`): there is nothing to solve. (A re-plan
+        during the race plans a recovery instead: the least shortfall.)
         """
         say = progress or (lambda msg: None)
         with self._lock:
@@ -213,6 +216,10 @@ class Strategist:
                 say(f"building the sun tables ({p.weather.name}) and the NLP")
             rebuilt = self._ensure_ocp()
             tables, ocp = self._tables, self._ocp
+            if state is None:
+                self.last_infeasibility = energy_infeasibility(p, ocp, initial)
+                if self.last_infeasibility is not None:
+                    return None
             p, factor = self._believe_sun(p, state, issued, gain, say)
             sol, used_warm = self._solve(p, initial, issued, learned, warm, baseline, max_wall_time_s, say)
             fwd = risk = None

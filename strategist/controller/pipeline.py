@@ -19,9 +19,9 @@ from strategist.model.vehicle import usable_energy_j
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
 from strategist.plan import (BaselineSummary, CampPlan, ControlStopPlan, ForwardCheck, Plan, PlanNodes, PlanSegments,
                              PlanStart, PlanTotals, SolverStats)
-from strategist.simulator.forward import BaselineResult, ForwardResult
+from strategist.simulator.forward import BaselineResult, ForwardResult, highest_speed_kmh
 
-__all__ = ["build_plan", "plan_without_solution", "time_infeasibility", "remaining_driving_s", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
+__all__ = ["build_plan", "plan_without_solution", "time_infeasibility", "energy_infeasibility", "remaining_driving_s", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
            "FORWARD_MIN_SOC_TOL"]
 
 FORWARD_CLOCK_TOL_PCT = 0.5
@@ -50,6 +50,54 @@ def time_infeasibility(problem: PlanningProblem, initial: InitialState) -> str |
         return (f"the finish needs {(fastest[-1] - initial.clock_s) / 3600:.1f} h of race clock even at the speed "
                 f"limits, but only {(cal.total_s - initial.clock_s) / 3600:.1f} h of driving windows remain")
     return None
+
+
+def energy_infeasibility(problem: PlanningProblem, ocp: RaceOCP, initial: InitialState) -> str | None:
+    """Why no plan can reach the finish in time on the energy there is; None if one may.
+
+    The slowest constant speed that still finishes by the last day's close is (nearly)
+    the least energy any plan of that time needs: the drive's power is convex in the
+    speed, and the sun collected hardly depends on how the day is driven. When even it
+    ends ``settings.refuse_shortfall_soc`` below the floor, the race cannot finish; the
+    reason names the driving time the energy allows against the time the windows give.
+    Each trial speed runs through the NLP's own equations (milliseconds)."""
+    g, cal, s = problem.grid, problem.calendar, problem.settings
+    soc_min, k0, v_max = problem.vehicle.battery.soc_min, initial.node, problem.vehicle.body.max_speed_kmh
+
+    def rollout(v_kmh: float):
+        return ocp.rollout_speeds(np.minimum(g.node_limit_ms, v_kmh / 3.6), initial)
+
+    def in_time(v_kmh: float) -> bool:
+        return bool(rollout(v_kmh).clock_s[-1] <= cal.total_s)
+
+    if not in_time(v_max):
+        return None  # the time check's to say (speed limits, stops)
+    lo, hi = 1.0, v_max  # bisection for the slowest speed in time (the clock falls with the speed)
+    while hi - lo > 0.5:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if in_time(mid) else (mid, hi)
+    r = rollout(hi)
+    shortfall = soc_min - float(np.min(r.soc[k0:]))
+    if shortfall < s.refuse_shortfall_soc:
+        return None
+    available_h = (cal.total_s - initial.clock_s) / 3600.0
+    where_km = g.node_m[k0 + int(np.flatnonzero(r.soc[k0:] < soc_min)[0])] / 1000.0
+    short_kwh = shortfall * usable_energy_j(problem.vehicle) / 3.6e6
+
+    def holds_while_open(v_kmh: float) -> bool:
+        """The floor holds on every node the speed reaches before the last close."""
+        ro = rollout(v_kmh)
+        return bool(np.all(ro.soc[k0:][ro.clock_s[k0:] <= cal.total_s] >= soc_min))
+
+    v_energy = highest_speed_kmh(holds_while_open, v_max, tol_kmh=1.0)
+    rest_km = (g.node_m[-1] - g.node_m[k0]) / 1000.0
+    needs = ("the energy does not allow even 20 km/h" if v_energy is None else
+             f"at the fastest constant speed the energy allows, about {v_energy:.0f} km/h, the {rest_km:.0f} km left "
+             f"need {(rollout(v_energy).clock_s[-1] - initial.clock_s) / 3600.0:.1f} h of driving (stops included)")
+    return (f"the finish cannot be reached on the energy there is: {available_h:.1f} h of driving windows remain "
+            f"(to the close on {cal.wall_time(cal.total_s, arrival=True)[0]:%a %d %b %H:%M}), which needs at least "
+            f"{hi:.0f} km/h on average, and that drive runs below the floor {soc_min:g} from km {where_km:.0f}, "
+            f"{short_kwh:.1f} kWh short at its lowest; {needs}")
 
 
 def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:

@@ -4,7 +4,7 @@ One physics for the NLP and the forward simulation: each function takes NumPy ar
 CasADi expressions and returns the same kind, so the independent check tests the
 discretisation, not a second copy of the equations.
 
-A car's measured tables (README "Vehicle tables") enter here and only here, through the
+A car's measured tables (docs/PLANNING.md, "Vehicle tables") enter here and only here, through the
 smooth fits of :mod:`strategist.model.vehicle_tables`: C_r by speed, drag area by yaw,
 the drive-loss map, regen efficiency by speed with its cap, R and V_oc by SoC. Without a
 table every function is exactly the scalar model (the same expression, not a constant

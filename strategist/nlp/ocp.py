@@ -41,7 +41,7 @@ drag in hN). Per segment ``k`` (length ``h_k``, from node ``k`` to ``k+1``):
   camp inside a segment the minimum, like the spill there, sees the night on a step a
   minute wide centred on the camp's clock.
 
-A car's measured tables (README "Vehicle tables") enter through the physics functions of
+A car's measured tables (docs/PLANNING.md, "Vehicle tables") enter through the physics functions of
 :mod:`strategist.model.vehicle`, as smooth SX expressions (least-squares polynomials on
 physical bases, :mod:`strategist.model.vehicle_tables`): C_r at the segment's
 distance-mean speed in eq. 15b, the drag area at the yaw of the segment's apparent wind
