@@ -60,7 +60,8 @@ def parse_json(raw: bytes, max_values: int | None = None) -> Any:
         # naming the field (allow_inf_nan=False), which a refusal here could not.
         body = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise BadRecord([(["body"], f"body: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}")]) from None
+        msg = f"body: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}"
+        raise BadRecord([(["body"], msg)]) from None
     except RecursionError:
         raise BadRecord([(["body"], "body: nested too deeply")]) from None
     except ValueError as exc:  # e.g. an integer of more than 4300 digits
@@ -81,7 +82,7 @@ def find_problem(obj: Any, max_values: int | None = None) -> tuple[list, str] | 
     """(location, why) of the first string or key UTF-8 cannot encode, or of nesting
     deeper than MAX_DEPTH, or of the value past ``max_values``; None if the body can be
     recorded as it is."""
-    stack = [(obj, ())]
+    stack: list[tuple[Any, tuple]] = [(obj, ())]
     seen = 0
     while stack:
         item, where = stack.pop()

@@ -193,7 +193,7 @@ class TraceBuffer:
         if pts:
             start = pts[-1][0] - dt.timedelta(hours=self.window_h)
             pts = [p for p in pts if p[0] >= start]
-        cols = list(zip(*pts)) if pts else [[], [], [], []]
+        cols: list[Any] = list(zip(*pts)) if pts else [[], [], [], []]
         return MeasuredTrace(time=list(cols[0]), distance_km=list(cols[1]), speed_kmh=list(cols[2]),
                              soc=list(cols[3]), spacing_s=self.spacing_s, window_h=self.window_h,
                              complete=self.ready.is_set())
@@ -202,7 +202,7 @@ class TraceBuffer:
 class Dashboard:
     """Per-app dashboard helpers: the route geometry (computed once) and the trace."""
 
-    def __init__(self, runtime):
+    def __init__(self, runtime) -> None:
         self.runtime = runtime
         self._geometry: RouteGeometry | None = None
         self.trace = TraceBuffer(runtime)

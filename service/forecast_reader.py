@@ -150,6 +150,7 @@ class ForecastReader:
     def _call(self, method: str, *args):
         from .worker import WorkerFailed
 
+        assert self.worker is not None  # (the callers read in-process without one)
         try:
             return self.worker.call(method, *args, deadline_s=READ_DEADLINE_S)
         except WorkerFailed as exc:

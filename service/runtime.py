@@ -24,23 +24,22 @@ import uuid
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
-
+from typing import Any, Callable, cast
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config
 from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
-from strategist.plan import CLEAN_STATUSES, Plan
 from strategist.errors import StrategistError
 from strategist.estimator.state import RaceEstimator
 from strategist.model.problem import load_race
 from strategist.model.route import Route
 from strategist.model.weather import ClearSkyWeather
+from strategist.plan import CLEAN_STATUSES, Plan
 from telemetry import FlightRecorder, LocationFix, PlanRecord, ReplanRequest, StateRecord, read_log
-from telemetry.schemas import EstimateRecord
 from telemetry.reader import LogReport
 from telemetry.recorder import RecorderClosed
 from telemetry.recovery import finalise_torn_logs
+from telemetry.schemas import EstimateRecord
 from telemetry.session import session_info
 
 from .errors import BadRecord
@@ -204,7 +203,8 @@ class ServiceRuntime:
         loose = (dict(off_route_m=APPROXIMATE_ROUTE_ACCURACY_M, tracker_offset_m=APPROXIMATE_ROUTE_ACCURACY_M,
                       tracker_noise_m=APPROXIMATE_TRACKER_NOISE_M) if self.route_approximate else {})
         estimator = RaceEstimator(self.strategist.problem, **loose)
-        self.loop = MPCLoop(self.strategist, inputs.event.replan, estimator=estimator)
+        # A StrategistProcess stands in for the Strategist it runs (the same calls, answered by its process).
+        self.loop = MPCLoop(cast(Strategist, self.strategist), inputs.event.replan, estimator=estimator)
         self.reader = ForecastReader(settings.forecast_scenario, process=settings.solver_process)
         self._weather_steps = ThreadPoolExecutor(1, thread_name_prefix="forecast-weather")
         """Step 2 of reading a forecast (its weather), after the upload is answered."""
@@ -403,7 +403,8 @@ class ServiceRuntime:
             note = self._placement(rec)
             self.placed += note is not None
             results[i] = RecordResult(index=i, status="accepted" if id(rec) in fresh else "duplicate", note=note)
-        refused = [r for r in results if r.status == "refused"]
+        answered = cast("list[RecordResult]", results)  # (every record is refused, accepted or a duplicate)
+        refused = [r for r in answered if r.status == "refused"]
         if refused:
             self.refused += len(refused)
             self.last_refusal = f"{records[refused[-1].index].time.isoformat()}: {refused[-1].field}: " \
@@ -412,7 +413,7 @@ class ServiceRuntime:
         self.metrics.telemetry_accepted.inc(len(seen.fresh))
         self.metrics.telemetry_duplicates.inc(seen.duplicates)
         jobs = [self.request_replan(str(reason))[1] for reason in seen.reasons]
-        return IngestOutcome(results, self.estimator.count, jobs)
+        return IngestOutcome(answered, self.estimator.count, jobs)
 
     def state(self) -> StateRecord:
         with self._lock:
@@ -568,8 +569,8 @@ class ServiceRuntime:
         res = out.result
         if res is None:  # e.g. the car has finished, or cannot reach a stop in time
             rec = PlanRecord(plan_id=uuid.uuid4().hex[:12], created_at=self.clock(), request_id=job.request_ids[-1],
-                             status="error", message=out.failure, started_from=started, forecast_id=self.forecast_id,
-                             served=False)
+                             status="error", message=out.failure or "", started_from=started,
+                             forecast_id=self.forecast_id, served=False)
             with self._lock:
                 self.recorder.append("/plan", rec, self.clock())
             self.last_replan, self.last_failure = rec, out.failure
@@ -596,7 +597,8 @@ class ServiceRuntime:
             self.metrics.solve_seconds.observe(plan.solver.solve_time_s)
         if out.accepted:
             self._serve(rec, plan)
-            self.metrics.plan_driving_s.set(plan.driving_time_h * 3600.0)
+            if plan.driving_time_h is not None:  # (a plan with totals)
+                self.metrics.plan_driving_s.set(plan.driving_time_h * 3600.0)
         job.accepted = out.accepted
         self.last_replan, self.last_failure = rec, out.failure
         return rec
@@ -612,7 +614,7 @@ class ServiceRuntime:
         # Newer than the served plan and not it: refused (an older one is the moment
         # between serving a plan and noting it as the newest re-plan).
         refused = last is not None and last.plan_id != rec.plan_id and last.created_at >= rec.created_at
-        if refused:
+        if refused and last is not None:
             stale = True
             kept = "the last good plan" if rec.status in CLEAN_STATUSES else "the plan kept"
             warnings.append(f"the newest re-plan ({last.plan_id}, {last.created_at.isoformat()}) was not served: "
@@ -671,7 +673,8 @@ class ServiceRuntime:
             raise LookupError("no plan yet")
         rec, plan = served
         st = self.state()
-        today = (st.time or self.clock()).astimezone(self.strategist.problem.calendar.opens[0].tzinfo).date().isoformat()
+        tz = self.strategist.problem.calendar.opens[0].tzinfo
+        today = (st.time or self.clock()).astimezone(tz).date().isoformat()
         out: dict[str, Any] = {"plan_id": rec.plan_id, "time": st.time, "parked": st.parked,
                                "parked_reason": st.parked_reason}
         out.update(plan.advice(st.distance_km, today))

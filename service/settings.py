@@ -88,7 +88,7 @@ class ServiceSettings(BaseSettings):
         # environment; load_settings puts the environment over the file itself.
         return init_settings, env_settings
 
-    def planner_overrides(self) -> dict[str, float]:
+    def planner_overrides(self) -> dict[str, Any]:
         """The PlannerSettings this service sets (the rest keep the planner's defaults)."""
         out = {k: v for k in ("nowcast_window_h", "nowcast_decay_h", "risk_confidence")
                if (v := getattr(self, k)) is not None}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
@@ -64,6 +65,7 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     event = inputs.event.model_copy(update={"replan": schedule_named(replan, inputs.event.replan)})
     inputs = RaceInputs(event, inputs.vehicle, inputs.route, inputs.forecast_body)
     log_path = Path(log_path) if log_path else None
+    loop: ServiceClient | ServiceRuntime | InProcessController  # the controller
     if url is not None:
         from strategist.model.problem import prepare
 
@@ -77,7 +79,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
     elif log_path is not None:
         settings = ServiceSettings(log_dir=log_path.parent, step_km=step_km, nowcast_window_h=nowcast_window_h,
                                    nowcast_decay_h=nowcast_decay_h, risk_confidence=risk_confidence,
-                                   forecast_scenario=scenario, check_plans=True, replan_on_start=True, learn=learn,
+                                   forecast_scenario=scenario,  # type: ignore[arg-type]  # (pydantic checks it)
+                                   check_plans=True, replan_on_start=True, learn=learn,
                                    solver_process=False)
         start = (pd.Timestamp(event.localize(event.start)).tz_convert("UTC") - pd.Timedelta(minutes=5)).to_pydatetime()
         runtime = ServiceRuntime(settings, clock=TelemetryClock(start), inputs=inputs, log_file=log_path.name,
@@ -91,8 +94,8 @@ def simulate_race(inputs: RaceInputs, truth: Weather, *, replan: str = "daily", 
         weather = _forecast_weather(inputs.forecast_body, scenario)
         given = (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h),
                  ("risk_confidence", risk_confidence))
-        planner = PlannerSettings(step_km=step_km, learn_car=learn, learn_sun=learn,
-                                  **{k: v for k, v in given if v is not None})
+        overrides: dict[str, Any] = {k: v for k, v in given if v is not None}
+        planner = PlannerSettings(step_km=step_km, learn_car=learn, learn_sun=learn, **overrides)
         mpc = MPCLoop(Strategist(event, inputs.vehicle, inputs.route, weather, planner), event.replan)
         loop = InProcessController(mpc)
         loop.start()

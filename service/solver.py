@@ -15,8 +15,8 @@ from __future__ import annotations
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.mpc import ReplanResult, Strategist
 from strategist.controller.policy import ReplanPolicy
-from strategist.model.problem import PlanningProblem, prepare
 from strategist.estimator.state import RaceState
+from strategist.model.problem import PlanningProblem, prepare
 from strategist.model.route import Route
 from strategist.model.weather import Weather
 

@@ -23,7 +23,11 @@ import os
 import signal
 import threading
 import time
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:
+    from multiprocessing.connection import Connection
+    from multiprocessing.process import BaseProcess
 
 __all__ = ["WorkerProcess", "WorkerStopped", "WorkerFailed"]
 
@@ -87,8 +91,8 @@ class WorkerProcess:
         self.name = name
         self._factory, self._args, self._niceness = factory, args, niceness
         self._ctx = mp.get_context("spawn")
-        self._proc = None
-        self._conn = None
+        self._proc: BaseProcess | None = None
+        self._conn: Connection | None = None
         self._ready = False
         self._lock = threading.Lock()
         self._closing = threading.Event()
@@ -140,12 +144,14 @@ class WorkerProcess:
 
     def _wait(self, deadline_s: float, what: str) -> tuple:
         t_end = time.monotonic() + deadline_s
+        conn = self._conn
+        assert conn is not None  # started, under the lock
         while True:
             if self._closing.is_set():
                 raise WorkerStopped("the service is stopping")
             try:
-                if self._conn.poll(_POLL_S):
-                    return self._conn.recv()
+                if conn.poll(_POLL_S):
+                    return conn.recv()
             except (EOFError, OSError):
                 if self._closing.is_set():
                     raise WorkerStopped("the service is stopping") from None
@@ -170,6 +176,7 @@ class WorkerProcess:
             if not self._ready:
                 self._wait(START_TIMEOUT_S, "its start")
                 self._ready = True
+            assert self._conn is not None  # started just above
             try:
                 self._conn.send((method, args))
             except (BrokenPipeError, OSError):

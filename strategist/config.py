@@ -308,7 +308,8 @@ class EventConfig(StrictModel):
         merged = []
         for st in stops:
             prev = old.get(st.name.casefold())
-            merged.append(st.model_copy(update={"duration_min": prev.duration_min, "closes": prev.closes}) if prev else st)
+            merged.append(st.model_copy(update={"duration_min": prev.duration_min, "closes": prev.closes})
+                          if prev else st)
         data = {**self.model_dump(), "control_stops": [m.model_dump() for m in merged]}
         if finish_km is not None:
             data.update(finish_km=finish_km, finish_lat=None, finish_lon=None)
@@ -576,6 +577,7 @@ def resolve_vehicle_tables(data: dict[str, Any], base: Path) -> dict[str, Any]:
     from .iotools.vehicle_tables import read_vehicle_table
 
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    rpm_to_ms = 2.0 * 3.141592653589793 / 60.0  # rev/min to rad/s; times the radius: m/s
     for (section, key), kind in VEHICLE_TABLES.items():
         sec = out.get(section)
         if not isinstance(sec, dict) or not isinstance(sec.get(key), str):
@@ -585,9 +587,8 @@ def resolve_vehicle_tables(data: dict[str, Any], base: Path) -> dict[str, Any]:
         table = read_vehicle_table(path, kind)
         cols = dict(table.columns)
         radius = (out.get("motor") or {}).get("wheel_radius_m")
-        rpm_to_ms = 2.0 * 3.141592653589793 / 60.0  # rev/min to rad/s; times the radius: m/s
-        for name, convert in (("torque_nm", lambda r: ("force_n", cols["torque_nm"] / r)),
-                              ("speed_rpm", lambda r: ("speed_ms", cols["speed_rpm"] * rpm_to_ms * r))):
+        for name, convert in (("torque_nm", lambda r, cols=cols: ("force_n", cols["torque_nm"] / r)),
+                              ("speed_rpm", lambda r, cols=cols: ("speed_ms", cols["speed_rpm"] * rpm_to_ms * r))):
             if name in cols:
                 if not isinstance(radius, (int, float)) or radius <= 0:
                     raise InputError(f"a {name} column needs motor.wheel_radius_m (m) in the vehicle file",

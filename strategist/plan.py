@@ -21,8 +21,9 @@ import numpy as np
 
 from strategist.errors import InputError
 
-__all__ = ["Plan", "SolverStats", "ForwardCheck", "RiskHeadline", "PlanStart", "PlanNodes", "PlanSegments", "PlanTotals", "BaselineSummary", "RiskSummary",
-           "MemberRiskSummary", "ControlStopPlan", "CampPlan", "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
+__all__ = ["Plan", "SolverStats", "ForwardCheck", "RiskHeadline", "PlanStart", "PlanNodes", "PlanSegments",
+           "PlanTotals", "BaselineSummary", "RiskSummary", "MemberRiskSummary", "ControlStopPlan", "CampPlan",
+           "PLAN_SCHEMA_VERSION", "CLEAN_STATUSES"]
 
 CLEAN_STATUSES = ("optimal", "baseline")
 """Plan statuses the loop follows as they are (the NLP's optimum, or the constant speed
@@ -78,13 +79,15 @@ class PlanNodes:
 
     @classmethod
     def empty(cls) -> "PlanNodes":
-        return cls(**{f.name: ([] if f.name == "wall_time" else np.zeros(0)) for f in fields(cls)})
+        cols: dict[str, Any] = {f.name: ([] if f.name == "wall_time" else np.zeros(0)) for f in fields(cls)}
+        return cls(**cols)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PlanNodes":
         n = len(data.get("distance_km", []))
-        return cls(**{f.name: (list(data.get(f.name, [None] * n)) if f.name == "wall_time"
-                               else _floats(data.get(f.name, [None] * n))) for f in fields(cls)})
+        cols: dict[str, Any] = {f.name: (list(data.get(f.name, [None] * n)) if f.name == "wall_time"
+                                         else _floats(data.get(f.name, [None] * n))) for f in fields(cls)}
+        return cls(**cols)
 
     def soc_at_km(self, km: float) -> float:
         """The planned SoC at a distance (linear between nodes; NaN off the plan)."""
@@ -427,7 +430,8 @@ class Plan:
             "step_km": self.step_km,
             "segments": len(self.segments),
             "control_stops": [{"name": c.name, "km": c.km, "arrival": c.arrival, "departure": c.departure,
-                               "soc_arrival": c.soc_arrival, "soc_departure": c.soc_departure} for c in self.control_stops],
+                               "soc_arrival": c.soc_arrival, "soc_departure": c.soc_departure}
+                              for c in self.control_stops],
             "camps": [{"day": c.day, "km": c.km, "lat": c.lat, "lon": c.lon, "soc": c.soc, "soc_morning": c.soc_morning}
                       for c in self.camps],
             "constant_speed_baseline_h": b and b.driving_time_h,
@@ -502,7 +506,8 @@ class Plan:
                 f"average {t.average_speed_kmh:.1f} km/h, finish {_short_time(t.finish_time)}")
             out.append(f"SoC: min {t.min_soc:.3f} at km {t.min_soc_km:.0f}, final {t.final_soc:.3f}")
         nan = float("nan")
-        out.append(f"solver: {s.iterations} IPOPT iterations, {nan if s.solve_time_s is None else s.solve_time_s:.2f} s "
+        out.append(f"solver: {s.iterations} IPOPT iterations, "
+                   f"{nan if s.solve_time_s is None else s.solve_time_s:.2f} s "
                    f"(build {nan if s.build_time_s is None else s.build_time_s:.2f} s)")
         if self.control_stops:
             out.append("control stops:")
@@ -511,9 +516,9 @@ class Plan:
                            f"SoC {c.soc_arrival:.2f} -> {c.soc_departure:.2f}")
         if self.camps:
             out.append("camps:")
-            for c in self.camps:
-                out.append(f"  day {c.day} ({c.date})  km {c.km:7.1f}  ({c.lat:.3f}, {c.lon:.3f})  "
-                           f"SoC {c.soc:.2f} -> {c.soc_morning:.2f} overnight")
+            for cp in self.camps:
+                out.append(f"  day {cp.day} ({cp.date})  km {cp.km:7.1f}  ({cp.lat:.3f}, {cp.lon:.3f})  "
+                           f"SoC {cp.soc:.2f} -> {cp.soc_morning:.2f} overnight")
         b = self.baseline
         if b is not None and b.driving_time_h is not None and t is not None:
             gain = 100.0 * (b.driving_time_h - t.driving_time_h) / b.driving_time_h
@@ -523,7 +528,8 @@ class Plan:
             out.append("constant-speed baseline: no constant speed finishes within the SoC bounds")
         r = self.risk
         if r is not None:
-            said = r.statement or (f"under the P10 sun the lowest SoC is {r.p10_min_soc:.3f} at km {r.p10_margin_km:.0f}"
+            said = r.statement or (f"under the P10 sun the lowest SoC is {r.p10_min_soc:.3f} "
+                                   f"at km {r.p10_margin_km:.0f}"
                                    f" (margin {r.p10_margin_soc:+.3f}); P(below the floor) "
                                    f"{r.probability_below_floor:.1%}")
             label = f"ensemble of {r.members.members} members" if r.members is not None else r.method

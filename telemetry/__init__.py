@@ -2,8 +2,9 @@
 
 from .reader import LogMessage, read_log, to_dataframe
 from .recorder import FlightRecorder
-from . import schemas
 from .schemas import (
+    MAX_DISTANCE_KM,
+    TIME_PATTERN,
     TOPICS,
     EstimateRecord,
     ForecastMessage,
@@ -16,4 +17,7 @@ from .schemas import (
     TelemetryRecord,
 )
 
-__all__ = ["FlightRecorder", "LogMessage", "read_log", "to_dataframe", *schemas.__all__]
+# The schemas' names (telemetry.schemas.__all__) spelled out, so linters see the re-exports.
+__all__ = ["FlightRecorder", "LogMessage", "read_log", "to_dataframe",
+           "TelemetryRecord", "ForecastMessage", "ReplanRequest", "PlanRecord", "StateRecord", "EstimateRecord",
+           "LocationFix", "SessionInfo", "RouteData", "TOPICS", "TIME_PATTERN", "MAX_DISTANCE_KM"]

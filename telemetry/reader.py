@@ -12,7 +12,7 @@ import datetime as dt
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 from mcap.reader import NonSeekingReader
 
@@ -26,7 +26,7 @@ __all__ = ["LogMessage", "LogReport", "read_log", "log_files", "to_dataframe"]
 class LogMessage:
     topic: str
     log_time: dt.datetime
-    message: object
+    message: Any  # the topic's pydantic model (TOPICS), or its JSON payload when not decoded
     file: Path
 
 

@@ -18,7 +18,7 @@ import json
 import os
 import threading
 from pathlib import Path
-from typing import Iterable
+from typing import BinaryIO, Iterable
 
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
@@ -63,7 +63,7 @@ class FlightRecorder:
         self.max_bytes = int(max_bytes)
         self.fsync = fsync
         self._lock = threading.Lock()
-        self._fh = None
+        self._fh: BinaryIO | None = None
         self._writer: Writer | None = None
         self._day: dt.date | None = None
         self._channels: dict[str, int] = {}
@@ -72,19 +72,21 @@ class FlightRecorder:
         self.closed = False
 
     # -------------------------------------------------------------- files
-    def _open(self, day: dt.date) -> None:
+    def _open(self, day: dt.date) -> Writer:
         self._close_file()
         stamp = dt.datetime.now(dt.timezone.utc).strftime("%H%M%S%f")
         self.path = self.log_dir / (self.file_name or f"strategist-{day:%Y%m%d}-{stamp}.mcap")
         self._fh = open(self.path, "wb")
-        self._writer = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
-        self._writer.start(profile="", library="solar-strategist")
+        writer = self._writer = Writer(self._fh, use_chunking=False, compression=CompressionType.NONE)
+        writer.start(profile="", library="solar-strategist")
         self._channels = {}
         self._day = day
         self._sync()
+        return writer
 
     def _channel(self, topic: str) -> int:
         if topic not in self._channels:
+            assert self._writer is not None  # a file is open
             schema_name, model = TOPICS[topic]
             schema_id = self._writer.register_schema(
                 name=schema_name, encoding="jsonschema", data=json.dumps(model.model_json_schema()).encode())
@@ -93,12 +95,13 @@ class FlightRecorder:
         return self._channels[topic]
 
     def _sync(self) -> None:
+        assert self._fh is not None  # a file is open
         self._fh.flush()
         if self.fsync:
             os.fsync(self._fh.fileno())
 
     def _close_file(self) -> None:
-        if self._writer is not None:
+        if self._writer is not None and self._fh is not None:  # (open and closed together)
             self._writer.finish()
             self._sync()
             self._fh.close()
@@ -128,11 +131,12 @@ class FlightRecorder:
                 raise RecorderClosed(f"flight recorder in {self.log_dir} is closed")
             for topic, data, log_time in encoded:
                 day = log_time.astimezone(dt.timezone.utc).date()
-                if self._writer is None or (self.file_name is None and (day != self._day
-                                                                        or self._fh.tell() > self.max_bytes)):
-                    self._open(day)
+                writer, fh = self._writer, self._fh
+                if writer is None or fh is None or (self.file_name is None and (day != self._day
+                                                                                or fh.tell() > self.max_bytes)):
+                    writer = self._open(day)
                 t = _ns(log_time)
-                self._writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
+                writer.add_message(self._channel(topic), log_time=t, data=data, publish_time=t)
             self._sync()
             self.appended += len(encoded)
         return len(encoded)

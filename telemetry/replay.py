@@ -125,7 +125,8 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     if not files:
         from strategist.errors import InputError
 
-        raise InputError("no MCAP logs found", source=", ".join(map(str, paths if not isinstance(paths, (str, Path)) else [paths])))
+        raise InputError("no MCAP logs found",
+                         source=", ".join(map(str, paths if not isinstance(paths, (str, Path)) else [paths])))
     # Pass 1: the small things (sessions, forecasts, plans) and how many records there are.
     sessions: list[SessionInfo] = []
     forecasts: dict[str, Any] = {}
@@ -146,7 +147,8 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     if not sessions:
         from strategist.errors import InputError
 
-        raise InputError("the log has no /session record (not written by the strategist service?)", source=str(files[0]))
+        raise InputError("the log has no /session record (not written by the strategist service?)",
+                         source=str(files[0]))
     event, vehicle, route, planner = configs_from_session(sessions[0])
     overrides = {k: v for k, v in (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h),
                                    ("learn_car", learn), ("learn_sun", learn)) if v is not None}
@@ -167,7 +169,7 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     for s in sessions[1:]:
         due.setdefault(s.telemetry_count, []).insert(0, ("session", s))
     weather_id = [None]
-    driven = {"time": [], "distance_km": [], "speed_kmh": [], "soc": []}
+    driven: dict[str, list] = {"time": [], "distance_km": [], "speed_kmh": [], "soc": []}
 
     def run_due(count: int):
         for kind, item in due.pop(count, []):
@@ -250,7 +252,7 @@ def plot_replay(report: ReplayReport, plans: dict, out_dir: str | Path) -> list[
     d = report.driven
     cmap = plt.get_cmap("viridis")
     fig, ax = plt.subplots(2, 1, figsize=(13, 8), constrained_layout=True)
-    for i, (pid, plan) in enumerate(plans.items()):
+    for i, plan in enumerate(plans.values()):
         if plan is None or not plan.has_speeds:
             continue
         c = cmap(i / max(1, len(plans) - 1))

@@ -12,6 +12,7 @@ import re
 from typing import Annotated, Any, Literal
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic.config import JsonDict
 
 __all__ = [
     "TelemetryRecord",
@@ -51,7 +52,7 @@ class _Message(BaseModel):
 
 # What the position rule of TelemetryRecord says, as JSON Schema (so the contract and a
 # fuzzer know a record needs lat+lon or distance_km; the validator below enforces it).
-_POSITION_SCHEMA = {"anyOf": [
+_POSITION_SCHEMA: JsonDict = {"anyOf": [
     {"required": ["lat", "lon"], "properties": {"lat": {"type": "number"}, "lon": {"type": "number"}}},
     {"required": ["distance_km"], "properties": {"distance_km": {"type": "number"},
                                                  "lat": {"type": "null"}, "lon": {"type": "null"}}},
@@ -258,6 +259,8 @@ class LocationFix(_Message):
 
     @classmethod
     def from_record(cls, rec: TelemetryRecord) -> "LocationFix":
+        if rec.lat is None or rec.lon is None:
+            raise ValueError("a LocationFix needs the record's lat and lon")
         ns = int(rec.time.timestamp() * 1e9)
         return cls(timestamp=_FoxgloveTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000),
                    latitude=rec.lat, longitude=rec.lon)

@@ -10,8 +10,8 @@ from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 
 from ..auth import require_read
-from ..openapi import AUTH, SSE_EVENT, errors
 from ..dashboard import ASSETS, STATIC_DIR, MeasuredTrace, RouteGeometry, dashboard_for, event_stream
+from ..openapi import AUTH, SSE_EVENT, errors
 
 router = APIRouter(tags=["dashboard"])
 

@@ -12,6 +12,7 @@ import sys
 import warnings
 
 from strategist.errors import StrategistError
+
 from . import _calibrate, _evpcm, _ingest, _plan, _replay, _serve, _simulate, _sweep
 
 __all__ = ["main"]

@@ -26,7 +26,8 @@ def add_input_arguments(p, step_km: float = 3.0) -> None:
                    help="control stops: CSV of lat, lon, name matched onto the route by coordinates (replaces "
                         "the event's stops; the last place is the finish if within 50 km of the route's end or "
                         "named finish, Adelaide, timing line or end)")
-    p.add_argument("--forecast", type=Path, help="weather forecast: Solcast or Open-Meteo JSON/CSV (default: clear sky)")
+    p.add_argument("--forecast", type=Path,
+                   help="weather forecast: Solcast or Open-Meteo JSON/CSV (default: clear sky)")
     p.add_argument("--step-km", type=float, default=None, help=f"planning grid step in km (default {step_km:g})")
     p.add_argument("--scenario", choices=("p50", "p10", "p90"), default="p50",
                    help="which sun of the forecast to plan on: its median (default) or Solcast's 10th/90th "
@@ -73,7 +74,7 @@ def load_inputs(args) -> Inputs:
     settings = load_planner_settings(overrides, source=", ".join("--" + n.replace("_", "-") for n in overrides))
     event, vehicle, route = load_race(args.event, args.vehicle, args.route, stops=args.stops,
                                       speed_limits=args.speed_limits)
-    weather = ClearSkyWeather()
+    weather: Weather = ClearSkyWeather()
     scenario = getattr(args, "scenario", "p50")
     if args.forecast:
         from strategist.model.forecast import read_forecast

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from strategist.errors import InputError
+
 from ._inputs import add_input_arguments
 
 EXIT_FOR_STATUS = {"optimal": 0, "baseline": 0, "infeasible": 3, "iteration_limit": 4, "error": 4, "check_failed": 5}
@@ -32,6 +33,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from strategist.controller.mpc import plan_race
+
     from ._inputs import load_inputs
 
     inputs = load_inputs(args)

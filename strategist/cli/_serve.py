@@ -14,7 +14,8 @@ def add_parser(sub) -> None:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--config", type=Path, help="service TOML (settings; inputs: event, vehicle, route, forecast...)")
-    p.add_argument("--log-dir", type=Path, help="flight-recorder directory (default: STRATEGIST_LOG_DIR or ./strategist-logs)")
+    p.add_argument("--log-dir", type=Path,
+                   help="flight-recorder directory (default: STRATEGIST_LOG_DIR or ./strategist-logs)")
     add_nowcast_arguments(p)
     p.add_argument("--risk-confidence", type=float, default=None,
                    help="probability with which plans keep the SoC floor under the sun's error (default 0: nominal)")

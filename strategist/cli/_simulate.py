@@ -7,10 +7,14 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from strategist.controller.policy import SCHEDULE_CHOICES
 
 from ._inputs import add_input_arguments, add_nowcast_arguments, load_inputs
+
+if TYPE_CHECKING:
+    from strategist.model.weather import Weather
 
 STEP_KM = 5.0
 """The closed loop's grid (``--step-km``; ``plan`` and the service: 3 km). The loop
@@ -44,7 +48,8 @@ def add_parser(sub) -> None:
     log.add_argument("--no-log", action="store_true", help="no flight log: the library's MPC loop without the "
                                                            "service's runtime and recorder (faster)")
     p.add_argument("--seed", type=int, default=0, help="seed of the truth perturbation and driver noise")
-    p.add_argument("--driver-noise", type=float, default=0.0, help="driver speed noise, fraction of the plan (e.g. 0.03)")
+    p.add_argument("--driver-noise", type=float, default=0.0,
+                   help="driver speed noise, fraction of the plan (e.g. 0.03)")
     p.add_argument("--telemetry-hz", type=float, default=TELEMETRY_HZ,
                    help=f"telemetry rate while driving (default {TELEMETRY_HZ:g} Hz: one record every 10 s; "
                         "a team's car sends 1 Hz, which the loop handles the same, only slower to simulate)")
@@ -127,7 +132,7 @@ def _run(args) -> int:
     if args.truth:
         from strategist.model.forecast import read_forecast
 
-        truth = read_forecast(args.truth)
+        truth: Weather = read_forecast(args.truth)
     else:
         truth = PerturbedWeather(inputs.weather, seed=args.seed)
     body = None
@@ -144,7 +149,7 @@ def _run(args) -> int:
     if log is not None and log.exists() and args.url is None:
         log.unlink()  # a new race, a new log
 
-    shown = [None]
+    shown: list[tuple | None] = [None]
 
     def progress(t):  # one line per simulated hour
         hour = (t.year, t.month, t.day, t.hour)
@@ -160,7 +165,8 @@ def _run(args) -> int:
                         clairvoyant=not args.no_clairvoyant, seed=args.seed, truth_vehicle=truth_vehicle,
                         learn=not args.no_learning,
                         driver_noise=args.driver_noise, telemetry_period_s=1.0 / args.telemetry_hz, url=args.url,
-                        token=os.environ.get("STRATEGIST_WRITE_TOKEN"), read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
+                        token=os.environ.get("STRATEGIST_WRITE_TOKEN"),
+                        read_token=os.environ.get("STRATEGIST_READ_TOKEN"),
                         progress=progress)
     if args.json:
         print(json.dumps(res.to_json()))

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from strategist.plan import MemberRiskSummary, RiskSummary
 from strategist.controller.risk import Z10, PlanRisk
 from strategist.model.vehicle import usable_energy_j
+from strategist.plan import MemberRiskSummary, RiskSummary
 from strategist.simulator.ensemble import MemberRuns, simulate_members
 from strategist.simulator.forward import ForwardResult
 
@@ -127,6 +127,7 @@ def _members_statement(s: MemberRiskSummary, risk: MemberRisk) -> str:
         said = f"the floor holds in all {n} members (the lowest SoC {s.lowest_soc:.3f})"
     else:
         who = f"the {len(bad)} that fail reach" if len(bad) > 1 else "the 1 that fails reaches"
+        assert s.breach_km_min is not None and s.breach_km_max is not None  # (members that fail breach somewhere)
         said = (f"the floor holds in {s.holding} of {n} members; {who} it on {_days(s.breach_days)} "
                 f"{_km_span(s.breach_km_min, s.breach_km_max)} (the worst {s.worst_shortfall_kwh:.1f} kWh short of it)")
         if s.running_empty:

@@ -26,11 +26,11 @@ import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.mpc import ReplanResult, Strategist
-from strategist.plan import CLEAN_STATUSES, Plan
 from strategist.controller.policy import Reason, ReplanPolicy
 from strategist.estimator.state import RaceEstimator, RaceState
 from strategist.model.route import Route
 from strategist.model.weather import Weather
+from strategist.plan import CLEAN_STATUSES, Plan
 
 __all__ = ["MPCLoop", "Observation", "ReplanOutcome", "InProcessController"]
 
@@ -103,7 +103,9 @@ class MPCLoop:
     def policy(self) -> ReplanPolicy:
         """When the loop re-plans by itself. Its strategist's: a robust plan's back-off
         guards the floor only against the error between two of these re-plans."""
-        return self.strategist.policy
+        policy = self.strategist.policy
+        assert policy is not None  # (set with the schedule)
+        return policy
 
     @property
     def schedule(self) -> ReplanSchedule:

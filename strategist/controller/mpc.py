@@ -19,15 +19,20 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
-from strategist.model.problem import PlanningProblem, prepare
-from strategist.controller.pipeline import (Progress, build_plan, plan_without_solution, remaining_driving_s, time_infeasibility)
 from strategist.controller.ensemble_risk import MemberRisk, explain_risk
-from strategist.plan import Plan, RiskSummary
+from strategist.controller.pipeline import (
+    Progress,
+    build_plan,
+    plan_without_solution,
+    remaining_driving_s,
+    time_infeasibility,
+)
 from strategist.controller.policy import ReplanPolicy
 from strategist.controller.risk import ErrorCalibration, Feedback, PlanRisk, assess, backoff, held_with
 from strategist.estimator.learning import LearnedModel
 from strategist.estimator.nowcast import nowcast_weather
 from strategist.estimator.state import RaceState
+from strategist.model.problem import PlanningProblem, prepare
 from strategist.model.route import Route
 from strategist.model.solar import parked_stored_energy
 from strategist.model.sun_scale import SunScale, sun_scale
@@ -35,7 +40,8 @@ from strategist.model.tables import EnvironmentTables, build_tables
 from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import ScaledWeather, Weather
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
-from strategist.simulator.forward import constant_speed_baseline, highest_speed_kmh, simulate_profile
+from strategist.plan import Plan, RiskSummary
+from strategist.simulator.forward import BaselineResult, constant_speed_baseline, highest_speed_kmh, simulate_profile
 
 __all__ = ["ReplanResult", "Strategist", "SNAP_M", "plan_race"]
 
@@ -70,7 +76,7 @@ class Strategist:
         self._ocp: RaceOCP | None = None
         self._last: OCPSolution | None = None
         self._lock = threading.RLock()
-        self.baseline = None
+        self.baseline: BaselineResult | None = None
         self._baseline_of: tuple[Weather, float] | None = None
         """The forecast and start SoC ``baseline`` was found for."""
         self.last_infeasibility: str | None = None
@@ -116,6 +122,11 @@ class Strategist:
                             stop_close_clock_s=p.stop_close_clock_s)
         return True
 
+    def _built(self) -> tuple[EnvironmentTables, RaceOCP]:
+        """The tables and the NLP (after :meth:`_ensure_ocp`)."""
+        assert self._tables is not None and self._ocp is not None
+        return self._tables, self._ocp
+
     # ---------------------------------------------------------------- state -> NLP start
     def believed(self, model: LearnedModel | None) -> tuple[PlanningProblem, float]:
         """The problem as a learned model has it, and the factor on the tables' array
@@ -153,12 +164,13 @@ class Strategist:
             depart_clock = cal.clock_at(arrival) + g.stop_duration_s[j]
             depart_clock = max(depart_clock, cal.clock_at(t))
             depart_wall = cal.wall_time(depart_clock)[0]
-            gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, depart_wall, step_s=120.0)[0]) if depart_wall > t else 0.0
+            gain = (float(parked_stored_energy(p.weather, veh, lat, lon, t, depart_wall, step_s=120.0)[0])
+                    if depart_wall > t else 0.0)
             return InitialState(clock_s=depart_clock, soc=self._charged(state.soc, gain, veh), node=node,
                                 from_rest=True, stop_done=True)
         clock = cal.clock_at(t)
         k0 = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
-        distance = s
+        distance: float | None = s
         if s - g.node_m[k0] < SNAP_M:
             distance = None
         elif g.node_m[k0 + 1] - s < SNAP_M:
@@ -174,7 +186,8 @@ class Strategist:
             # Parked overnight (or before the day's start): plan from the next departure,
             # adding what the array collects until then.
             start_wall = cal.wall_time(clock)[0]
-            gain = float(parked_stored_energy(p.weather, veh, lat, lon, t, start_wall, step_s=120.0)[0]) if start_wall > t else 0.0
+            gain = (float(parked_stored_energy(p.weather, veh, lat, lon, t, start_wall, step_s=120.0)[0])
+                    if start_wall > t else 0.0)
             return InitialState(clock_s=clock, soc=self._charged(state.soc, gain, veh), node=k0,
                                 distance_m=distance, from_rest=True, stop_done=stop_done)
         moving = state.speed_ms > 0.5 and not state.parked
@@ -212,7 +225,7 @@ class Strategist:
             if self._ocp is None:
                 say(f"building the sun tables ({p.weather.name}) and the NLP")
             rebuilt = self._ensure_ocp()
-            tables, ocp = self._tables, self._ocp
+            tables, ocp = self._built()
             p, factor = self._believe_sun(p, state, issued, gain, say)
             sol, used_warm = self._solve(p, initial, issued, learned, warm, baseline, max_wall_time_s, say)
             fwd = risk = None
@@ -229,7 +242,8 @@ class Strategist:
             # the floor itself only, with no confidence.
             robust = risk is not None and risk.confidence > 0
             if base is not None and base.result is not None and plan.status in ("optimal", "check_failed") \
-                    and not robust and base.driving_time_s < plan.totals.driving_time_h * 3600.0 - 1.0:
+                    and not robust and plan.totals is not None \
+                    and base.driving_time_s < plan.totals.driving_time_h * 3600.0 - 1.0:
                 # Never behind what a team gets with one speed: follow the constant speed,
                 # labelled, and say why (the NLP's plan is kept in the solver block).
                 plan = self._baseline_plan(p, tables, ocp, sol, initial, base, plan, time.perf_counter() - t0)
@@ -242,7 +256,7 @@ class Strategist:
         car, the learned gain on the tables' array energy, and the sun the car measured
         lately on top until the day's end (a factor among the NLP's parameters: no new
         tables). Returns the problem as the checks see it and the nowcast's factor."""
-        tables, ocp = self._tables, self._ocp
+        tables, ocp = self._built()
         weather, factor = (p.weather, None) if state is None else nowcast_weather(
             p.weather, state.array_samples, p.route, p.vehicle, p.settings.nowcast_decay_h * 3600.0, state.time,
             until=p.calendar.next_open(issued))
@@ -262,7 +276,7 @@ class Strategist:
         (a robust loop with the floor backed off at once, the back-off cut from the last
         plan's errors: the next check finds this plan's own), else cold from the last
         plan's speeds or the best constant speed. Returns the solution and whether warm."""
-        ocp = self._ocp
+        ocp = self._built()[1]
         if warm and self._last is not None:
             b = self._warm_backoff(initial)
             sol = ocp.replan_warm(initial, self._last, max_wall_time_s=max_wall_time_s, floor_backoff=b)
@@ -300,15 +314,16 @@ class Strategist:
             summary = dict(confidence=s.risk_confidence, max_backoff_soc=float(np.max(sol.floor_backoff)),
                            nominal_driving_time_h=None)
         elif s.risk_confidence > 0 and sol.status == "optimal":
-            b = backoff(found, p.grid.n_segments + 1, s, feedback=self._feedback(found), error_scale=self._error_scale())
+            b = backoff(found, p.grid.n_segments + 1, s, feedback=self._feedback(found),
+                        error_scale=self._error_scale())
             nominal_h = remaining_driving_s(ocp, sol.rollout, initial) / 3600.0
             for scale in (1.0, 0.5):
                 say(f"risk: the floor raised by up to {scale * b.max():.3f} for {s.risk_confidence:.0%} confidence")
                 tight = ocp.tighten(initial, sol, scale * b, max_wall_time_s=max_wall_time_s)
                 if tight.status == "optimal":
                     sol, found = tight, assess(p, tight.rollout, initial, issued, learned)
-                    summary = dict(confidence=held_with(scale, s.risk_confidence), max_backoff_soc=float(scale * b.max()),
-                                   nominal_driving_time_h=nominal_h)
+                    summary = dict(confidence=held_with(scale, s.risk_confidence),
+                                   max_backoff_soc=float(scale * b.max()), nominal_driving_time_h=nominal_h)
                     break
         fwd = self._drive(p, sol, initial, p.weather)
         risk = RiskSummary.of(found, error_scale=self._error_scale(), **summary)
@@ -370,6 +385,7 @@ class Strategist:
         """The constant-speed baseline as a Plan (status ``baseline``), when the NLP's own
         plan is slower: its nodes from the NLP's equations of that speed profile, its
         forward check the baseline's own simulation."""
+        assert nlp_plan.totals is not None  # (the NLP's plan has totals: it was compared with the baseline's)
         v = np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
         rollout = ocp.rollout_speeds(v, initial)
         as_solution = replace(sol, status="baseline", rollout=rollout, x=ocp.pack(rollout))
@@ -394,7 +410,7 @@ class Strategist:
             base = self._baseline(initial)
             if base is not None and base.result is not None:
                 return np.minimum(p.grid.node_limit_ms, base.cruise_speed_ms)
-        limit, soc_min, ocp = p.grid.node_limit_ms, p.vehicle.battery.soc_min, self._ocp
+        limit, soc_min, ocp = p.grid.node_limit_ms, p.vehicle.battery.soc_min, self._built()[1]
 
         def ok(v_kmh: float) -> bool:
             r = ocp.rollout_speeds(np.minimum(limit, v_kmh / 3.6), initial)
@@ -428,5 +444,6 @@ def plan_race(event: EventConfig, vehicle: VehicleConfig, route: Route, weather:
     say(f"grid: {strategist.problem.grid.n_segments} segments of about {strategist.problem.settings.step_km:g} km")
     res = strategist.replan(baseline=baseline, progress=say)
     if res is None:
-        return plan_without_solution(strategist.problem, strategist.last_infeasibility, time.perf_counter() - t0)
+        return plan_without_solution(strategist.problem, strategist.last_infeasibility or "",  # (set: why no plan)
+                                     time.perf_counter() - t0)
     return res.plan

@@ -17,12 +17,22 @@ from strategist.model.problem import PlanningProblem
 from strategist.model.tables import EnvironmentTables
 from strategist.model.vehicle import usable_energy_j
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
-from strategist.plan import (BaselineSummary, CampPlan, ControlStopPlan, ForwardCheck, Plan, PlanNodes, PlanSegments,
-                             PlanStart, PlanTotals, SolverStats)
+from strategist.plan import (
+    BaselineSummary,
+    CampPlan,
+    ControlStopPlan,
+    ForwardCheck,
+    Plan,
+    PlanNodes,
+    PlanSegments,
+    PlanStart,
+    PlanTotals,
+    SolverStats,
+)
 from strategist.simulator.forward import BaselineResult, ForwardResult
 
-__all__ = ["build_plan", "plan_without_solution", "time_infeasibility", "remaining_driving_s", "FORWARD_CLOCK_TOL_PCT", "FORWARD_SOC_TOL",
-           "FORWARD_MIN_SOC_TOL"]
+__all__ = ["build_plan", "plan_without_solution", "time_infeasibility", "remaining_driving_s", "FORWARD_CLOCK_TOL_PCT",
+           "FORWARD_SOC_TOL", "FORWARD_MIN_SOC_TOL"]
 
 FORWARD_CLOCK_TOL_PCT = 0.5
 FORWARD_SOC_TOL = 0.02
@@ -39,13 +49,15 @@ def time_infeasibility(problem: PlanningProblem, initial: InitialState) -> str |
     g = problem.grid
     k0 = initial.node
     v = g.seg_limit_ms[k0:]
-    fastest = initial.clock_s + np.concatenate([[0.0], np.cumsum(g.seg_length_m[k0:] / v + g.stop_duration_at_node_s[k0:-1])])
+    fastest = initial.clock_s + np.concatenate([[0.0],
+                                                np.cumsum(g.seg_length_m[k0:] / v + g.stop_duration_at_node_s[k0:-1])])
     cal = problem.calendar
     for j, node in enumerate(g.stop_nodes):
         if node >= k0 and fastest[node - k0] > problem.stop_close_clock_s[j]:
             return (f"control stop {g.stop_names[j]!r} (km {g.node_m[node] / 1000:.0f}) closes at "
                     f"{cal.wall_time(problem.stop_close_clock_s[j], arrival=True)[0]:%a %d %b %H:%M}, but even at the "
-                    f"speed limits the car arrives at {cal.wall_time(fastest[node - k0], arrival=True)[0]:%a %d %b %H:%M}")
+                    f"speed limits the car arrives at "
+                    f"{cal.wall_time(fastest[node - k0], arrival=True)[0]:%a %d %b %H:%M}")
     if fastest[-1] > cal.total_s:
         return (f"the finish needs {(fastest[-1] - initial.clock_s) / 3600:.1f} h of race clock even at the speed "
                 f"limits, but only {(cal.total_s - initial.clock_s) / 3600:.1f} h of driving windows remain")
@@ -60,6 +72,7 @@ def _violations(problem: PlanningProblem, sol: OCPSolution, tol: float) -> str:
     parts = []
     for amount, bound, word in ((sol.violation_lo, bat.soc_min, "below minimum"),
                                 (sol.violation_hi, bat.soc_max, "above maximum")):
+        assert amount is not None  # (every solve sets them)
         used = np.nonzero(amount > tol)[0]
         if used.size == 0:
             continue
@@ -80,7 +93,8 @@ def _status_message(problem: PlanningProblem, sol: OCPSolution, recovery: bool =
         return "recovery", ("no plan keeps the SoC floor from here: these speeds minimise the shortfall ("
                             + _violations(problem, sol, problem.settings.slack_tolerance) + ")")
     if sol.status == "slack":
-        return "infeasible", "no plan keeps the SoC bounds: " + _violations(problem, sol, problem.settings.slack_tolerance)
+        return "infeasible", ("no plan keeps the SoC bounds: "
+                              + _violations(problem, sol, problem.settings.slack_tolerance))
     if sol.status == "infeasible":
         return "infeasible", ("no plan keeps the SoC bounds; closest IPOPT got: "
                               + _violations(problem, sol, problem.settings.slack_tolerance))
@@ -238,7 +252,7 @@ def build_plan(problem: PlanningProblem, tables: EnvironmentTables, ocp: RaceOCP
         found = base.result is not None
         bl = BaselineSummary(cruise_speed_kmh=base.cruise_speed_ms * 3.6 if found else None,
                              driving_time_h=base.driving_time_s / 3600.0 if found else None,
-                             min_soc=base.result.min_soc if found else None)
+                             min_soc=base.result.min_soc if base.result is not None else None)
     start = PlanStart(race_clock_h=float(r.clock_s[k0]) / 3600.0, soc=float(r.soc[k0]), km=float(km[k0]),
                       speed_kmh=None if initial.speed_ms is None else initial.speed_ms * 3.6,
                       time=_iso(cal.wall_time(r.clock_s[k0])[0]))

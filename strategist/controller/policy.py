@@ -25,7 +25,6 @@ from __future__ import annotations
 import datetime as dt
 from dataclasses import dataclass
 from enum import Enum
-
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the command line reads the names here: no pydantic, NumPy or risk model to start it
@@ -34,6 +33,8 @@ if TYPE_CHECKING:  # the command line reads the names here: no pydantic, NumPy o
     from strategist.config import ReplanSchedule
     from strategist.controller.risk import Feedback
     from strategist.model.racetime import RaceCalendar
+
+    SCHEDULES: dict[str, ReplanSchedule]  # built on first use by __getattr__ below
 
 __all__ = ["Trigger", "Reason", "ReplanPolicy", "SCHEDULES", "SCHEDULE_CHOICES"]
 

@@ -28,6 +28,7 @@ of the sun's, the two give sigma_k:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -53,7 +54,7 @@ def normal_quantile(p: float) -> float:
     return float(ndtri(p))
 
 
-def _phi(x: np.ndarray) -> np.ndarray:
+def _phi(x: np.ndarray | float) -> np.ndarray:
     """The standard normal CDF."""
     from scipy.special import ndtr
 
@@ -69,7 +70,7 @@ def sun_ratio_p10(weather: Weather, latitude, longitude, times: pd.DatetimeIndex
     from strategist.model.solar import sky_at
 
     if _has_quantiles(weather) and getattr(weather, "scenario", "p50") == "p50":
-        w = weather
+        w: Any = weather  # a forecast with quantiles (ForecastWeather)
         low = w.with_scenario("p10")
         mid, p10 = sky_at(w, latitude, longitude, times).ghi, sky_at(low, latitude, longitude, times).ghi
         return np.where(mid > 1.0, np.clip(p10 / np.maximum(mid, 1.0), 0.0, 1.0), 1.0), "forecast P10"
@@ -80,7 +81,7 @@ def sun_ratio_p10(weather: Weather, latitude, longitude, times: pd.DatetimeIndex
 
 def _has_quantiles(weather: Weather) -> bool:
     data = getattr(weather, "data", None)
-    sites = getattr(data, "sites", None)
+    sites: Any = getattr(data, "sites", None)
     return bool(sites) and all(getattr(s, "ghi10", None) is not None for s in sites)
 
 
@@ -251,6 +252,9 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
     measured error's size against the stated one (:class:`ErrorCalibration`), on sigma."""
     k0 = risk.node0 if start_node is None else start_node
     i0 = k0 - risk.node0
+    recent_cov, recent_wind = risk.recent_sun_cov, risk.recent_wind_soc
+    if risk.clock_s is None or recent_cov is None or recent_wind is None:
+        raise ValueError("the risk has no error arrays to cut back-offs from (see assess)")
     if i0 < 0 or i0 >= len(risk.clock_s):
         raise ValueError(f"node {k0} is not on the plan the risk was found for (from node {risk.node0})")
     clock = risk.clock_s[i0:]
@@ -264,7 +268,7 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
 
     def sigma(window_h: float) -> np.ndarray:
         first = np.maximum(lo, i0 + np.searchsorted(clock, clock - window_h * 3600.0, side="left"))
-        cov, wind, car = risk.recent_sun_cov, risk.recent_wind_soc, risk.recent_car_soc
+        cov, wind, car = recent_cov, recent_wind, risk.recent_car_soc
         sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
         drive_var = (wind[k] - wind[first]) ** 2
         if car is not None:

@@ -243,7 +243,7 @@ class _Stretch:
         return np.array([np.nan if x is None else x for x in self.cols[name]], dtype=float)
 
 
-_COLUMNS = ("t_s", "distance_m", "speed_ms", "terminal_w", "array_w", "motor_w", "air_ms", "weather")
+_COLUMNS: tuple[str, ...] = ("t_s", "distance_m", "speed_ms", "terminal_w", "array_w", "motor_w", "air_ms", "weather")
 
 
 def _terminal_w(rec) -> float | None:
@@ -309,7 +309,7 @@ class Calibrator:
 
     def add(self, rec) -> None:
         """One telemetry record (later than the last, else it is a retry or late: skipped)."""
-        if self._tracker is None:
+        if self._tracker is None or self.learner is None:  # (start sets both)
             raise InputError("a telemetry record before any session: the route it was driven on is unknown",
                              source=", ".join(self.sources) or None)
         t = pd.Timestamp(rec.time).timestamp()
@@ -345,6 +345,7 @@ class Calibrator:
         if self.with_power == 0:
             raise InputError(f"none of the {self.records} telemetry records has a power reading: calibrate fits "
                              f"the car to {POWER_FIELDS}", source=where)
+        assert self.learner is not None  # (records were added: a session started)
         self.learner.update(final=True)
         est = self.learner.estimate()
         x, cov = _car_states(est.correction, self.vehicle.correction), est.car_cov

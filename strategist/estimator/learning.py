@@ -53,7 +53,7 @@ voltage only). Parameters the data do not identify stay at their prior and say s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -61,8 +61,7 @@ import pandas as pd
 
 from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
 from strategist.model.solar import array_power_driving, sky_at
-from strategist.model.vehicle import (battery_internal_power, battery_parameters, drive_power,
-                                      usable_energy_j)
+from strategist.model.vehicle import battery_internal_power, battery_parameters, drive_power, usable_energy_j
 from strategist.model.weather import Weather, tailwind, wind_components
 
 __all__ = ["ModelLearner", "LearnedModel", "ParameterEstimate", "STATES", "POWER_BIN_S", "ARRAY_BIN_S",
@@ -254,8 +253,9 @@ class ModelLearner:
         self.drift = drift
         s = settings
         c1_prior = s.learn_rolling_c1_std / C1_UNIT
-        self._prior_std = np.array([s.learn_drag_std, s.learn_rolling_std, c1_prior, s.learn_auxiliary_std_w / AUX_UNIT_W,
-                                    s.learn_array_std, s.learn_sun_bias_std, s.learn_sun_now_std])
+        self._prior_std = np.array([s.learn_drag_std, s.learn_rolling_std, c1_prior,
+                                    s.learn_auxiliary_std_w / AUX_UNIT_W, s.learn_array_std, s.learn_sun_bias_std,
+                                    s.learn_sun_now_std])
         self.x = np.zeros(len(STATES))
         self.P = np.diag(self._prior_std**2)
         self.enabled = {"car": s.learn_car, "sun": s.learn_sun}
@@ -274,7 +274,8 @@ class ModelLearner:
         self._now_sq, self._now_n = 0.0, 0
         """Squares and count of the array rows' departures from the learned bias (the
         clouds of now, as measured: :meth:`sun_now_std`)..."""
-        self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
+        self._now_lag, self._now_lag_sq = 0.0, 0.0
+        self._now_prev: tuple | None = None
         """... and the products of consecutive departures (:meth:`sun_now_correlation_s`)."""
         self._records: list[_Record] = []
         self._done = {k: -math.inf for k in BINS}
@@ -449,6 +450,7 @@ class ModelLearner:
                     # The pack's power is the drive less the array: the sun's states too,
                     # linearised at their estimate (model = f0 + J x_car - g S).
                     g = math.exp(self.x[ARRAY] + self.x[BIAS] + self.x[NOW])
+                    assert iv.sun is not None  # (modelled for rows with the terminal power but not the array's)
                     s_mean = float((iv.sun[m] * w_dt).sum() / tot)
                     h[SUN] = -g * s_mean
                     model -= g * s_mean + float(h[SUN] @ self.x[SUN])
@@ -482,7 +484,8 @@ class ModelLearner:
         p_arr = np.where(has_arr, 0.5 * (arr[0] + arr[1]), g * (sun if sun is not None else 0.0))
         net = f0 - p_arr
         corr = self._pack_correction()
-        kappa = (battery_internal_power(net + 1.0, veh, correction=corr) - battery_internal_power(net, veh, correction=corr))
+        kappa = (battery_internal_power(net + 1.0, veh, correction=corr)
+                 - battery_internal_power(net, veh, correction=corr))
         p_int = battery_internal_power(net, veh, correction=corr)
         sbins = np.floor(t0[sel] / SOC_BIN_S)
         dq = (q1 - q0)[sel]
@@ -638,7 +641,8 @@ class ModelLearner:
         tau0 = self.settings.sun_error_correlation_h * 3600.0
         rho0, s0 = math.exp(-ARRAY_BIN_S / tau0), self._prior_std[NOW] ** 2
         rho = (NOW_PRIOR_ROWS * rho0 * s0 + self._now_lag) / (NOW_PRIOR_ROWS * s0 + self._now_lag_sq)
-        rho = min(max(rho, math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[0])), math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[1]))
+        rho = min(max(rho, math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[0])),
+                  math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[1]))
         return float(-ARRAY_BIN_S / math.log(rho))
 
     # ------------------------------------------------------------------ persistence
@@ -690,7 +694,8 @@ class ModelLearner:
                 body.drag_coefficient * body.frontal_area_m2 * base.drag_scale * prior[DRAG], "m2", ident(DRAG)),
             "rolling_resistance": ParameterEstimate(
                 body.rolling_resistance * corr.rolling_scale, body.rolling_resistance * base.rolling_scale * std[ROLL],
-                body.rolling_resistance * base.rolling_scale, body.rolling_resistance * base.rolling_scale * prior[ROLL],
+                body.rolling_resistance * base.rolling_scale,
+                body.rolling_resistance * base.rolling_scale * prior[ROLL],
                 "", ident(ROLL)),
             "rolling_resistance_per_kmh": ParameterEstimate(
                 body.rolling_resistance_per_kmh * corr.rolling_scale + corr.rolling_per_kmh_delta, std[C1] * C1_UNIT,

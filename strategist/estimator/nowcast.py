@@ -124,8 +124,8 @@ class NowcastWeather:
         return self.base.air_temperature(latitude, longitude, times)
 
 
-def nowcast_weather(base: Weather, samples: ArraySamples | None, route, vehicle: VehicleConfig,
-                    decay_s: float, now: pd.Timestamp, until: pd.Timestamp | None = None) -> tuple[Weather, float | None]:
+def nowcast_weather(base: Weather, samples: ArraySamples | None, route, vehicle: VehicleConfig, decay_s: float,
+                    now: pd.Timestamp, until: pd.Timestamp | None = None) -> tuple[Weather, float | None]:
     """The weather a re-plan made at ``now`` should believe, and the measured sun factor
     (None: none).
 
@@ -136,7 +136,7 @@ def nowcast_weather(base: Weather, samples: ArraySamples | None, route, vehicle:
     if decay_s <= 0:
         return base, None
     f = sun_factor(samples, route, base, vehicle)
-    if f is None:
+    if f is None or samples is None:  # (no samples: no factor)
         return base, None
     since = pd.Timestamp(float(samples.time_s[-1]), unit="s", tz="UTC")
     weather = NowcastWeather(base, f, since, decay_s, until)

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from strategist.model.problem import PlanningProblem
 from strategist.estimator.learning import LearnedModel, ModelLearner
 from strategist.estimator.nowcast import ArraySamples
 from strategist.estimator.tracker import RouteTracker
+from strategist.model.problem import PlanningProblem
 
 __all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult"]
 
@@ -218,7 +218,8 @@ class RaceEstimator:
         km = self.distance_m / 1000.0
         g = self.problem.grid
         # Stops the car has left behind count as served (whether it stopped or not).
-        while self.stops_served < len(self._stop_km) and km > self._stop_km[self.stops_served] + self.stop_radius_m / 1000:
+        while (self.stops_served < len(self._stop_km)
+               and km > self._stop_km[self.stops_served] + self.stop_radius_m / 1000):
             if self.at_stop == self.stops_served:
                 self.at_stop, self.stop_arrival = None, None
             self.stops_served += 1
@@ -328,5 +329,5 @@ class RaceEstimator:
             "telemetry_count": self.count,
             "rejected_count": self.rejected,
             "last_rejection": self.last_rejection,
-            "learned": None if self.learner is None else self.learned().to_json(),
+            "learned": None if (model := self.learned()) is None else model.to_json(),
         }

@@ -269,9 +269,9 @@ class RouteTracker:
         passes = self.index._passes(q, up, self.max_offset_m, self.separation_m)
         if not passes:
             return self._off_route(t, q, up, "; not acquired yet")
-        best = passes[0]
-        if self._hint is not None and len(passes) > 1:
-            best = min(passes, key=lambda p: abs(p.distance_m - self._hint))
+        best, hint = passes[0], self._hint
+        if hint is not None and len(passes) > 1:
+            best = min(passes, key=lambda p: abs(p.distance_m - hint))
         self._start(t, best.distance_m, speed)
         return self._result(t, best.offset_m, best.distance_m, True, "acquired",
                             f"acquired at km {best.distance_m / 1000:.3f}")

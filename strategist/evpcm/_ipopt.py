@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -57,7 +58,7 @@ def solve_nlp(name: str, x, f, g, *, x0, lbx, ubx, lbg, ubg, what: str, lam_x0=N
     or SolverError (it stopped without an answer)."""
     t0 = time.perf_counter()
     warm = lam_x0 is not None and lam_g0 is not None
-    ipopt = {**IPOPT_OPTIONS, **(WARM_START_OPTIONS if warm else {})}
+    ipopt: dict[str, Any] = {**IPOPT_OPTIONS, **(WARM_START_OPTIONS if warm else {})}
     solver = ca.nlpsol(name, "ipopt", {"x": x, "f": f, "g": g}, {"print_time": False, "ipopt": ipopt})
     args = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     if warm:

@@ -131,7 +131,7 @@ class _ShootingNLP:
         self.n_int = n_int = sum(len(tau) - 1 for tau in grid)
         fixed = self.fractions is not None
         dur_vars = ca.MX.sym("T" if fixed else "d", 1 if fixed else len(grid))
-        durations = (ca.DM(self.fractions) * dur_vars[0] if fixed else dur_vars) * sc.time_s
+        durations = (ca.DM(self.fractions) * dur_vars[0] if self.fractions is not None else dur_vars) * sc.time_s
         X = ca.MX.sym("X", 3, n_int + 1)  # (x / X_ref, v / V_ref, e / E_ref) at the nodes
         U = [ca.MX.sym(f"u{p}", len(tau)) for p, tau in enumerate(grid)]  # a / A_ref at each phase's nodes
         step = _interval_function(vehicle, sc)
@@ -168,6 +168,7 @@ class _ShootingNLP:
         if self.problem == "range":
             Xl[1:, -1] = Xu[1:, -1] = 0.0  # v(T) = 0, e(T) = 0 (eq. 8)
         else:
+            assert self.distance_m is not None  # (the minimum-time problem has its distance)
             Xl[0, -1] = Xu[0, -1] = self.distance_m / sc.distance_m  # x(T) = S (eq. 29)
         lb[self._X_slice], ub[self._X_slice] = Xl.ravel(order="F"), Xu.ravel(order="F")
         for s in self._U_slices:  # eq. 10, 31
@@ -307,9 +308,11 @@ def _describe(nlp: _ShootingNLP, sol: _Guess, X: np.ndarray):
 def _result(nlp: _ShootingNLP, res, sol: _Guess, X: np.ndarray, refinement: dict, t_start: float, guess_name: str,
             **extra) -> EVPCMSolution:
     control, peak, cruise = _describe(nlp, sol, X)
+    distance = float(X[0, -1]) if nlp.problem == "range" else nlp.distance_m
+    assert distance is not None  # (the minimum-time problem has its distance)
     return EVPCMSolution(
         problem=nlp.problem, method="ocp", status="optimal", e0_j=nlp.e0_j,
-        distance_m=float(X[0, -1]) if nlp.problem == "range" else nlp.distance_m, vmax_ms=nlp.vmax_ms,
+        distance_m=distance, vmax_ms=nlp.vmax_ms,
         final_time_s=control.final_time_s, final_energy_j=float(X[2, -1]), final_speed_ms=float(X[1, -1]),
         peak_speed_ms=peak, cruise_speed_ms=cruise, solve_time_s=time.perf_counter() - t_start, control=control,
         refinement=refinement,

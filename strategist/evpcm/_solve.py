@@ -45,6 +45,7 @@ def _checked(sol: EVPCMSolution, vehicle: EVPCMVehicle) -> EVPCMSolution:
     """Attach the forward simulation; a solution it contradicts is 'check_failed'."""
     sol = with_forward_check(sol, vehicle)
     f, err = sol.forward, sol.forward_errors()
+    assert f is not None  # (with_forward_check sets it)
     bad = (abs(err["distance_error_m"]) > FORWARD_TOLERANCE * max(sol.distance_m, 1.0)
            or abs(err["energy_error_j"]) > FORWARD_TOLERANCE * sol.e0_j
            or f.min_energy_j < -FORWARD_TOLERANCE * sol.e0_j

@@ -142,7 +142,8 @@ class ForecastData:
             if any(flags) and not all(flags):
                 lacking = next(s for s, f in zip(self.sites, flags) if not f)
                 raise InputError(f"{lacking.label} has no {what} while other sites do; give it for every site "
-                                 "or for none", source=self.source, field="wind_speed" if attr == "has_wind" else "temp_air")
+                                 "or for none", source=self.source,
+                                 field="wind_speed" if attr == "has_wind" else "temp_air")
 
     @property
     def start(self) -> pd.Timestamp:
@@ -170,12 +171,13 @@ def check_values(values, field_name: str, source: str, where, *, lo=None, hi=Non
     v = np.asarray(values, dtype=float)
     bad = np.nonzero(~np.isfinite(v))[0]
     if bad.size:
-        raise InputError(f"{where(bad[0])}: {field_name} is NaN or missing; expected a number{' in ' + unit if unit else ''}",
-                         source=source, field=field_name)
+        raise InputError(f"{where(bad[0])}: {field_name} is NaN or missing; "
+                         f"expected a number{' in ' + unit if unit else ''}", source=source, field=field_name)
     if lo is not None:
         bad = np.nonzero(v < lo)[0]
         if bad.size:
-            raise InputError(f"{where(bad[0])}: {field_name} = {v[bad[0]]:g} is below {lo:g}{' ' + unit if unit else ''}"
+            raise InputError(f"{where(bad[0])}: {field_name} = {v[bad[0]]:g} is below "
+                             f"{lo:g}{' ' + unit if unit else ''}"
                              f"{'; ' + hint if hint else ''}", source=source, field=field_name)
     if hi is not None:
         bad = np.nonzero(v > hi)[0]
@@ -192,7 +194,8 @@ def _fmt_time(t: pd.Timestamp) -> str:
 def _check_site(s: ForecastSite, source: str) -> None:
     label = s.label
     if not (-90.0 <= s.latitude <= 90.0) or not np.isfinite(s.latitude):
-        raise InputError(f"{label}: latitude {s.latitude} is not within -90..90 degrees", source=source, field="latitude")
+        raise InputError(f"{label}: latitude {s.latitude} is not within -90..90 degrees", source=source,
+                         field="latitude")
     if not (-180.0 <= s.longitude <= 180.0) or not np.isfinite(s.longitude):
         raise InputError(f"{label}: longitude {s.longitude} is not within -180..180 degrees", source=source,
                          field="longitude")
@@ -235,14 +238,16 @@ def _check_site(s: ForecastSite, source: str) -> None:
     if 0.0 < np.max(s.ghi) <= 1.5:
         raise InputError(f"{label}: ghi never exceeds {np.max(s.ghi):g}; that looks like kW/m2, expected W/m2",
                          source=source, field="ghi")
-    m = len(s.met_time)
-    met_end = _epoch_s(s.met_time)
+    met_time = s.met_time
+    assert met_time is not None  # (set in __post_init__)
+    m = len(met_time)
+    met_end = _epoch_s(met_time)
     if (s.has_wind or s.has_temperature) and m > 1 and np.any(np.diff(met_end) <= 0):
         raise InputError(f"{label}: wind/temperature times are not strictly increasing", source=source,
                          field="met_time")
 
     def met_where(i):
-        return f"{label}, at {_fmt_time(s.met_time[i])}"
+        return f"{label}, at {_fmt_time(met_time[i])}"
 
     if (s.wind_speed is None) != (s.wind_direction is None):
         raise InputError(f"{label}: wind needs both speed and direction", source=source,

@@ -65,7 +65,8 @@ def _load(source) -> tuple[Any, str]:
         try:
             return json.loads(stripped), name
         except json.JSONDecodeError as exc:
-            raise InputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}", source=name) from None
+            raise InputError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}",
+                             source=name) from None
     return text, name
 
 

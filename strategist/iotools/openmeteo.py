@@ -109,7 +109,8 @@ def _parse_times(raw: list, loc: dict, block: str, unit: str | None, source: str
         try:
             return pd.DatetimeIndex(pd.to_datetime(np.asarray(raw, dtype=float), unit="s", utc=True))
         except (ValueError, TypeError):
-            raise InputError(f"{where}: {block}.time is not Unix seconds", source=source, field=f"{block}.time") from None
+            raise InputError(f"{where}: {block}.time is not Unix seconds", source=source,
+                             field=f"{block}.time") from None
     try:
         naive = pd.DatetimeIndex(pd.to_datetime(pd.Series(raw, dtype=object), format="ISO8601"))
     except (ValueError, TypeError):

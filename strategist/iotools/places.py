@@ -88,7 +88,7 @@ def parse_places(text: str, source: str = "places") -> list[Place]:
         if missing:
             raise InputError(f"header {first} has no column for {', '.join(missing)} (expected lat, lon, name)",
                              source=source, field="header")
-        cols = known
+        cols = {k: j for k, j in known.items() if j is not None}  # (all of them)
         data = rows[1:]
     else:
         if len(first) < 3:
@@ -124,7 +124,8 @@ def parse_places(text: str, source: str = "places") -> list[Place]:
             raise InputError(f"row {lineno}: latitude {vals['lat']} out of range [-90, 90] (columns swapped? "
                              "expected lat, lon, name)", source=source, field="lat")
         if abs(vals["lon"]) > 180:
-            raise InputError(f"row {lineno}: longitude {vals['lon']} out of range [-180, 180]", source=source, field="lon")
+            raise InputError(f"row {lineno}: longitude {vals['lon']} out of range [-180, 180]", source=source,
+                             field="lon")
         key = name.casefold()
         if key in seen:
             raise InputError(f"row {lineno}: place {name!r} listed twice (also row {seen[key]})", source=source,

@@ -60,15 +60,19 @@ def altitude_m(latitude, longitude) -> np.ndarray:
     return np.where(raw == 255, 0.0, raw * 28.0 - 450.0)
 
 
+_MDAYS = [0] + [calendar.monthrange(2001, m)[1] for m in range(1, 13)]
+"""Days of each month of a common year (calendar.mdays, which typeshed does not know)."""
+
+
 def _month_middles(year: int) -> np.ndarray:
     """Day of year of each month's middle, with December before and January after."""
-    mdays = np.array(calendar.mdays[1:], dtype=float)
+    mdays = np.array(_MDAYS[1:], dtype=float)
     ydays = 365
     if calendar.isleap(year):
         mdays[1] += 1
         ydays = 366
-    return np.concatenate([[-calendar.mdays[-1] / 2.0], np.cumsum(mdays) - mdays / 2.0,
-                           [ydays + calendar.mdays[1] / 2.0]])
+    return np.concatenate([[-_MDAYS[-1] / 2.0], np.cumsum(mdays) - mdays / 2.0,
+                           [ydays + _MDAYS[1] / 2.0]])
 
 
 def linke_turbidity_days(latitude, longitude) -> np.ndarray:

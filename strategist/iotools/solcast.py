@@ -26,7 +26,7 @@ from __future__ import annotations
 import io
 import re
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -127,7 +127,7 @@ def _times(values, source, where) -> pd.DatetimeIndex:
         raise InputError("period_end: unreadable times", source=source, field="period_end") from None
 
 
-def _numbers(records: list[dict], key: str, source: str, where) -> np.ndarray:
+def _numbers(records: Sequence[dict], key: str, source: str, where) -> np.ndarray:
     out = np.empty(len(records))
     for i, r in enumerate(records):
         if key not in r:
@@ -245,8 +245,8 @@ def parse_solcast(obj, *, source: str = "forecast", latitude: float | None = Non
             where = f"site {j}"
             if not isinstance(s, dict):
                 raise InputError(f"{where} is not an object", source=source, field="sites")
-            lat = _coordinate(s, ("latitude", "lat"), source, where, "latitude")
-            lon = _coordinate(s, ("longitude", "lon", "lng"), source, where, "longitude")
+            lat: float | None = _coordinate(s, ("latitude", "lat"), source, where, "latitude")
+            lon: float | None = _coordinate(s, ("longitude", "lon", "lng"), source, where, "longitude")
             name = str(s.get("name", ""))
             recs, key = _records_of(s, source, where)
             sites.append(parse_solcast_records(recs, source=source, latitude=lat, longitude=lon, name=name,

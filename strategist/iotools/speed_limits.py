@@ -75,6 +75,7 @@ def parse_speed_limits(text: str, source: str = "speed limits") -> list[SpeedRan
         if missing:
             raise InputError(f"header {first} has no column for {', '.join(missing)} "
                              "(expected from_km, to_km, limit_kmh)", source=source, field="header")
+        assert c_from is not None and c_to is not None and c_lim is not None  # (none missing)
         scale = _LIMIT[header[c_lim]]
         data = lines[1:]
         names = first

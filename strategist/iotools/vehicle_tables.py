@@ -32,7 +32,7 @@ __all__ = ["KINDS", "VehicleTable", "read_vehicle_table", "parse_vehicle_table"]
 
 KMH = 1.0 / 3.6
 # quantity -> {unit as written (normalised) -> factor to the canonical unit}; "" = no unit.
-_FRACTION = {"": 1.0, "pct": 0.01, "percent": 0.01}
+_FRACTION: dict[str, float | None] = {"": 1.0, "pct": 0.01, "percent": 0.01}
 _SPEED = {"kmh": KMH, "kph": KMH, "ms": 1.0, "mps": 1.0, "mph": 0.44704, "rpm": None}
 """rpm: a wheel speed, converted with ``motor.wheel_radius_m`` by the vehicle loader."""
 QUANTITIES: dict[str, tuple[str, dict[str, float | None], tuple[float, float]]] = {
@@ -176,7 +176,7 @@ def parse_vehicle_table(text: str, kind: str, source: str = "vehicle table") -> 
         if len(fields) != len(cells):
             raise InputError(f"line {lineno} has {len(fields)} fields, the header {len(cells)}", source=source)
         row = []
-        for (q, _, cell), tok in zip(units, fields):
+        for (_q, _, cell), tok in zip(units, fields):
             val = _number(tok, decimal_comma)
             if val is None:
                 raise InputError(f"line {lineno}: {tok!r} is not a number", source=source, field=cell)

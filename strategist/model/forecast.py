@@ -33,6 +33,7 @@ latitude and longitude, each with a time series of *period means* (irradiance ov
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -351,7 +352,8 @@ class ForecastWeather:
             return ghi, dni, dhi
         alt = s.ghi10 if self.scenario == "p10" else s.ghi90
         if alt is None:
-            raise InputError(f"{s.label}: scenario {self.scenario} needs {'ghi10' if self.scenario == 'p10' else 'ghi90'}",
+            raise InputError(f"{s.label}: scenario {self.scenario} needs "
+                             f"{'ghi10' if self.scenario == 'p10' else 'ghi90'}",
                              source=self.data.source, field="ghi10" if self.scenario == "p10" else "ghi90")
         ratio = np.where(ghi > 0, alt / np.where(ghi > 0, ghi, 1.0), 1.0)
         alt_dni = s.dni10 if self.scenario == "p10" else s.dni90
@@ -396,7 +398,7 @@ class ForecastWeather:
         u = v = temp = prof = None
         if s.has_wind:
             u, v = wind_components(s.wind_speed, s.wind_direction)
-        if s.has_temperature:
+        if s.temp_air is not None:  # (has_temperature)
             temp = s.temp_air
             prof = _diurnal_profile(met_t, temp)
         return _SiteSeries(s.latitude, s.longitude, k_t, k, kb_t, kb, lo, hi, met_t, u, v, temp, prof)
@@ -549,10 +551,11 @@ class ForecastWeather:
             return self.fallback.air_temperature(latitude, longitude, times)
         ft = self.fallback.air_temperature(latitude, longitude, times)
         if ft is not None:
-            outside = np.asarray(ft, dtype=float)
+            outside: Any = np.asarray(ft, dtype=float)
         else:
-            def outside(i, t):
+            def profile(i, t):
                 return _profile_at(self._sites[i].temp_profile, t)
+            outside = profile
         return self._mix(latitude, longitude, times, lambda s, t: np.interp(t, s.met_t, s.temp), outside)
 
     def __repr__(self) -> str:

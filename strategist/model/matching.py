@@ -223,9 +223,13 @@ def route_index(route) -> RouteIndex:
     if hit is not None and hit[0]() is route:
         return hit[1]
     idx = RouteIndex(route)
+
+    # The cache bound now: at the interpreter's exit the module's globals are gone first.
+    def forget(_r, k=key, cache=_INDEX_CACHE) -> None:
+        cache.pop(k, None)
+
     try:
-        # The cache bound now: at the interpreter's exit the module's globals are gone first.
-        ref = weakref.ref(route, lambda _r, k=key, cache=_INDEX_CACHE: cache.pop(k, None))
+        ref = weakref.ref(route, forget)
     except TypeError:  # not weak-referenceable: do not cache
         return idx
     _INDEX_CACHE[key] = (ref, idx)

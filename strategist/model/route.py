@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -173,7 +174,8 @@ class Route:
             lon=cat(self.lon, lon_e),
             alt_m=cat(self.alt_m, self.altitude_at(end_m)),
             speed_limit_ms=cat(self.speed_limit_ms, self.speed_limit_at(end_m)),
-            alt_raw_m=None if self.alt_raw_m is None else cat(self.alt_raw_m, np.interp(end_m, self.distance_m, self.alt_raw_m)),
+            alt_raw_m=(None if self.alt_raw_m is None
+                       else cat(self.alt_raw_m, np.interp(end_m, self.distance_m, self.alt_raw_m))),
             places=tuple(p for p in self.places if p[1] <= end_m),
         )
 
@@ -208,7 +210,8 @@ def route_from_points(lat, lon, alt_m, speed_limit_kmh=None, *, name: str = "rou
             raise InputError(f"not a number at point {bad[0] + 1}", source=src, field=label)
     if np.any(np.abs(lat) > 90):
         i = int(np.nonzero(np.abs(lat) > 90)[0][0])
-        raise InputError(f"latitude {lat[i]} out of range [-90, 90] at point {i + 1} (columns swapped?)", source=src, field="lat")
+        raise InputError(f"latitude {lat[i]} out of range [-90, 90] at point {i + 1} (columns swapped?)", source=src,
+                         field="lat")
     if np.any(np.abs(lon) > 180):
         i = int(np.nonzero(np.abs(lon) > 180)[0][0])
         raise InputError(f"longitude {lon[i]} out of range [-180, 180] at point {i + 1}", source=src, field="lon")
@@ -244,7 +247,7 @@ def route_from_config(cfg: RouteConfig, source: str = "") -> Route:
     km = np.array([w.km for w in wp])
     end_km = cfg.finish_km if cfg.finish_km is not None else km[-1]
     zones = cfg.speed_limits.zones
-    breaks = [km, [end_km]] + [[z.from_km, z.to_km] for z in zones]
+    breaks: list[Any] = [km, [end_km]] + [[z.from_km, z.to_km] for z in zones]
     sl = cfg.speed_limits
     for w in wp:
         if w.town_zone_km > 0:
@@ -425,12 +428,14 @@ def build_grid(route: Route, *, step_m: float, stops_m=(), stop_names=(), stop_d
     """
     finish = route.length_m if finish_m is None else float(finish_m)
     if finish > route.length_m + 1.0:
-        raise InputError(f"finish at km {finish / 1000:.1f} lies beyond the end of the route (km {route.length_m / 1000:.1f})",
+        raise InputError(f"finish at km {finish / 1000:.1f} lies beyond the end of the route "
+                         f"(km {route.length_m / 1000:.1f})",
                          field="finish_km")
     stops_m = np.asarray(stops_m, dtype=float)
     for name, s in zip(stop_names, stops_m):
         if not 0 < s < finish:
-            raise InputError(f"control stop {name!r} at km {s / 1000:.1f} is not on the route (0 to {finish / 1000:.1f} km)",
+            raise InputError(f"control stop {name!r} at km {s / 1000:.1f} is not on the route "
+                             f"(0 to {finish / 1000:.1f} km)",
                              field="control_stops")
     fixed = np.unique(np.concatenate([[0.0, finish], stops_m]))
     changes = route.limit_changes_m()

@@ -343,7 +343,7 @@ def _sample(weather: Weather, vehicle: VehicleConfig, calendar: RaceCalendar, co
             out.has_wind, out.has_temp = w is not None, temp is not None
         if (w is not None) != out.has_wind or (temp is not None) != out.has_temp:
             raise ValueError(f"weather {weather.name!r} gave wind or temperature for some days only")
-        if out.has_wind:
+        if w is not None:  # (out.has_wind)
             u, v = wind_components(*w)
             out.u.append(u.reshape(n_places, n_t))
             out.v.append(v.reshape(n_places, n_t))
@@ -452,8 +452,8 @@ def _concatenated_spline(knots: np.ndarray, values: np.ndarray, pad_s: float, in
         x = ext[2:-2]
         design = BSpline.design_matrix(x, ext, DEGREE, extrapolate=True).tocsc()
         v = values[:, :, cols]
-        rhs = np.concatenate([v[:, :1] - pad_s * slope_lo[:, None, cols], v, v[:, -1:] + pad_s * slope_hi[:, None, cols]],
-                             axis=1)  # (n_rows, n_k + 2, n_cols)
+        rhs = np.concatenate([v[:, :1] - pad_s * slope_lo[:, None, cols], v,
+                              v[:, -1:] + pad_s * slope_hi[:, None, cols]], axis=1)  # (n_rows, n_k + 2, n_cols)
         sol = splu(design).solve(np.ascontiguousarray(rhs.transpose(1, 0, 2).reshape(len(x), -1)))
         per_row = len(ext)
         block = np.zeros((n_rows, per_row, len(cols)))

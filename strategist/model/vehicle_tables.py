@@ -30,12 +30,13 @@ Each fit is cached on its :class:`~strategist.config.TableData`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
 from strategist.errors import InputError
-from strategist.model.smooth import clip, is_symbolic
+from strategist.model.smooth import clip
 
 __all__ = ["SmoothCurve", "MotorLossFit", "ArrayFactor", "fit_curve", "fit_motor_losses", "rolling_curve",
            "tyre_coefficients", "drag_area_curve", "motor_loss_fit", "regen_curve", "battery_curve", "array_factor",
@@ -252,23 +253,33 @@ def _check(curve_values, table_values, source: str, column: str, what: str, scal
                          source=source, field=column)
 
 
+_Fit = TypeVar("_Fit")
+
+
+def _fitted(fit: _Fit | None) -> _Fit:
+    """The fit of a table the vehicle has (so never None)."""
+    assert fit is not None
+    return fit
+
+
 def check_fits(vehicle) -> None:
     """Build every fit of a vehicle's tables and check it follows its table (see
     :data:`MAX_FIT_ERROR`); an InputError naming the file and column otherwise."""
     b, m, bat = vehicle.body, vehicle.motor, vehicle.battery
     if b.rolling_table is not None:
         t = b.rolling_table
-        _check(rolling_curve(vehicle)(t.column("speed_ms")), t.column("crr"), t.source, "crr", "cubic in speed")
+        _check(_fitted(rolling_curve(vehicle))(t.column("speed_ms")), t.column("crr"), t.source, "crr",
+               "cubic in speed")
     if b.yaw_table is not None:
         t = b.yaw_table
-        _check(drag_area_curve(vehicle)(np.radians(t.column("yaw_deg"))), t.column("cda_m2"), t.source, "cda_m2",
-               "even quartic in yaw")
+        _check(_fitted(drag_area_curve(vehicle))(np.radians(t.column("yaw_deg"))), t.column("cda_m2"), t.source,
+               "cda_m2", "even quartic in yaw")
     if m.regen_table is not None:
         t = m.regen_table
-        _check(regen_curve(vehicle)(t.column("speed_ms")), t.column("efficiency"), t.source, "efficiency",
+        _check(_fitted(regen_curve(vehicle))(t.column("speed_ms")), t.column("efficiency"), t.source, "efficiency",
                "cubic in speed")
     if m.map is not None:
-        t, fit = m.map, motor_loss_fit(vehicle)
+        t, fit = m.map, _fitted(motor_loss_fit(vehicle))
         f, v = t.column("force_n"), t.column("speed_ms")
         keep = (f > 0) & (v > 0)
         _check(fit.efficiency(f[keep], v[keep]), t.column("efficiency")[keep], t.source, "efficiency",

@@ -17,7 +17,8 @@ import pvlib
 
 from strategist.iotools.pvlib_maps import linke_turbidity_days
 
-__all__ = ["Weather", "ClearSkyWeather", "ScaledWeather", "linke_turbidity", "extra_radiation", "wind_components", "wind_from_components", "tailwind"]
+__all__ = ["Weather", "ClearSkyWeather", "ScaledWeather", "linke_turbidity", "extra_radiation", "wind_components",
+           "wind_from_components", "tailwind"]
 
 
 @runtime_checkable
@@ -26,7 +27,8 @@ class Weather(Protocol):
 
     name: str
 
-    def irradiance(self, latitude, longitude, times: pd.DatetimeIndex, solar_position: pd.DataFrame) -> dict[str, np.ndarray]:
+    def irradiance(self, latitude, longitude, times: pd.DatetimeIndex,
+                   solar_position: pd.DataFrame) -> dict[str, np.ndarray]:
         """Global horizontal, direct normal and diffuse horizontal irradiance, W/m2.
 
         Parameters

@@ -66,6 +66,7 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -73,13 +74,27 @@ from scipy.interpolate import BSpline
 
 from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
+from strategist.model.smooth import softplus
 from strategist.model.sun_scale import NEUTRAL, NIGHT_FAMILY, SunScale, either, night_window, sun_weight
 from strategist.model.tables import DEGREE, EnvironmentTables
 from strategist.model.vehicle import aero_drag_coefficient, grade_and_rolling_accel, max_drag_area_m2, usable_energy_j
 from strategist.nlp.compiled import compiled
-from strategist.model.smooth import softplus
-from strategist.nlp.segment import (CORRECTION_FIELDS, E_SCALE, F_SCALE, N_SEG_G, NU, NX, ROW, T_SCALE, SegmentContext,
-                                    battery, correction_of, correction_values, segment_bounds, segment_equations)
+from strategist.nlp.segment import (
+    CORRECTION_FIELDS,
+    E_SCALE,
+    F_SCALE,
+    N_SEG_G,
+    NU,
+    NX,
+    ROW,
+    T_SCALE,
+    SegmentContext,
+    battery,
+    correction_of,
+    correction_values,
+    segment_bounds,
+    segment_equations,
+)
 
 __all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
 
@@ -349,7 +364,7 @@ class RaceOCP:
             near = either(night_window(clocks[a], close, before, after, lib),
                           night_window(clocks[b], close, before, after, lib))
             nu = gain * (1.0 + (ratio - 1.0) * near)
-            w = [g if name == "solar" else nu if name in NIGHT_FAMILY else 1.0 for name in self.tables.outputs]
+            w: Any = [g if name == "solar" else nu if name in NIGHT_FAMILY else 1.0 for name in self.tables.outputs]
             # One weight per output: a column of symbols, or rows over all segments.
             w = ca.vertcat(*w) if lib is ca else np.stack([np.broadcast_to(x, np.shape(y[a])[1:]) for x in w])
             out += [y[a] * w, y[b] * w]
@@ -453,7 +468,8 @@ class RaceOCP:
         # Table points: every segment's row at departure and arrival, each stop's row at
         # its node's arrival and departure; then per segment its four (zero where no stop).
         k_idx = [k for _, k in self._stops]
-        rows = ca.DM(np.concatenate([np.arange(n), np.arange(n), [tab.stop_row(j) for j, _ in self._stops] * 2]) + 0.5).T
+        stop_rows = [tab.stop_row(j) for j, _ in self._stops]
+        rows = ca.DM(np.concatenate([np.arange(n), np.arange(n), stop_rows * 2]) + 0.5).T
         u = ca.vertcat(ca.horzcat(C[0, :], C[1, :], C[2, k_idx], C[3, k_idx]), rows)
         values = [f.map(u.shape[1])(u) for f in self._table[:order + 1]]
         zero = 2 * n + 2 * n_stop
@@ -492,7 +508,6 @@ class RaceOCP:
 
     def _build(self):
         n, veh, s = self.n, self.vehicle, self.settings
-        n_stop = len(self._stops)
         self._table = _table_functions(self.tables)
         residual, jacobian, hessian = compiled(list(self._segment_functions()), "race_segment")
         lo, hi = segment_bounds(veh)
@@ -529,7 +544,7 @@ class RaceOCP:
             "hess_lag": ca.Function("nlp_hess_l", [X, P, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"],
                                     ["triu_hess_gamma_x_x"]),
         }
-        ipopt = {
+        ipopt: dict[str, Any] = {
             "print_level": 0,
             "sb": "yes",
             "max_iter": s.max_iterations,
@@ -543,7 +558,8 @@ class RaceOCP:
             # little, and allocating (and zeroing) ten times that cost ~10 % per iteration.
             "mumps_mem_percent": 10,
         }
-        opts = {"print_time": False, "calc_lam_p": False, "no_nlp_grad": True, "ipopt": ipopt, **derivatives}
+        opts: dict[str, Any] = {"print_time": False, "calc_lam_p": False, "no_nlp_grad": True, "ipopt": ipopt,
+                                **derivatives}
         self._opts_cold = opts
         self._solver = ca.nlpsol("race", "ipopt", nlp, opts)
         # Warm starts keep the last point this close to its bounds: at 1e-6 (TOOL-FACTS) the
@@ -573,7 +589,8 @@ class RaceOCP:
         setup = self.setup(initial)
         t_dep = np.array([initial.clock_s + setup.dur[k0]])
         row = np.array([k0])
-        ramp = self._spline_np(k0 * self.tables.span_s + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
+        ramp = self._spline_np(k0 * self.tables.span_s
+                               + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
         nu = self._night_factor(setup, row, t_dep)
         return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self._e_pack(setup)
 
@@ -602,7 +619,8 @@ class RaceOCP:
         lb[ix["ap"]], ub[ix["ap"]] = 0.0, veh.motor.max_acceleration_m_s2
         lb[ix["am"]], ub[ix["am"]] = -veh.motor.max_deceleration_m_s2, 0.0
         scale = max(1.0, (self.correction or veh.correction).drag_scale)  # room for a learned drag
-        f_max = scale * aero_drag_coefficient(veh, 1.4, correction=CorrectionConfig()) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
+        f_max = (scale * aero_drag_coefficient(veh, 1.4, correction=CorrectionConfig())
+                 * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE)
         if veh.body.yaw_table is not None:  # the largest drag area, and room for the crosswind's pressure
             f_max = scale * 2.0 * 0.5 * 1.4 * max_drag_area_m2(veh) * (veh.max_speed_ms + 40.0) ** 2 / F_SCALE
         lb[ix["fd"]], ub[ix["fd"]] = -f_max, f_max
@@ -817,7 +835,7 @@ class RaceOCP:
         """
         solve = functools.partial(self.solve, floor_backoff=floor_backoff)
         coarse = self._coarse_solution(initial, guess_speed_ms, max_wall_time_s)
-        if coarse is not None and coarse.status == "optimal":
+        if coarse is not None and coarse.status == "optimal" and self._coarse is not None:
             v = np.interp(self.grid.node_m, self._coarse[0].grid.node_m, coarse.rollout.speed_ms)
             guess_speed_ms = np.minimum(v, self.grid.node_limit_ms)
         first = solve(initial, guess_speed_ms, camp_step=0.0, hard_soc=True, max_wall_time_s=max_wall_time_s)
@@ -932,8 +950,8 @@ class RaceOCP:
         return lo, hi
 
     def solve(self, initial: InitialState, guess_speed_ms=None, *, warm: OCPSolution | None = None,
-              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None, soc_reward: float = 0.0,
-              camp_min: float = 0.0, max_iter: int | None = None,
+              camp_step: float = 1.0, hard_soc: bool = False, max_wall_time_s: float | None = None,
+              soc_reward: float = 0.0, camp_min: float = 0.0, max_iter: int | None = None,
               floor_backoff: np.ndarray | None = None) -> OCPSolution:
         """Solve from ``initial``; start from ``warm`` (primal and multipliers of an
         earlier solution of this NLP) or from the rollout of ``guess_speed_ms`` (node

@@ -13,18 +13,18 @@ from __future__ import annotations
 import datetime as dt
 import math
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 import pandas as pd
 
-from strategist.model.problem import PlanningProblem
-from strategist.plan import Plan
 from strategist.errors import StrategistError
 from strategist.estimator.state import Measurement
+from strategist.model.problem import PlanningProblem
 from strategist.model.solar import array_power_sun_facing, sky_at, stored_charge_energy
 from strategist.model.weather import Weather
 from strategist.nlp.ocp import InitialState
+from strategist.plan import Plan
 from strategist.simulator.forward import ForwardResult, simulate_profile
 
 __all__ = ["SimulatedCar", "Sample", "truth_samples", "grid_speeds"]
@@ -56,9 +56,11 @@ class Sample:
     def measurement(self) -> Measurement:
         """What the car's telemetry says of this sample (readings within their valid ranges)."""
         pw = self.power
-        return Measurement(time=self.wall, lat=self.lat, lon=self.lon, speed_kmh=min(max(self.speed_ms * 3.6, 0.0), 250.0),
+        return Measurement(time=self.wall, lat=self.lat, lon=self.lon,
+                           speed_kmh=min(max(self.speed_ms * 3.6, 0.0), 250.0),
                            soc=min(max(self.soc, 0.0), 1.0),
-                           array_power_w=None if self.array_power_w is None else min(max(self.array_power_w, 0.0), 10000.0),
+                           array_power_w=(None if self.array_power_w is None
+                                          else min(max(self.array_power_w, 0.0), 10000.0)),
                            battery_power_w=None if pw is None else pw.battery_power_w,
                            battery_current_a=None if pw is None else pw.battery_current_a,
                            battery_voltage_v=None if pw is None else pw.battery_voltage_v,
@@ -84,7 +86,9 @@ def _electrical(fwd: ForwardResult, vehicle, step: np.ndarray, soc: np.ndarray, 
     relative noise of ``noise`` (seeded)."""
     from strategist.model.vehicle import auxiliary_power_w, battery_parameters
 
-    terms = fwd.power_terms
+    terms, v_step, wind_along = fwd.power_terms, fwd.step_speed_ms, fwd.wind_along_ms
+    if terms is None or v_step is None or wind_along is None:
+        raise ValueError("this forward result has no power terms")
     motor = terms["motor_w"][step]
     terminal = motor - fwd.solar_power_w[step]
     internal = fwd.battery_power_w[step]
@@ -92,8 +96,8 @@ def _electrical(fwd: ForwardResult, vehicle, step: np.ndarray, soc: np.ndarray, 
     v_oc = np.broadcast_to(np.asarray(v_oc, dtype=float), step.shape)
     current = internal / v_oc
     voltage = v_oc - current * np.where(current > 0, r_dis, r_chg)
-    speed = fwd.step_speed_ms[step]
-    air = speed - vehicle.body.wind_altitude_coefficient * fwd.wind_along_ms[step]
+    speed = v_step[step]
+    air = speed - vehicle.body.wind_altitude_coefficient * wind_along[step]
     jitter = (lambda k=1.0: 1.0 + k * noise * rng.standard_normal(len(step))) if noise > 0 else (lambda k=1.0: 1.0)  # noqa: E731
     # A pack's voltage is read ten times more precisely than its current or power.
     cols = (terminal * jitter(), current * jitter(), voltage * jitter(0.1),
@@ -102,7 +106,7 @@ def _electrical(fwd: ForwardResult, vehicle, step: np.ndarray, soc: np.ndarray, 
 
 
 def _samples(walls: pd.DatetimeIndex, route, dist, speed, soc, phase: str, ref, solar=None,
-             power: list[_Power] | None = None) -> Iterator[Sample]:
+             power: Sequence[_Power | None] | None = None) -> Iterator[Sample]:
     """Samples of one phase at once: the times, places and values as arrays (a pandas
     timestamp and a route lookup per sample were most of a closed loop's car)."""
     if len(walls) == 0:
@@ -122,7 +126,8 @@ def _night_fractions(truth: Weather, vehicle, lat: float, lon: float, start: pd.
                      times: pd.DatetimeIndex) -> np.ndarray:
     """Share of the night's charge collected by each of ``times`` (0 at start, 1 at end)."""
     step = 60.0
-    grid = pd.DatetimeIndex(start + pd.to_timedelta(np.arange(0.0, (end - start).total_seconds() + step, step), unit="s"))
+    grid = pd.DatetimeIndex(start + pd.to_timedelta(np.arange(0.0, (end - start).total_seconds() + step, step),
+                                                    unit="s"))
     p = array_power_sun_facing(sky_at(truth, np.full(len(grid), lat), np.full(len(grid), lon), grid), vehicle)
     e = np.concatenate([[0.0], np.cumsum(stored_charge_energy(p[:-1, None], step, vehicle, axis=1))])
     total = e[-1]
@@ -315,6 +320,7 @@ class SimulatedCar:
         finish or where the pack runs flat: then :attr:`done` is set)."""
         if self._samples is None:
             raise RuntimeError("give the car a plan to follow first")
+        assert self.trace is not None  # (set with the samples)
         out: list[Measurement] = []
         end = None
         for smp in self._samples:

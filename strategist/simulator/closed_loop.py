@@ -142,16 +142,17 @@ def _explain_floor(res: SimulationResult, car: SimulatedCar, followed: list) -> 
     res.below_floor_soc, res.below_floor_km = float(floor - res.min_soc), float(km)
     made = f"made at {plan.start.time or 'the start'} from km {plan.start.km:.0f}"
     if plan.status == "recovery":
-        res.below_floor_reason = (f"no plan could keep the floor {floor:.2f}: the car followed the recovery plan {made} "
-                                  f"(SoC {plan.start.soc:.3f} there; {plan.message})")
+        res.below_floor_reason = (f"no plan could keep the floor {floor:.2f}: the car followed the recovery plan "
+                                  f"{made} (SoC {plan.start.soc:.3f} there; {plan.message})")
         return
     try:
         expected = float(plan.nodes.soc_at_km(km))
     except (LookupError, ValueError):
         expected = float("nan")
-    res.below_floor_reason = (f"the car followed the {plan.status} plan {made}, which expected SoC {expected:.3f} at km "
-                              f"{km:.0f} where the car had {res.min_soc:.3f}: an error of {expected - res.min_soc:.3f} "
-                              "that the plan's back-off did not cover before the next re-plan")
+    res.below_floor_reason = (f"the car followed the {plan.status} plan {made}, which expected SoC "
+                              f"{expected:.3f} at km {km:.0f} where the car had {res.min_soc:.3f}: an error of "
+                              f"{expected - res.min_soc:.3f} that the plan's back-off did not cover before the next "
+                              "re-plan")
 
 
 def _result(car: SimulatedCar, replans: int, wall_s: float) -> SimulationResult:
@@ -159,11 +160,12 @@ def _result(car: SimulatedCar, replans: int, wall_s: float) -> SimulationResult:
     cal = p.calendar
     soc = np.asarray(car.soc) if car.soc else np.array([car.state.soc])
     i_min = int(np.argmin(soc))
-    finish_clock = car.trace.finish_clock_s if car.finished else None
+    finish_clock = car.trace.finish_clock_s if car.finished and car.trace is not None else None  # (finished: driven)
     return SimulationResult(
         finished=car.finished, reason=car.reason,
-        driving_time_h=(finish_clock - sum(p.grid.stop_duration_s)) / 3600.0 if car.finished else None,
-        finish_time=cal.wall_time(finish_clock, arrival=True)[0].round("s").isoformat() if car.finished else None,
+        driving_time_h=(finish_clock - sum(p.grid.stop_duration_s)) / 3600.0 if finish_clock is not None else None,
+        finish_time=(cal.wall_time(finish_clock, arrival=True)[0].round("s").isoformat() if finish_clock is not None
+                     else None),
         min_soc=float(soc[i_min]), min_soc_km=float(car.km[i_min]) if car.km else 0.0, replans=replans,
         plans_followed=car.plans_followed, days=_day_summary(car.times, car.km, car.soc, cal), wall_s=wall_s,
         battery_limited_km=car.battery_limited_m / 1000.0, ran_flat_km=car.ran_flat_km)

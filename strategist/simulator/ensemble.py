@@ -31,6 +31,7 @@ where it started (the forward run: never above ``soc_max`` again once below it).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -38,8 +39,14 @@ import pandas as pd
 from strategist.config import VehicleConfig
 from strategist.model.racetime import RaceCalendar
 from strategist.model.route import Route
-from strategist.model.solar import (Sky, array_power_driving, array_power_sun_facing, parked_samples, solar_position,
-                                    stored_charge_energy)
+from strategist.model.solar import (
+    Sky,
+    array_power_driving,
+    array_power_sun_facing,
+    parked_samples,
+    solar_position,
+    stored_charge_energy,
+)
 from strategist.model.vehicle import battery_internal_power, usable_energy_j
 from strategist.simulator.forward import ForwardResult
 
@@ -157,7 +164,8 @@ def _parked_energy(ensemble, vehicle: VehicleConfig, spans) -> np.ndarray:
     if not spans:
         return out
     step_s = 60.0
-    lat, lon, times, owner = parked_samples(*zip(*spans), step_s=step_s)
+    span_lat, span_lon, start, end = zip(*spans)
+    lat, lon, times, owner = parked_samples(span_lat, span_lon, start, end, step_s=step_s)
     if not len(times):
         return out
     pos, coeff = _coefficients(lat, lon, times, lambda sky: array_power_sun_facing(sky, vehicle))
@@ -171,7 +179,8 @@ def _parked_spans(grid, calendar: RaceCalendar, fwd: ForwardResult):
     """The forward run's parked spans (lat, lon, start, end), the event each belongs to,
     as the forward run takes them: each camp's night, then each stop's per day."""
     nights = {n.day: n for n in calendar.nights()}
-    spans, owner = [], []
+    spans: list[tuple] = []
+    owner: list[tuple[str, Any]] = []  # ("camp", Camp) or ("stop", StopVisit)
     for c in fwd.camps:
         n = nights[c.day]
         spans.append((c.lat, c.lon, n.start, n.end))
@@ -235,12 +244,15 @@ def simulate_members(route: Route, grid, calendar: RaceCalendar, ensemble, vehic
     n = len(s)
     lat, lon, times, heading, dt = _step_times(route, calendar, fwd)
     pos, coeff = _coefficients(lat, lon, times, lambda sky: array_power_driving(sky, vehicle, heading))
+    if fwd.power_terms is None:
+        raise ValueError("the forward result has no power terms")
     p_motor = np.asarray(fwd.power_terms["motor_w"], dtype=float)
     spans, owner = _parked_spans(grid, calendar, fwd)
     m_count = ensemble.n_members
     parked = _parked_energy(ensemble, vehicle, spans)
     kin_loss = 1.0 / vehicle.motor.efficiency - vehicle.motor.regen_efficiency
-    pre, post = {}, {}  # fine point -> per-member energy, J
+    pre: dict[int, np.ndarray] = {}  # fine point -> per-member energy, J
+    post: dict[int, np.ndarray] = {}
     for (kind, ev), e in zip(owner, parked.T):
         if kind == "camp":
             into = post if ev.in_stop else pre

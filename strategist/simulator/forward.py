@@ -297,8 +297,10 @@ def _parked_events(route: Route, grid: PlanningGrid, calendar: RaceCalendar, wea
         events.setdefault(0, []).append(_Start(-veh.body.mass_kg * d.e_start / veh.motor.efficiency))
     kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
     clock, pause, s = d.clock, d.pause, d.s
-    camps, stops, stop_of_span = [], [], []
-    spans = []  # (lat, lon, start, end)
+    camps: list[tuple] = []
+    stops: list[tuple[int, int]] = []
+    stop_of_span: list[int] = []
+    spans: list[tuple] = []  # (lat, lon, start, end)
     for n in calendar.nights():
         if not clock[0] < n.clock_s < clock[-1]:
             continue
@@ -326,7 +328,11 @@ def _parked_events(route: Route, grid: PlanningGrid, calendar: RaceCalendar, wea
                 spans.append((la, lo, tt[0] - pd.Timedelta(seconds=30), tt[-1] + pd.Timedelta(seconds=30)))
                 stop_of_span.append(len(stops))
         stops.append((i, j))
-    stored = parked_stored_energy_spans(weather, veh, *zip(*spans), step_s=60.0) if spans else np.zeros(0)
+    if spans:
+        span_lat, span_lon, start, end = zip(*spans)
+        stored = parked_stored_energy_spans(weather, veh, span_lat, span_lon, start, end, step_s=60.0)
+    else:
+        stored = np.zeros(0)
     stop_gain = np.bincount(np.asarray(stop_of_span, dtype=int), weights=stored[len(camps):], minlength=len(stops))
     for (at, day, s_camp, la, lo, in_pause), e in zip(camps, stored[:len(camps)]):
         events.setdefault(at, []).append(_Night(float(e), day, s_camp, la, lo, in_pause))
@@ -390,8 +396,8 @@ class _Pack:
             if isinstance(ev, _StopCharge):
                 arrival = self.soc_now
                 out.visits.append(StopVisit(self.grid.stop_names[ev.stop], float(d.s[i]), float(d.clock[i]),
-                                            float(d.clock[i] + d.pause[i]), float(arrival), float(self.charge(ev.energy_j)),
-                                            float(ev.energy_j), i))
+                                            float(d.clock[i] + d.pause[i]), float(arrival),
+                                            float(self.charge(ev.energy_j)), float(ev.energy_j), i))
         for ev in evs:
             if isinstance(ev, _Night) and ev.in_stop:  # the night falls inside a control stop
                 self._camp(ev, i)
@@ -400,8 +406,8 @@ class _Pack:
 
     def _camp(self, ev: _Night, i: int) -> None:
         evening = self.soc_now
-        self.out.camps.append(Camp(ev.day, ev.distance_m, ev.lat, ev.lon, evening, self.charge(ev.energy_j), ev.energy_j,
-                                   i, ev.in_stop))
+        self.out.camps.append(Camp(ev.day, ev.distance_m, ev.lat, ev.lon, evening, self.charge(ev.energy_j),
+                                   ev.energy_j, i, ev.in_stop))
 
     def integrate(self, p_batt: np.ndarray) -> _Integration:
         """Between events, a run of steps whose SoC stays below soc_max curtails nothing:
@@ -471,7 +477,8 @@ def simulate_profile(route: Route, grid: PlanningGrid, calendar: RaceCalendar, w
         distance_m=d.s, clock_s=d.clock, soc=run.soc, speed_ms=d.v, solar_power_w=c.p_sun, battery_power_w=p_batt,
         node_clock_s=d.clock[node_idx], node_soc=run.soc[node_idx], finished=bool(finished and ran_flat_m is None),
         finish_clock_s=finish_clock, driving_time_s=float(finish_clock - start_clock_s - d.pause[:-1].sum()),
-        stops=tuple(run.visits), camps=tuple(sorted(run.camps, key=lambda x: x.day)), curtailed_j=float(run.curtailed_j),
+        stops=tuple(run.visits), camps=tuple(sorted(run.camps, key=lambda x: x.day)),
+        curtailed_j=float(run.curtailed_j),
         power_limit_exceeded_m=float(d.ds[over].sum()), battery_limited_m=float(d.ds[limited].sum()),
         battery_limited=limited, step_speed_ms=d.vbar, ran_flat_m=ran_flat_m,
         curtailed_clock_s=np.asarray(run.spill_clock_s), curtailed_event_j=np.asarray(run.spill_j), power_terms=terms,

@@ -5,7 +5,7 @@ puts the cases on a Dask cluster, ``results`` writes the parquet table and the s
 plot. The command line is ``strategist sweep``.
 """
 
-from .study import Case, Study, load_study, parse_study
 from .runner import StudyReport, run_study
+from .study import Case, Study, load_study, parse_study
 
 __all__ = ["Case", "Study", "StudyReport", "load_study", "parse_study", "run_study"]

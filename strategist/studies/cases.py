@@ -131,7 +131,7 @@ def run_case(case: Case, data: dict[str, bytes] | None = None, race_fn: RaceFn |
         raise ValueError("race mode needs the closed-loop simulator (race_fn); the CLI passes it")
     event, vehicle, route, weather, body = case_inputs(case, data)
     settings = PlannerSettings(**case.settings)
-    if case.mode == "race":
+    if case.mode == "race" and race_fn is not None:  # (checked above)
         return _race(case, data or {}, event, vehicle, route, weather, body, settings, race_fn)
     from strategist.controller.mpc import plan_race
 

@@ -168,7 +168,7 @@ def plot_summary(rows: list[dict[str, Any]], keys: tuple[str, ...], path: Path, 
         numeric = dates or all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in raw)
         cats = None if numeric else order[key]
 
-        def x_of(r, key=key, cats=cats):
+        def x_of(r, key=key, cats=cats, dates=dates):
             v = r.get(key)
             return cats.index(_fmt(key, v)) if cats else (_scaled(key, [v])[0][0] if not dates else v)
 

@@ -186,7 +186,7 @@ def run_study(study: Study, out: str | Path, *, workers: int | None = None, sche
     summary = None
     if plot and rows:
         summary = str(plot_summary(rows, study.keys, out / SUMMARY_FILE, title=study.path.name, mode=study.mode))
-    statuses = Counter(r.get("status") for r in rows)
+    statuses: Counter[Any] = Counter(r.get("status") for r in rows)
     failed = statuses.get(FAILED, 0)
     return StudyReport(cases=len(study.cases), ok=len(rows) - failed, failed=failed, skipped=skipped, ran=ran,
                        wall_s=time.perf_counter() - t0, workers=n_workers, scheduler=address,
@@ -208,7 +208,7 @@ def _run_pending(cluster: _Cluster, study: Study, pending: deque, store: Results
         return out
 
     run = uuid.uuid4().hex[:8]
-    in_flight: dict[str, Case] = {}
+    in_flight: dict[Any, Case] = {}  # a future's key -> its case
     futures = as_completed()
 
     def top_up() -> None:

@@ -31,12 +31,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from strategist.controller.policy import SCHEDULE_CHOICES
-
 from pydantic import ValidationError
 
-from strategist.config import (EventConfig, PlannerSettings, VehicleConfig, default_config, format_validation_error,
-                               read_toml, resolve_vehicle_tables)
+from strategist.config import (
+    EventConfig,
+    PlannerSettings,
+    VehicleConfig,
+    default_config,
+    format_validation_error,
+    read_toml,
+    resolve_vehicle_tables,
+)
+from strategist.controller.policy import SCHEDULE_CHOICES
 from strategist.errors import InputError
 
 __all__ = ["Study", "Case", "FileRef", "load_study", "parse_study", "MODES", "OPTIONS", "MAX_CASES"]
@@ -99,7 +105,7 @@ class Case:
     mode: str
     event: EventConfig
     vehicle: VehicleConfig
-    settings: dict[str, float]
+    settings: dict[str, Any]
     """PlannerSettings overrides (step_km, nowcast_*), validated."""
     files: dict[str, FileRef]
     """Option name (route, speed_limits, stops, forecast, truth) -> file; absent: the default."""
@@ -197,7 +203,8 @@ class _Context:
         return self._files[real]
 
     def toml(self, key: str, value: Any, kind: str) -> tuple[dict, str]:
-        p = default_config(kind) if value is None else self.resolve(key, value)
+        # kind: "event" or "vehicle" (a str here)
+        p = default_config(kind) if value is None else self.resolve(key, value)  # type: ignore[arg-type]
         real = str(p.resolve())
         if real not in self._tomls:
             doc = read_toml(p)
@@ -393,10 +400,11 @@ def parse_study(doc: dict[str, Any], path: Path) -> Study:
                 PlannerSettings(**settings)
             except ValidationError as exc:
                 loc, reason = format_validation_error(exc)[0]
-                where = next((k for k, nm in option_keys.items() if nm == loc), None)
-                raise ctx.error(where or f"base.{loc}", reason + (f" (case {label})" if where else "")) from None
+                vary_key = next((k for k, nm in option_keys.items() if nm == loc), None)
+                raise ctx.error(vary_key or f"base.{loc}", reason + (f" (case {label})" if vary_key else "")) from None
             settings_seen[skey] = settings
-        files = {name: opts[name] for name in ("route", "speed_limits", "stops", "forecast", "truth") if name in opts}
+        files: dict[str, FileRef] = {name: opts[name] for name in ("route", "speed_limits", "stops", "forecast",
+                                                                   "truth") if name in opts}
         race = {name: opts.get(name, RACE_DEFAULTS[name]) for name in RACE_DEFAULTS} if mode == "race" else {}
         event, event_source = configs["event"]
         vehicle, _ = configs["vehicle"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 import cantools
 
@@ -50,7 +51,7 @@ class _Mapped:
     """A message the map uses: how to decode it and which sources it feeds."""
 
     name: str
-    decode: object
+    decode: Callable[..., Any]
     length: int
     signals: list[tuple[int, str, float, float]]
     """(source index, signal name, DBC minimum, DBC maximum), the range widened by rounding's room."""

@@ -76,7 +76,7 @@ class Source:
     def label(self) -> str:
         if self.message is not None:
             return f"{self.message}.{self.signal}"
-        return self.topic + (f" [{self.key}]" if self.key else "")
+        return str(self.topic) + (f" [{self.key}]" if self.key else "")  # (a source has a message or a topic)
 
 
 @dataclass(frozen=True)

@@ -85,14 +85,16 @@ class MqttBridge:
         self.assembler = RecordAssembler(bmap, tally) if bmap is not None else None
         self.routes: dict[str, list[tuple[int, str | None]]] = {}
         """Topic -> (source index, key path or None: the payload is the value)."""
-        if self.assembler is None:
+        if bmap is None or self.assembler is None:
             self.routes[f"{prefix}/telemetry"] = []
         else:
             for i, source in enumerate(self.assembler.sources):
-                if any(c in source.topic for c in "+#"):
-                    raise InputError(f"topic {source.topic!r}: name one topic, not a wildcard", source=bmap.path,
+                topic = source.topic
+                assert topic is not None  # (an MQTT map's sources name topics: read_map checks)
+                if any(c in topic for c in "+#"):
+                    raise InputError(f"topic {topic!r}: name one topic, not a wildcard", source=bmap.path,
                                      field=f"signals.{source.field}")
-                self.routes.setdefault(source.topic, []).append((i, source.key))
+                self.routes.setdefault(topic, []).append((i, source.key))
         self.messages = 0
         self.connections = 0
         self.connected = threading.Event()
@@ -176,6 +178,7 @@ class MqttBridge:
         return out
 
     def _assemble(self, topic: str, payload: str | None) -> list[TelemetryRecord]:
+        assert self.map is not None and self.assembler is not None  # (called with a map only)
         routes = self.routes.get(topic, ())
         parsed: Any = None
         if payload is not None and any(key is not None for _, key in routes) or self.map.time_source == "payload":

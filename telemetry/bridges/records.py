@@ -25,7 +25,7 @@ class Tally:
     """Counts by kind (``undecodable``, ``out_of_range``, ``incomplete``, ``refused``, ...);
     the first few of each kind and signal are logged as warnings."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.counts: Counter[str] = Counter()
         self._per_key: Counter[tuple[str, str]] = Counter()
 

@@ -181,6 +181,7 @@ class Delivery:
                 if self._abandon:
                     return None
                 if self._queued_records:
+                    assert self._oldest is not None  # (set with the first record queued)
                     elapsed = time.monotonic() - self._oldest
                     if self._queued_records >= self.batch_records or elapsed >= self.flush_s or self._closing:
                         break
