@@ -121,6 +121,15 @@ def forecast_weather(data: Any, scenario: str = "p50"):
 class _Reader:
     """The child's side (errors go back as values: a BadRecord's fields are its answer)."""
 
+    def __init__(self) -> None:
+        # Imported as the child starts, not at the first upload: a cold import of the
+        # readers (pandas, pvlib, the schema validator) took 2.5 s on a loaded machine,
+        # more than a forecast POST may take.
+        import jsonschema_rs  # noqa: F401
+
+        import strategist.iotools.forecast_files  # noqa: F401
+        import strategist.model.forecast  # noqa: F401
+
     def check(self, raw: bytes, forecast_id: str, received_at: dt.datetime, scenario: str):
         try:
             return check_upload(raw, forecast_id, received_at, scenario)

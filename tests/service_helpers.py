@@ -135,3 +135,23 @@ def open_meteo_forecast(route, kms=(0, 500, 1000, 1500, 2000, 2500, 3000), sun=0
                        "wind_speed_10m": [10.0] * len(times), "wind_direction_10m": [135.0] * len(times)},
         })
     return sites
+
+
+def replan_and_wait(client: httpx.Client, timeout_s: float = 600.0) -> dict:
+    """POST /v1/replan?wait=true and, when the bounded wait ends first (202, a loaded
+    machine), poll the request's status until it is done: the outcome as the 200 answer
+    gives it (request_id, plan_id, status, message, accepted, current_plan_id)."""
+    r = client.post("/v1/replan", params={"wait": "true"})
+    if r.status_code == 200:
+        return r.json()
+    assert r.status_code == 202, r.text
+    poll, deadline = r.json()["poll"], time.time() + timeout_s
+    while time.time() < deadline:
+        st = client.get(poll)
+        assert st.status_code == 200, st.text
+        out = st.json()
+        if out["status"] == "done":
+            return {"request_id": out["request_id"], "plan_id": out["plan_id"], "status": out["plan_status"],
+                    "message": out["message"], "accepted": out["accepted"], "current_plan_id": out["current_plan_id"]}
+        time.sleep(0.5)
+    raise AssertionError(f"re-plan {poll} not done in {timeout_s} s")

@@ -21,7 +21,7 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
-from service_helpers import READ, START_UTC, WRITE, Server, drive
+from service_helpers import READ, START_UTC, WRITE, Server, drive, replan_and_wait
 
 CHROMIUM = os.environ.get("STRATEGIST_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -151,8 +151,8 @@ def test_live_dashboard(server, new_page, route):
     expect(page.locator("#measured-speed")).to_have_text("58")
 
     with server.client(WRITE) as c:
-        r = c.post("/v1/replan", params={"wait": "true"})
-        assert r.status_code == 200 and r.json()["status"] == "optimal", r.text
+        done = replan_and_wait(c)
+        assert done["status"] == "optimal", done
     with server.client(READ) as c:
         advice = c.get("/v1/advice").json()
         geometry = c.get("/v1/route").json()

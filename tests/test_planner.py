@@ -113,8 +113,9 @@ def test_advice_reads_the_plan_at_the_cars_place(default_plan):
 def test_forward_check_reports_the_power_limits(default_plan):
     """The forward simulation's distances over the motor's peak power and held back by
     the pack reach the plan's JSON (the seed car on clear sky hits neither)."""
-    for check in (default_plan.forward_check, default_plan.summary_json()["forward_check"],
-                  json.loads(default_plan.to_json())["forward_check"]):
+    f = default_plan.forward_check
+    assert f.power_limit_exceeded_m == 0.0 and f.battery_limited_m == 0.0
+    for check in (default_plan.summary_json()["forward_check"], json.loads(default_plan.to_json())["forward_check"]):
         assert check["power_limit_exceeded_m"] == 0.0 and check["battery_limited_m"] == 0.0
 
 

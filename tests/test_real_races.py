@@ -83,6 +83,7 @@ def test_the_minimum_at_a_camp_is_the_cars(defaults):
     is no optimum, and its SoC drifts a little with full packs by day)."""
     from strategist.controller.mpc import Strategist
     from strategist.nlp.ocp import InitialState
+    from strategist.nlp.segment import ROW
     from strategist.simulator.forward import simulate_profile
 
     base, vehicle, route = defaults
@@ -95,8 +96,8 @@ def test_the_minimum_at_a_camp_is_the_cars(defaults):
     for kmh in (63.0, 66.0, 69.0, 72.0, 75.0):  # none runs the pack down to its floor
         v = np.minimum(p.grid.node_limit_ms, kmh / 3.6)
         rollout = ocp.rollout_speeds(v, initial)
-        res, _, _ = ocp.evaluate(ocp.pack(rollout), setup)
-        minimum = res[6]  # row 6: the minimum's point of each segment (arrival, or at its camp)
+        res = ocp.evaluate(ocp.pack(rollout), setup)[0]
+        minimum = res[ROW["soc_min"]]  # the minimum's point of each segment (arrival, or at its camp)
         fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, vehicle, v, start_soc=initial.soc)
         assert fwd.min_soc > vehicle.battery.soc_min - 0.05
         for camp in fwd.camps:

@@ -10,7 +10,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service_helpers import READ, START_UTC, WRITE, Server, _free_port, drive, open_meteo_forecast  # noqa: F401
+from service_helpers import READ, START_UTC, WRITE, Server, _free_port, drive, open_meteo_forecast, replan_and_wait  # noqa: F401
 from strategist.model.route import load_route
 from telemetry import read_log
 from telemetry.reader import LogReport
@@ -68,28 +68,6 @@ def test_a_request_outside_the_schema_is_422_naming_the_field(server, route, rec
         assert c.get("/v1/state").json()["telemetry_count"] == before
 
 
-# Changed by issue 26 (was: 422, the batch refused whole): what the schema allows and the
-# server still cannot take is refused per record, and costs the good records nothing.
-@pytest.mark.parametrize("record, field", [
-    ({"lat": 30.5}, "lat"),  # far off the route
-    ({"time": "2099-01-01T00:00:00Z"}, "time"),  # in the future by the server's clock
-    ({"distance_km": 3500.0, "lat": None, "lon": None}, "distance_km"),  # past the route's end
-])
-def test_a_bad_record_is_refused_alone_naming_the_field(server, route, record, field):
-    records = drive(route, 10e3, 20, t0=START_UTC + dt.timedelta(hours=1, minutes=len(field)))
-    with server.client() as c:
-        before = c.get("/v1/state").json()["telemetry_count"]
-        r = c.post("/v1/telemetry", json=[records[0], {**records[1], **record}, records[2]])
-        assert r.status_code == 200, r.text
-        out = r.json()
-        assert (out["accepted"], out["refused"]) == (2, 1)
-        assert [x["status"] for x in out["results"]] == ["accepted", "refused", "accepted"]
-        assert out["results"][1]["field"] == field and out["results"][1]["reason"]
-        state = c.get("/v1/state").json()
-        assert state["telemetry_count"] == before + 2 and state["refused_count"] >= 1
-        assert field in state["last_refusal"]
-
-
 def test_body_size_limit(server):
     with server.client() as c:
         r = c.post("/v1/telemetry", content=b"[" + b" " * 300_000 + b"]", headers={"content-type": "application/json"})
@@ -122,11 +100,10 @@ def test_scripted_race_morning(server, route):
         assert r.status_code == 200, r.text
         fid = r.json()["forecast_id"]
         assert c.post("/v1/forecast", json={"hello": "world"}).status_code == 422
-        r = c.post("/v1/replan", params={"wait": "true"})
-        assert r.status_code == 200, r.text
-        assert r.json()["status"] == "optimal"
+        done = replan_and_wait(c)
+        assert done["status"] == "optimal"
         plan = c.get("/v1/plan").json()
-        assert plan["plan_id"] == r.json()["plan_id"] and plan["forecast_id"] == fid
+        assert plan["plan_id"] == done["plan_id"] and plan["forecast_id"] == fid
         assert plan["started_from"]["distance_km"] == pytest.approx(state["distance_km"], abs=0.01)
         assert plan["plan"]["nodes"]["distance_km"][0] == pytest.approx(state["distance_km"], abs=0.01)
         assert plan["plan"]["forward_check"]["passed"]

@@ -12,7 +12,7 @@ import httpx
 import jsonschema_rs
 import pytest
 
-from service_helpers import READ, START_UTC, WRITE, Server, drive, open_meteo_forecast
+from service_helpers import READ, START_UTC, WRITE, Server, drive, open_meteo_forecast, replan_and_wait
 from strategist.model.route import load_route
 
 JSON = {"content-type": "application/json"}
@@ -99,9 +99,8 @@ def test_a_far_forecast_keeps_the_one_in_use(server, route):
         assert good.status_code == 200, good.text
         far = c.post("/v1/forecast", json=open_meteo_forecast(route, at=[(-33.87, 151.21)]))
         assert far.status_code == 422 and "none of the forecast's 1 site(s)" in far.text
-        r = c.post("/v1/replan", params={"wait": "true"})
-        assert r.status_code == 200, r.text
-        assert r.json()["accepted"] and c.get("/v1/plan").json()["forecast_id"] == good.json()["forecast_id"]
+        done = replan_and_wait(c)
+        assert done["accepted"] and c.get("/v1/plan").json()["forecast_id"] == good.json()["forecast_id"]
 
 
 def test_chunked_body_over_the_limit_is_413(server):
@@ -207,3 +206,26 @@ def test_openapi_documents_what_the_service_answers(server):
     assert validator.is_valid({**base, "lat": -12.5, "lon": 130.9})
     assert not validator.is_valid(base)
     assert not validator.is_valid({**base, "lat": -12.5})
+
+
+# Moved from test_service.py (its accepted records broke the scripted morning's counts there).
+# Changed by issue 26 (was: 422, the batch refused whole): what the schema allows and the
+# server still cannot take is refused per record, and costs the good records nothing.
+@pytest.mark.parametrize("record, field", [
+    ({"lat": 30.5}, "lat"),  # far off the route
+    ({"time": "2099-01-01T00:00:00Z"}, "time"),  # in the future by the server's clock
+    ({"distance_km": 3500.0, "lat": None, "lon": None}, "distance_km"),  # past the route's end
+])
+def test_a_bad_record_is_refused_alone_naming_the_field(server, route, record, field):
+    records = drive(route, 10e3, 20, t0=START_UTC + dt.timedelta(hours=1, minutes=len(field)))
+    with server.client() as c:
+        before = c.get("/v1/state").json()["telemetry_count"]
+        r = c.post("/v1/telemetry", json=[records[0], {**records[1], **record}, records[2]])
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert (out["accepted"], out["refused"]) == (2, 1)
+        assert [x["status"] for x in out["results"]] == ["accepted", "refused", "accepted"]
+        assert out["results"][1]["field"] == field and out["results"][1]["reason"]
+        state = c.get("/v1/state").json()
+        assert state["telemetry_count"] == before + 2 and state["refused_count"] >= 1
+        assert field in state["last_refusal"]

@@ -10,7 +10,7 @@ import json
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
-from service_helpers import READ, START_UTC, Server, drive
+from service_helpers import READ, START_UTC, Server, drive, replan_and_wait
 from strategist.model.route import load_route
 from telemetry import read_log
 from telemetry.recovery import finalise_torn_logs, is_finished
@@ -43,9 +43,7 @@ def test_restart_after_a_refused_replan_serves_the_served_plan(tmp_path, route):
             # A bad measurement: the pack reads 2 % (below the 15 % floor) 50 km in.
             bad = drive(route, 50e3, 5, t0=START_UTC + dt.timedelta(hours=1), soc0=0.02)
             assert c.post("/v1/telemetry", json=bad).status_code == 200
-            r = c.post("/v1/replan", params={"wait": "true"})
-            assert r.status_code == 200, r.text
-            refused = r.json()
+            refused = replan_and_wait(c)
             # One low reading is no reason to leave a good plan: the recovery it sets off is refused.
             assert refused["status"] == "recovery" and refused["accepted"] is False
             assert refused["current_plan_id"] == good["plan_id"]
