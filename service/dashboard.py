@@ -154,7 +154,7 @@ class TraceBuffer:
         if last is None:
             return
         since = last - dt.timedelta(hours=self.window_h)
-        est = RaceEstimator(self.runtime.strategist.problem)
+        est = RaceEstimator.for_route(self.runtime.strategist.problem)
         n = 0
         for m in read_log(files, topics=["/telemetry"]):
             if m.log_time < since or est.ingest(m.message).duplicate or est.distance_m is None:

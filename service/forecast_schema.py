@@ -20,8 +20,9 @@ MAX_SITES = 200
 _LAT = {"type": "number", "minimum": -90, "maximum": 90}
 _LON = {"type": "number", "minimum": -180, "maximum": 180}
 _IRRADIANCE = {"type": "number", "minimum": 0, "maximum": 1500}
-_FORECAST_TIME = {"type": "string",
-                  "pattern": r"^(19[7-9][0-9]|20[0-9][0-9])-(0[1-9]|1[0-2])-(0[1-9]|[12][0-9]|3[01])T([01][0-9]|2[0-3]):[0-5][0-9]"}
+_FORECAST_TIME = {"type": "string",  # a real month, day and hour (a schema-valid time the reader can take)
+                  "pattern": r"^(19[7-9][0-9]|20[0-9][0-9])-(0[1-9]|1[0-2])-(0[1-9]|[12][0-9]|3[01])"
+                             r"T([01][0-9]|2[0-3]):[0-5][0-9]"}
 _SOLCAST_PERIOD = {
     "type": "object", "required": ["period_end", "period", "ghi"],
     "anyOf": [{"required": ["dni"]}, {"required": ["dhi"]}],

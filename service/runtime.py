@@ -30,7 +30,7 @@ from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_de
 from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
 from strategist.errors import StrategistError
-from strategist.estimator.state import RaceEstimator
+from strategist.estimator.state import APPROXIMATE_ROUTE_ACCURACY_M
 from strategist.model.problem import load_race
 from strategist.model.route import Route
 from strategist.model.weather import ClearSkyWeather
@@ -60,11 +60,6 @@ FORECAST_MAX_OFF_ROUTE_KM = 100.0
 """A forecast none of whose sites is this close to the route is for somewhere else."""
 CLOSE_WAIT_S = 2.0
 """How long stopping waits for the re-plan worker before abandoning its solve."""
-APPROXIMATE_ROUTE_ACCURACY_M = 15000.0
-"""How far off the embedded default route a real road's fix may be: such a fix is placed on
-the route (and flagged), not refused. A surveyed route keeps RaceEstimator's 5 km."""
-APPROXIMATE_TRACKER_NOISE_M = 500.0
-"""The GPS tracker's position noise on the default route: its along-route error, not the GPS's."""
 PLACED_FLAG_M = 300.0
 """A fix farther than this off the default route is flagged as placed on it (a surveyed
 route's tracker would reject it)."""
@@ -198,13 +193,9 @@ class ServiceRuntime:
             StrategistProcess(*args, check=settings.check_plans,
                               deadline_s=replan_deadline_s(settings.solve_time_limit_s))
             if settings.solver_process else Strategist(*args, check=settings.check_plans))
-        # On the approximate default route a real road's fix is placed on it (within its
-        # accuracy); a surveyed route keeps the estimator's tight checks.
-        loose = (dict(off_route_m=APPROXIMATE_ROUTE_ACCURACY_M, tracker_offset_m=APPROXIMATE_ROUTE_ACCURACY_M,
-                      tracker_noise_m=APPROXIMATE_TRACKER_NOISE_M) if self.route_approximate else {})
-        estimator = RaceEstimator(self.strategist.problem, **loose)
-        # A StrategistProcess stands in for the Strategist it runs (the same calls, answered by its process).
-        self.loop = MPCLoop(cast(Strategist, self.strategist), inputs.event.replan, estimator=estimator)
+        # A StrategistProcess stands in for the Strategist it runs (the same calls, answered by
+        # its process); the estimator the library's loop takes for this route.
+        self.loop = MPCLoop(cast(Strategist, self.strategist), inputs.event.replan)
         self.reader = ForecastReader(settings.forecast_scenario, process=settings.solver_process)
         self._weather_steps = ThreadPoolExecutor(1, thread_name_prefix="forecast-weather")
         """Step 2 of reading a forecast (its weather), after the upload is answered."""

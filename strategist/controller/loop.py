@@ -84,7 +84,7 @@ class MPCLoop:
     def __init__(self, strategist: Strategist, schedule: ReplanSchedule, *, estimator: RaceEstimator | None = None):
         self.strategist = strategist
         self.schedule = schedule
-        self.estimator = estimator or RaceEstimator(strategist.problem)
+        self.estimator = estimator or RaceEstimator.for_route(strategist.problem)
         self.plan: Plan | None = None
         """The plan the car follows (None: none yet)."""
         self.last_failure: str | None = None

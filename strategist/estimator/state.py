@@ -99,6 +99,13 @@ class IngestResult:
     """The control stops this record found the car arrived at (by name)."""
 
 
+APPROXIMATE_ROUTE_ACCURACY_M = 15000.0
+"""How far off the embedded default route a real road's fix may be: such a fix is placed on
+the route (and flagged by the service), not refused. A surveyed route keeps RaceEstimator's 5 km."""
+APPROXIMATE_TRACKER_NOISE_M = 500.0
+"""The GPS tracker's position noise on the default route: its along-route error, not the GPS's."""
+
+
 class RaceEstimator:
     """The newest race state from a stream of telemetry records.
 
@@ -118,6 +125,19 @@ class RaceEstimator:
         (:class:`~strategist.estimator.tracker.RouteTracker`); a route only known to some
         km (the embedded default) takes fixes that far off.
     """
+
+    @classmethod
+    def for_route(cls, problem: PlanningProblem) -> RaceEstimator:
+        """The estimator for the problem's route: on the approximate embedded default route a
+        real road's fix is placed on it (within its accuracy), a surveyed route keeps the
+        tight checks. The library's loop, the service and replay all take this one, so
+        they place the car alike."""
+        from strategist.config import is_default_config
+
+        if is_default_config("route", problem.route.source):
+            return cls(problem, off_route_m=APPROXIMATE_ROUTE_ACCURACY_M, tracker_offset_m=APPROXIMATE_ROUTE_ACCURACY_M,
+                       tracker_noise_m=APPROXIMATE_TRACKER_NOISE_M)
+        return cls(problem)
 
     def __init__(self, problem: PlanningProblem, *, stop_radius_m: float = 1500.0, parked_speed_kmh: float = 1.0,
                  parked_after_s: float = 60.0, off_route_m: float = 5000.0,
