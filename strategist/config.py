@@ -479,9 +479,12 @@ class PlannerSettings(StrictModel):
     """Prior 1-sigma of the array efficiency's relative error (log)."""
     learn_sun_bias_std: Annotated[float, Field(ge=0, le=1)] = 0.15
     """Prior 1-sigma of a forecast's persistent sun bias (log)."""
-    learn_sun_now_std: Annotated[float, Field(ge=0, le=1)] = 0.1
-    """1-sigma of the sun's hour-to-hour error about the biased forecast (log; correlated
-    over ``sun_error_correlation_h``)."""
+    learn_sun_now_std: Annotated[float, Field(ge=0, le=1)] = 0.15
+    """Prior 1-sigma of the sun's hour-to-hour error about the biased forecast (log;
+    correlated over ``sun_error_correlation_h``; the race's own scatter replaces it within
+    hours). The prior splits the first hours' error between clouds and a bias for days:
+    at 0.1 an unbiased cloud forecast's first morning was learned as a bias 17 % dark for
+    the week; at 0.25 a sky uniformly 20 % darker took two days to learn."""
     learn_sun_bias_carryover: Annotated[float, Field(ge=0, le=1)] = 0.5
     """Share of a source's learned bias a new forecast keeps (1: all; 0: a new forecast
     starts unbiased)."""

@@ -272,6 +272,9 @@ class ModelLearner:
                                      "outliers": 0}
         self.forecast = getattr(weather, "name", "forecast")
         self._now_sq, self._now_n = 0.0, 0
+        self._jensen = [0.0, 0.0, 0.0]
+        """Sums over the array rows of the forecast's energy, it times the row's log and the
+        measured energy (J): their mean log against the log of their ratio (:meth:`_sun_offset`)."""
         """Squares and count of the array rows' departures from the learned bias (the
         clouds of now, as measured: :meth:`sun_now_std`)..."""
         self._now_lag, self._now_lag_sq = 0.0, 0.0
@@ -317,6 +320,7 @@ class ModelLearner:
         self.P[:, NOW] = 0.0
         self.P[NOW, NOW] = self.sun_now_std() ** 2 if self.enabled["sun"] else 0.0
         self._now_sq, self._now_n = 0.0, 0
+        self._jensen = [0.0, 0.0, 0.0]
         self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
         self.weather = weather
         self.forecast = getattr(weather, "name", "forecast")
@@ -365,9 +369,9 @@ class ModelLearner:
             rows += self._drive_rows(a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1)
         self._energy_and_resistance(a, b, ok, due, t0, dt, q0, q1)
         rows.sort(key=lambda r: r[0])
-        for t_row, kind, (h, y, f0, r) in rows:
+        for t_row, kind, payload in rows:
             self._predict(t_row)
-            self._correct(kind, h, y, f0, r)
+            self._correct(kind, *payload)
 
     def _drive_rows(self, a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1) -> list:
         """The rows of the driving intervals ``drive`` whose bins are ``due``: drive power,
@@ -474,7 +478,7 @@ class ModelLearner:
                 continue
             h = np.zeros(len(STATES))
             h[SUN] = 1.0
-            out.append((float((bin_id + 1) * ARRAY_BIN_S), "array", (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2)))
+            out.append((float((bin_id + 1) * ARRAY_BIN_S), "array", (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2, eo)))
         return out
 
     def _soc_rows(self, sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1) -> list:
@@ -600,8 +604,15 @@ class ModelLearner:
             self.P[DRAG, DRAG] += q
             self.P[ROLL, ROLL] += q
 
-    def _correct(self, kind: str, h: np.ndarray, y: float, f0: float, r: float) -> None:
-        """One scalar measurement ``y`` of ``f0 + h x`` with variance ``r`` (robust)."""
+    def _correct(self, kind: str, h: np.ndarray, y: float, f0: float, r: float, weight_j: float = 0.0) -> None:
+        """One scalar measurement ``y`` of ``f0 + h x`` with variance ``r`` (robust);
+        ``weight_j``: an array row's modelled energy."""
+        if kind == "array":
+            sums = self._jensen
+            sums[0] += weight_j
+            sums[1] += weight_j * y
+            sums[2] += weight_j * math.exp(y)
+            f0 = -self._sun_offset()
         s = float(h @ self.P @ h) + r
         if s <= 0:
             return
@@ -627,6 +638,20 @@ class ModelLearner:
         self.P = 0.5 * (self.P + self.P.T)
         self.rows[kind] += 1
 
+    def _sun_offset(self) -> float:
+        """How far the rows' mean log of measured over forecast sun lies below the log of
+        their energies' ratio (Jensen's gap: the clouds scatter the ratio), from the rows so
+        far, shrunk to 0 by :data:`NOW_PRIOR_ROWS` pseudo-rows. The filter's rows are
+        logs; with this offset its bias is of the energy (what the plan sums), not of the
+        median bin. Its size depends on how much smoother the forecast is than the sky (0
+        where both scatter alike), so it is measured, not assumed log-normal."""
+        w, wy, we = self._jensen
+        if w <= 0.0 or we <= 0.0:
+            return 0.0
+        gap = max(math.log(we / w) - wy / w, 0.0)
+        n = self._now_n
+        return gap * n / (n + NOW_PRIOR_ROWS)
+
     def sun_now_std(self) -> float:
         """1-sigma of the sun's departure from the biased forecast (log): the array rows'
         root mean square about the learned bias, shrunk to the prior (``learn_sun_now_std``)
@@ -651,7 +676,7 @@ class ModelLearner:
         :meth:`load_state`, the learner goes on from where it was."""
         return {"states": list(STATES), "x": self.x.tolist(), "P": self.P.tolist(),
                 "energy": self.energy.__dict__.copy(), "resistance": self.resistance.__dict__.copy(),
-                "rows": dict(self.rows), "now_sq": self._now_sq, "now_n": self._now_n,
+                "rows": dict(self.rows), "now_sq": self._now_sq, "now_n": self._now_n, "jensen": list(self._jensen),
                 "now_lag": self._now_lag, "now_lag_sq": self._now_lag_sq, "now_prev": self._now_prev,
                 "done": {k: (v if math.isfinite(v) else None) for k, v in self._done.items()},
                 "t_filter": self._t_filter, "forecast": self.forecast,
@@ -667,6 +692,7 @@ class ModelLearner:
         self.resistance = _Scalar(**state["resistance"])
         self.rows = dict(state["rows"])
         self._now_sq, self._now_n = float(state["now_sq"]), int(state["now_n"])
+        self._jensen = [float(v) for v in state.get("jensen", (0.0, 0.0, 0.0))]
         self._now_lag, self._now_lag_sq = float(state["now_lag"]), float(state["now_lag_sq"])
         self._now_prev = None if state["now_prev"] is None else tuple(state["now_prev"])
         self._done = {k: -math.inf if state["done"].get(k) is None else float(state["done"][k]) for k in BINS}
