@@ -126,11 +126,10 @@ class TelemetryRecord(_Message):
         return self
 
     def key(self) -> tuple:
-        """Identity for de-duplication: a retried record is the same record (one differing
-        only in its power readings is another measurement, and is kept)."""
-        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc,
-                self.battery_power_w, self.array_power_w, self.battery_current_a, self.battery_voltage_v,
-                self.motor_power_w, self.air_speed_kmh)
+        """Identity for de-duplication: the estimator's (:func:`strategist.estimator.state.record_key`)."""
+        from strategist.estimator.state import record_key
+
+        return record_key(self)
 
 
 class ForecastMessage(_Message):

@@ -170,7 +170,7 @@ class Strategist:
             return InitialState(clock_s=depart_clock, soc=self._charged(state.soc, gain, veh), node=node,
                                 from_rest=True, stop_done=True)
         clock = cal.clock_at(t)
-        k0 = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
+        k0 = g.segment_at(s)
         distance: float | None = s
         if s - g.node_m[k0] < SNAP_M:
             distance = None
@@ -352,7 +352,7 @@ class Strategist:
         if state.parked or state.speed_ms <= 0.5 or state.distance_m is None:
             return
         s = float(np.clip(state.distance_m, 0.0, g.node_m[-1]))
-        k = int(np.clip(np.searchsorted(g.node_m, s, side="right") - 1, 0, g.n_segments - 1))
+        k = g.segment_at(s)
         frac = (s - g.node_m[k]) / max(g.node_m[k + 1] - g.node_m[k], 1e-9)
         predicted = float(r.soc_departure[k] + frac * (r.soc[k + 1] - r.soc_departure[k]))
         cal.observe(risk, k + frac, predicted, float(state.soc))

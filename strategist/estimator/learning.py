@@ -478,7 +478,8 @@ class ModelLearner:
                 continue
             h = np.zeros(len(STATES))
             h[SUN] = 1.0
-            out.append((float((bin_id + 1) * ARRAY_BIN_S), "array", (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2, eo)))
+            row = (h, math.log(em / eo), 0.0, ARRAY_LOG_NOISE**2, eo)
+            out.append((float((bin_id + 1) * ARRAY_BIN_S), "array", row))
         return out
 
     def _soc_rows(self, sel, no_power, has_arr, arr, sun, f0, jac, t0, dt, q0, q1) -> list:

@@ -22,7 +22,7 @@ from strategist.estimator.nowcast import ArraySamples
 from strategist.estimator.tracker import RouteTracker
 from strategist.model.problem import PlanningProblem
 
-__all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult"]
+__all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult", "record_key"]
 
 STOP_PASSED_KM = 0.05
 """A car moving this far past a control stop's place has left it (the stop is served)."""
@@ -31,6 +31,14 @@ SOC_CONFIRM_RECORDS = 3
 SOC_CONFIRM_TOLERANCE = 0.03
 """A SoC reading is confirmed by at least this many records over this long, each within
 this of it (one reading, a glitch, is not)."""
+
+
+def record_key(rec) -> tuple:
+    """A measurement's identity for de-duplication (a :class:`Measurement` or the service's
+    telemetry record): a retried record is the same record; one differing only in its
+    power readings is another measurement, not a retry."""
+    return (rec.time, rec.lat, rec.lon, rec.distance_km, rec.speed_kmh, rec.soc, rec.battery_power_w,
+            rec.array_power_w, rec.battery_current_a, rec.battery_voltage_v, rec.motor_power_w, rec.air_speed_kmh)
 
 
 @dataclass(frozen=True)
@@ -61,11 +69,7 @@ class Measurement:
     """The car's speed through the air, head-on (a pitot or anemometer on the car), km/h."""
 
     def key(self) -> tuple:
-        """Identity for de-duplication: a retried record is the same record (a record
-        differing only in its power readings is another measurement, not a retry)."""
-        return (self.time, self.lat, self.lon, self.distance_km, self.speed_kmh, self.soc,
-                self.battery_power_w, self.array_power_w, self.battery_current_a, self.battery_voltage_v,
-                self.motor_power_w, self.air_speed_kmh)
+        return record_key(self)
 
 
 @dataclass(frozen=True)

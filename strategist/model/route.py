@@ -372,6 +372,11 @@ class PlanningGrid:
     def seg_mid_m(self) -> np.ndarray:
         return 0.5 * (self.node_m[:-1] + self.node_m[1:])
 
+    def segment_at(self, distance_m: float) -> int:
+        """The segment holding ``distance_m`` (the last one at and past the finish, the
+        first before the start)."""
+        return int(np.clip(np.searchsorted(self.node_m, distance_m, side="right") - 1, 0, self.n_segments - 1))
+
     @property
     def node_limit_ms(self) -> np.ndarray:
         """Speed bound at nodes: the lower limit of the adjacent segments."""

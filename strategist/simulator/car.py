@@ -209,7 +209,6 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
 
 def _state_after(sample: Sample, fwd: ForwardResult, grid, calendar) -> InitialState:
     """Where the truth car continues after a re-plan made at ``sample``."""
-    node_of = lambda m: int(np.clip(np.searchsorted(grid.node_m, m, side="right") - 1, 0, grid.n_segments - 1))  # noqa: E731
     if sample.phase == "stop":
         st = fwd.stops[sample.ref]
         k = int(np.argmin(np.abs(grid.node_m - st.distance_m)))
@@ -220,12 +219,12 @@ def _state_after(sample: Sample, fwd: ForwardResult, grid, calendar) -> InitialS
             st = next(v for v in fwd.stops if v.point == c.point)
             k = int(np.argmin(np.abs(grid.node_m - st.distance_m)))
             return InitialState(clock_s=st.departure_clock_s, soc=c.soc_morning, node=k, from_rest=True, stop_done=True)
-        k = node_of(c.distance_m)
+        k = grid.segment_at(c.distance_m)
         dist = None if c.distance_m - grid.node_m[k] < 1.0 else c.distance_m
         night_clock = calendar.nights()[c.day].clock_s
         return InitialState(clock_s=night_clock, soc=c.soc_morning, node=k, distance_m=dist, from_rest=True)
     i = min(sample.ref, len(fwd.distance_m) - 1)
-    k = node_of(fwd.distance_m[i])
+    k = grid.segment_at(fwd.distance_m[i])
     dist = None if fwd.distance_m[i] - grid.node_m[k] < 1.0 else float(fwd.distance_m[i])
     return InitialState(clock_s=float(fwd.clock_s[i]), soc=float(fwd.soc[i]), node=k, distance_m=dist,
                         speed_ms=max(float(fwd.speed_ms[i]), 1.0), from_rest=False)
