@@ -1,4 +1,5 @@
-"""Distances and bearings on the WGS84 ellipsoid (pyproj's geodesics), vectorised.
+"""Distances, bearings and Earth-centred positions on the WGS84 ellipsoid (pyproj's
+geodesics), vectorised.
 
 The one place the project measures the Earth: the route's distances and headings, the
 forecast's distances to its sites.
@@ -6,17 +7,44 @@ forecast's distances to its sites.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["geodesic_distance_m", "geodesic_distance_nearest_m", "geodesic_azimuth_deg", "wgs84"]
+__all__ = ["geodesic_distance_m", "geodesic_distance_nearest_m", "geodesic_azimuth_deg", "wgs84", "ecef_m", "ecef_up"]
 
 MEAN_RADIUS_M = 6371008.8
 """The Earth's mean radius (IUGG), for the sphere that picks the nearest points."""
 SPHERE_ERROR = 0.01
 """A bound on the relative difference of great-circle distances on that sphere from
 WGS84 geodesics (at most about 0.56 %)."""
+
+
+WGS84_A_M = 6378137.0
+"""WGS84's semi-major axis, m."""
+WGS84_F = 1.0 / 298.257223563
+"""WGS84's flattening."""
+_E2 = WGS84_F * (2.0 - WGS84_F)
+
+
+def ecef_m(lat_deg, lon_deg) -> np.ndarray:
+    """Earth-centred, Earth-fixed coordinates (m) of points on the WGS84 surface, shape (..., 3)
+    (the route matcher's projections)."""
+    la = np.radians(np.asarray(lat_deg, dtype=float))
+    lo = np.radians(np.asarray(lon_deg, dtype=float))
+    sl, cl = np.sin(la), np.cos(la)
+    n = WGS84_A_M / np.sqrt(1.0 - _E2 * sl * sl)
+    return np.stack([n * cl * np.cos(lo), n * cl * np.sin(lo), n * (1.0 - _E2) * sl], axis=-1)
+
+
+def ecef_up(lat_deg: float, lon_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """ECEF position (m) and local vertical (unit normal) of one surface point."""
+    la, lo = math.radians(lat_deg), math.radians(lon_deg)
+    sl, cl, so, co = math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
+    n = WGS84_A_M / math.sqrt(1.0 - _E2 * sl * sl)
+    return (np.array([n * cl * co, n * cl * so, n * (1.0 - _E2) * sl]),
+            np.array([cl * co, cl * so, sl]))
 
 
 @lru_cache(maxsize=1)

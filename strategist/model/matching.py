@@ -28,6 +28,8 @@ from typing import Iterable
 import numpy as np
 
 from strategist.errors import InputError
+from strategist.model.geodesy import ecef_m as _ecef
+from strategist.model.geodesy import ecef_up as _ecef_up
 
 __all__ = [
     "RouteIndex",
@@ -44,30 +46,6 @@ __all__ = [
     "FINISH_NAME",
     "FINISH_TOLERANCE_M",
 ]
-
-# WGS84
-_A = 6378137.0
-_F = 1.0 / 298.257223563
-_E2 = _F * (2.0 - _F)
-
-
-def _ecef(lat_deg, lon_deg) -> np.ndarray:
-    """ECEF coordinates (m) of points on the ellipsoid surface, shape (..., 3)."""
-    la = np.radians(np.asarray(lat_deg, dtype=float))
-    lo = np.radians(np.asarray(lon_deg, dtype=float))
-    sl, cl = np.sin(la), np.cos(la)
-    n = _A / np.sqrt(1.0 - _E2 * sl * sl)
-    return np.stack([n * cl * np.cos(lo), n * cl * np.sin(lo), n * (1.0 - _E2) * sl], axis=-1)
-
-
-def _ecef_up(lat_deg: float, lon_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """ECEF position and local vertical (unit normal) of one surface point."""
-    la, lo = math.radians(lat_deg), math.radians(lon_deg)
-    sl, cl, so, co = math.sin(la), math.cos(la), math.sin(lo), math.cos(lo)
-    n = _A / math.sqrt(1.0 - _E2 * sl * sl)
-    return (np.array([n * cl * co, n * cl * so, n * (1.0 - _E2) * sl]),
-            np.array([cl * co, cl * so, sl]))
-
 
 @dataclass(frozen=True)
 class RouteMatch:
