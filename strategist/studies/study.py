@@ -307,6 +307,24 @@ def load_study(path: str | Path) -> Study:
 def parse_study(doc: dict[str, Any], path: Path) -> Study:
     """A study from a parsed TOML document (``path``: its file, for relative paths and messages)."""
     ctx = _Context(path)
+    mode, base_raw, vary = _top_level(ctx, doc)
+    base = _parse_base(ctx, mode, base_raw)
+    keys, lists, option_keys = _parse_vary(ctx, mode, vary, base)
+    n = math.prod(len(v) for v in lists)
+    if n > MAX_CASES:
+        raise ctx.error("vary", f"{n} combinations: more than {MAX_CASES}; split the study")
+    settings_seen: dict[str, dict] = {}
+    cases = [_make_case(ctx, mode, index, dict(zip(keys, combo)), base, option_keys, settings_seen)
+             for index, combo in enumerate(itertools.product(*lists))]
+    ids = [c.case_id for c in cases]
+    if len(set(ids)) != len(ids):  # two combinations that make the same event and vehicle
+        dup = next(c for c in cases if ids.count(c.case_id) > 1)
+        raise ctx.error(keys[0], f"two cases are the same plan ({dup.label()}): a varied value changes nothing")
+    return Study(path, mode, tuple(keys), cases, dict(ctx.files_by_sha))
+
+
+def _top_level(ctx: _Context, doc: dict[str, Any]) -> tuple[str, dict, dict]:
+    """The study's mode, [base] and [vary] tables, checked for shape."""
     unknown = sorted(set(doc) - {"mode", "base", "vary"})
     if unknown:
         raise ctx.error(unknown[0], "unknown key (a study has mode, [base] and [vary])")
@@ -324,7 +342,11 @@ def parse_study(doc: dict[str, Any], path: Path) -> Study:
         raise ctx.error("vary", f"expected a table [vary], got {_type_name(vary)}")
     if not vary:
         raise ctx.error("vary", "empty: give at least one key with a list of values")
+    return mode, base_raw, vary
 
+
+def _parse_base(ctx: _Context, mode: str, base_raw: dict) -> dict[str, Any]:
+    """[base]: each option by its name, checked."""
     base: dict[str, Any] = {}
     for key, value in base_raw.items():
         name = "seed" if key == SEED_KEY else _option_name(key)
@@ -332,7 +354,13 @@ def parse_study(doc: dict[str, Any], path: Path) -> Study:
             raise ctx.error(f"base.{key}", "unknown option (a [base] key is an option of `strategist plan` or "
                                            f"`simulate` by name: {', '.join(OPTIONS)}, or a planner setting)")
         base[name] = _check_option(ctx, mode, name, value, f"base.{key}")
+    return base
 
+
+def _parse_vary(ctx: _Context, mode: str, vary: dict, base: dict[str, Any]
+                ) -> tuple[list[str], list[list[Any]], dict[str, str]]:
+    """[vary]: its keys, each one's list of values (every value checked now, not when its
+    case comes up), and the option each non-config key names."""
     keys = list(vary)
     lists: list[list[Any]] = []
     option_keys: dict[str, str] = {}
@@ -359,61 +387,56 @@ def parse_study(doc: dict[str, Any], path: Path) -> Study:
             lists.append(values)
             continue
         else:
-            name = _option_name(key)
-            if name is None:
+            found = _option_name(key)
+            if found is None:
                 raise ctx.error(key, "unknown key; " + _known_keys_hint())
+            name = found
         if name in base:
             raise ctx.error(key, "set in [base] as well as in [vary]: remove one")
         if name in option_keys.values():
             other = next(k for k, n in option_keys.items() if n == name)
             raise ctx.error(key, f"the same option as [vary] key '{other}'")
         option_keys[key] = name
-        for v in values:  # every value checked now, not when its case comes up
+        for v in values:
             _check_option(ctx, mode, name, v, key)
         lists.append(values)
-    n = math.prod(len(v) for v in lists)
-    if n > MAX_CASES:
-        raise ctx.error("vary", f"{n} combinations: more than {MAX_CASES}; split the study")
+    return keys, lists, option_keys
 
-    event_keys = [k for k in keys if k.startswith("event.")]
-    vehicle_keys = [k for k in keys if k.startswith("vehicle.")]
-    cases: list[Case] = []
-    settings_seen: dict[str, dict] = {}
-    for index, combo in enumerate(itertools.product(*lists)):
-        values = dict(zip(keys, combo))
-        label = "; ".join(f"{k} = {_show(v)}" for k, v in values.items())
-        opts = dict(base)
-        for key, name in option_keys.items():
-            opts[name] = _check_option(ctx, mode, name, values[key], key)
-        configs = {}
-        for kind, model, kkeys in (("event", EventConfig, event_keys), ("vehicle", VehicleConfig, vehicle_keys)):
-            where = next((k for k, nm in option_keys.items() if nm == kind), f"base.{kind}")
-            raw, source = ctx.toml(where, opts.get(kind), kind)
-            data = copy.deepcopy(raw)
-            for key in kkeys:
-                _deep_set(data, key.split(".")[1:], copy.deepcopy(values[key]), key, ctx)
-            configs[kind] = (_validated(ctx, model, kind, data, source, kkeys, label), source)
-        settings = {name: value for name, value in opts.items() if _is_setting(name)}
-        skey = json.dumps(settings, sort_keys=True)
-        if skey not in settings_seen:
-            try:
-                PlannerSettings(**settings)
-            except ValidationError as exc:
-                loc, reason = format_validation_error(exc)[0]
-                vary_key = next((k for k, nm in option_keys.items() if nm == loc), None)
-                raise ctx.error(vary_key or f"base.{loc}", reason + (f" (case {label})" if vary_key else "")) from None
-            settings_seen[skey] = settings
-        files: dict[str, FileRef] = {name: opts[name] for name in ("route", "speed_limits", "stops", "forecast",
-                                                                   "truth") if name in opts}
-        race = {name: opts.get(name, RACE_DEFAULTS[name]) for name in RACE_DEFAULTS} if mode == "race" else {}
-        event, event_source = configs["event"]
-        vehicle, _ = configs["vehicle"]
-        case_id = _digest({"mode": mode, "values": values, "event": event.model_dump(mode="json"),
-                           "vehicle": vehicle.model_dump(mode="json"), "settings": settings, "files": files,
-                           "race": race})[:16]
-        cases.append(Case(index, case_id, values, mode, event, vehicle, settings, files, race, event_source))
-    ids = [c.case_id for c in cases]
-    if len(set(ids)) != len(ids):  # two combinations that make the same event and vehicle
-        dup = next(c for c in cases if ids.count(c.case_id) > 1)
-        raise ctx.error(keys[0], f"two cases are the same plan ({dup.label()}): a varied value changes nothing")
-    return Study(path, mode, tuple(keys), cases, dict(ctx.files_by_sha))
+
+def _make_case(ctx: _Context, mode: str, index: int, values: dict[str, Any], base: dict[str, Any],
+               option_keys: dict[str, str], settings_seen: dict[str, dict]) -> Case:
+    """One combination of the varied ``values`` as a case: its event and vehicle (the
+    dotted keys set in their TOML, validated), planner settings (validated once per
+    distinct set, remembered in ``settings_seen``), files and race options."""
+    label = "; ".join(f"{k} = {_show(v)}" for k, v in values.items())
+    opts = dict(base)
+    for key, name in option_keys.items():
+        opts[name] = _check_option(ctx, mode, name, values[key], key)
+    configs = {}
+    for kind, model in (("event", EventConfig), ("vehicle", VehicleConfig)):
+        kkeys = [k for k in values if k.startswith(f"{kind}.")]
+        where = next((k for k, nm in option_keys.items() if nm == kind), f"base.{kind}")
+        raw, source = ctx.toml(where, opts.get(kind), kind)
+        data = copy.deepcopy(raw)
+        for key in kkeys:
+            _deep_set(data, key.split(".")[1:], copy.deepcopy(values[key]), key, ctx)
+        configs[kind] = (_validated(ctx, model, kind, data, source, kkeys, label), source)
+    settings = {name: value for name, value in opts.items() if _is_setting(name)}
+    skey = json.dumps(settings, sort_keys=True)
+    if skey not in settings_seen:
+        try:
+            PlannerSettings(**settings)
+        except ValidationError as exc:
+            loc, reason = format_validation_error(exc)[0]
+            vary_key = next((k for k, nm in option_keys.items() if nm == loc), None)
+            raise ctx.error(vary_key or f"base.{loc}", reason + (f" (case {label})" if vary_key else "")) from None
+        settings_seen[skey] = settings
+    files: dict[str, FileRef] = {name: opts[name] for name in ("route", "speed_limits", "stops", "forecast",
+                                                               "truth") if name in opts}
+    race = {name: opts.get(name, RACE_DEFAULTS[name]) for name in RACE_DEFAULTS} if mode == "race" else {}
+    event, event_source = configs["event"]
+    vehicle, _ = configs["vehicle"]
+    case_id = _digest({"mode": mode, "values": values, "event": event.model_dump(mode="json"),
+                       "vehicle": vehicle.model_dump(mode="json"), "settings": settings, "files": files,
+                       "race": race})[:16]
+    return Case(index, case_id, values, mode, event, vehicle, settings, files, race, event_source)
