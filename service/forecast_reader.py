@@ -149,8 +149,10 @@ class ForecastReader:
         self.worker = WorkerProcess("forecast-reader", _Reader) if process else None
 
     def start(self) -> None:
+        """Start the reader's process and wait for its readers' imports (seconds on a loaded
+        machine): the service's first forecast upload then answers at once."""
         if self.worker is not None:
-            self.worker.start()
+            self.worker.wait_ready()
 
     def close(self) -> None:
         if self.worker is not None:

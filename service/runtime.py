@@ -73,7 +73,7 @@ APPROXIMATE_ROUTE_NOTE = (
     "of lat, lon, alt_m) in the [service] table of the --config file, or STRATEGIST_ROUTE=FILE")
 
 
-def _lower_priority(niceness: int = 10) -> None:
+def _lower_priority(niceness: int = 5) -> None:
     """Make the calling thread yield the CPU to ingestion (Linux: threads have their own
     nice value). Telemetry latency matters more than a re-plan finishing a few ms sooner."""
     try:

@@ -61,8 +61,10 @@ class StrategistProcess:
         self.deadline_s = float(deadline_s)
         self._inputs = (event, vehicle, route, settings, check)
         # The API process (and the forecast reader) first: telemetry latency matters more
-        # than a re-plan finishing a few ms sooner.
-        self.worker = WorkerProcess("strategist-solver", _Solver, self._factory_args(), niceness=10)
+        # than a re-plan finishing a few ms sooner. Nice 5 (a third of a normal process's
+        # share), not 10 (a tenth): on a machine busy with other work a re-plan at 10
+        # waited minutes for the CPU.
+        self.worker = WorkerProcess("strategist-solver", _Solver, self._factory_args(), niceness=5)
 
     def _factory_args(self) -> tuple:
         event, vehicle, route, settings, check = self._inputs

@@ -114,6 +114,18 @@ class WorkerProcess:
             if self._proc is None and not self._closing.is_set():
                 self._spawn()
 
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        """Start the child if need be and wait until its object is built (its imports done):
+        the first call then answers at once."""
+        with self._lock:
+            if self._closing.is_set():
+                raise WorkerStopped("the service is stopping")
+            if self._proc is None:
+                self._spawn()
+            if not self._ready:
+                self._wait(timeout_s, "its start")
+                self._ready = True
+
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe()
         proc = self._ctx.Process(target=_main, name=self.name, daemon=True,

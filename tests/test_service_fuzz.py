@@ -31,7 +31,7 @@ CORPUS = Path(__file__).with_name("fuzz_corpus")
 SEEDS = os.environ.get("STRATEGIST_FUZZ_SEEDS", " ".join(
     ln.split("#")[0].strip() for ln in (CORPUS / "seeds.txt").read_text().splitlines() if ln.split("#")[0].strip()
 )).split()
-FUZZ_TIME_S = int(os.environ.get("STRATEGIST_FUZZ_TIME_S", 14))
+FUZZ_TIME_S = int(os.environ.get("STRATEGIST_FUZZ_TIME_S", 30))  # the coverage phase alone took 15 s loaded
 REQUEST_TIMEOUT_S = 10  # schemathesis' default: the service answers within it (wait=true: 5 s + 2 s)
 
 # One choice per line, with why:
