@@ -36,9 +36,11 @@ def route():
 def server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("contract")
     srv = Server(tmp, tmp / "logs", CONFIG)
-    srv.wait_plan(timeout=180)
-    yield srv
-    srv.stop()
+    try:
+        srv.wait_plan(timeout=180)
+        yield srv
+    finally:  # also when no plan came: never leave the server running
+        srv.stop()
 
 
 def test_the_corpus_of_fuzzer_failures_is_answered_as_the_contract_says(server):

@@ -28,9 +28,11 @@ def route():
 def server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("hardening")
     srv = Server(tmp, tmp / "logs", FAST)
-    srv.wait_plan()
-    yield srv
-    srv.stop()
+    try:
+        srv.wait_plan()
+        yield srv
+    finally:  # also when no plan came: never leave the server running
+        srv.stop()
 
 
 def good_record(route, **change):
