@@ -118,13 +118,17 @@ class WorkerProcess:
         """Start the child if need be and wait until its object is built (its imports done):
         the first call then answers at once."""
         with self._lock:
-            if self._closing.is_set():
-                raise WorkerStopped("the service is stopping")
-            if self._proc is None:
-                self._spawn()
-            if not self._ready:
-                self._wait(timeout_s, "its start")
-                self._ready = True
+            self._started(timeout_s)
+
+    def _started(self, timeout_s: float) -> None:
+        """Under the lock: the child running and its object built."""
+        if self._closing.is_set():
+            raise WorkerStopped("the service is stopping")
+        if self._proc is None:
+            self._spawn()
+        if not self._ready:
+            self._wait(timeout_s, "its start")
+            self._ready = True
 
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe()
@@ -181,13 +185,7 @@ class WorkerProcess:
         killed). A ValueError in the child is raised as ValueError, any other exception as
         :class:`WorkerFailed` (with its type and message)."""
         with self._lock:
-            if self._closing.is_set():
-                raise WorkerStopped("the service is stopping")
-            if self._proc is None:
-                self._spawn()
-            if not self._ready:
-                self._wait(START_TIMEOUT_S, "its start")
-                self._ready = True
+            self._started(START_TIMEOUT_S)
             assert self._conn is not None  # started just above
             try:
                 self._conn.send((method, args))
