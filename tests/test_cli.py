@@ -76,4 +76,4 @@ def test_energy_infeasible_exits_3_and_says_where(tmp_path):
     assert d["status"] == "infeasible"
     # Refused before IPOPT (the slowest drive in time is far below the floor), saying where.
     assert "below the floor 0.15 from km" in d["message"] and "h of driving windows remain" in d["message"]
-    assert d["solver"]["iterations"] == 0
+    assert d["iterations"] is None  # nothing solved

@@ -40,8 +40,10 @@ CONFIG = """
 # A forecast can be valid by the schema and still be refused with a 422 for what no schema
 # can say: series of unequal lengths, unsorted times, no site near the route. Telemetry
 # has no such exception: what its schema allows is answered 200, per record.
+# And a body within the schema's item bounds can still pass max_body_bytes (413, documented
+# on the route): a size in bytes is no JSON Schema bound.
 include-path = "/v1/forecast"
-checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "422"]
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "413", "422"]
 """
 def _schemathesis() -> list[str]:
     exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
