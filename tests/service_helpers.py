@@ -103,7 +103,10 @@ class Server:
 
 
 def drive(route, start_s: float, seconds: int, speed_kmh: float = 60.0, t0=START_UTC, soc0=0.95, every_s=5):
-    """Telemetry of the car driving at constant speed from start_s (route metres)."""
+    """Telemetry of the car driving at constant speed from start_s (route metres). Its
+    readings agree with each other as a car's would (the service learns the car from
+    them): the SoC falls 2e-5 a second, 216 W out of the seed car's 10.8 MJ pack, while the
+    array gives 700 W (the motor and the standing load draw 916 W at 60 km/h)."""
     out = []
     v = speed_kmh / 3.6
     for k in range(0, seconds, every_s):
@@ -111,7 +114,7 @@ def drive(route, start_s: float, seconds: int, speed_kmh: float = 60.0, t0=START
         lat, lon = route.position_at(s)
         out.append({"time": (t0 + dt.timedelta(seconds=k)).isoformat(), "lat": round(float(lat), 6),
                     "lon": round(float(lon), 6), "speed_kmh": speed_kmh, "soc": round(soc0 - 2e-5 * k, 5),
-                    "battery_power_w": 900.0, "array_power_w": 700.0})
+                    "battery_power_w": 216.0, "array_power_w": 700.0})
     return out
 
 

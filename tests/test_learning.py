@@ -245,3 +245,26 @@ def test_a_replan_that_cannot_keep_the_floor_is_a_recovery_and_is_followed(probl
     assert plan.status == "recovery" and out.accepted and loop.plan is plan
     assert "shortfall" in plan.message and plan.has_speeds
     assert plan.totals.min_soc < problem.vehicle.battery.soc_min
+
+
+def test_readings_no_car_could_give_are_held_at_a_plausible_bound(problem):
+    """An hour at 60 km/h whose readings disagree (900 W out of the pack while the SoC
+    falls as 216 W would: a wrong sign, sensor or pack size): the estimate says what the
+    readings say, the plans' correction stays within PLAUSIBLE_CHANGE of the TOML and
+    names what it held."""
+    import dataclasses
+    import datetime as dt
+
+    from strategist.estimator.learning import PLAUSIBLE_CHANGE
+
+    start = problem.calendar.start + dt.timedelta(hours=1)
+    recs = [dataclasses.replace(r, soc=0.95 - 2e-5 * 5 * i, battery_power_w=900.0, array_power_w=700.0)
+            for i, r in enumerate(_records_at(problem, 60.0, 0.95, start, 720, every_s=5.0, speed_kmh=60.0))]
+    model = learn(problem, recs).learned()
+    energy = model.parameters["battery_energy_j"]
+    assert energy.value > 2.0 * energy.prior  # the readings' pack: far beyond the TOML's
+    assert "energy_scale" in model.held
+    for name, change in PLAUSIBLE_CHANGE.items():
+        value, ref = getattr(model.correction, name), getattr(problem.vehicle.correction, name)
+        bound = change if name.endswith("_w") else change * ref
+        assert abs(value - ref) <= bound + 1e-9, name

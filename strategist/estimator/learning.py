@@ -84,6 +84,12 @@ RESISTANCE_BIN_S = 60.0
 BINS = {"drive_power": POWER_BIN_S, "array": ARRAY_BIN_S, "soc": SOC_BIN_S, "energy": ENERGY_BIN_S,
         "resistance": RESISTANCE_BIN_S}
 """Each kind of row's bin of wall-clock time, s."""
+PLAUSIBLE_CHANGE = {"drag_scale": 0.5, "rolling_scale": 0.5, "array_scale": 0.5, "energy_scale": 0.5,
+                    "auxiliary_power_delta_w": 200.0}
+"""How far the plans follow a learned correction from the TOML's (relative for the
+scales, W for the standing load): readings that say a car has 3.7 times its pack or
+twice its drag are a wrong sensor, sign or TOML, not a car; the plan holds the bound,
+the estimate (``parameters``) shows what the readings said, ``held`` names it."""
 
 MIN_DRIVE_KMH = 15.0
 """Slower than this at either end of an interval: a start or a stop, not cruising."""
@@ -153,6 +159,9 @@ class LearnedModel:
     """Rows taken so far by kind (and outliers left out)."""
     forecast: str = ""
     """The forecast source the bias is of."""
+    held: tuple[str, ...] = ()
+    """The corrections held at their plausible bound (:data:`PLAUSIBLE_CHANGE`): the
+    readings say more, which a car does not do: a sensor, a sign or the TOML is wrong."""
 
     @property
     def sun_gain(self) -> float:
@@ -161,7 +170,7 @@ class LearnedModel:
         return float(self.correction.array_scale * self.sun_bias)
 
     def to_json(self) -> dict[str, Any]:
-        return {"correction": self.correction.model_dump(), "sun_bias": self.sun_bias,
+        return {"correction": self.correction.model_dump(), "sun_bias": self.sun_bias, "held": list(self.held),
                 "sun_gain_log_std": self.sun_gain_log_std, "sun_error_rel": self.sun_error_rel,
                 "sun_error_correlation_h": self.sun_error_correlation_s / 3600.0,
                 "parameters": {k: v.to_json() for k, v in self.parameters.items()}, "rows": dict(self.rows),
@@ -743,7 +752,8 @@ class ModelLearner:
                 self.resistance, veh.battery.resistance_discharge_ohm * base.resistance_scale, "ohm"),
         }
         gain_var = self.P[ARRAY, ARRAY] + self.P[BIAS, BIAS] + 2.0 * self.P[ARRAY, BIAS]
-        return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])),
+        corr, held = _held(corr, base)
+        return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])), held=held,
                             sun_gain_log_std=float(math.sqrt(max(gain_var, 0.0))),
                             sun_error_rel=self.sun_now_std(), sun_error_correlation_s=self.sun_now_correlation_s(),
                             car_cov=self.P[CAR, CAR].copy(), parameters=params,
@@ -759,3 +769,16 @@ class ModelLearner:
                                      bool(est.n and std < 0.5 * prior_std))
         return ParameterEstimate(nominal * est.mean, nominal * std, nominal, nominal * prior_std, unit,
                                  bool(est.n and std < 0.5 * prior_std))
+
+
+def _held(corr: CorrectionConfig, base: CorrectionConfig) -> tuple[CorrectionConfig, tuple[str, ...]]:
+    """``corr`` with each correction within :data:`PLAUSIBLE_CHANGE` of ``base``, and the
+    names of those held at the bound."""
+    update, held = {}, []
+    for name, change in PLAUSIBLE_CHANGE.items():
+        value, ref = getattr(corr, name), getattr(base, name)
+        lo, hi = (ref - change, ref + change) if name.endswith("_w") else (ref * (1.0 - change), ref * (1.0 + change))
+        if not lo <= value <= hi:
+            update[name] = min(max(value, lo), hi)
+            held.append(name)
+    return (corr.model_copy(update=update) if update else corr), tuple(held)
