@@ -122,7 +122,8 @@ def test_scripted_race_morning(server, route):
         assert advice["status"] == "optimal" and advice["risk"] == risk
         default = ServiceSettings.model_fields["risk_confidence"].default
         assert 0.5 < default < 1.0
-        assert risk["confidence"] == pytest.approx(default) and risk["method"] == "error model"
+        # An hour of measured array power in: the back-off is the learned sun's error (issue 23).
+        assert risk["confidence"] == pytest.approx(default) and risk["method"] == "learned"
         assert plan["plan"]["totals"]["min_soc"] >= plan["plan"]["totals"]["soc_min_bound"] - 1e-3
         assert 0.0 <= risk["probability_below_floor"] <= 1.0
         # Queued re-plans answer at once.
