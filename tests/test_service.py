@@ -126,9 +126,9 @@ def test_scripted_race_morning(server, route):
         assert risk["confidence"] == pytest.approx(default) and risk["method"] == "learned"
         assert plan["plan"]["totals"]["min_soc"] >= plan["plan"]["totals"]["soc_min_bound"] - 1e-3
         assert 0.0 <= risk["probability_below_floor"] <= 1.0
-        # Queued re-plans answer at once.
+        # A re-plan request answers at once (queued, or already running if the worker was idle).
         r = c.post("/v1/replan")
-        assert r.status_code == 202 and r.json()["status"] == "queued"
+        assert r.status_code == 202 and r.json()["status"] in ("queued", "running")
         metrics = c.get("/metrics").text
         assert "strategist_telemetry_accepted_total" in metrics and "strategist_replans_total" in metrics
     assert n_dup > 0
