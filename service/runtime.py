@@ -26,7 +26,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, cast
 
-from strategist.config import EventConfig, PlannerSettings, VehicleConfig, is_default_config
+from strategist.config import EventConfig, PlannerSettings, VehicleConfig
 from strategist.controller.loop import MPCLoop
 from strategist.controller.mpc import Strategist
 from strategist.errors import StrategistError
@@ -184,7 +184,6 @@ class ServiceRuntime:
         self.metrics = Metrics()
         inputs = inputs or RaceInputs.from_settings(settings)
         self.event = inputs.event
-        self.route_approximate = is_default_config("route", inputs.route.source)
         planner = PlannerSettings(step_km=settings.step_km, **settings.planner_overrides())
         args = (inputs.event, inputs.vehicle, inputs.route, ClearSkyWeather(), planner)
         # The service solves in a worker process (the API's GIL stays free); the library's
@@ -196,6 +195,7 @@ class ServiceRuntime:
         # A StrategistProcess stands in for the Strategist it runs (the same calls, answered by
         # its process); the estimator the library's loop takes for this route.
         self.loop = MPCLoop(cast(Strategist, self.strategist), inputs.event.replan)
+        self.route_approximate = self.loop.estimator.approximate_route  # the estimator's rule, not a second one
         self.reader = ForecastReader(settings.forecast_scenario, process=settings.solver_process)
         self._weather_steps = ThreadPoolExecutor(1, thread_name_prefix="forecast-weather")
         """Step 2 of reading a forecast (its weather), after the upload is answered."""

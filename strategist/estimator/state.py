@@ -138,10 +138,12 @@ class RaceEstimator:
         they place the car alike."""
         from strategist.config import is_default_config
 
-        if is_default_config("route", problem.route.source):
-            return cls(problem, off_route_m=APPROXIMATE_ROUTE_ACCURACY_M, tracker_offset_m=APPROXIMATE_ROUTE_ACCURACY_M,
-                       tracker_noise_m=APPROXIMATE_TRACKER_NOISE_M)
-        return cls(problem)
+        if not is_default_config("route", problem.route.source):
+            return cls(problem)
+        est = cls(problem, off_route_m=APPROXIMATE_ROUTE_ACCURACY_M, tracker_offset_m=APPROXIMATE_ROUTE_ACCURACY_M,
+                  tracker_noise_m=APPROXIMATE_TRACKER_NOISE_M)
+        est.approximate_route = True
+        return est
 
     def __init__(self, problem: PlanningProblem, *, stop_radius_m: float = 1500.0, parked_speed_kmh: float = 1.0,
                  parked_after_s: float = 60.0, off_route_m: float = 5000.0,
@@ -151,6 +153,8 @@ class RaceEstimator:
         self.parked_speed_kmh = parked_speed_kmh
         self.parked_after_s = parked_after_s
         self.off_route_m = off_route_m
+        self.approximate_route = False
+        """The route is only known to some km (:meth:`for_route`): fixes off it are placed."""
         self.tracker = RouteTracker(problem.route, noise_m=tracker_noise_m, max_offset_m=tracker_offset_m)
         cal = problem.calendar
         # Epoch seconds of the driving windows: checked for every record, so a lookup.
