@@ -448,6 +448,10 @@ class PlannerSettings(StrictModel):
     turned out against the size they stated (the root mean square of its normalised SoC
     innovations, shrunk to 1 by this many pseudo-observations;
     strategist.controller.risk.ErrorCalibration). None: the stated spread as it is."""
+    risk_calibration_step_km: Annotated[float, Field(gt=0)] = 50.0
+    """The estimator keeps the SoC every this many km driven, and the calibration takes
+    the innovation of each step (against the plan followed there), not only those at
+    re-plans: a loop that re-plans once a day learns its spread from the day's driving."""
     sun_error_rel: Annotated[float, Field(ge=0, le=0.5)] = 0.05
     """The error model's relative 1-sigma error of the sun at zero lead (a forecast without
     quantiles: clear sky, Open-Meteo, a Solcast file without ghi10)."""

@@ -50,6 +50,11 @@ SNAP_M = 50.0
 """A car this close to a grid node plans from the node (no sliver of a segment)."""
 
 
+ARRIVAL_WINDOW_S = 300.0
+"""A car parked at a control stop for longer than this has some of the stop's charge in:
+its SoC is no measure of the plan's arrival SoC."""
+
+
 @dataclass
 class ReplanResult:
     plan: Plan
@@ -81,8 +86,10 @@ class Strategist:
         self._baseline_of: tuple[Weather, float] | None = None
         """The forecast and start SoC ``baseline`` was found for."""
         self.last_infeasibility: str | None = None
-        self._risk = None
+        self._risk: PlanRisk | None = None
         """The risk of the last checked plan (a robust re-plan's back-off is cut from it)."""
+        self._calibrated_until_s = -np.inf
+        """Epoch second of the state the calibration last took its innovations from."""
         prior = self.problem.settings.risk_calibration_prior_n
         self.calibration = ErrorCalibration(prior) if prior is not None else None
         """The forecast's error as measured in this race (the robust back-off's scale)."""
@@ -238,7 +245,8 @@ class Strategist:
             fwd = risk = None
             if self.check and sol.status in ("optimal", "slack"):
                 say("check: forward simulation of the plan; its risk under the P10 sun")
-                sol, fwd, risk, self._risk = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say, learned)
+                sol, fwd, risk, found = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say, learned)
+                self._risk = found
             if sol.status in ("optimal", "slack"):
                 self._last = sol
             base = self._baseline(initial) if baseline else None
@@ -338,24 +346,37 @@ class Strategist:
         return sol, fwd, risk, found
 
     def _learn_error(self, state: RaceState | None) -> None:
-        """One innovation for the calibration: the measured SoC against the last plan's
-        where the plan says something sharp about it (driving, or on arrival at a control
+        """The calibration's innovation of the last plan: its SoC error at the car's
+        checkpoints on it (one each ``risk_calibration_step_km``) and where the car is now
+        if the plan says something sharp there (driving, or just arrived at a control
         stop; a car camped overnight has the night's charge half in)."""
         last, risk, cal = self._last, self._risk, self.calibration
         if state is None or last is None or risk is None or cal is None or self.problem.settings.risk_confidence <= 0:
             return
         g, r = self.problem.grid, last.rollout
+        points = [self._on_plan(d, q, r) for t, d, q in state.checkpoints if t > self._calibrated_until_s]
         if state.at_stop is not None:
-            node = int(g.stop_nodes[state.at_stop])
-            cal.observe(risk, float(node), float(r.soc[node]), float(state.soc))
-            return
-        if state.parked or state.speed_ms <= 0.5 or state.distance_m is None:
-            return
-        s = float(np.clip(state.distance_m, 0.0, g.node_m[-1]))
+            # On arrival only: the stop's charge (or a night camped there) is not in the
+            # plan's arrival SoC.
+            just_arrived = state.stop_arrival is not None and (
+                pd.Timestamp(state.time) - pd.Timestamp(state.stop_arrival)).total_seconds() <= ARRIVAL_WINDOW_S
+            if just_arrived:
+                node = int(g.stop_nodes[state.at_stop])
+                points.append((float(node), float(state.soc) - float(r.soc[node])))
+        elif not (state.parked or state.speed_ms <= 0.5 or state.distance_m is None):
+            points.append(self._on_plan(state.distance_m, state.soc, r))
+        cal.observe_plan(risk, points)
+        self._calibrated_until_s = pd.Timestamp(state.time).timestamp()
+
+    def _on_plan(self, distance_m: float, soc: float, rollout) -> tuple[float, float]:
+        """(fractional grid node, measured less planned SoC) of the car at ``distance_m``
+        with ``soc`` on the plan ``rollout``."""
+        g = self.problem.grid
+        s = float(np.clip(distance_m, 0.0, g.node_m[-1]))
         k = g.segment_at(s)
         frac = (s - g.node_m[k]) / max(g.node_m[k + 1] - g.node_m[k], 1e-9)
-        predicted = float(r.soc_departure[k] + frac * (r.soc[k + 1] - r.soc_departure[k]))
-        cal.observe(risk, k + frac, predicted, float(state.soc))
+        predicted = float(rollout.soc_departure[k] + frac * (rollout.soc[k + 1] - rollout.soc_departure[k]))
+        return k + frac, float(soc) - predicted
 
     def _error_scale(self) -> float:
         return 1.0 if self.calibration is None else self.calibration.scale
@@ -382,7 +403,8 @@ class Strategist:
         """The back-off for a warm re-plan from ``initial``, from the last plan's risk
         (None: no robust loop, or no risk to cut it from)."""
         s, last = self.problem.settings, self._risk
-        if s.risk_confidence <= 0 or last is None or not last.node0 <= initial.node < last.node0 + len(last.clock_s):
+        if (s.risk_confidence <= 0 or last is None or last.clock_s is None
+                or not last.node0 <= initial.node < last.node0 + len(last.clock_s)):
             return None
         return backoff(last, self.problem.grid.n_segments + 1, s, start_node=initial.node,
                        feedback=self._feedback(last), error_scale=self._error_scale())

@@ -237,6 +237,21 @@ class Feedback:
     """... at most this often: the error of that long comes on top of the deviation."""
 
 
+def window_sigma(risk: PlanRisk, first, k) -> np.ndarray:
+    """1-sigma of the SoC error the sun, the wind and the car make between nodes ``first``
+    and ``k`` (indices on the risk's arrays, from its plan's start; arrays alike), as a
+    forecast at most ``risk_horizon_h`` old has it: what the back-off guards against."""
+    cov, wind, car = risk.recent_sun_cov, risk.recent_wind_soc, risk.recent_car_soc
+    if cov is None or wind is None:
+        raise ValueError("the risk has no error arrays (see assess)")
+    first, k = np.asarray(first), np.asarray(k)
+    sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
+    drive_var = (wind[k] - wind[first]) ** 2
+    if car is not None:
+        drive_var = drive_var + np.sum((car[k] - car[first]) ** 2, axis=-1)
+    return np.sqrt(np.maximum(sun_var, 0.0) + drive_var)
+
+
 def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node: int | None = None,
             feedback: Feedback | None = None, error_scale: float = 1.0) -> np.ndarray:
     """The floor's back-off per grid node (SoC, shape (n_nodes,)) that holds it with
@@ -268,12 +283,7 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
 
     def sigma(window_h: float) -> np.ndarray:
         first = np.maximum(lo, i0 + np.searchsorted(clock, clock - window_h * 3600.0, side="left"))
-        cov, wind, car = recent_cov, recent_wind, risk.recent_car_soc
-        sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
-        drive_var = (wind[k] - wind[first]) ** 2
-        if car is not None:
-            drive_var = drive_var + np.sum((car[k] - car[first]) ** 2, axis=1)
-        return np.sqrt(np.maximum(sun_var, 0.0) + drive_var)
+        return window_sigma(risk, first, k)
 
     b = z * sigma(settings.risk_horizon_h)
     if feedback is not None and feedback.deviation_soc is not None:
@@ -301,7 +311,9 @@ class ErrorCalibration:
     def __init__(self, prior_n: float = 3.0, limits: tuple[float, float] = (0.3, 2.0), min_sigma_soc: float = 0.01):
         self.prior_n, self.limits, self.min_sigma_soc = float(prior_n), limits, float(min_sigma_soc)
         self.innovations: list[float] = []
-        """The normalised innovations taken so far."""
+        """The normalised innovations taken so far..."""
+        self.weights: list[float] = []
+        """... and how many observations each counts as."""
 
     def observe(self, risk: PlanRisk, position_node: float, predicted_soc: float, measured_soc: float) -> float | None:
         """Take one innovation: the car at (fractional) grid node ``position_node`` of the
@@ -315,10 +327,36 @@ class ErrorCalibration:
             return None
         z = (measured_soc - predicted_soc) / sigma
         self.innovations.append(float(z))
+        self.weights.append(1.0)
         return float(z)
+
+    def observe_plan(self, risk: PlanRisk, points: list[tuple[float, float]]) -> float | None:
+        """Take one innovation for a plan followed: its SoC error (measured less planned)
+        at the ``points`` (fractional grid node, error) the car passed on it, each divided
+        by the 1-sigma the back-off gives the error from the plan's start to there
+        (:func:`window_sigma`), and their root mean square taken. The points of one plan
+        share much of their error: n of them count as sqrt(n) observations. Returns it
+        (None: no point on the plan with uncertainty enough to learn from)."""
+        if risk.recent_sun_cov is None:
+            return None
+        n = len(risk.recent_sun_cov)
+        z = []
+        for node, error in points:
+            k = int(round(node - risk.node0))
+            if not 0 < k < n or not np.isfinite(error):
+                continue
+            sigma = float(window_sigma(risk, 0, k))
+            if sigma >= self.min_sigma_soc:
+                z.append(error / sigma)
+        if not z:
+            return None
+        rms = float(np.sqrt(np.mean(np.square(z))))
+        self.innovations.append(rms)
+        self.weights.append(float(np.sqrt(len(z))))
+        return rms
 
     @property
     def scale(self) -> float:
         """The factor on the stated sigma (1 before any innovation)."""
-        n, ss = len(self.innovations), float(np.sum(np.square(self.innovations)))
+        n, ss = float(np.sum(self.weights)), float(np.dot(self.weights, np.square(self.innovations)))
         return float(np.clip(np.sqrt((self.prior_n + ss) / (self.prior_n + n)), *self.limits))

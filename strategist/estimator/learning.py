@@ -60,6 +60,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
+from strategist.estimator._spread import BlockSpread
 from strategist.model.solar import array_power_driving, sky_at
 from strategist.model.vehicle import battery_internal_power, battery_parameters, drive_power, usable_energy_j
 from strategist.model.weather import Weather, tailwind, wind_components
@@ -151,7 +152,7 @@ class LearnedModel:
     sun_error_rel: float
     """1-sigma of the sun's relative error hour to hour about the biased forecast."""
     sun_error_correlation_s: float
-    """... and its correlation time, s."""
+    """... and the correlation time that gives its measured variance over hours, s."""
     car_cov: np.ndarray
     """Posterior covariance of the four car states (filter units)."""
     parameters: dict[str, ParameterEstimate]
@@ -289,6 +290,8 @@ class ModelLearner:
         self._now_lag, self._now_lag_sq = 0.0, 0.0
         self._now_prev: tuple | None = None
         """... and the products of consecutive departures (:meth:`sun_now_correlation_s`)."""
+        self._now_blocks = BlockSpread(bin_s=ARRAY_BIN_S)
+        """... and their means over hours (:meth:`sun_error_correlation_s`)."""
         self._records: list[_Record] = []
         self._done = {k: -math.inf for k in BINS}
         """Per kind of row: its bins ending at or before this epoch second are processed."""
@@ -331,6 +334,7 @@ class ModelLearner:
         self._now_sq, self._now_n = 0.0, 0
         self._jensen = [0.0, 0.0, 0.0]
         self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
+        self._now_blocks.reset()
         self.weather = weather
         self.forecast = getattr(weather, "name", "forecast")
 
@@ -639,6 +643,8 @@ class ModelLearner:
                 self._now_lag += dep * self._now_prev[1]
                 self._now_lag_sq += self._now_prev[1] ** 2
             self._now_prev = (self._t_filter, dep)
+            if self._t_filter is not None:
+                self._now_blocks.add(self._t_filter, dep)
         if abs(z) > HUBER_Z:  # Huber: the row counts as if its noise were larger
             r *= abs(z) / HUBER_Z
             s = float(h @ self.P @ h) + r
@@ -680,6 +686,13 @@ class ModelLearner:
                   math.exp(-ARRAY_BIN_S / NOW_CORRELATION_S[1]))
         return float(-ARRAY_BIN_S / math.log(rho))
 
+    def sun_error_correlation_s(self) -> float:
+        """The correlation time the risk sums the clouds' error with, s: the one that gives
+        the departures' measured variance over blocks of hours (:class:`BlockSpread`; the
+        clouds' timing errors cancel over a day as an exponential of the lag-one
+        correlation does not), shrunk to :meth:`sun_now_correlation_s`."""
+        return self._now_blocks.correlation_s(self.sun_now_std(), self.sun_now_correlation_s())
+
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:
         """The filter as plain JSON data (the flight log's ``/estimate``): restored with
@@ -688,6 +701,7 @@ class ModelLearner:
                 "energy": self.energy.__dict__.copy(), "resistance": self.resistance.__dict__.copy(),
                 "rows": dict(self.rows), "now_sq": self._now_sq, "now_n": self._now_n, "jensen": list(self._jensen),
                 "now_lag": self._now_lag, "now_lag_sq": self._now_lag_sq, "now_prev": self._now_prev,
+                "now_blocks": self._now_blocks.state(),
                 "done": {k: (v if math.isfinite(v) else None) for k, v in self._done.items()},
                 "t_filter": self._t_filter, "forecast": self.forecast,
                 "records": [r.__dict__.copy() for r in self._records]}
@@ -705,6 +719,7 @@ class ModelLearner:
         self._jensen = [float(v) for v in state.get("jensen", (0.0, 0.0, 0.0))]
         self._now_lag, self._now_lag_sq = float(state["now_lag"]), float(state["now_lag_sq"])
         self._now_prev = None if state["now_prev"] is None else tuple(state["now_prev"])
+        self._now_blocks.load(state.get("now_blocks"))
         self._done = {k: -math.inf if state["done"].get(k) is None else float(state["done"][k]) for k in BINS}
         self._t_filter = state["t_filter"]
         self.forecast = state.get("forecast", self.forecast)
@@ -755,7 +770,7 @@ class ModelLearner:
         corr, held = _held(corr, base)
         return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])), held=held,
                             sun_gain_log_std=float(math.sqrt(max(gain_var, 0.0))),
-                            sun_error_rel=self.sun_now_std(), sun_error_correlation_s=self.sun_now_correlation_s(),
+                            sun_error_rel=self.sun_now_std(), sun_error_correlation_s=self.sun_error_correlation_s(),
                             car_cov=self.P[CAR, CAR].copy(), parameters=params,
                             rows=dict(self.rows), forecast=self.forecast)
 

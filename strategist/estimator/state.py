@@ -26,6 +26,8 @@ __all__ = ["Measurement", "RaceEstimator", "RaceState", "IngestResult", "record_
 
 STOP_PASSED_KM = 0.05
 """A car moving this far past a control stop's place has left it (the stop is served)."""
+CHECKPOINTS_KEPT = 200
+"""Driving checkpoints a race state carries (4 days of them at 50 km)."""
 SOC_CONFIRM_S = 60.0
 SOC_CONFIRM_RECORDS = 3
 SOC_CONFIRM_TOLERANCE = 0.03
@@ -91,6 +93,9 @@ class RaceState:
     """Array power measured while driving lately (the sun nowcast's input)."""
     model: LearnedModel | None = None
     """The car and the sun as learned from the telemetry so far (None: not learning)."""
+    checkpoints: tuple[tuple[float, float, float], ...] = ()
+    """(epoch s, distance m, SoC) every ``risk_calibration_step_km`` driven, oldest first
+    (the last :data:`CHECKPOINTS_KEPT`): what the plans' SoC errors are measured at."""
 
 
 @dataclass
@@ -178,6 +183,8 @@ class RaceEstimator:
         # (epoch s, distance m, array power W) while driving, the nowcast's last hours.
         self._array: deque[tuple[float, float, float]] = deque()
         self._array_window_s = problem.settings.nowcast_window_h * 3600.0
+        self._checkpoints: deque[tuple[float, float, float]] = deque(maxlen=CHECKPOINTS_KEPT)
+        self._checkpoint_step_m = problem.settings.risk_calibration_step_km * 1000.0
         s = problem.settings
         self.learner: ModelLearner | None = (ModelLearner(problem.route, problem.vehicle, problem.weather, s)
                                              if s.learn_car or s.learn_sun else None)
@@ -232,6 +239,7 @@ class RaceEstimator:
             self.distance_m = float(distance)
         self._update_stops(t, out)
         self._record_array(t, rec)
+        self._record_checkpoint(t, rec)
         if self.learner is not None:
             self.learner.add(t.timestamp(), self.distance_m, rec, moving=not (self.parked or self.parked_for_night))
         return out
@@ -274,6 +282,14 @@ class RaceEstimator:
         self._array.append((now, self.distance_m, float(rec.array_power_w)))
         while self._array and self._array[0][0] < now - self._array_window_s:
             self._array.popleft()
+
+    def _record_checkpoint(self, t: pd.Timestamp, rec) -> None:
+        """Keep the SoC each ``risk_calibration_step_km`` the car drives."""
+        if self.distance_m is None or rec.speed_kmh < 5.0 or self.parked:
+            return
+        if self._checkpoints and self.distance_m < self._checkpoints[-1][1] + self._checkpoint_step_m:
+            return
+        self._checkpoints.append((t.timestamp(), self.distance_m, float(rec.soc)))
 
     # ------------------------------------------------------------ state
     @property
@@ -333,7 +349,8 @@ class RaceEstimator:
         return RaceState(time=self.time, distance_m=self.distance_m, soc=self.soc,
                          speed_ms=(self.speed_kmh or 0.0) / 3.6, parked=self.parked or self.parked_for_night,
                          at_stop=self.at_stop, stop_arrival=self.stop_arrival, stops_served=self.stops_served,
-                         array_samples=self._array_samples(), model=self.learned())
+                         array_samples=self._array_samples(), model=self.learned(),
+                         checkpoints=tuple(self._checkpoints))
 
     def _array_samples(self) -> ArraySamples | None:
         if not self._array:
