@@ -34,6 +34,10 @@ class ServiceClient:
         self.refused = 0
         """Records the service refused (each answered per record)."""
         self.last_refusal: str | None = None
+        # Why the service has no plan is its own (GET /v1/plan's 404); not read here: the
+        # closed loop reports "no answer" and raises SolverError.
+        self.last_failure: str | None = None
+        self.last_failure_kind: type[StrategistError] | None = None
 
     def _call(self, what: str, fn):
         """One request; a network or HTTP failure becomes a StrategistError (a message)."""

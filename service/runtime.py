@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, cast
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
-from strategist.controller.loop import MPCLoop
+from strategist.controller.loop import MPCLoop, failure_kind
 from strategist.controller.mpc import Strategist
-from strategist.errors import StrategistError
+from strategist.errors import SolverError, StrategistError
 from strategist.estimator.state import APPROXIMATE_ROUTE_ACCURACY_M
 from strategist.model.problem import load_race
 from strategist.model.route import Route
@@ -216,6 +216,8 @@ class ServiceRuntime:
         self.forecast_id: str | None = None
         """The forecast the strategist plans with now."""
         self.last_failure: str | None = None
+        self.last_failure_kind: type[StrategistError] | None = None
+        """The error ``last_failure`` stands for (the closed loop raises it when no plan is served)."""
         self.log_report = LogReport()
         # A log the previous run left torn (kill -9) is finished before anything reads it.
         self.recovered = finalise_torn_logs(settings.log_dir)
@@ -326,9 +328,12 @@ class ServiceRuntime:
                 self.last_replan = rec
                 if _was_served(rec):
                     served = rec
-                    self.last_failure = None if rec.status in CLEAN_STATUSES else f"{rec.status}: {rec.message}"
+                    clean = rec.status in CLEAN_STATUSES
+                    self.last_failure = None if clean else f"{rec.status}: {rec.message}"
+                    self.last_failure_kind = None if clean else failure_kind(rec.status)
                 else:
                     self.last_failure = f"{rec.status}: {rec.message}"
+                    self.last_failure_kind = failure_kind(rec.status)
         if forecast is not None:  # only the newest counts: parse that one alone
             try:
                 weather = self._weather_of(forecast.body)
@@ -446,7 +451,7 @@ class ServiceRuntime:
         try:
             weather = future.result(timeout=READ_DEADLINE_S + 10.0)
         except Exception as exc:  # noqa: BLE001 - a forecast that cannot be read is not used
-            self.last_failure = f"forecast {fid} not used: {exc}"
+            self.last_failure, self.last_failure_kind = f"forecast {fid} not used: {exc}", SolverError
             log.warning("%s", self.last_failure)
             return
         self.loop.set_weather(weather)
@@ -541,10 +546,12 @@ class ServiceRuntime:
                 return
             except WorkerFailed as exc:  # the solver process crashed or overran: it is restarted
                 self.last_failure = job.failure = str(exc)
+                self.last_failure_kind = SolverError
                 log.error("re-plan failed: %s", exc)
             except Exception as exc:  # noqa: BLE001 - a failed solve must not kill the worker
                 log.exception("re-plan failed")
                 self.last_failure = job.failure = f"{type(exc).__name__}: {exc}"
+                self.last_failure_kind = SolverError
             finally:
                 with self._cond:
                     self._running = None
@@ -564,7 +571,7 @@ class ServiceRuntime:
                              forecast_id=self.forecast_id, served=False)
             with self._lock:
                 self.recorder.append("/plan", rec, self.clock())
-            self.last_replan, self.last_failure = rec, out.failure
+            self.last_replan, self.last_failure, self.last_failure_kind = rec, out.failure, self.loop.last_failure_kind
             job.failure = out.failure
             return rec
         plan = res.plan
@@ -591,7 +598,7 @@ class ServiceRuntime:
             if plan.driving_time_h is not None:  # (a plan with totals)
                 self.metrics.plan_driving_s.set(plan.driving_time_h * 3600.0)
         job.accepted = out.accepted
-        self.last_replan, self.last_failure = rec, out.failure
+        self.last_replan, self.last_failure, self.last_failure_kind = rec, out.failure, self.loop.last_failure_kind
         return rec
 
     # ------------------------------------------------------------------ plan out

@@ -255,6 +255,31 @@ def test_simulate_against_a_service_refuses_what_it_cannot_apply(capsys):
         assert option in err and "--url" in err and "cannot reach" not in err
 
 
+def test_no_first_plan_raises_the_failures_kind():
+    """A controller with no plan to start from: the closed loop raises the error its
+    failure stands for (by type, whatever the message says), SolverError if unknown."""
+    from strategist.errors import InfeasibleError, SolverError
+    from strategist.simulator.closed_loop import run_closed_loop
+
+    class NoPlan:
+        def __init__(self, why, kind):
+            self.last_failure, self.last_failure_kind, self.closed = why, kind, False
+
+        def current(self):
+            return None
+
+        def close(self):
+            self.closed = True
+
+    for why, kind, raised in (("infeasible: no plan keeps the SoC bounds", InfeasibleError, InfeasibleError),
+                              ("iteration_limit: feasibility not reached", SolverError, SolverError),
+                              (None, None, SolverError)):
+        controller = NoPlan(why, kind)
+        with pytest.raises(raised, match=why or "no answer from the MPC loop") as err:
+            run_closed_loop(controller, None)  # type: ignore[arg-type]  # (no car: it fails first)
+        assert type(err.value) is raised and controller.closed
+
+
 def test_simulate_against_a_service_uploads_the_forecast(defaults, monkeypatch):
     """--forecast with --url: the service gets the forecast (and re-plans on it) before
     the car takes its first plan."""

@@ -27,14 +27,22 @@ import pandas as pd
 from strategist.config import EventConfig, PlannerSettings, ReplanSchedule, VehicleConfig
 from strategist.controller.mpc import ReplanResult, Strategist
 from strategist.controller.policy import Reason, ReplanPolicy
+from strategist.errors import InfeasibleError, SolverError, StrategistError
 from strategist.estimator.state import RaceEstimator, RaceState
 from strategist.model.route import Route
 from strategist.model.weather import Weather
 from strategist.plan import CLEAN_STATUSES, Plan
 
-__all__ = ["MPCLoop", "Observation", "ReplanOutcome", "InProcessController"]
+__all__ = ["MPCLoop", "Observation", "ReplanOutcome", "InProcessController", "failure_kind"]
 
 _NOW = object()
+
+
+def failure_kind(status: str) -> type[StrategistError]:
+    """The error a plan of ``status`` that gives the car nothing to follow stands for:
+    InfeasibleError when no plan keeps the constraints, else SolverError (the CLI's exit
+    codes 3 and 4 for the same statuses)."""
+    return InfeasibleError if status == "infeasible" else SolverError
 
 
 @dataclass
@@ -88,6 +96,9 @@ class MPCLoop:
         self.plan: Plan | None = None
         """The plan the car follows (None: none yet)."""
         self.last_failure: str | None = None
+        self.last_failure_kind: type[StrategistError] | None = None
+        """The error ``last_failure`` stands for (None: no failure), so a caller with no
+        plan raises by type, not by the message's words."""
         self.replans = 0
         """Re-plans solved (accepted or not)."""
         self._solving = threading.Event()
@@ -182,13 +193,14 @@ class MPCLoop:
         try:
             res = self.strategist.replan(state, max_wall_time_s=max_wall_time_s, baseline=baseline, progress=progress)
         except ValueError as exc:  # e.g. the car has finished
-            self.last_failure = str(exc)
+            self.last_failure, self.last_failure_kind = str(exc), SolverError
             return ReplanOutcome(None, False, str(exc))
         finally:
             self._solving.clear()
         self.replans += 1
         if res is None:
             self.last_failure = f"no feasible plan: {self.strategist.last_infeasibility}"
+            self.last_failure_kind = InfeasibleError
             return ReplanOutcome(None, False, self.last_failure)
         plan = res.plan
         clean = plan.status in CLEAN_STATUSES
@@ -205,6 +217,7 @@ class MPCLoop:
         if accepted:
             self.plan = plan
         self.last_failure = failure
+        self.last_failure_kind = None if clean else failure_kind(plan.status)
         return ReplanOutcome(res, accepted, failure)
 
 
@@ -248,6 +261,10 @@ class InProcessController:
     @property
     def last_failure(self) -> str | None:
         return self.loop.last_failure
+
+    @property
+    def last_failure_kind(self) -> type[StrategistError] | None:
+        return self.loop.last_failure_kind
 
     def close(self) -> None:
         pass

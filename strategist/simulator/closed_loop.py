@@ -6,7 +6,7 @@ loop, the loop's new plans back to the car (do-mpc's ``make_step`` loop)::
     result = run_closed_loop(InProcessController(loop), car)
 
 :func:`run_closed_loop` drives any :class:`Controller` (``current``, ``post``,
-``replans``, ``close``): the library's own loop
+``replans``, ``close``, ``last_failure`` and its kind): the library's own loop
 (:class:`strategist.controller.loop.InProcessController`), the service's runtime (which
 records the flight log) or a service over HTTP. The simulator knows the controller by
 this interface only.
@@ -21,7 +21,7 @@ from typing import Callable, Protocol
 import numpy as np
 import pandas as pd
 
-from strategist.errors import InfeasibleError, SolverError
+from strategist.errors import SolverError, StrategistError
 from strategist.plan import Plan
 from strategist.simulator.car import SimulatedCar
 
@@ -86,6 +86,15 @@ class Controller(Protocol):
 
     def close(self) -> None: ...
 
+    @property
+    def last_failure(self) -> str | None:
+        """Why the last re-plan gave no plan to follow (None: it gave one, or not known)."""
+
+    @property
+    def last_failure_kind(self) -> type[StrategistError] | None:
+        """The error that failure stands for: InfeasibleError (no plan keeps the
+        constraints) or SolverError (None: no failure, or not known)."""
+
 
 def run_closed_loop(controller: Controller, car: SimulatedCar, *, batch_s: float = 60.0, follow_replans: bool = True,
                     progress: Callable[[pd.Timestamp], None] | None = None) -> SimulationResult:
@@ -99,9 +108,8 @@ def run_closed_loop(controller: Controller, car: SimulatedCar, *, batch_s: float
     try:
         current = controller.current()
         if current is None:
-            why = getattr(controller, "last_failure", None) or "no answer from the MPC loop"
-            raise (InfeasibleError if "feasib" in why.lower() else SolverError)(
-                f"the MPC loop made no plan to start from: {why}")
+            why = controller.last_failure or "no answer from the MPC loop"
+            raise (controller.last_failure_kind or SolverError)(f"the MPC loop made no plan to start from: {why}")
         plan_id, plan = current
         if not plan.has_speeds:
             raise SolverError(f"the MPC loop's first plan has no usable speeds ({plan.status}: {plan.message})")
