@@ -50,3 +50,14 @@ def default_plan(defaults):
 
     event, vehicle, route = defaults
     return plan_race(event, vehicle, route)
+
+
+@pytest.fixture(scope="module")
+def broker(tmp_path_factory):
+    """A Mosquitto broker per test module (tests/mqtt_helpers.py; skips where mosquitto is
+    not installed). Imported here, not at the top: only the MQTT tests need paho."""
+    from mqtt_helpers import Broker
+
+    b = Broker(tmp_path_factory.mktemp("mosquitto"))
+    yield b
+    b.stop()

@@ -42,14 +42,6 @@ class ListSink:
         return {"accepted": len(records), "duplicates": 0}
 
 
-@pytest.fixture(scope="module")
-def broker(tmp_path_factory):
-    need_mosquitto()
-    b = Broker(tmp_path_factory.mktemp("mosquitto"))
-    yield b
-    b.stop()
-
-
 def _wait(predicate, timeout_s=15):
     deadline = time.time() + timeout_s
     while time.time() < deadline:

@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 from can_fixtures import CAN_MAP, DBC, Drive, drive_frames, write_log
-from mqtt_helpers import Broker, Client, need_mosquitto
+from mqtt_helpers import Client
 from service_helpers import DEFAULT_CONFIG, READ, START_UTC, WRITE, Server, drive
 
 from strategist.model.route import load_route
@@ -31,14 +31,6 @@ DASHBOARD = ROOT / "configs" / "grafana" / "strategist.json"
 @pytest.fixture(scope="module")
 def route():
     return load_route()
-
-
-@pytest.fixture(scope="module")
-def broker(tmp_path_factory):
-    need_mosquitto()
-    b = Broker(tmp_path_factory.mktemp("mosquitto"))
-    yield b
-    b.stop()
 
 
 @pytest.fixture(scope="module")
