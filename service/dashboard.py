@@ -28,6 +28,8 @@ from fastapi.encoders import jsonable_encoder
 from pydantic import AwareDatetime, BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
+from .runtime import STALE_AFTER_H
+
 __all__ = ["RouteGeometry", "RouteStop", "MeasuredTrace", "Dashboard", "dashboard_for", "event_stream",
            "STATIC_DIR", "ASSETS"]
 
@@ -227,12 +229,14 @@ def dashboard_for(app) -> Dashboard:
 
 # --------------------------------------------------------------------------- stream
 def plan_summary(rec, now: dt.datetime) -> dict[str, Any] | None:
-    """The plan's identity and health (no profile): status, message, age."""
+    """The plan's identity and health (no profile): status, message, age, and the age past
+    which the service calls it stale (the page ages the plan between events by this rule,
+    not one of its own)."""
     if rec is None:
         return None
     return {"plan_id": rec.plan_id, "status": rec.status, "message": rec.message, "created_at": rec.created_at,
-            "age_s": (now - rec.created_at).total_seconds(), "warm_start": rec.warm_start,
-            "solve_time_s": rec.solve_time_s, "forecast_id": rec.forecast_id}
+            "age_s": (now - rec.created_at).total_seconds(), "stale_after_s": STALE_AFTER_H * 3600.0,
+            "warm_start": rec.warm_start, "solve_time_s": rec.solve_time_s, "forecast_id": rec.forecast_id}
 
 
 def _risk(rec) -> Any:

@@ -61,7 +61,8 @@ FORECAST_BODY = {"requestBody": {"required": True, "content": {"application/json
 SSE_EVENT = {
     "type": "object", "required": ["event", "data"],
     "description": "One server-sent event: 'plan' (the plan's profile, when it changes), 'state' (the race state "
-                   "and plan summary, when telemetry, the plan or the last failure changes), 'reconnect' (the "
+                   "and plan summary, its stale_after_s the age past which the service calls the plan stale, when "
+                   "telemetry, the plan or the last failure changes), 'reconnect' (the "
                    "stream's end: {after_s}); comments (': heartbeat') every 10 s are not events",
     "properties": {"event": {"type": "string", "enum": ["plan", "state", "reconnect"]},
                    "data": {"type": "string", "contentMediaType": "application/json",

@@ -55,7 +55,8 @@ __all__ = ["ServiceRuntime", "BadRecord"]
 log = logging.getLogger("strategist.service")
 
 STALE_AFTER_H = 6.0
-"""A served plan older than this is stale (as the dashboard's amber banner says)."""
+"""A served plan older than this is stale (the day's plan comes at 07:30). The dashboard
+reads it from its stream's plan summary (``stale_after_s``) rather than keeping its own."""
 FORECAST_MAX_OFF_ROUTE_KM = 100.0
 """A forecast none of whose sites is this close to the route is for somewhere else."""
 CLOSE_WAIT_S = 2.0

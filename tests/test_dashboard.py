@@ -215,7 +215,8 @@ def test_a_failed_stale_plan_and_its_risk_are_plain_to_see(server, new_page):
     state = {"server_time": now.isoformat(),
              "state": {"time": (now - dt.timedelta(seconds=20)).isoformat(), "distance_km": 50.0, "soc": 0.70,
                        "speed_kmh": 68.0, "parked": False, "parked_reason": None, "telemetry_count": 10},
-             "plan": {"plan_id": "p1", "status": "check_failed", "message": plan["message"], "created_at": made},
+             "plan": {"plan_id": "p1", "status": "check_failed", "message": plan["message"], "created_at": made,
+                      "stale_after_s": 6 * 3600.0},
              "risk": risk, "last_failure": failure,
              "advice": {"target_speed_kmh": 70.0, "speed_limit_kmh": 100.0, "next_stop": None, "camp_today": None}}
     page = new_page()

@@ -9,7 +9,6 @@
 (() => {
   const KEY = "strategist.readToken";
   const SVGNS = "http://www.w3.org/2000/svg";
-  const STALE_PLAN_S = 6 * 3600;      // a plan older than this is called stale (the day's plan comes at 07:30)
   const STALE_TELEMETRY_S = 300;      // no telemetry for this long while racing: say so
   const WATCHDOG_MS = 35000;          // the server sends at least a heartbeat every 10 s
   const TRACE_REFRESH_MS = 5 * 60000; // re-read the server's trace after a reconnect at most this often
@@ -283,7 +282,8 @@
     if (!good) { level = "bad"; head = "Plan " + plan.status.toUpperCase().replace("_", " ") + ", made " + fmtDur(age) + " ago"; }
     if (plan.message && !good) parts.push(plan.message);
     if (fail) { level = "bad"; head += " \u00b7 the last re-plan FAILED"; parts.push(fail); }
-    if (age > STALE_PLAN_S) { if (level === "ok") level = "warn"; head += " \u00b7 STALE"; }
+    // The server's rule (its plan summary's stale_after_s), applied here as the plan ages between events.
+    if (num(plan.stale_after_s) && age > plan.stale_after_s) { if (level === "ok") level = "warn"; head += " \u00b7 STALE"; }
     const off = socOffPlan();
     if (off != null) {
       if (level === "ok") level = "warn";
