@@ -51,7 +51,7 @@ import pandas as pd
 
 from strategist.config import VEHICLE_TABLES, CorrectionConfig, PlannerSettings, VehicleConfig, validate_model
 from strategist.errors import InputError
-from strategist.estimator.learning import AUX_UNIT_W, C1_UNIT, LearnedModel, ModelLearner
+from strategist.estimator.learning import AUX_UNIT_W, C1_UNIT, LearnedModel, ModelLearner, ParameterEstimate
 from strategist.estimator.tracker import RouteTracker
 from strategist.model.vehicle import auxiliary_power_w, drive_power
 from strategist.model.weather import ClearSkyWeather, Weather, tailwind, wind_components
@@ -104,21 +104,16 @@ PLOT_POINTS = 4000
 
 # ------------------------------------------------------------------------------ results
 @dataclass(frozen=True)
-class FittedValue:
-    """One value of the fitted vehicle TOML, in the unit of its key."""
+class FittedValue(ParameterEstimate):
+    """One value of the fitted vehicle TOML, in the unit of its key: the learner's kind of
+    estimate (one type for both), placed in the TOML. Here ``std`` is the fit's 1-sigma
+    (for a value the data did not identify: the prior's), ``prior`` the prior TOML's
+    value (its own ``[correction]`` folded in), ``identified`` the learner's test (sigma
+    below half the prior's) on this value alone."""
 
     section: str
     """TOML table: ``body``, ``array``, ``battery``, ``motor`` or ``correction``."""
     key: str
-    value: float
-    std: float
-    """1-sigma of the fit (for a value the data did not identify: the prior's)."""
-    prior: float
-    """The prior TOML's value (its own ``[correction]`` folded in)."""
-    prior_std: float
-    unit: str
-    identified: bool
-    """The data identify it on its own (the learner's test: sigma below half the prior's)."""
     kept_prior: bool
     """Not identified: the prior's value is written."""
     label: str
@@ -137,9 +132,8 @@ class FittedValue:
         return text + (f"; {self.note}" if self.note else "")
 
     def to_json(self) -> dict[str, Any]:
-        return {"toml": f"{self.section}.{self.key}", "value": self.value, "std": self.std, "prior": self.prior,
-                "prior_std": self.prior_std, "unit": self.unit, "identified": self.identified,
-                "kept_prior": self.kept_prior, "label": self.label, "note": self.note}
+        return {"toml": f"{self.section}.{self.key}", **super().to_json(), "kept_prior": self.kept_prior,
+                "label": self.label, "note": self.note}
 
 
 @dataclass(frozen=True)
@@ -451,10 +445,11 @@ def _value(section: str, key: str, prior_value: float, ratio: float, rel_std: fl
     (its sigmas relative to that): in its scalar, or where a table replaces the scalar,
     as the correction's scale on it (the prior's being ``prior_scale``)."""
     if on_table:
-        return FittedValue("correction", _SCALE_OF[key], prior_scale * ratio, prior_scale * rel_std, prior_scale,
-                           prior_scale * rel_prior_std, "", identified, kept, f"{label} (a scale on its table)", note)
-    return FittedValue(section, key, prior_value * ratio, prior_value * rel_std, prior_value,
-                       prior_value * rel_prior_std, unit, identified, kept, label, note)
+        return FittedValue(prior_scale * ratio, prior_scale * rel_std, prior_scale, prior_scale * rel_prior_std, "",
+                           identified, section="correction", key=_SCALE_OF[key], kept_prior=kept,
+                           label=f"{label} (a scale on its table)", note=note)
+    return FittedValue(prior_value * ratio, prior_value * rel_std, prior_value, prior_value * rel_prior_std, unit,
+                       identified, section=section, key=key, kept_prior=kept, label=label, note=note)
 
 
 def fitted_values(prior: VehicleConfig, est: LearnedModel, x: np.ndarray, cov: np.ndarray,
@@ -482,16 +477,16 @@ def fitted_values(prior: VehicleConfig, est: LearnedModel, x: np.ndarray, cov: n
     c1 = c1_prior + (0.0 if rolling_table else body.rolling_resistance_per_kmh * base.rolling_scale * x[1]) \
         + x[2] * C1_UNIT
     in_scalar = not rolling_table and c1 >= 0.0
-    out.append(FittedValue("body" if in_scalar else "correction",
-                           "rolling_resistance_per_kmh" if in_scalar else "rolling_per_kmh_delta", c1, sd[2] * C1_UNIT,
-                           c1_prior, ps[2] * C1_UNIT, "1/(km/h)", p["rolling_resistance_per_kmh"].identified, False,
-                           "C_r's speed term, per km/h"))
+    out.append(FittedValue(c1, sd[2] * C1_UNIT, c1_prior, ps[2] * C1_UNIT, "1/(km/h)",
+                           p["rolling_resistance_per_kmh"].identified, section="body" if in_scalar else "correction",
+                           key="rolling_resistance_per_kmh" if in_scalar else "rolling_per_kmh_delta",
+                           kept_prior=False, label="C_r's speed term, per km/h"))
     aux_prior = prior.motor.auxiliary_power_w + base.auxiliary_power_delta_w
     aux = aux_prior + x[3] * AUX_UNIT_W
-    out.append(FittedValue("motor" if aux >= 0 else "correction",
-                           "auxiliary_power_w" if aux >= 0 else "auxiliary_power_delta_w", aux, sd[3] * AUX_UNIT_W,
-                           aux_prior, ps[3] * AUX_UNIT_W, "W", p["auxiliary_power_w"].identified, False,
-                           "standing electrical load"))
+    out.append(FittedValue(aux, sd[3] * AUX_UNIT_W, aux_prior, ps[3] * AUX_UNIT_W, "W",
+                           p["auxiliary_power_w"].identified, section="motor" if aux >= 0 else "correction",
+                           key="auxiliary_power_w" if aux >= 0 else "auxiliary_power_delta_w", kept_prior=False,
+                           label="standing electrical load"))
     return out + _pack_and_array(prior, est)
 
 
