@@ -14,6 +14,7 @@ may be overridden to see what another window or decay would have planned.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -113,104 +114,136 @@ def replay_logs(paths: Iterable[str | Path] | str | Path, *, progress: Callable[
     ``total(n)`` once with their count. ``nowcast_window_h`` / ``nowcast_decay_h``
     replace the logged planner's (None: as logged; 0: no nowcast); ``learn`` False replays
     without learning the car and the sun (None: as logged)."""
-    import time
-
-    from strategist.config import load_planner_settings
-    from strategist.controller.loop import MPCLoop
-    from strategist.controller.mpc import Strategist
-    from strategist.model.forecast import read_forecast
+    from strategist.errors import InputError
 
     t_start = time.perf_counter()
     files = log_files(paths)
     if not files:
-        from strategist.errors import InputError
-
         raise InputError("no MCAP logs found",
                          source=", ".join(map(str, paths if not isinstance(paths, (str, Path)) else [paths])))
-    # Pass 1: the small things (sessions, forecasts, plans) and how many records there are.
-    sessions: list[SessionInfo] = []
-    forecasts: dict[str, Any] = {}
-    plans: list[PlanRecord] = []
-    n_tel = 0
-    scan = LogReport()
-    for m in read_log(files, topics=TOPICS, report=scan, decode=("/session", "/forecast", "/plan")):
-        if m.topic == "/telemetry":
-            n_tel += 1
-        elif m.topic == "/session":
-            sessions.append(m.message)
-        elif m.topic == "/forecast":
-            forecasts[m.message.forecast_id] = m.message.body
-        elif m.topic == "/plan":
-            plans.append(m.message)
-    report = ReplayReport(files=[str(f) for f in files], messages=dict(scan.counts),
-                          torn=[f"{p}: {why}" for p, why in scan.torn])
-    if not sessions:
-        from strategist.errors import InputError
-
+    scan = _Scan.of(files)
+    report = ReplayReport(files=[str(f) for f in files], messages=dict(scan.log.counts),
+                          torn=[f"{p}: {why}" for p, why in scan.log.torn])
+    if not scan.sessions:
         raise InputError("the log has no /session record (not written by the strategist service?)",
                          source=str(files[0]))
-    event, vehicle, route, planner = configs_from_session(sessions[0])
     overrides = {k: v for k, v in (("nowcast_window_h", nowcast_window_h), ("nowcast_decay_h", nowcast_decay_h),
                                    ("learn_car", learn), ("learn_sun", learn)) if v is not None}
-    if overrides:
-        planner = load_planner_settings({**planner.model_dump(), **overrides},
-                                        source=", ".join("--" + k.replace("_", "-") for k in overrides))
-    report.planner = planner.model_dump(mode="json")
-    strategist = Strategist(event, vehicle, route, settings=planner, check=True)
-    # The service's loop; replay re-plans where the log says it did, not on its own.
-    loop = MPCLoop(strategist, event.replan)
-    estimator = loop.estimator
+    replayer = _Replayer(scan, report, overrides)
     if total:
-        total(n_tel)
-    # Re-plans and session starts, keyed by how many records were in by then.
-    due: dict[int, list] = {}
-    for p in plans:
-        due.setdefault(p.started_from.telemetry_count if p.started_from else 0, []).append(("plan", p))
-    for s in sessions[1:]:
-        due.setdefault(s.telemetry_count, []).insert(0, ("session", s))
-    weather_id = [None]
-    driven: dict[str, list] = {"time": [], "distance_km": [], "speed_kmh": [], "soc": []}
-
-    def run_due(count: int):
-        for kind, item in due.pop(count, []):
-            if kind == "session":
-                strategist.warm_from(None)  # the service restarted: its next solve was cold
-                continue
-            fid = item.forecast_id
-            if fid != weather_id[0]:
-                if fid in forecasts:
-                    loop.set_weather(read_forecast(forecasts[fid]))
-                elif fid is None:
-                    from strategist.model.weather import ClearSkyWeather
-
-                    loop.set_weather(ClearSkyWeather())
-                weather_id[0] = fid
-            t0 = time.perf_counter()
-            report.replans.append(_replan(loop, item))
-            report.replan_s += time.perf_counter() - t0
-            report.solve_s += report.replans[-1].solve_time_s or 0.0
-
-    run_due(0)
-    count = 0
-    for m in read_log(files, topics=["/telemetry"]):
-        estimator.ingest(m.message)
-        count += 1
-        if estimator.time is not None and estimator.distance_m is not None:
-            driven["time"].append(estimator.time.isoformat())
-            driven["distance_km"].append(estimator.distance_m / 1000.0)
-            driven["speed_kmh"].append(estimator.speed_kmh)
-            driven["soc"].append(estimator.soc)
-        if progress and count % 1000 == 0:
-            progress(1000)
-        if count in due:
-            run_due(count)
-    for c in sorted(due):  # plans whose snapshot count was never reached (a torn log)
-        run_due(c)
-    if progress:
-        progress(count % 1000)
-    report.driven = driven
+        total(scan.telemetry)
+    report.driven = replayer.drive(files, progress)
     report.wall_s = time.perf_counter() - t_start
     return report
+
+
+@dataclass
+class _Scan:
+    """Pass 1 of a replay: the small things (sessions, forecasts, plans) and how many
+    telemetry records there are (read without decoding them)."""
+
+    sessions: list[SessionInfo] = field(default_factory=list)
+    forecasts: dict[str, Any] = field(default_factory=dict)
+    """Forecast bodies by id."""
+    plans: list[PlanRecord] = field(default_factory=list)
+    telemetry: int = 0
+    log: LogReport = field(default_factory=LogReport)
+
+    @classmethod
+    def of(cls, files: list[Path]) -> _Scan:
+        out = cls()
+        for m in read_log(files, topics=TOPICS, report=out.log, decode=("/session", "/forecast", "/plan")):
+            if m.topic == "/telemetry":
+                out.telemetry += 1
+            elif m.topic == "/session":
+                out.sessions.append(m.message)
+            elif m.topic == "/forecast":
+                out.forecasts[m.message.forecast_id] = m.message.body
+            elif m.topic == "/plan":
+                out.plans.append(m.message)
+        return out
+
+    def due(self) -> dict[int, list]:
+        """Re-plans and session starts (a restart first), keyed by how many records were
+        in by then."""
+        due: dict[int, list] = {}
+        for p in self.plans:
+            due.setdefault(p.started_from.telemetry_count if p.started_from else 0, []).append(("plan", p))
+        for s in self.sessions[1:]:
+            due.setdefault(s.telemetry_count, []).insert(0, ("session", s))
+        return due
+
+
+class _Replayer:
+    """Pass 2: the service's loop on the first session's configs (the planner's
+    ``overrides`` applied), fed the telemetry, re-planning where the log says it did (not
+    on its own) into ``report``."""
+
+    def __init__(self, scan: _Scan, report: ReplayReport, overrides: dict[str, Any]):
+        from strategist.config import load_planner_settings
+        from strategist.controller.loop import MPCLoop
+        from strategist.controller.mpc import Strategist
+
+        event, vehicle, route, planner = configs_from_session(scan.sessions[0])
+        if overrides:
+            planner = load_planner_settings({**planner.model_dump(), **overrides},
+                                            source=", ".join("--" + k.replace("_", "-") for k in overrides))
+        report.planner = planner.model_dump(mode="json")
+        self.strategist = Strategist(event, vehicle, route, settings=planner, check=True)
+        self.loop = MPCLoop(self.strategist, event.replan)
+        self.forecasts, self.due, self.report = scan.forecasts, scan.due(), report
+        self.weather_id: str | None = None
+        """The forecast the loop plans with (None: the clear sky, as the service started)."""
+
+    def drive(self, files: list[Path], progress: Callable[[int], None] | None) -> dict[str, list]:
+        """Take the telemetry in order, re-planning as due; what the car did after each record."""
+        estimator = self.loop.estimator
+        driven: dict[str, list] = {"time": [], "distance_km": [], "speed_kmh": [], "soc": []}
+        self.run_due(0)
+        count = 0
+        for m in read_log(files, topics=["/telemetry"]):
+            estimator.ingest(m.message)
+            count += 1
+            if estimator.time is not None and estimator.distance_m is not None:
+                driven["time"].append(estimator.time.isoformat())
+                driven["distance_km"].append(estimator.distance_m / 1000.0)
+                driven["speed_kmh"].append(estimator.speed_kmh)
+                driven["soc"].append(estimator.soc)
+            if progress and count % 1000 == 0:
+                progress(1000)
+            if count in self.due:
+                self.run_due(count)
+        for c in sorted(self.due):  # plans whose snapshot count was never reached (a torn log)
+            self.run_due(c)
+        if progress:
+            progress(count % 1000)
+        return driven
+
+    def run_due(self, count: int) -> None:
+        """Re-plan (or restart cold) where the service did once ``count`` records were in."""
+        for kind, item in self.due.pop(count, []):
+            if kind == "session":
+                self.strategist.warm_from(None)  # the service restarted: its next solve was cold
+                continue
+            self._use_forecast(item.forecast_id)
+            t0 = time.perf_counter()
+            self.report.replans.append(_replan(self.loop, item))
+            self.report.replan_s += time.perf_counter() - t0
+            self.report.solve_s += self.report.replans[-1].solve_time_s or 0.0
+
+    def _use_forecast(self, fid: str | None) -> None:
+        """Plan with the forecast the recorded plan names (one the log lacks: the last one kept)."""
+        if fid == self.weather_id:
+            return
+        if fid in self.forecasts:
+            from strategist.model.forecast import read_forecast
+
+            self.loop.set_weather(read_forecast(self.forecasts[fid]))
+        elif fid is None:
+            from strategist.model.weather import ClearSkyWeather
+
+            self.loop.set_weather(ClearSkyWeather())
+        self.weather_id = fid
 
 
 def _replan(loop, recorded: PlanRecord) -> ReplanComparison:
