@@ -111,42 +111,76 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
     if lines[0][1].lstrip().startswith("<"):
         raise InputError("looks like XML (GPX?), not a CSV of lat, lon, altitude: name GPX files *.gpx",
                          source=source)
-    scale = {"lat": 1.0, "lon": 1.0, "alt": 1.0, "limit": 1.0}
     delim = detect_delimiter(lines[0][1])
     decimal_comma = delim == ";" and any("," in ln for _, ln in lines[:50])
     first = _split(lines[0][1], delim, decimal_comma)
-    has_header = _is_header(first)
-    if not has_header:
+    if _is_header(first):
+        columns, scale = _header_columns(first, source)
+        rows, names = lines[1:], first
+    else:  # lat, lon, alt[, limit], as in the published BWSC route files
         columns = {"lat": 0, "lon": 1, "alt": 2}
         if len(first) >= 4:
             columns["limit"] = 3
-        rows = lines
-        names = ["lat", "lon", "alt", "speed_limit_kmh"][: max(len(first), 3)]
-    else:
-        header = [_header_name(h) for h in first]
-        columns = {}
-        for key, aliases in _ALIASES.items():
-            found = [j for j, h in enumerate(header) if h in aliases]
-            if len(found) > 1:
-                raise InputError(f"header {first} repeats column(s) for {_WANT[key]}: "
-                                 f"{', '.join(repr(first[j]) for j in found)} (keep one)", source=source,
-                                 field="header")
-            if found:
-                columns[key] = found[0]
-        missing = [k for k in ("lat", "lon", "alt") if k not in columns]
-        if missing:
-            raise InputError(f"header {first} has no column for {', '.join(_WANT[m] for m in missing)} ({_EXPECTED})",
-                             source=source, field="header")
-        for key, j in columns.items():
-            unit = _header_unit(first[j], header[j])
-            if unit not in _UNITS[key]:
-                raise InputError(f"column {first[j]!r}: unit {unit!r} not understood (expected "
-                                 f"{', '.join(sorted(u for u in _UNITS[key] if u))})", source=source, field=first[j])
-            scale[key] = _UNITS[key][unit]
-        rows = lines[1:]
-        names = first
+        scale = {k: 1.0 for k in columns}
+        rows, names = lines, ["lat", "lon", "alt", "speed_limit_kmh"][: max(len(first), 3)]
     if len(rows) < 2:
         raise InputError(f"only {len(rows)} data row(s): a route needs at least 2 points", source=source)
+    out = _parse_rows(rows, columns, names, delim, decimal_comma, source)
+    # Positions are checked as read (degrees), limits once converted to km/h.
+    for key, bound, label in (("lat", 90.0, "latitude"), ("lon", 180.0, "longitude")):
+        bad = np.abs(out[key]) > bound
+        if bad.any():
+            r = int(np.nonzero(bad)[0][0])
+            hint = " (columns swapped? expected lat, lon, altitude)" if key == "lat" else ""
+            raise InputError(f"row {rows[r][0]}: {label} {out[key][r]} out of range [-{bound:g}, {bound:g}]{hint}",
+                             source=source, field=_field(names, columns[key], key))
+    for key in out:
+        if scale[key] != 1.0:
+            out[key] *= scale[key]
+    if "limit" in out:
+        lim = out["limit"]
+        bad = np.isfinite(lim) & ((lim <= 0) | (lim > 200))
+        if bad.any():
+            r = int(np.nonzero(bad)[0][0])
+            raise InputError(f"row {rows[r][0]}: speed limit {lim[r]:g} km/h outside (0, 200]", source=source,
+                             field=_field(names, columns["limit"], "speed_limit_kmh"))
+    return out
+
+
+def _field(names: list[str], j: int, default: str) -> str:
+    """Column ``j``'s name as the file has it (``default`` past the names a headerless file has)."""
+    return names[j] if j < len(names) else default
+
+
+def _header_columns(first: list[str], source: str) -> tuple[dict[str, int], dict[str, float]]:
+    """From a header row: each column's index by key, and its factor to our unit."""
+    header = [_header_name(h) for h in first]
+    columns = {}
+    for key, aliases in _ALIASES.items():
+        found = [j for j, h in enumerate(header) if h in aliases]
+        if len(found) > 1:
+            raise InputError(f"header {first} repeats column(s) for {_WANT[key]}: "
+                             f"{', '.join(repr(first[j]) for j in found)} (keep one)", source=source,
+                             field="header")
+        if found:
+            columns[key] = found[0]
+    missing = [k for k in ("lat", "lon", "alt") if k not in columns]
+    if missing:
+        raise InputError(f"header {first} has no column for {', '.join(_WANT[m] for m in missing)} ({_EXPECTED})",
+                         source=source, field="header")
+    scale = {}
+    for key, j in columns.items():
+        unit = _header_unit(first[j], header[j])
+        if unit not in _UNITS[key]:
+            raise InputError(f"column {first[j]!r}: unit {unit!r} not understood (expected "
+                             f"{', '.join(sorted(u for u in _UNITS[key] if u))})", source=source, field=first[j])
+        scale[key] = _UNITS[key][unit]
+    return columns, scale
+
+
+def _parse_rows(rows: list[tuple[int, str]], columns: dict[str, int], names: list[str], delim: str | None,
+                decimal_comma: bool, source: str) -> dict[str, np.ndarray]:
+    """The columns' values, row by row, in the file's units (an empty altitude or limit: NaN)."""
     ncol = max(columns.values()) + 1
     out = {k: np.empty(len(rows)) for k in columns}
     for r, (lineno, line) in enumerate(rows):
@@ -162,28 +196,11 @@ def parse_route_table(text: str, source: str) -> dict[str, np.ndarray]:
                 val = float(tok) if tok else math.nan
             except ValueError:
                 raise InputError(f"row {lineno}: {tok!r} is not a number", source=source,
-                                 field=names[j] if j < len(names) else key) from None
+                                 field=_field(names, j, key)) from None
             if key != "alt" and key != "limit" and not math.isfinite(val):
                 raise InputError(f"row {lineno}: {tok!r} is not a finite number", source=source,
-                                 field=names[j] if j < len(names) else key)
+                                 field=_field(names, j, key))
             out[key][r] = val
-    for key, bound, label in (("lat", 90.0, "latitude"), ("lon", 180.0, "longitude")):
-        bad = np.abs(out[key]) > bound
-        if bad.any():
-            r = int(np.nonzero(bad)[0][0])
-            hint = " (columns swapped? expected lat, lon, altitude)" if key == "lat" else ""
-            raise InputError(f"row {rows[r][0]}: {label} {out[key][r]} out of range [-{bound:g}, {bound:g}]{hint}",
-                             source=source, field=names[columns[key]] if columns[key] < len(names) else key)
-    for key in out:
-        if scale[key] != 1.0:
-            out[key] *= scale[key]
-    if "limit" in out:
-        lim = out["limit"]
-        bad = np.isfinite(lim) & ((lim <= 0) | (lim > 200))
-        if bad.any():
-            r = int(np.nonzero(bad)[0][0])
-            raise InputError(f"row {rows[r][0]}: speed limit {lim[r]:g} km/h outside (0, 200]", source=source,
-                             field=names[columns["limit"]] if columns["limit"] < len(names) else "speed_limit_kmh")
     return out
 
 
