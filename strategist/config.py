@@ -248,6 +248,11 @@ class ReplanSchedule(StrictModel):
     """Re-plan when the measured SoC strays this far from the plan (None: never)."""
     min_interval_min: Annotated[float, Field(ge=0)] = 15.0
     """Deviation re-plans come at most this often."""
+    floor_guard: bool = True
+    """Whatever the rest of the schedule, re-plan (at most every ``min_interval_min``) when
+    the SoC has fallen below the plan by half the plan's margin over the floor there: a
+    plan whose floor the error has already eaten into is replaced before the pack runs
+    flat (strategist.controller.policy.Trigger.FLOOR_GUARD). False: only the rules above."""
 
 
 class EventConfig(StrictModel):
@@ -466,6 +471,10 @@ class PlannerSettings(StrictModel):
     a forecast without it), m/s: the drag the plan does not know."""
     wind_error_forecast_ms: Annotated[float, Field(ge=0, le=10)] = 1.0
     """... and where the forecast gives the wind."""
+    wind_error_correlation_h: Annotated[float, Field(gt=0)] = 24.0
+    """A wind error persists about this long (an Ornstein-Uhlenbeck time): a car that sends
+    its air speed learns the error (strategist.estimator._wind), and the plans take it
+    decayed over this time ahead."""
     learn_car: bool = True
     """A closed loop learns the car from its telemetry (strategist.estimator.learning) and
     plans with what it learned; False: the vehicle TOML as it is."""

@@ -147,7 +147,7 @@ class ReplanRequest(_Message):
     request_id: str
     requested_at: AwareDatetime
     reason: str = "api"
-    """'api', 'schedule', 'control-stop', 'forecast', 'startup'."""
+    """'api', 'schedule', 'control-stop', 'soc-deviation', 'floor-guard', 'forecast', 'startup'."""
 
 
 class StateRecord(_Message):

@@ -163,10 +163,19 @@ class MPCLoop:
         # Only a batch that moved the state on can reveal a new deviation (retries and
         # late records leave the state, and so the deviation, as it was).
         if advanced and not self._solving.is_set():
-            reason = policy.soc_deviation(self.soc_deviation(), pd.Timestamp(now or est.time))
+            at = pd.Timestamp(now or est.time)
+            deviation = self.soc_deviation()
+            reason = policy.soc_deviation(deviation, at) or policy.floor_guard(deviation, self.floor_margin(), at)
             if reason is not None:
                 out.reasons.append(reason)
         return out
+
+    def floor_margin(self) -> float | None:
+        """The plan's SoC over the floor at the car's place (None: no plan, no place)."""
+        plan, est = self.plan, self.estimator
+        if plan is None or est.distance_m is None:
+            return None
+        return float(plan.nodes.soc_at_km(est.distance_m / 1000.0)) - self.problem.vehicle.battery.soc_min
 
     def soc_deviation(self) -> float | None:
         """Measured minus planned SoC at the car's place while driving (None: parked, no

@@ -8,6 +8,9 @@ Every rule is a :class:`Trigger`, each with its own method here:
 - :attr:`Trigger.CONTROL_STOP`: arriving at a control stop (``on_control_stop_arrival``);
 - :attr:`Trigger.SOC_DEVIATION`: the SoC straying from the plan (``soc_deviation``, at
   most every ``min_interval_min``);
+- :attr:`Trigger.FLOOR_GUARD`: the SoC fallen below the plan by half its margin over the
+  floor (``floor_guard``, on in every schedule but ``never``), so that a loop that
+  re-plans once a day still replaces a plan its error has overtaken;
 - :attr:`Trigger.FORECAST`: a new forecast (``on_forecast``);
 - :attr:`Trigger.API` and :attr:`Trigger.STARTUP`: asked for (``POST /v1/replan``) and the
   service's first plan.
@@ -45,6 +48,7 @@ class Trigger(str, Enum):
     DAILY = "schedule"
     CONTROL_STOP = "control-stop"
     SOC_DEVIATION = "soc-deviation"
+    FLOOR_GUARD = "floor-guard"
     FORECAST = "forecast"
     API = "api"
     STARTUP = "startup"
@@ -62,13 +66,18 @@ class Reason:
 
 
 _PRESETS: dict[str, dict[str, Any]] = {
-    "never": dict(daily_times=[], on_control_stop_arrival=False, on_forecast=False),
+    "never": dict(daily_times=[], on_control_stop_arrival=False, on_forecast=False, floor_guard=False),
     "daily": dict(daily_times=[dt.time(7, 30)], on_control_stop_arrival=False, on_forecast=False),
     "stops": dict(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False),
     # Closing the loop tighter: also whenever the SoC strays 4 % from the plan.
     "adaptive": dict(daily_times=[dt.time(7, 30)], on_control_stop_arrival=True, on_forecast=False,
                      soc_deviation=0.04, min_interval_min=20.0),
 }
+FLOOR_GUARD_SHARE = 0.5
+"""The floor guard re-plans when the SoC error has eaten this share of the plan's margin
+over the floor at the car's place..."""
+FLOOR_GUARD_MIN_SOC = 0.02
+"""... and at least this much SoC (a plan at its floor is not re-planned for noise)."""
 SCHEDULE_CHOICES = ("event", *_PRESETS)
 """``event``: the event config's own ``[replan]``; or one of :data:`SCHEDULES`."""
 
@@ -108,6 +117,7 @@ class ReplanPolicy:
         self._daily_epoch = np.array([t.timestamp() for t, _ in instants])
         self._daily_label = [tod.strftime("%H:%M") for _, tod in instants]
         self._last_deviation: pd.Timestamp | None = None
+        self._last_guard: pd.Timestamp | None = None
 
     @classmethod
     def named(cls, name: str, event_schedule: ReplanSchedule, calendar: RaceCalendar) -> "ReplanPolicy":
@@ -150,6 +160,22 @@ class ReplanPolicy:
             return False  # NaN (off the plan) compares False
         last = self._last_deviation
         return last is None or (pd.Timestamp(now) - last).total_seconds() >= 60.0 * sched.min_interval_min
+
+    def floor_guard(self, deviation_soc: float | None, margin_soc: float | None, now: pd.Timestamp) -> Reason | None:
+        """:attr:`Trigger.FLOOR_GUARD`: the measured less the planned SoC at the car's place
+        (None: not driving, no plan) below minus :data:`FLOOR_GUARD_SHARE` of the plan's
+        margin over the floor there (``margin_soc``), at most every ``min_interval_min``."""
+        import pandas as pd
+
+        if not self.schedule.floor_guard or deviation_soc is None or margin_soc is None:
+            return None
+        if not deviation_soc < -max(FLOOR_GUARD_SHARE * margin_soc, FLOOR_GUARD_MIN_SOC):
+            return None  # NaN (off the plan) compares False
+        last, now = self._last_guard, pd.Timestamp(now)
+        if last is not None and (now - last).total_seconds() < 60.0 * self.schedule.min_interval_min:
+            return None
+        self._last_guard = now
+        return Reason(Trigger.FLOOR_GUARD, f"{deviation_soc:+.3f} of a margin {margin_soc:.3f}")
 
     def forecast(self) -> Reason | None:
         """:attr:`Trigger.FORECAST`: a new forecast arrived."""

@@ -134,6 +134,8 @@ def assess(problem, rollout, initial, issued: pd.Timestamp, learned=None) -> Pla
 
     # The drag's 1-sigma error per segment from the wind's (dF/dw = 2 F / v_air), SoC.
     wind_sigma = s.wind_error_forecast_ms if getattr(problem.weather, "has_wind", False) else s.wind_error_ms
+    if learned is not None and learned.wind_error_ms is not None:  # the car measured the wind: what is left of it
+        wind_sigma = learned.wind_error_ms
     v_air = np.maximum(vbar - r.wind_along_ms, 1.0)
     drag = 2.0 * np.maximum(r.drag_n, 0.0) / v_air * wind_sigma * np.diff(g.node_m) / problem.vehicle.motor.efficiency
     drag = np.concatenate([[0.0], np.cumsum(drag[seg] / e_pack)])

@@ -61,6 +61,7 @@ import pandas as pd
 
 from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
 from strategist.estimator._spread import BlockSpread
+from strategist.estimator._wind import WindBias
 from strategist.model.solar import array_power_driving, sky_at
 from strategist.model.vehicle import battery_internal_power, battery_parameters, drive_power, usable_energy_j
 from strategist.model.weather import Weather, tailwind, wind_components
@@ -83,7 +84,7 @@ SOC_BIN_S = 1200.0
 ENERGY_BIN_S = 1800.0
 RESISTANCE_BIN_S = 60.0
 BINS = {"drive_power": POWER_BIN_S, "array": ARRAY_BIN_S, "soc": SOC_BIN_S, "energy": ENERGY_BIN_S,
-        "resistance": RESISTANCE_BIN_S}
+        "resistance": RESISTANCE_BIN_S, "wind": ARRAY_BIN_S}
 """Each kind of row's bin of wall-clock time, s."""
 PLAUSIBLE_CHANGE = {"drag_scale": 0.5, "rolling_scale": 0.5, "array_scale": 0.5, "energy_scale": 0.5,
                     "auxiliary_power_delta_w": 200.0}
@@ -117,6 +118,8 @@ NOW_PRIOR_ROWS = 12.0
 """Weight of the prior on the clouds' spread and correlation, in array rows (10-min bins)."""
 NOW_CORRELATION_S = (900.0, 12 * 3600.0)
 """The clouds' learned correlation time lies within these, s."""
+WIND_AHEAD_M = 300e3
+"""The road ahead whose headings the learned wind's drag is averaged over, m."""
 MIN_MODEL_ARRAY_J = 50.0 * ARRAY_BIN_S
 """Modelled array energy of a bin below this (dawn, dusk): no array row, J."""
 
@@ -163,6 +166,14 @@ class LearnedModel:
     held: tuple[str, ...] = ()
     """The corrections held at their plausible bound (:data:`PLAUSIBLE_CHANGE`): the
     readings say more, which a car does not do: a sensor, a sign or the TOML is wrong."""
+    wind_error_ms: float | None = None
+    """1-sigma of the wind along the road the plans may still be wrong by, m/s, half a
+    risk horizon ahead (None: no air speed measured; the settings' prior stands)."""
+    wind_bias_ms: tuple[float, float] | None = None
+    """The forecast's wind error as measured, east and north, m/s (None: not measured)."""
+    wind_drag_factor: float = 1.0
+    """The drag the learned wind adds on the road ahead at the car's speed, as a factor on
+    the drag area (in ``correction.drag_scale``; 1: none)."""
 
     @property
     def sun_gain(self) -> float:
@@ -174,6 +185,8 @@ class LearnedModel:
         return {"correction": self.correction.model_dump(), "sun_bias": self.sun_bias, "held": list(self.held),
                 "sun_gain_log_std": self.sun_gain_log_std, "sun_error_rel": self.sun_error_rel,
                 "sun_error_correlation_h": self.sun_error_correlation_s / 3600.0,
+                "wind_error_ms": self.wind_error_ms, "wind_drag_factor": self.wind_drag_factor,
+                "wind_bias_ms": None if self.wind_bias_ms is None else list(self.wind_bias_ms),
                 "parameters": {k: v.to_json() for k, v in self.parameters.items()}, "rows": dict(self.rows),
                 "forecast": self.forecast}
 
@@ -233,6 +246,12 @@ class _Driving:
     has_mot: np.ndarray
     sun: np.ndarray | None
     """The model's array power for the forecast's sky, W (None: not needed)."""
+    heading: np.ndarray
+    """The road's heading, degrees clockwise from north."""
+    speed: np.ndarray
+    """The wheel's mean speed, m/s."""
+    wind_error: np.ndarray
+    """The measured tailwind less the forecast's, m/s (NaN: no air speed)."""
 
 
 def _base_correction(vehicle: VehicleConfig) -> CorrectionConfig:
@@ -273,6 +292,8 @@ class ModelLearner:
             self.P[CAR, CAR] = 0.0
         if not s.learn_sun:
             self.P[SUN, SUN] = 0.0
+        self.wind = self._wind_prior(weather)
+        """The forecast's wind error, where the car sends its air speed."""
         e0 = s.learn_energy_std
         self.energy = _Scalar(1.0, e0**2, 1.0, e0**2)  # beta = E_toml / E
         r0 = s.learn_resistance_std
@@ -293,6 +314,8 @@ class ModelLearner:
         self._now_blocks = BlockSpread(bin_s=ARRAY_BIN_S)
         """... and their means over hours (:meth:`sun_error_correlation_s`)."""
         self._records: list[_Record] = []
+        self._last: tuple[float, float] | None = None
+        """(epoch s, distance m) of the newest record: where the road ahead starts."""
         self._done = {k: -math.inf for k in BINS}
         """Per kind of row: its bins ending at or before this epoch second are processed."""
         self._t_filter: float | None = None
@@ -311,6 +334,7 @@ class ModelLearner:
         if terminal is None and current is not None and voltage is not None:
             terminal = current * voltage
         air = getattr(rec, "air_speed_kmh", None)
+        self._last = (float(t), float(distance_m))
         self._records.append(_Record(t, float(distance_m), rec.speed_kmh / 3.6, float(rec.soc), bool(moving), terminal,
                                      getattr(rec, "motor_power_w", None), rec.array_power_w, current, voltage,
                                      None if air is None else air / 3.6))
@@ -335,8 +359,15 @@ class ModelLearner:
         self._jensen = [0.0, 0.0, 0.0]
         self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
         self._now_blocks.reset()
+        old_wind, self.wind = self.wind, self._wind_prior(weather)
+        self.wind.x, self.wind.t, self.wind.speed_ms = keep * old_wind.x, old_wind.t, old_wind.speed_ms
         self.weather = weather
         self.forecast = getattr(weather, "name", "forecast")
+
+    def _wind_prior(self, weather: Weather) -> WindBias:
+        s = self.settings
+        prior = s.wind_error_forecast_ms if getattr(weather, "has_wind", False) else s.wind_error_ms
+        return WindBias(prior, s.wind_error_correlation_h * 3600.0)
 
     # ------------------------------------------------------------------ processing
     def update(self, final: bool = False) -> None:
@@ -378,20 +409,23 @@ class ModelLearner:
         # A position that moved unlike the wheel speed says (a GPS jump): not this interval.
         drive &= np.abs((s1 - s0) / np.where(dt > 0, dt, 1.0) - u) <= 0.3 * np.maximum(u, 1.0)
         rows: list[tuple[float, str, Any]] = []  # (time, kind, payload) in time order
-        if (drive & (due["drive_power"] | due["array"] | due["soc"])).any():
+        if (drive & (due["drive_power"] | due["array"] | due["soc"] | due["wind"])).any():
             rows += self._drive_rows(a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1)
         self._energy_and_resistance(a, b, ok, due, t0, dt, q0, q1)
         rows.sort(key=lambda r: r[0])
         for t_row, kind, payload in rows:
+            if kind == "wind":
+                self.wind.correct(t_row, *payload)
+                continue
             self._predict(t_row)
             self._correct(kind, *payload)
 
     def _drive_rows(self, a, b, drive, due, t0, dt, s0, s1, v0, v1, u, q0, q1) -> list:
         """The rows of the driving intervals ``drive`` whose bins are ``due``: drive power,
         array and (where no power is measured) SoC."""
-        sel = np.flatnonzero(drive & (due["drive_power"] | due["array"] | due["soc"]))
+        sel = np.flatnonzero(drive & (due["drive_power"] | due["array"] | due["soc"] | due["wind"]))
         iv = self._driving(a, b, sel, {k: m[sel] for k, m in due.items()}, t0, dt, s0, s1, v0, v1, u)
-        out = self._power_rows(iv) + self._array_rows(iv)
+        out = self._power_rows(iv) + self._array_rows(iv) + self._wind_rows(iv)
         no_power = ~(iv.has_term | iv.has_mot) & iv.due["soc"]
         if no_power.any():
             out += self._soc_rows(sel, no_power, iv.has_arr, iv.arr, iv.sun, iv.f0, iv.jac, t0, dt, q0, q1)
@@ -409,7 +443,8 @@ class ModelLearner:
         heading = self.route.heading_between(s0[sel], s1[sel])
         times = pd.DatetimeIndex(pd.to_datetime(t0[sel] + 0.5 * dt[sel], unit="s", utc=True))
         lat, lon = self.route.position_at(0.5 * (s0[sel] + s1[sel]))
-        wind = self._tailwind(a, b, sel, u, lat, lon, times, heading)
+        measured, forecast = self._tailwinds(a, b, sel, u, lat, lon, times, heading)
+        wind = np.where(np.isnan(measured), forecast, measured)
         base = _base_correction(veh)
         f0, traction = drive_power(u[sel], accel, slope, veh, wind_along_ms=wind, correction=base)
         aux0 = veh.motor.auxiliary_power_w + base.auxiliary_power_delta_w
@@ -426,19 +461,39 @@ class ModelLearner:
         sun = None
         if (has_arr.any() and self.enabled["sun"]) or (has_term & ~has_arr).any() or not (has_term | has_mot).all():
             sun = array_power_driving(sky_at(self.weather, lat, lon, times), veh, heading)
-        return _Driving(t0[sel], dt[sel], due, f0, jac, aux0, pulling, term, arr, mot, has_term, has_arr, has_mot, sun)
+        return _Driving(t0[sel], dt[sel], due, f0, jac, aux0, pulling, term, arr, mot, has_term, has_arr, has_mot, sun,
+                        heading, u[sel], measured - forecast)
 
-    def _tailwind(self, a, b, sel, u, lat, lon, times, heading) -> np.ndarray:
-        """The wind along the road, m/s: from the measured air speed where the car sends it,
-        else the forecast's (calm without one)."""
+    def _tailwinds(self, a, b, sel, u, lat, lon, times, heading) -> tuple[np.ndarray, np.ndarray]:
+        """The wind along the road, m/s: from the measured air speed where the car sends it
+        (NaN where not), and the forecast's (calm without one)."""
         air = np.array([np.nan if (a[i].air_speed_ms is None or b[i].air_speed_ms is None)
                         else 0.5 * (a[i].air_speed_ms + b[i].air_speed_ms) for i in sel])
         alpha = max(self.vehicle.body.wind_altitude_coefficient, 1e-6)
-        wind = np.zeros(len(sel))
-        w = self.weather.wind(lat, lon, times) if np.isnan(air).any() else None
+        forecast = np.zeros(len(sel))
+        w = self.weather.wind(lat, lon, times) if len(sel) else None
         if w is not None:
-            wind = tailwind(*wind_components(*w), heading)
-        return np.where(~np.isnan(air), (u[sel] - np.nan_to_num(air)) / alpha, wind)
+            forecast = tailwind(*wind_components(*w), heading)
+        return (u[sel] - air) / alpha, forecast
+
+    def _wind_rows(self, iv: _Driving) -> list:
+        """The wind per bin: the measured tailwind less the forecast's, time-weighted, on
+        the bin's mean heading (the car's own air speed: only where it sends it)."""
+        ok = np.isfinite(iv.wind_error) & iv.due["wind"]
+        if not ok.any() or not self.enabled["sun"]:
+            return []
+        out = []
+        bins = np.floor(iv.t0 / ARRAY_BIN_S)
+        rad = np.radians(iv.heading)
+        for bin_id in np.unique(bins[ok]):
+            m = ok & (bins == bin_id)
+            w = iv.dt[m]
+            if w.sum() < 0.25 * ARRAY_BIN_S:  # a few seconds of driving say little of a bin's wind
+                continue
+            heading = math.degrees(math.atan2(float(w @ np.sin(rad[m])), float(w @ np.cos(rad[m]))))
+            row = (float(w @ iv.wind_error[m] / w.sum()), heading, float(w @ iv.speed[m] / w.sum()))
+            out.append((float((bin_id + 1) * ARRAY_BIN_S), "wind", row))
+        return out
 
     def _power_rows(self, iv: _Driving) -> list:
         """Drive power per bin: terminal + array (the car's draw, kind 1), the motor's own
@@ -701,10 +756,10 @@ class ModelLearner:
                 "energy": self.energy.__dict__.copy(), "resistance": self.resistance.__dict__.copy(),
                 "rows": dict(self.rows), "now_sq": self._now_sq, "now_n": self._now_n, "jensen": list(self._jensen),
                 "now_lag": self._now_lag, "now_lag_sq": self._now_lag_sq, "now_prev": self._now_prev,
-                "now_blocks": self._now_blocks.state(),
+                "now_blocks": self._now_blocks.state(), "wind": self.wind.state(),
                 "done": {k: (v if math.isfinite(v) else None) for k, v in self._done.items()},
                 "t_filter": self._t_filter, "forecast": self.forecast,
-                "records": [r.__dict__.copy() for r in self._records]}
+                "records": [r.__dict__.copy() for r in self._records], "last": self._last}
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Go on from a :meth:`state_dict` (records newer than it are taken as they come)."""
@@ -720,10 +775,13 @@ class ModelLearner:
         self._now_lag, self._now_lag_sq = float(state["now_lag"]), float(state["now_lag_sq"])
         self._now_prev = None if state["now_prev"] is None else tuple(state["now_prev"])
         self._now_blocks.load(state.get("now_blocks"))
+        self.wind.load(state.get("wind"))
         self._done = {k: -math.inf if state["done"].get(k) is None else float(state["done"][k]) for k in BINS}
         self._t_filter = state["t_filter"]
         self.forecast = state.get("forecast", self.forecast)
         self._records = [_Record(**r) for r in state.get("records", [])]
+        last = state.get("last")
+        self._last = None if last is None else (float(last[0]), float(last[1]))
 
     # ------------------------------------------------------------------ output
     def estimate(self) -> LearnedModel:
@@ -768,11 +826,36 @@ class ModelLearner:
         }
         gain_var = self.P[ARRAY, ARRAY] + self.P[BIAS, BIAS] + 2.0 * self.P[ARRAY, BIAS]
         corr, held = _held(corr, base)
+        wind_error, factor = self._wind_ahead()
+        # After the plausibility hold: the wind is the air's, not the car's.
+        corr = corr.model_copy(update={"drag_scale": corr.drag_scale * factor})
         return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])), held=held,
+                            wind_error_ms=wind_error, wind_drag_factor=factor,
+                            wind_bias_ms=(float(self.wind.x[0]), float(self.wind.x[1])) if self.wind.rows else None,
                             sun_gain_log_std=float(math.sqrt(max(gain_var, 0.0))),
                             sun_error_rel=self.sun_now_std(), sun_error_correlation_s=self.sun_error_correlation_s(),
                             car_cov=self.P[CAR, CAR].copy(), parameters=params,
                             rows=dict(self.rows), forecast=self.forecast)
+
+    def _wind_ahead(self) -> tuple[float | None, float]:
+        """(1-sigma of the wind error ahead, m/s; the drag factor it makes) on the next
+        :data:`WIND_AHEAD_M` of road from the car, half a risk horizon ahead: the drag
+        area times the factor makes, at the car's mean speed, the drag of the forecast's
+        wind plus the learned error. (None, 1) before the car has sent an air speed."""
+        if not self.wind.rows or self._last is None:
+            return None, 1.0
+        t, here = self._last
+        ahead = np.arange(here, min(here + WIND_AHEAD_M, self.route.length_m - 1.0), 10e3)
+        if len(ahead) == 0:
+            return None, 1.0
+        heading = self.route.heading_between(ahead, np.minimum(ahead + 10e3, self.route.length_m))
+        lat, lon = self.route.position_at(ahead + 5e3)
+        w = self.weather.wind(lat, lon, pd.DatetimeIndex(pd.to_datetime(np.full(len(ahead), t), unit="s", utc=True)))
+        forecast = np.zeros(len(ahead)) if w is None else tailwind(*wind_components(*w), heading)
+        error, sigma = self.wind.ahead(heading, 0.5 * self.settings.risk_horizon_h * 3600.0)
+        alpha, v = self.vehicle.body.wind_altitude_coefficient, max(self.wind.speed_ms, 5.0)
+        air0, air1 = np.maximum(v - alpha * forecast, 1.0), np.maximum(v - alpha * (forecast + error), 1.0)
+        return sigma, float(np.sum(air1**2) / np.sum(air0**2))
 
     @staticmethod
     def _scalar_estimate(est: _Scalar, nominal: float, unit: str, invert: bool = False) -> ParameterEstimate:

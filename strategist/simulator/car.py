@@ -204,7 +204,22 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
                                                                          night_period_s), unit="s"))[1:]
         frac = _night_fractions(truth, vehicle, camp.lat, camp.lon, night.start, night.end, times)
         yield from _samples(times, route, camp.distance_m, 0.0,
-                            camp.soc_evening + frac * (camp.soc_morning - camp.soc_evening), "night", k)
+                            camp.soc_evening + frac * (camp.soc_morning - camp.soc_evening)
+                            - _stop_charge_after_night(fwd, camp, night.clock_s), "night", k)
+
+
+def _stop_charge_after_night(fwd: ForwardResult, camp, night_clock_s: float) -> float:
+    """The share of a control stop's charge that its minutes after the night collect, SoC
+    (0: the camp is not inside a stop). The forward simulation books a stop's whole
+    charge at its point, before the night; the telemetry overnight must not show the
+    morning's minutes of it already."""
+    if not camp.in_stop:
+        return 0.0
+    st = next((v for v in fwd.stops if v.point == camp.point), None)
+    if st is None or st.departure_clock_s <= st.arrival_clock_s:
+        return 0.0
+    after = np.clip((st.departure_clock_s - night_clock_s) / (st.departure_clock_s - st.arrival_clock_s), 0.0, 1.0)
+    return float(after * (st.soc_departure - st.soc_arrival))
 
 
 def _state_after(sample: Sample, fwd: ForwardResult, grid, calendar) -> InitialState:
