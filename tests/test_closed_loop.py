@@ -335,3 +335,41 @@ def test_a_replan_that_fails_in_replay_says_why(defaults, tmp_path, capsys):
     assert detail["status_replayed"] == "error" and "finished" in detail["error"]
     assert main(["replay", str(tmp_path), "--quiet"]) == 0
     assert "the car has finished" in capsys.readouterr().out
+
+
+def test_the_telemetry_of_a_night_camped_at_a_control_stop_charges_in_time_order():
+    """A car that reaches a control stop minutes before the close serves the rest of the
+    stop the next morning, after the night: its telemetry's SoC rises through the stop's
+    evening minutes, the night and the stop's morning minutes without a jump back, and
+    reaches the stop's departure SoC only at the departure (the forward simulation
+    books the whole stop's charge at its point, before the night)."""
+    import numpy as np
+    import pandas as pd
+
+    from strategist.config import PlannerSettings, load_event
+    from strategist.model.problem import prepare
+    from strategist.model.weather import ClearSkyWeather
+    from strategist.simulator.car import truth_samples
+    from strategist.simulator.forward import simulate_profile
+
+    p = prepare(load_event(), load_vehicle(), load_route(), ClearSkyWeather(), PlannerSettings(step_km=10))
+    g, cal = p.grid, p.calendar
+    day_h = (cal.closes[0] - cal.opens[0]).total_seconds() / 3600.0
+    v_kmh = g.node_m[g.stop_nodes[1]] / 1000.0 / (day_h - 0.5 - 0.1)  # the second stop 6 min before the close
+    fwd = simulate_profile(p.route, g, cal, p.weather, p.vehicle, np.full(g.n_segments + 1, v_kmh / 3.6),
+                           start_soc=0.95)
+    camp = fwd.camps[0]
+    assert camp.in_stop
+    stop = next(s for s in fwd.stops if s.point == camp.point)
+    samples = list(truth_samples(fwd, p.route, cal, p.weather, p.vehicle, period_s=60.0, night_period_s=300.0,
+                                 start_clock_s=0.0))
+    held = [s for s in samples if s.phase in ("stop", "night") and cal.closes[0] - pd.Timedelta(hours=1) <= s.wall
+            <= cal.opens[1] + pd.Timedelta(hours=1)]
+    soc = np.array([s.soc for s in held])
+    assert {s.phase for s in held} == {"stop", "night"} and len(held) > 100
+    assert np.all(np.diff(soc) >= -1e-9)
+    assert soc[-1] <= camp.soc_morning + 1e-9 and soc[-1] == pytest.approx(camp.soc_morning, abs=0.03)
+    last_night = max(s.soc for s in held if s.phase == "night")
+    assert last_night < camp.soc_morning - 0.5 * (1.0 - (cal.clock_at(cal.closes[0]) - stop.arrival_clock_s)
+                                                  / (stop.departure_clock_s - stop.arrival_clock_s)) \
+        * (stop.soc_departure - stop.soc_arrival)

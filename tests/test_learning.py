@@ -9,6 +9,7 @@ never the answer.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -268,3 +269,40 @@ def test_readings_no_car_could_give_are_held_at_a_plausible_bound(problem):
         value, ref = getattr(model.correction, name), getattr(problem.vehicle.correction, name)
         bound = change if name.endswith("_w") else change * ref
         assert abs(value - ref) <= bound + 1e-9, name
+
+
+@pytest.mark.parametrize("north_ms", [-2.5, 2.0])
+def test_a_wind_the_forecast_lacks_is_learned_from_the_air_speed(problem, north_ms):
+    """A steady wind from the north (blowing south: a tailwind on the road south) or
+    from the south (a headwind), which the forecast (a clear sky, calm) lacks: the car's
+    air speed teaches it. The wind along the road is learned within 0.3 m/s, the wind
+    the plans may still be wrong by is below the prior, and the drag the plans take
+    is the closed form's for that wind at the car's speed."""
+    from forecast_fixtures import SyntheticWeather
+
+    truth = SyntheticWeather(wind_uv=lambda lat, lon, t: (0.0, north_ms))
+    recs = drive_records(problem, problem.vehicle, truth, hours=6.0)
+    assert any(r.air_speed_kmh is not None for r in recs)
+    learner = learn(problem, recs).learner
+    assert learner.wind.rows > 20
+    heading = problem.route.heading_between(np.array([100e3]), np.array([300e3]))
+    from strategist.estimator._wind import along_unit
+
+    learned_along = float(along_unit(heading)[0] @ learner.wind.x)
+    true_along = float(along_unit(heading)[0] @ np.array([0.0, north_ms]))
+    assert learned_along == pytest.approx(true_along, abs=0.3)
+    model = learner.estimate()
+    assert model.wind_error_ms is not None and model.wind_error_ms < problem.settings.wind_error_ms
+    # Headwind: more drag; tailwind: less (the plans' drag area times the factor).
+    assert (model.wind_drag_factor > 1.0) == (true_along < 0.0)
+    alpha, v = problem.vehicle.body.wind_altitude_coefficient, learner.wind.speed_ms
+    lead = 0.5 * problem.settings.risk_horizon_h * 3600.0
+    decayed = np.exp(-lead / learner.wind.correlation_s) * true_along
+    assert model.wind_drag_factor == pytest.approx(((v - alpha * decayed) / v) ** 2, abs=0.03)
+    # The correction the plans take holds it; the drag area reported is the car's own.
+    no_wind = learn(problem, [dataclasses.replace(r, air_speed_kmh=None) for r in recs]).learner.estimate()
+    assert no_wind.wind_error_ms is None and no_wind.wind_drag_factor == 1.0
+    assert model.correction.drag_scale == pytest.approx(
+        model.parameters["drag_area_m2"].value / (problem.vehicle.body.drag_coefficient
+                                                  * problem.vehicle.body.frontal_area_m2) * model.wind_drag_factor,
+        rel=1e-9)

@@ -50,3 +50,28 @@ def test_the_names_are_the_policy_s():
     assert [schedule_named(n, event) for n in SCHEDULE_CHOICES[1:]] == list(SCHEDULES.values())
     with pytest.raises(ValueError, match="replan must be one of event, never, daily"):
         schedule_named("hourly", event)
+
+
+def test_the_floor_guard_replans_a_plan_its_error_has_overtaken(calendar):
+    """In every schedule but ``never``: an SoC below the plan by half the plan's margin
+    over the floor there (at least 0.02) re-plans, at most every min_interval_min."""
+    from strategist.controller.policy import FLOOR_GUARD_MIN_SOC, FLOOR_GUARD_SHARE
+
+    daily = ReplanPolicy(SCHEDULES["daily"], calendar)
+    never = ReplanPolicy(SCHEDULES["never"], calendar)
+    t = calendar.opens[0] + pd.Timedelta(hours=3)
+    margin = 0.4
+    edge = FLOOR_GUARD_SHARE * margin
+    assert daily.floor_guard(-0.9 * edge, margin, t) is None
+    assert daily.floor_guard(+0.5, margin, t) is None  # above the plan: no danger
+    assert daily.floor_guard(float("nan"), margin, t) is None and daily.floor_guard(None, margin, t) is None
+    assert never.floor_guard(-0.5, margin, t) is None  # the open loop stays open
+    assert daily.floor_guard(-1.1 * edge, margin, t).trigger is Trigger.FLOOR_GUARD
+    minutes = SCHEDULES["daily"].min_interval_min
+    assert daily.floor_guard(-0.5, margin, t + pd.Timedelta(minutes=minutes - 1)) is None
+    assert daily.floor_guard(-0.5, margin, t + pd.Timedelta(minutes=minutes)) is not None
+    # At the floor, noise does not re-plan: the least error is FLOOR_GUARD_MIN_SOC.
+    late = t + pd.Timedelta(hours=3)
+    assert daily.floor_guard(-0.9 * FLOOR_GUARD_MIN_SOC, 0.0, late) is None
+    assert daily.floor_guard(-1.1 * FLOOR_GUARD_MIN_SOC, 0.0, late) is not None
+    assert ReplanSchedule().floor_guard and not SCHEDULES["never"].floor_guard
