@@ -48,7 +48,7 @@ class CheckedForecast:
     """The flight log's /forecast message, encoded (ForecastMessage JSON)."""
 
 
-_BRANCHES = FORECAST_SCHEMA["anyOf"]  # Solcast site, Solcast sites, Open-Meteo location, Open-Meteo list
+_BRANCHES = FORECAST_SCHEMA["anyOf"]  # Solcast site, Solcast sites, Open-Meteo location, Open-Meteo list, members
 
 
 def _schema_errors(body: Any) -> list[tuple[list, str]]:
@@ -58,6 +58,8 @@ def _schema_errors(body: Any) -> list[tuple[list, str]]:
 
     if isinstance(body, list):
         schema = _BRANCHES[3]
+    elif "members" in body:
+        schema = _BRANCHES[4]
     elif "sites" in body:
         schema = _BRANCHES[1]
     elif "hourly" in body or "minutely_15" in body:

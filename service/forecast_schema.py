@@ -9,13 +9,15 @@ within 100 km of the route).
 
 from __future__ import annotations
 
-__all__ = ["FORECAST_SCHEMA", "MAX_STEPS", "MAX_SITES"]
+__all__ = ["FORECAST_SCHEMA", "MAX_STEPS", "MAX_SITES", "MAX_MEMBERS"]
 
 MAX_STEPS = 2000
 """Items an array of a forecast may hold: time steps of one series (20 days of hours, 16 of
 15 minutes), Solcast periods."""
 MAX_SITES = 200
 """Sites (Solcast sites, Open-Meteo locations) a forecast may have."""
+MAX_MEMBERS = 200
+"""Members a table of ensemble members may have."""
 
 _LAT = {"type": "number", "minimum": -90, "maximum": 90}
 _LON = {"type": "number", "minimum": -180, "maximum": 180}
@@ -38,8 +40,9 @@ _SOLCAST_SITE = {"type": "object", "required": ["latitude", "longitude"],
                  "properties": {"latitude": _LAT, "longitude": _LON, "name": {"type": "string"},
                                 "forecasts": _PERIODS, "estimated_actuals": _PERIODS}}
 _SERIES = {"type": "array", "minItems": 1, "maxItems": MAX_STEPS, "items": {"type": ["number", "null"]}}
+# Shortwave alone is read (split into beam and diffuse by a decomposition model): what
+# ensemble models publish; an ensemble's members are further ``<variable>_memberNN`` series.
 _BLOCK = {"type": "object", "required": ["time", "shortwave_radiation"],
-          "anyOf": [{"required": [k]} for k in ("direct_normal_irradiance", "diffuse_radiation", "direct_radiation")],
           "properties": {"time": {"type": "array", "minItems": 1, "maxItems": MAX_STEPS,
                                   "items": {**_FORECAST_TIME,
                                             "description": "ISO 8601 local time (utc_offset_seconds)"}},
@@ -51,14 +54,21 @@ _OPEN_METEO = {"type": "object", "required": ["latitude", "longitude"],
                "properties": {"latitude": _LAT, "longitude": _LON, "utc_offset_seconds": {"type": "integer"},
                               "timezone": {"type": "string"}, "hourly": _BLOCK, "minutely_15": _BLOCK}}
 FORECAST_SCHEMA: dict = {
-    "description": f"A Solcast- or Open-Meteo-shaped forecast (format detected from the content); every array at "
-                   f"most {MAX_STEPS} items (20 days of hours), at most {MAX_SITES} sites, within max_body_bytes",
+    "description": f"A Solcast- or Open-Meteo-shaped forecast, an Open-Meteo Ensemble response or a table of "
+                   f"members (format detected from the content); every array at most {MAX_STEPS} items (20 days of "
+                   f"hours), at most {MAX_SITES} sites, within max_body_bytes",
     "anyOf": [
         {**_SOLCAST_SITE, "title": "Solcast, one site"},
         {"type": "object", "required": ["sites"], "title": "Solcast, several sites",
          "properties": {"sites": {"type": "array", "minItems": 1, "maxItems": MAX_SITES, "items": _SOLCAST_SITE}}},
         {**_OPEN_METEO, "title": "Open-Meteo, one location"},
         {"type": "array", "minItems": 1, "maxItems": MAX_SITES, "items": _OPEN_METEO, "title": "Open-Meteo locations"},
+        {"type": "object", "required": ["members"], "title": "A table of ensemble members (Solcast-shaped each)",
+         "properties": {"members": {"type": "array", "minItems": 1, "maxItems": MAX_MEMBERS, "items": {
+             "type": "object", "anyOf": [{"required": ["sites"]}, {"required": ["forecasts"]}],
+             "properties": {"member": {"type": ["string", "integer"]}, "name": {"type": ["string", "integer"]},
+                            "sites": {"type": "array", "minItems": 1, "maxItems": MAX_SITES, "items": _SOLCAST_SITE},
+                            "forecasts": _PERIODS}}}}},
     ]}
 """The forecast upload's schema (POST /v1/forecast): the OpenAPI document's, and what the
 service checks an upload against before its reader sees it, so the two never disagree."""

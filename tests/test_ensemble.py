@@ -20,7 +20,7 @@ import pytest
 import strategist as ss
 from ensemble_fixtures import daily_factors, openmeteo_ensemble
 from forecast_fixtures import (SyntheticWeather, openmeteo_location, openmeteo_multi, realistic_truth, route_sites,
-                               solcast_records)
+                               solcast_multisite, solcast_records)
 from strategist.config import PlannerSettings
 from strategist.controller.ensemble_risk import explain_risk, member_backoff, member_risk
 from strategist.model.problem import prepare
@@ -345,3 +345,25 @@ def test_a_plan_on_an_ensemble(base, sites, route):
     line = next(ln for ln in plan.summary().splitlines() if ln.startswith("risk"))
     assert "ensemble of 5 members" in line and all(0.0 <= x <= 1.0 for x in _soc_numbers(line))
     assert plan.summary_json()["risk"]["members"]["members"] == 5
+
+
+def test_the_service_takes_ensembles_as_uploads(base, sites):
+    """POST /v1/forecast's check (its schema, then the reader): an Open-Meteo Ensemble
+    response of shortwave only (split by the decomposition model) and a table of members
+    are ensembles of their members; a member table without sites names the place."""
+    import datetime as dt
+    import json
+
+    from service.errors import BadRecord
+    from service.forecast_reader import check_upload
+
+    now = dt.datetime(2025, 8, 20, tzinfo=dt.timezone.utc)
+    om = openmeteo_ensemble(None, sites, FIRST_DAY, DAYS, daily_factors(3, DAYS, seed=9), base=base)
+    assert "direct_normal_irradiance" not in om[0]["hourly"]
+    assert len(check_upload(json.dumps(om).encode(), "f1", now).data.members) == 3
+    solcast = solcast_multisite(SyntheticWeather(), sites[:2], pd.Timestamp(FIRST_DAY, tz="UTC"),
+                                pd.Timestamp(FIRST_DAY, tz="UTC") + pd.Timedelta(days=3))
+    table = {"members": [{"member": "m01", **solcast}, {"member": "m02", **solcast}]}
+    assert len(check_upload(json.dumps(table).encode(), "f2", now).data.members) == 2
+    with pytest.raises(BadRecord, match="members.0"):
+        check_upload(json.dumps({"members": [{"member": "m01"}]}).encode(), "f3", now)

@@ -256,3 +256,65 @@ def test_race_mode_runs_closed_loop_races(tmp_path, capsys):
     assert all(r["status"] in ("finished", "did_not_finish") for r in rows), rows
     assert all(isinstance(r["finished"], bool) and r["min_soc"] is not None for r in rows)
     assert code == 0
+
+
+def _ensemble_file(tmp_path: Path, factors) -> Path:
+    from ensemble_fixtures import openmeteo_ensemble
+    from forecast_fixtures import SyntheticWeather, route_sites
+    from strategist.model.route import load_route
+
+    body = openmeteo_ensemble(SyntheticWeather(), route_sites(load_route(), 1000.0), "2025-08-23", 9, factors)
+    p = tmp_path / "ensemble.json"
+    p.write_text(json.dumps(body))
+    return p
+
+
+def test_race_mode_takes_each_member_of_an_ensemble_as_the_truth(tmp_path, capsys):
+    """A Monte-Carlo race study over an ensemble: the loop plans on the ensemble, the
+    truth is one member per case; a dark member is a slower race than a bright one (the
+    same loop, the same car), each row says its member."""
+    import numpy as np
+
+    factors = np.array([[0.5] * 9, [1.0] * 9])  # a dark week and the clear one
+    _ensemble_file(tmp_path, factors)
+    _write(tmp_path, 'name = "two days of BWSC 2025"\ntimezone = "Australia/Darwin"\nstart = 2025-08-24T08:30:00\n'
+                     'last_day = 2025-08-31\nstart_soc = 0.95\nfinish_km = 900.0\n'
+                     '[[control_stops]]\nname = "Katherine"\nkm = 319.0\n'
+                     '[[control_stops]]\nname = "Daly Waters"\nkm = 586.0\n', "short.toml")  # a test's race
+    study = _write(tmp_path, 'mode = "race"\n[base]\nstep_km = 10.0\ntelemetry_hz = 0.1\nreplan = "daily"\n'
+                             'event = "short.toml"\nforecast = "ensemble.json"\n[vary]\ntruth_member = [0, 1]\n')
+    code, out, err = _sweep(capsys, study, "--out", tmp_path / "out", "--workers", "1")
+    assert out is not None, err
+    rows = _rows(tmp_path / "out")
+    assert [r["truth_member"] for r in rows] == [0, 1]
+    assert all(r["finished"] for r in rows), rows
+    assert rows[0]["driving_time_h"] > rows[1]["driving_time_h"]
+    assert code == 0
+
+
+@pytest.mark.parametrize("text, why", [
+    ('[base]\nforecast = "ensemble.json"\n[vary]\ntruth_member = [0]\n', "race"),
+    ('mode = "race"\n[vary]\ntruth_member = [0]\n', "ensemble forecast file"),
+    ('mode = "race"\n[base]\nforecast = "ensemble.json"\ntruth = "ensemble.json"\n[vary]\ntruth_member = [0]\n',
+     "give one"),
+    ('mode = "race"\n[base]\nforecast = "ensemble.json"\n[vary]\ntruth_member = [-1]\n', "index"),
+])
+def test_truth_member_is_checked_before_anything_runs(tmp_path, text, why):
+    import numpy as np
+
+    _ensemble_file(tmp_path, np.ones((2, 9)))
+    with pytest.raises(InputError, match=why) as exc:
+        load_study(_write(tmp_path, text))
+    assert "truth_member" in str(exc.value)
+
+
+def test_a_truth_member_the_ensemble_lacks_fails_its_case_saying_why(tmp_path, capsys):
+    import numpy as np
+
+    _ensemble_file(tmp_path, np.ones((2, 9)))
+    study = _write(tmp_path, 'mode = "race"\n[base]\nstep_km = 10.0\ntelemetry_hz = 0.1\nreplan = "daily"\n'
+                             'forecast = "ensemble.json"\n[vary]\ntruth_member = [5]\n')
+    code, out, err = _sweep(capsys, study, "--out", tmp_path / "out", "--workers", "1")
+    rows = _rows(tmp_path / "out")
+    assert rows[0]["status"] == FAILED and "2 members (0 to 1), not 5" in rows[0]["message"], rows
+    assert code != 0

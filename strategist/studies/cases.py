@@ -147,6 +147,8 @@ def _race(case: Case, data, event, vehicle, route, weather, body, settings, race
     if "truth" in case.files:
         ref = case.files["truth"]
         truth = _cached(("truth", ref.sha256), lambda: _from_bytes(ref, data.get("truth"), _read_truth))
+    elif "truth_member" in race:
+        truth = _member(weather, race["truth_member"], case.files["forecast"].name)
     else:
         from strategist.simulator.perturbed import PerturbedWeather
 
@@ -163,6 +165,19 @@ def _race(case: Case, data, event, vehicle, route, weather, body, settings, race
             "driving_time_h": res.driving_time_h, "finish_time": res.finish_time, "min_soc": res.min_soc,
             "finished": finished, "regret_pct": getattr(res, "regret_pct", None),
             "replans": getattr(res, "replans", None), "solve_time_s": getattr(res, "solve_time_s", None)}
+
+
+def _member(weather, i: int, source: str):
+    """Member ``i`` of the ensemble forecast ``weather`` as the truth (an InputError naming
+    ``truth_member`` where there is no such member)."""
+    from strategist.errors import InputError
+
+    n = getattr(weather, "n_members", 0)
+    if not n:
+        raise InputError(f"truth_member: the forecast {source} is not an ensemble (it has no members)")
+    if i >= n:
+        raise InputError(f"truth_member: the forecast {source} has {n} members (0 to {n - 1}), not {i}")
+    return weather.member(i)
 
 
 def _read_truth(path: Path):

@@ -13,7 +13,9 @@ A study file (TOML)::
 Keys of [vary] are dotted paths into the event or vehicle TOML (``event.<field>``,
 ``vehicle.<table>.<field>``, list items by index: ``event.control_stops.2.duration_min``),
 ``weather.seed`` (race mode: the seed of the perturbed truth) or an option name (e.g.
-``forecast``, ``truth``, ``step_km``). Values keep their TOML types. Everything is checked
+``forecast``, ``truth``, ``step_km``; race mode's ``truth_member``: the member of an
+ensemble ``forecast`` that is the truth while the loop plans on the ensemble, a
+Monte-Carlo race study over the members). Values keep their TOML types. Everything is checked
 here, before anything runs: every case's event and vehicle go through the pydantic
 models, every file is read; a problem is an :class:`~strategist.errors.InputError` that
 names the key (exit 2). Relative paths are relative to the study file.
@@ -65,6 +67,7 @@ OPTIONS: dict[str, tuple[str, tuple[str, ...]]] = {
     "nowcast_window_h": ("number", MODES),
     "nowcast_decay_h": ("number", MODES),
     "truth": ("file", ("race",)),
+    "truth_member": ("int", ("race",)),
     "replan": ("choice", ("race",)),
     "seed": ("int", ("race",)),
     "driver_noise": ("number", ("race",)),
@@ -240,6 +243,8 @@ def _check_option(ctx: _Context, mode: str, name: str, value: Any, where: str) -
     if kind == "int":
         if not isinstance(value, int) or isinstance(value, bool):
             raise ctx.error(where, f"expected an integer, got {_type_name(value)} {_show(value)}")
+        if name == "truth_member" and value < 0:
+            raise ctx.error(where, f"truth_member is a member's index (0 for the first), got {value}")
         return value
     if kind == "choice":
         if value not in REPLAN_CHOICES:
@@ -434,6 +439,14 @@ def _make_case(ctx: _Context, mode: str, index: int, values: dict[str, Any], bas
     files: dict[str, FileRef] = {name: opts[name] for name in ("route", "speed_limits", "stops", "forecast",
                                                                "truth") if name in opts}
     race = {name: opts.get(name, RACE_DEFAULTS[name]) for name in RACE_DEFAULTS} if mode == "race" else {}
+    if "truth_member" in opts:  # (only where set: the other race cases keep their ids)
+        where = next((k for k, nm in option_keys.items() if nm == "truth_member"), "base.truth_member")
+        if "truth" in opts:
+            raise ctx.error(where, "truth_member and truth both name the truth: give one")
+        if "forecast" not in opts:
+            raise ctx.error(where, "truth_member is a member of the forecast's ensemble: give forecast = an "
+                                   "ensemble forecast file")
+        race["truth_member"] = opts["truth_member"]
     event, event_source = configs["event"]
     vehicle, _ = configs["vehicle"]
     case_id = _digest({"mode": mode, "values": values, "event": event.model_dump(mode="json"),
