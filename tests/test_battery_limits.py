@@ -211,9 +211,10 @@ def test_closed_loop_with_a_weak_pack_ends_in_a_message_not_a_traceback(october)
     the first day, eq. 6 gave NaN there, the NaN reached the night's camp and through it
     every telemetry sample, and ``strategist simulate`` died posting
     ``TelemetryRecord(soc=nan)``. Now the car runs flat on the first afternoon, stops
-    there, and the command says so (exit 3)."""
+    there, and the command says so (exit 3). (Followed without a re-plan: a loop's floor
+    guard re-plans before the pack runs flat.)"""
     tmp, event, truth = october
-    r = _simulate(tmp, event, _vehicle_toml(tmp, 18.0), truth)
+    r = _simulate(tmp, event, _vehicle_toml(tmp, 18.0), truth, "--replan", "never")
     assert "Traceback" not in r.stderr, r.stderr
     assert r.returncode == 3, r.stderr
     out = json.loads(r.stdout)

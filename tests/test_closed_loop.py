@@ -149,20 +149,38 @@ def test_python_readers_and_pandas_export(races, tmp_path):
 
 @pytest.mark.slow
 def test_replanning_within_the_day_survives_a_darker_day(races, tmp_path):
-    """With a quarter less sun on the cloudy day, the morning plan is too late: the car
-    runs flat that afternoon. Re-planning during the day gets it to Adelaide: at the
-    control stops (``stops``: the measured array power tells the re-plan how dark the
-    day is, strategist.estimator.nowcast), or whenever the SoC strays from the plan (``adaptive``)."""
+    """With a quarter less sun on the cloudy day, the morning plan is too late: followed
+    all day, the car goes below its floor that afternoon (the daily loop without its floor
+    guard). Re-planning during the day gets it to Adelaide: at the control stops
+    (``stops``: the measured array power tells the re-plan how dark the day is,
+    strategist.estimator.nowcast), whenever the SoC strays from the plan (``adaptive``),
+    or, in the daily loop, when the error has eaten half the plan's margin over the floor
+    (the floor guard: its re-plan is in the flight log)."""
+    from telemetry import to_dataframe
+
     truth = tmp_path / "darker.json"
     write_json(truth, openmeteo_multi(halved_day_truth(day=CLOUDY_DAY, factor=0.75), route_sites(load_route()),
                                       "2025-08-23", 9))
-    daily, _ = _simulate(tmp_path, truth, "daily")
+    # The event's own schedule set to the daily one's, with the guard off.
+    import re
+
+    from strategist.config import default_config
+
+    text = re.sub(r"^\[replan\]\n(?:[^\[\n].*\n|\n)*", "[replan]\ndaily_times = [07:30:00]\n"
+                  "on_control_stop_arrival = false\non_forecast = false\nfloor_guard = false\n\n",
+                  default_config("event").read_text(), count=1, flags=re.M)
+    unguarded = tmp_path / "unguarded.toml"
+    unguarded.write_text(text)
+    morning, _ = _simulate(tmp_path, truth, "event", "--event", str(unguarded))
     soc_min = load_vehicle().battery.soc_min
-    assert not daily["finished"] or daily["min_soc"] < soc_min
+    assert not morning["finished"] or morning["min_soc"] < soc_min
+    daily, log = _simulate(tmp_path, truth, "daily")
+    assert daily["finished"] and daily["min_soc"] > morning["min_soc"] + 0.05
+    assert any(r.startswith("floor-guard:") for r in to_dataframe(log, "/replan")["reason"])
     for mode in ("stops", "adaptive"):
         out, log = _simulate(tmp_path, truth, mode)
         assert out["finished"], (mode, out["reason"])
-        assert out["min_soc"] > daily["min_soc"] + 0.05, mode
+        assert out["min_soc"] > morning["min_soc"] + 0.05, mode
         assert out["replans"] > daily["replans"]
         if mode == "stops":
             # The truth's 0.75 is found from the array power on the dark day: the learned gain

@@ -299,10 +299,11 @@ def test_a_wind_the_forecast_lacks_is_learned_from_the_air_speed(problem, north_
     lead = 0.5 * problem.settings.risk_horizon_h * 3600.0
     decayed = np.exp(-lead / learner.wind.correlation_s) * true_along
     assert model.wind_drag_factor == pytest.approx(((v - alpha * decayed) / v) ** 2, abs=0.03)
-    # The correction the plans take holds it; the drag area reported is the car's own.
+    # The correction the plans take holds it; the car's correction and drag area are the car's own.
     no_wind = learn(problem, [dataclasses.replace(r, air_speed_kmh=None) for r in recs]).learner.estimate()
     assert no_wind.wind_error_ms is None and no_wind.wind_drag_factor == 1.0
     assert model.correction.drag_scale == pytest.approx(
         model.parameters["drag_area_m2"].value / (problem.vehicle.body.drag_coefficient
-                                                  * problem.vehicle.body.frontal_area_m2) * model.wind_drag_factor,
-        rel=1e-9)
+                                                  * problem.vehicle.body.frontal_area_m2), rel=1e-9)
+    assert model.plan_correction.drag_scale == pytest.approx(model.correction.drag_scale * model.wind_drag_factor,
+                                                             rel=1e-12)

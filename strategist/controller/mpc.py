@@ -143,7 +143,7 @@ class Strategist:
         p = self.problem
         if model is None:
             return p, 1.0
-        vehicle = p.vehicle.model_copy(update={"correction": model.correction})
+        vehicle = p.vehicle.model_copy(update={"correction": model.plan_correction})
         weather = p.weather if model.sun_bias == 1.0 else ScaledWeather(p.weather, model.sun_bias)
         return replace(p, vehicle=vehicle, weather=weather), model.sun_gain / p.vehicle.correction.array_scale
 

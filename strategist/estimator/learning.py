@@ -173,7 +173,16 @@ class LearnedModel:
     """The forecast's wind error as measured, east and north, m/s (None: not measured)."""
     wind_drag_factor: float = 1.0
     """The drag the learned wind adds on the road ahead at the car's speed, as a factor on
-    the drag area (in ``correction.drag_scale``; 1: none)."""
+    the drag area (1: none; in :attr:`plan_correction`, not in the car's ``correction``)."""
+
+    @property
+    def plan_correction(self) -> CorrectionConfig:
+        """What the plans take: the car's correction with the learned wind's drag on the
+        road ahead in its drag area (the air's, not the car's: a fitted car, a calibrated
+        TOML and the learned car's power leave it out)."""
+        if self.wind_drag_factor == 1.0:
+            return self.correction
+        return self.correction.model_copy(update={"drag_scale": self.correction.drag_scale * self.wind_drag_factor})
 
     @property
     def sun_gain(self) -> float:
@@ -827,8 +836,6 @@ class ModelLearner:
         gain_var = self.P[ARRAY, ARRAY] + self.P[BIAS, BIAS] + 2.0 * self.P[ARRAY, BIAS]
         corr, held = _held(corr, base)
         wind_error, factor = self._wind_ahead()
-        # After the plausibility hold: the wind is the air's, not the car's.
-        corr = corr.model_copy(update={"drag_scale": corr.drag_scale * factor})
         return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])), held=held,
                             wind_error_ms=wind_error, wind_drag_factor=factor,
                             wind_bias_ms=(float(self.wind.x[0]), float(self.wind.x[1])) if self.wind.rows else None,
