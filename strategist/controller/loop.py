@@ -164,26 +164,26 @@ class MPCLoop:
         # late records leave the state, and so the deviation, as it was).
         if advanced and not self._solving.is_set():
             at = pd.Timestamp(now or est.time)
-            deviation = self.soc_deviation()
-            reason = policy.soc_deviation(deviation, at) or policy.floor_guard(deviation, self.floor_margin(), at)
+            deviation, margin = self._against_plan()
+            reason = policy.soc_deviation(deviation, at) or policy.floor_guard(deviation, margin, at)
             if reason is not None:
                 out.reasons.append(reason)
         return out
 
-    def floor_margin(self) -> float | None:
-        """The plan's SoC over the floor at the car's place (None: no plan, no place)."""
-        plan, est = self.plan, self.estimator
-        if plan is None or est.distance_m is None:
-            return None
-        return float(plan.nodes.soc_at_km(est.distance_m / 1000.0)) - self.problem.vehicle.battery.soc_min
-
     def soc_deviation(self) -> float | None:
         """Measured minus planned SoC at the car's place while driving (None: parked, no
         plan, or off it)."""
+        return self._against_plan()[0]
+
+    def _against_plan(self) -> tuple[float | None, float | None]:
+        """(measured minus planned SoC at the car's place while driving, the plan's SoC over
+        the floor there), both from one read of the plan, which a solve may replace
+        meanwhile ((None, None): parked, no plan, or off it)."""
         plan, est = self.plan, self.estimator  # one plan throughout
         if plan is None or est.distance_m is None or est.soc is None or est.parked or est.parked_for_night:
-            return None
-        return est.soc - plan.nodes.soc_at_km(est.distance_m / 1000.0)
+            return None, None
+        planned = plan.nodes.soc_at_km(est.distance_m / 1000.0)
+        return est.soc - planned, planned - self.problem.vehicle.battery.soc_min
 
     # ---------------------------------------------------------------- controller
     def replan(self, state: RaceState | None = _NOW, *, max_wall_time_s: float | None = None,  # type: ignore[assignment]

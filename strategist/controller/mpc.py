@@ -245,8 +245,7 @@ class Strategist:
             fwd = risk = None
             if self.check and sol.status in ("optimal", "slack"):
                 say("check: forward simulation of the plan; its risk under the P10 sun")
-                sol, fwd, risk, found = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say, learned)
-                self._risk = found
+                sol, fwd, risk, self._risk = self._checked(p, ocp, sol, initial, issued, max_wall_time_s, say, learned)
             if sol.status in ("optimal", "slack"):
                 self._last = sol
             base = self._baseline(initial) if baseline else None

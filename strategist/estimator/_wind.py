@@ -46,8 +46,10 @@ class WindBias:
 
     def predict(self, t: float) -> None:
         """Carry the bias to epoch second ``t``: it decays towards the forecast's wind."""
-        if self.t is None or t <= self.t:
-            self.t = t if self.t is None else self.t
+        if self.t is None:
+            self.t = t
+            return
+        if t <= self.t:
             return
         phi = math.exp(-(t - self.t) / self.correlation_s)
         self.x *= phi
