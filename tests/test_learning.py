@@ -307,3 +307,21 @@ def test_a_wind_the_forecast_lacks_is_learned_from_the_air_speed(problem, north_
                                                   * problem.vehicle.body.frontal_area_m2), rel=1e-9)
     assert model.plan_correction.drag_scale == pytest.approx(model.correction.drag_scale * model.wind_drag_factor,
                                                              rel=1e-12)
+
+
+def test_a_new_forecast_keeps_the_learned_wind_as_far_as_it_keeps_the_sun_s_bias(problem):
+    """The wind error learned against one forecast stays measured when a new forecast
+    comes: its bias kept by learn_sun_bias_carryover, its uncertainty grown back towards
+    the prior (not dropped from the plans until the next bin)."""
+    from forecast_fixtures import SyntheticWeather
+
+    recs = drive_records(problem, problem.vehicle, SyntheticWeather(wind_uv=lambda lat, lon, t: (0.0, 2.5)), hours=4.0)
+    learner = learn(problem, recs).learner
+    before = learner.estimate()
+    keep = problem.settings.learn_sun_bias_carryover
+    learner.new_forecast(problem.weather)
+    after = learner.estimate()
+    assert after.wind_bias_ms == pytest.approx(tuple(keep * np.array(before.wind_bias_ms)), abs=1e-12)
+    assert before.wind_error_ms < after.wind_error_ms <= problem.settings.wind_error_ms + 1e-12
+    assert after.wind_drag_factor > 1.0  # a headwind on the road south still (the wind blows north), kept in part
+    assert abs(np.log(after.wind_drag_factor)) < abs(np.log(before.wind_drag_factor))

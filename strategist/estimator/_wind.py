@@ -73,6 +73,17 @@ class WindBias:
         self.rows += 1
         self.speed_ms += (speed_ms - self.speed_ms) / self.rows
 
+    def carried(self, prior_ms: float, keep: float) -> "WindBias":
+        """This error as the prior of a new forecast (of stationary spread ``prior_ms``):
+        the bias kept as far as ``keep`` trusts a source to stay as wrong as it was (as the
+        sun's bias, ``learn_sun_bias_carryover``), its uncertainty growing back towards the
+        new prior; what the car measured stays measured."""
+        out = WindBias(prior_ms, self.correlation_s)
+        out.x = keep * self.x
+        out.P = keep * keep * self.P + (1.0 - keep * keep) * prior_ms**2 * np.eye(2)
+        out.t, out.rows, out.outliers, out.speed_ms = self.t, self.rows, self.outliers, self.speed_ms
+        return out
+
     def ahead(self, heading_deg: np.ndarray, lead_s: float) -> tuple[np.ndarray, float]:
         """The tailwind error expected ``lead_s`` ahead on each of ``heading_deg`` (m/s) and
         its 1-sigma over them (m/s, the root mean square): the bias decayed by then, and

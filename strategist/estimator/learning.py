@@ -301,7 +301,7 @@ class ModelLearner:
             self.P[CAR, CAR] = 0.0
         if not s.learn_sun:
             self.P[SUN, SUN] = 0.0
-        self.wind = self._wind_prior(weather)
+        self.wind = WindBias(self._wind_prior_ms(weather), s.wind_error_correlation_h * 3600.0)
         """The forecast's wind error, where the car sends its air speed."""
         e0 = s.learn_energy_std
         self.energy = _Scalar(1.0, e0**2, 1.0, e0**2)  # beta = E_toml / E
@@ -368,15 +368,14 @@ class ModelLearner:
         self._jensen = [0.0, 0.0, 0.0]
         self._now_lag, self._now_lag_sq, self._now_prev = 0.0, 0.0, None
         self._now_blocks.reset()
-        old_wind, self.wind = self.wind, self._wind_prior(weather)
-        self.wind.x, self.wind.t, self.wind.speed_ms = keep * old_wind.x, old_wind.t, old_wind.speed_ms
+        self.wind = self.wind.carried(self._wind_prior_ms(weather), keep)
         self.weather = weather
         self.forecast = getattr(weather, "name", "forecast")
 
-    def _wind_prior(self, weather: Weather) -> WindBias:
+    def _wind_prior_ms(self, weather: Weather) -> float:
+        """The wind error's prior 1-sigma for a forecast with or without a wind, m/s."""
         s = self.settings
-        prior = s.wind_error_forecast_ms if getattr(weather, "has_wind", False) else s.wind_error_ms
-        return WindBias(prior, s.wind_error_correlation_h * 3600.0)
+        return s.wind_error_forecast_ms if getattr(weather, "has_wind", False) else s.wind_error_ms
 
     # ------------------------------------------------------------------ processing
     def update(self, final: bool = False) -> None:
