@@ -9,13 +9,17 @@ an hour late, without wind, with P10 = 0.75 of its median, and ``--biases`` too 
 (0.2: the truth 20 % darker for the whole week; negative: too dark). The car is its TOML,
 or (``--car-errors``) a seeded car within +-15 % drag, rolling and array and 0-50 W of
 standing load, whose telemetry (battery power, current and voltage, motor and array
-power, air speed, 1 % sensor noise) the loop learns from. Every race is compared with the
+power, air speed, 1 % sensor noise) the loop learns from. With ``--members N`` the forecast
+is an ensemble of N members and the truth a week drawn as they are but held out of it
+(``ensemble_truth_and_forecast``); ``--risk-methods error_model,members`` races each
+case with the back-off's sun from the error model and from the members (issue 27). Every race is compared with the
 plan made knowing the truth and the true car (regret). Prints one JSON object: per case,
 and per group the mean and worst regret, the lowest SoC, how many finished and held the
 floor (within 0.005), and the learned-vs-true consumption.
 
     python benchmarks/closed_loop_bench.py [--seeds 4] [--months aug,oct] [--schedules event,daily]
                                            [--biases 0,0.2,-0.15] [--car-errors] [--jobs 2] [--hz 0.1]
+                                           [--members 15 --risk-methods error_model,members]
 """
 
 from __future__ import annotations
@@ -41,10 +45,10 @@ warnings.filterwarnings("ignore", category=RuntimeWarning)
 
 
 def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *, hz: float, risk: float,
-         step_km: float, learn: bool = True) -> dict:
+         step_km: float, learn: bool = True, members: int = 0, risk_method: str = "error_model") -> dict:
     sys.path.insert(0, str(HERE.parent / "tests"))
     warnings.filterwarnings("ignore", category=RuntimeWarning)
-    from closed_loop_cases import FIRST_DAYS, car_with_errors, truth_and_forecast
+    from closed_loop_cases import FIRST_DAYS, car_with_errors, ensemble_truth_and_forecast, truth_and_forecast
     from strategist.config import PlannerSettings, load_event, load_vehicle
     from strategist.controller.loop import MPCLoop
     from strategist.controller.policy import schedule_named
@@ -60,10 +64,14 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
     begin = pd.Timestamp(first)
     event = event.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
                                      "last_day": (begin + pd.Timedelta(days=7)).date()})
-    truth, forecast = truth_and_forecast(seed, first, bias=bias)
+    if members:
+        truth, forecast = ensemble_truth_and_forecast(seed, first, members=members, bias=bias, site_spacing_km=300.0)
+    else:
+        truth, forecast = truth_and_forecast(seed, first, bias=bias)
     toml = load_vehicle()
     true, errors = car_with_errors(toml, seed) if car_errors else (toml, {})
-    settings = PlannerSettings(step_km=step_km, risk_confidence=risk, learn_car=learn, learn_sun=learn)
+    settings = PlannerSettings(step_km=step_km, risk_confidence=risk, learn_car=learn, learn_sun=learn,
+                               risk_method=risk_method)
     t0 = time.perf_counter()
     sched = schedule_named(schedule, event.replan)
     loop = MPCLoop.for_race(event, toml, load_route(), forecast, settings, schedule=sched)
@@ -80,6 +88,7 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
     fitted = (drive_power(v, 0.0, 0.0, toml, correction=model.correction)[0] if model is not None
               else drive_power(v, 0.0, 0.0, toml)[0])
     return {"seed": seed, "month": month, "schedule": schedule, "bias": bias, "car_errors": errors, "hz": hz,
+            "members": members, "risk_method": risk_method,
             "finished": res.finished, "reason": res.reason, "driving_time_h": res.driving_time_h,
             "clairvoyant_driving_time_h": res.clairvoyant_driving_time_h, "regret_pct": res.regret_pct,
             "min_soc": res.min_soc, "min_soc_km": res.min_soc_km, "below_floor_soc": res.below_floor_soc,
@@ -92,7 +101,8 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
 
 def _summary(rows: list[dict], soc_min: float) -> dict:
     out = {}
-    key = lambda r: (r["schedule"], r["month"], f"bias {r['bias']:+g}", "car errors" if r["car_errors"] else "car as TOML")  # noqa: E731
+    key = lambda r: (r["schedule"], r["month"], f"bias {r['bias']:+g}", "car errors" if r["car_errors"] else "car as TOML",  # noqa: E731
+                     f"{r['members']} members, truth held out, back-off {r['risk_method']}" if r["members"] else "forecast")
     for k in sorted({key(r) for r in rows}):
         sel = [r for r in rows if key(r) == k]
         regret = [r["regret_pct"] for r in sel if r["regret_pct"] is not None]
@@ -121,20 +131,26 @@ def main() -> None:
     ap.add_argument("--risk", type=float, default=0.95, help="risk_confidence of the loop's plans")
     ap.add_argument("--step-km", type=float, default=5.0, help="the grid (default: simulate's, 5 km)")
     ap.add_argument("--jobs", type=int, default=2, help="races at a time (processes)")
+    ap.add_argument("--members", type=int, default=0,
+                    help="an ensemble forecast of this many members, the truth a week drawn as they are, held out")
+    ap.add_argument("--risk-methods", default="error_model",
+                    help="the back-off's sun: error_model, members (an ensemble's), or both: error_model,members")
     args = ap.parse_args()
     from strategist.config import load_vehicle
 
-    cases = [(s, m, sch, float(b), args.car_errors) for sch in args.schedules.split(",") for m in args.months.split(",")
+    cases = [(s, m, sch, float(b), args.car_errors, rm) for rm in args.risk_methods.split(",")
+             for sch in args.schedules.split(",") for m in args.months.split(",")
              for b in args.biases.split(",") for s in range(args.first_seed, args.first_seed + args.seeds)]
-    kw = dict(hz=args.hz, risk=args.risk, step_km=args.step_km, learn=not args.no_learning)
+    kw = dict(hz=args.hz, risk=args.risk, step_km=args.step_km, learn=not args.no_learning, members=args.members)
     rows = []
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
-        futures = [pool.submit(race, *c, **kw) for c in cases]
+        futures = [pool.submit(race, *c[:5], risk_method=c[5], **kw) for c in cases]
         for i, f in enumerate(futures):
             r = f.result()
             rows.append(r)
             print(f"[{i + 1}/{len(cases)}] {r['schedule']} {r['month']} bias {r['bias']:+g} seed {r['seed']}"
+                  f"{' members ' + str(r['members']) + ' back-off ' + r['risk_method'] if r['members'] else ''}"
                   f"{' car ' + json.dumps({k: round(v, 3) for k, v in r['car_errors'].items()}) if r['car_errors'] else ''}: "
                   f"{r['reason']}, min SoC {r['min_soc']:.3f}, regret "
                   f"{r['regret_pct'] if r['regret_pct'] is None else round(r['regret_pct'], 2)} %, power error "

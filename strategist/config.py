@@ -441,6 +441,13 @@ class PlannerSettings(StrictModel):
     """Probability with which the plan keeps the SoC floor under the sun's error: the floor
     is raised at each node by the back-off that holds it so (strategist.controller.risk);
     0: the nominal plan (the floor as it is), its risk reported all the same."""
+    risk_method: Literal["error_model", "members"] = "error_model"
+    """Where the back-off takes the sun's error from: the error model (the forecast's P10,
+    or the relative error where it has none; strategist.controller.risk), or, with an
+    ensemble forecast, its members: the floor then holds in ``risk_confidence`` of them
+    along the plan (their quantile, not a Gaussian's), the wind's and the car's error still
+    the model's (strategist.controller.ensemble_risk.MemberSpread). A forecast without
+    members keeps the error model."""
     risk_max_backoff_soc: Annotated[float, Field(ge=0, le=0.8)] = 0.5
     """The back-off of the floor is at most this, SoC."""
     risk_horizon_h: Annotated[float, Field(gt=0, le=240)] = 9.0

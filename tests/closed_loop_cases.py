@@ -8,6 +8,8 @@ that are late, unbiased or biased for days, and cars that are not what their TOM
   late; ``bias`` > 0 makes the forecast that much too bright for the whole week (the
   truth is darker by that share), < 0 too dark; ``skill`` is the share of the truth's
   clouds the forecast knows (the rest is another field);
+- :func:`ensemble_truth_and_forecast`: an ensemble forecast of members and a truth drawn
+  as they are but held out of it;
 - :func:`car_with_errors`: the car with seeded errors of drag, rolling resistance,
   array and a standing load, within the bounds given.
 """
@@ -83,6 +85,49 @@ def truth_and_forecast(seed: int, first_day: str, *, bias: float = 0.03, skill: 
     start, end = event_window(first_day, str((pd.Timestamp(first_day) + pd.Timedelta(days=days - 1)).date()))
     forecast = read_forecast(solcast_multisite(believed, route_sites(load_route(), site_spacing_km), start, end))
     return truth, forecast
+
+
+def ensemble_truth_and_forecast(seed: int, first_day: str, *, members: int = 20, skill: float = 0.6,
+                                day_spread: float = 0.08, bias: float = 0.0, lag_h: float = 1.0, days: int = 9,
+                                site_spacing_km: float = 150.0):
+    """(truth weather, ensemble forecast): ``members`` + 1 weeks drawn alike, the first the
+    truth (held out of the ensemble), the others its members. Each shares ``skill`` of its
+    clouds with the one field the forecast knows (an hour early for the truth) and has the
+    rest from a field of its own, times a day-to-day brightness of its own (an AR(1) over
+    the days, ``day_spread`` 1-sigma: a regime lasts days, which the error model's hours
+    do not say); the truth times ``1 - bias`` besides. The members are Solcast-shaped
+    multi-site forecasts in a table of members (their P10 the members' own)."""
+    from strategist.model.forecast import read_forecast
+    from strategist.model.route import load_route
+
+    known = cloud_field(seed, first_day, days)
+    rng = np.random.default_rng([seed, 27])
+    z = rng.standard_normal((members + 1, days + 1))
+    for d in range(1, days + 1):
+        z[:, d] = 0.7 * z[:, d - 1] + np.sqrt(1 - 0.7**2) * z[:, d]
+    regime = np.clip(1.0 + day_spread * z, 0.5, 1.3)
+    t0 = pd.Timestamp(first_day, tz="Australia/Darwin").timestamp()
+
+    def week(m: int, lag_s: float, dim: float):
+        own = cloud_field(seed * 1000 + 50_000 + m, first_day, days)
+
+        def k(lat, lon, t):
+            t = np.asarray(t, dtype=float)
+            day = np.clip(((t - t0) // 86400.0).astype(int), 0, days)
+            mix = skill * known(lat, lon, t + lag_s) + (1.0 - skill) * own(lat, lon, t)
+            return np.clip(dim * regime[m, day] * mix, 0.0, 1.0)
+
+        return k
+
+    truth = SyntheticWeather(k=week(0, lag_h * 3600.0, 1.0 - bias), wind_uv=wind_field(seed, first_day),
+                             name=f"a week like the ensemble's members (seed {seed}, held out, {bias:+.0%} darker)")
+    start, end = event_window(first_day, str((pd.Timestamp(first_day) + pd.Timedelta(days=days - 1)).date()))
+    sites = route_sites(load_route(), site_spacing_km)
+    table = {"members": [{"member": f"m{m:02d}",
+                          "sites": solcast_multisite(SyntheticWeather(k=week(m, 0.0, 1.0)), sites, start, end,
+                                                     percentiles=False)["sites"]}
+                         for m in range(1, members + 1)]}
+    return truth, read_forecast(table)
 
 
 def car_with_errors(vehicle, seed: int, *, drag: float = 0.15, rolling: float = 0.15, array: float = 0.15,

@@ -22,7 +22,7 @@ from ensemble_fixtures import daily_factors, openmeteo_ensemble
 from forecast_fixtures import (SyntheticWeather, openmeteo_location, openmeteo_multi, realistic_truth, route_sites,
                                solcast_multisite, solcast_records)
 from strategist.config import PlannerSettings
-from strategist.controller.ensemble_risk import explain_risk, member_backoff, member_risk
+from strategist.controller.ensemble_risk import MemberSpread, explain_risk, member_risk
 from strategist.model.problem import prepare
 from strategist.plan import Plan, RiskSummary, SolverStats
 from strategist.controller.risk import Z10, PlanRisk
@@ -262,13 +262,27 @@ def test_member_risk_is_what_each_member_does(known):
     np.testing.assert_allclose(known.risk.runs.final_soc, arrival, atol=1e-9)
 
 
-def test_member_backoff_holds_the_share(known):
-    runs, plan_soc = known.risk.runs, known.fwd.node_soc
-    for share in (1.0, 0.5):
-        b = member_backoff(known.risk, plan_soc, share)
+def test_the_members_shortfall_holds_the_share(known):
+    """The sun's part of the back-off from members: with the floor raised by it from the
+    start, at least ``share`` of the members keep their lowest SoC of every segment above
+    the plan's SoC less the raise (from their own mean, which the plan is made on)."""
+    runs = known.risk.runs
+    spread = MemberSpread.of(known.risk, 0)
+    k = np.arange(runs.node_soc.shape[1])
+    mean_low = np.concatenate([[0.0], runs.segment_min_soc.mean(axis=0)])
+    mean_node = runs.node_soc.mean(axis=0)
+    low = np.concatenate([runs.node_soc[:, :1], runs.segment_min_soc], axis=1)
+    for share in (1.0, 6 / 7, 0.5):
+        b = spread.shortfall(np.zeros_like(k), k, share)
         assert b[0] == 0.0 and np.all(b >= 0.0)
-        held = runs.segment_min_soc >= plan_soc[1:] - b[1:] - 1e-12
+        held = (low - mean_low - (runs.node_soc[:, :1] - mean_node[0]))[:, 1:] >= -b[1:] - 1e-12
         assert np.all(held.mean(axis=0) >= share - 1e-9)
+        # ... and no more than it needs: one member fewer would not hold that share somewhere.
+        if share < 1.0:
+            assert np.any(held.mean(axis=0) < share + 1.0 / len(held) - 1e-9)
+    assert np.all(spread.shortfall(k * 0, k, 1.0) >= spread.shortfall(k * 0, k, 0.5))
+    dim = MemberSpread.of(known.risk, 0, sun_gain=0.8)  # a sun learned 20 % darker: its spread too
+    np.testing.assert_allclose(dim.shortfall(k * 0, k, 6 / 7), 0.8 * spread.shortfall(k * 0, k, 6 / 7))
 
 
 def _soc_numbers(text: str) -> list[float]:
@@ -367,3 +381,26 @@ def test_the_service_takes_ensembles_as_uploads(base, sites):
     assert len(check_upload(json.dumps(table).encode(), "f2", now).data.members) == 2
     with pytest.raises(BadRecord, match="members.0"):
         check_upload(json.dumps({"members": [{"member": "m01"}]}).encode(), "f3", now)
+
+
+# ----------------------------------------------------------------------------- plans that hold in members
+def test_a_plan_that_holds_in_a_share_of_the_members(base, sites, route):
+    """``risk_method = "members"``: the floor raised by the members' own spread holds it in
+    4 of 5 members (checked by a full forward run under the second darkest), where the
+    nominal plan on their mean runs to the floor and fails in the darker ones. Open loop:
+    the back-off guards the whole race (``risk_horizon_h`` longer than it)."""
+    w = _ensemble(base, sites, np.repeat(np.linspace(0.94, 1.02, 5)[:, None], DAYS, axis=1))
+    event, vehicle = ss.load_event(), ss.load_vehicle()
+    floor = vehicle.battery.soc_min
+    common = dict(step_km=10, risk_horizon_h=240.0)
+    nominal = ss.plan_race(event, vehicle, route, w, PlannerSettings(**common), baseline=False)
+    held = ss.plan_race(event, vehicle, route, w, PlannerSettings(**common, risk_confidence=0.8,
+                                                                  risk_method="members"), baseline=False)
+    assert nominal.status == held.status == "optimal"
+    assert nominal.risk.members.holding < 4
+    assert held.risk.confidence == 0.8 and held.risk.members.holding >= 4
+    assert held.totals.driving_time_h > nominal.totals.driving_time_h  # the price of holding it
+    p = prepare(event, vehicle, route, w, PlannerSettings(**common))
+    v = np.asarray(held.nodes.speed_kmh) / 3.6  # (the plan from the start: one per node)
+    dark = simulate_profile(p.route, p.grid, p.calendar, w.member(1), p.vehicle, v, start_soc=p.start_soc)
+    assert min(dark.min_soc, *[c.soc_evening for c in dark.camps]) >= floor - 0.005

@@ -11,11 +11,11 @@ said in the same terms: where the floor is first reached under the P10 sun, and 
 energy short of it. Neither says an SoC below 0 or above 1: beyond the floor the risk is
 a shortfall in kWh.
 
-For robust planning on the members (a floor that holds in a chosen share of them) and
-sweeps over members, :class:`MemberRisk` keeps each member's SoC at every node of the
-plan and the lowest in every segment (:attr:`MemberRisk.runs`), and
-:func:`member_backoff` turns them into the floor's raise per node that would have held
-the share of members along this plan.
+For robust planning on the members (``risk_method = "members"``: a floor that holds in
+``risk_confidence`` of them) and sweeps over members, :class:`MemberRisk` keeps each
+member's SoC at every node of the plan and the lowest in every segment
+(:attr:`MemberRisk.runs`), and :class:`MemberSpread` the members about their mean, from
+which the back-off (:func:`strategist.controller.risk.backoff`) takes the sun's part.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from strategist.plan import MemberRiskSummary, RiskSummary
 from strategist.simulator.ensemble import MemberRuns, simulate_members
 from strategist.simulator.forward import ForwardResult
 
-__all__ = ["MemberRisk", "member_risk", "member_backoff", "explain_risk", "AT_FLOOR_SOC"]
+__all__ = ["MemberRisk", "MemberSpread", "member_risk", "explain_risk", "AT_FLOOR_SOC"]
 
 J_PER_KWH = 3.6e6
 AT_FLOOR_SOC = 0.005
@@ -85,16 +85,43 @@ def member_risk(problem, fwd: ForwardResult, initial, ensemble) -> MemberRisk:
                       empty_km=runs.at_state(runs.first_below(0.0), runs.distance_m / 1000.0))
 
 
-def member_backoff(risk: MemberRisk, plan_node_soc: np.ndarray, share: float) -> np.ndarray:
-    """The raise of the floor per node of the plan (SoC, from its start node) that would
-    hold it in ``share`` of the members along this plan: at each node, how far the
-    members' ``1 - share`` quantile of the lowest SoC of the segment to it lies below
-    the plan's SoC there (0 at the start, where the SoC is measured; never negative)."""
-    if not 0.0 < share <= 1.0:
-        raise ValueError("share must be in (0, 1]")
-    low = np.quantile(risk.runs.segment_min_soc, 1.0 - share, axis=0)
-    out = np.concatenate([[0.0], np.maximum(np.asarray(plan_node_soc, dtype=float)[1:] - low, 0.0)])
-    return out
+@dataclass(frozen=True)
+class MemberSpread:
+    """The members' SoC about their mean along one plan: what an ensemble says the sun's
+    error can take, for a floor that holds in a chosen share of the members.
+
+    Indices are the plan's nodes from ``node0`` (its start), as a :class:`PlanRisk`'s."""
+
+    node0: int
+    node_dev_soc: np.ndarray
+    """(members, nodes): each member's SoC at the node less the members' mean there."""
+    low_dev_soc: np.ndarray
+    """(members, nodes): ... its lowest in the segment to the node (a camp's evening, before
+    the night's charge, included) less the members' mean of that lowest (0 at the start)."""
+
+    @classmethod
+    def of(cls, risk: MemberRisk, node0: int, sun_gain: float = 1.0) -> MemberSpread:
+        """From the plan's run under each member; ``sun_gain``: the learned ratio of the
+        measured sun to the forecast's, on the members' spread as on their mean."""
+        node, low = risk.runs.node_soc, risk.runs.segment_min_soc
+        node_dev = sun_gain * (node - node.mean(axis=0))
+        low_dev = np.zeros_like(node_dev)
+        low_dev[:, 1:] = sun_gain * (low - low.mean(axis=0))
+        return cls(node0=node0, node_dev_soc=node_dev, low_dev_soc=low_dev)
+
+    def shortfall(self, first, k, share: float) -> np.ndarray:
+        """The SoC the sun takes between nodes ``first`` and ``k`` (arrays alike) in all but
+        at most ``1 - share`` of the members, against their mean: at each k the members'
+        lowest SoC to k less their SoC at ``first``, its order statistic that at least
+        ``share`` of them are above (not an interpolated quantile: the floor must hold in
+        that many members), negated; never negative (members brighter than the mean take
+        nothing). Per node: where different members are the dark ones on different days,
+        fewer than ``share`` may hold over the whole plan."""
+        if not 0.0 < share <= 1.0:
+            raise ValueError("share must be in (0, 1]")
+        loss = self.low_dev_soc[:, np.asarray(k)] - self.node_dev_soc[:, np.asarray(first)]
+        may_fail = int(np.floor((1.0 - share) * len(loss) + 1e-9))
+        return np.maximum(-np.partition(loss, may_fail, axis=0)[may_fail], 0.0)
 
 
 def _days(days) -> str:

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from strategist.config import EventConfig, PlannerSettings, VehicleConfig
-from strategist.controller.ensemble_risk import MemberRisk, explain_risk
+from strategist.controller.ensemble_risk import MemberRisk, MemberSpread, explain_risk, member_risk
 from strategist.controller.pipeline import (
     Progress,
     build_plan,
@@ -95,6 +95,9 @@ class Strategist:
         """The forecast's error as measured in this race (the robust back-off's scale)."""
         self.member_risk: MemberRisk | None = None
         """The last checked plan under each member of an ensemble forecast (None: no members)."""
+        self._spread: MemberSpread | None = None
+        """The members about their mean along the last checked plan (``risk_method =
+        "members"``: a warm re-plan's back-off takes the sun's part from it)."""
         self.policy: ReplanPolicy | None = None
         """The re-plan policy of the loop this strategist plans for (None: no loop known):
         a robust plan guards the floor only against the error between two re-plans."""
@@ -328,8 +331,9 @@ class Strategist:
             summary = dict(confidence=s.risk_confidence, max_backoff_soc=float(np.max(sol.floor_backoff)),
                            nominal_driving_time_h=None)
         elif s.risk_confidence > 0 and sol.status == "optimal":
+            members = self._members_along(p, sol.rollout.speed_ms, initial, learned)
             b = backoff(found, p.grid.n_segments + 1, s, feedback=self._feedback(found),
-                        error_scale=self._error_scale())
+                        error_scale=self._error_scale(), sun_shortfall=self._sun_shortfall(members, found))
             nominal_h = remaining_driving_s(ocp, sol.rollout, initial) / 3600.0
             for scale in (1.0, 0.5):
                 say(f"risk: the floor raised by up to {scale * b.max():.3f} for {s.risk_confidence:.0%} confidence")
@@ -342,7 +346,43 @@ class Strategist:
         fwd = self._drive(p, sol, initial, p.weather)
         risk = RiskSummary.of(found, error_scale=self._error_scale(), **summary)
         self.member_risk = explain_risk(risk, p, sol.rollout, initial, fwd, found, self.problem.weather)
+        self._spread = None
+        if self._members() and self.member_risk is not None:
+            self._spread = MemberSpread.of(self.member_risk, initial.node, self._sun_bias(learned))
         return sol, fwd, risk, found
+
+    # ---------------------------------------------------------------- a back-off from members
+    def _members(self) -> bool:
+        """Whether the back-off takes the sun's error from the forecast's members."""
+        return self.problem.settings.risk_method == "members" and getattr(self.problem.weather, "n_members", 0) > 0
+
+    @staticmethod
+    def _sun_bias(learned: LearnedModel | None) -> float:
+        return 1.0 if learned is None else float(learned.sun_bias)
+
+    def _members_along(self, p: PlanningProblem, speeds_ms, initial: InitialState,
+                       learned: LearnedModel | None) -> MemberSpread | None:
+        """The members about their mean along the speeds ``speeds_ms`` driven from
+        ``initial`` (None: the back-off's sun is the error model's)."""
+        if not self._members():
+            return None
+        fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, speeds_ms, start_node=initial.node,
+                               start_clock_s=initial.clock_s, start_soc=initial.soc, from_rest=initial.from_rest,
+                               step_m=p.settings.forward_step_m, start_distance_m=initial.distance_m,
+                               stop_done=initial.stop_done)
+        return MemberSpread.of(member_risk(p, fwd, initial, self.problem.weather), initial.node,
+                               self._sun_bias(learned))
+
+    def _sun_shortfall(self, spread: MemberSpread | None, risk: PlanRisk):
+        """The back-off's sun from ``spread`` for a plan whose risk is ``risk`` (both from
+        the same start node), at ``risk_confidence`` of the members; None: the error model's."""
+        if spread is None:
+            return None
+        if spread.node0 != risk.node0 or spread.node_dev_soc.shape[1] != len(risk.sigma_soc):
+            raise ValueError(f"the members' spread (from node {spread.node0}) is not of the plan's risk "
+                             f"(from node {risk.node0})")
+        share = self.problem.settings.risk_confidence
+        return lambda first, k: spread.shortfall(first, k, share)
 
     def _learn_error(self, state: RaceState | None) -> None:
         """The calibration's innovation of the last plan: its SoC error at the car's
@@ -395,8 +435,9 @@ class Strategist:
             return None
         speeds = np.minimum(p.grid.node_limit_ms, 60 / 3.6) if guess is None else guess
         found = assess(p, ocp.rollout_speeds(speeds, initial), initial, issued, learned)
+        members = self._members_along(p, speeds, initial, learned)
         return backoff(found, p.grid.n_segments + 1, p.settings, feedback=self._feedback(found),
-                       error_scale=self._error_scale())
+                       error_scale=self._error_scale(), sun_shortfall=self._sun_shortfall(members, found))
 
     def _warm_backoff(self, initial: InitialState) -> np.ndarray | None:
         """The back-off for a warm re-plan from ``initial``, from the last plan's risk
@@ -406,7 +447,8 @@ class Strategist:
                 or not last.node0 <= initial.node < last.node0 + len(last.clock_s)):
             return None
         return backoff(last, self.problem.grid.n_segments + 1, s, start_node=initial.node,
-                       feedback=self._feedback(last), error_scale=self._error_scale())
+                       feedback=self._feedback(last), error_scale=self._error_scale(),
+                       sun_shortfall=self._sun_shortfall(self._spread, last) if self._members() else None)
 
     def _baseline_plan(self, p, tables, ocp, sol: OCPSolution, initial: InitialState, base, nlp_plan: Plan,
                        wall_s: float) -> Plan:

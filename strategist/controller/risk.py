@@ -27,6 +27,7 @@ of the sun's, the two give sigma_k:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -243,19 +244,29 @@ def window_sigma(risk: PlanRisk, first, k) -> np.ndarray:
     """1-sigma of the SoC error the sun, the wind and the car make between nodes ``first``
     and ``k`` (indices on the risk's arrays, from its plan's start; arrays alike), as a
     forecast at most ``risk_horizon_h`` old has it: what the back-off guards against."""
-    cov, wind, car = risk.recent_sun_cov, risk.recent_wind_soc, risk.recent_car_soc
-    if cov is None or wind is None:
+    cov = risk.recent_sun_cov
+    if cov is None:
         raise ValueError("the risk has no error arrays (see assess)")
     first, k = np.asarray(first), np.asarray(k)
     sun_var = cov[k, k] - cov[first, k] - cov[k, first] + cov[first, first]
+    return np.sqrt(np.maximum(sun_var, 0.0) + window_drive_sigma(risk, first, k) ** 2)
+
+
+def window_drive_sigma(risk: PlanRisk, first, k) -> np.ndarray:
+    """... of the wind and the car alone (what an ensemble of the sun does not vary)."""
+    wind, car = risk.recent_wind_soc, risk.recent_car_soc
+    if wind is None:
+        raise ValueError("the risk has no error arrays (see assess)")
+    first, k = np.asarray(first), np.asarray(k)
     drive_var = (wind[k] - wind[first]) ** 2
     if car is not None:
         drive_var = drive_var + np.sum((car[k] - car[first]) ** 2, axis=-1)
-    return np.sqrt(np.maximum(sun_var, 0.0) + drive_var)
+    return np.sqrt(drive_var)
 
 
 def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node: int | None = None,
-            feedback: Feedback | None = None, error_scale: float = 1.0) -> np.ndarray:
+            feedback: Feedback | None = None, error_scale: float = 1.0,
+            sun_shortfall: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None) -> np.ndarray:
     """The floor's back-off per grid node (SoC, shape (n_nodes,)) that holds it with
     ``settings.risk_confidence`` under the error of the last ``risk_horizon_h`` before
     each node, counted from ``start_node`` (default: the risk's plan's start; a later
@@ -266,7 +277,12 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
     last re-plan node before k; with deviation re-plans, the back-off is at most the
     deviation plus ``z`` sigma of the error one re-plan interval can make (the tube of
     a loop that corrects its plan whenever the SoC leaves it). ``error_scale``: the
-    measured error's size against the stated one (:class:`ErrorCalibration`), on sigma."""
+    measured error's size against the stated one (:class:`ErrorCalibration`), on sigma.
+
+    ``sun_shortfall(first, k)``: the sun's part from elsewhere, the SoC it takes between
+    the nodes at the chosen confidence (an ensemble's members,
+    :meth:`strategist.controller.ensemble_risk.MemberSpread.shortfall`); the wind's and the
+    car's ``z`` sigma are added to it in quadrature (independent errors)."""
     k0 = risk.node0 if start_node is None else start_node
     i0 = k0 - risk.node0
     recent_cov, recent_wind = risk.recent_sun_cov, risk.recent_wind_soc
@@ -283,13 +299,16 @@ def backoff(risk: PlanRisk, n_nodes: int, settings: PlannerSettings, start_node:
         lo = np.maximum(lo, np.where(j >= 0, pts[np.clip(j, 0, None)], i0))
     z = normal_quantile(settings.risk_confidence) * error_scale
 
-    def sigma(window_h: float) -> np.ndarray:
+    def guard(window_h: float) -> np.ndarray:
+        """What the floor must be raised by against the error over ``window_h`` before each node."""
         first = np.maximum(lo, i0 + np.searchsorted(clock, clock - window_h * 3600.0, side="left"))
-        return window_sigma(risk, first, k)
+        if sun_shortfall is None:
+            return z * window_sigma(risk, first, k)
+        return np.hypot(sun_shortfall(first, k), z * window_drive_sigma(risk, first, k))
 
-    b = z * sigma(settings.risk_horizon_h)
+    b = guard(settings.risk_horizon_h)
     if feedback is not None and feedback.deviation_soc is not None:
-        b = np.minimum(b, feedback.deviation_soc + z * sigma(feedback.deviation_interval_h))
+        b = np.minimum(b, feedback.deviation_soc + guard(feedback.deviation_interval_h))
     out = np.zeros(n_nodes)
     out[k0:k0 + len(b)] = np.minimum(b, settings.risk_max_backoff_soc)
     out[k0] = 0.0
