@@ -186,6 +186,16 @@ class MemberRiskSummary:
     arrival_soc_p50: float | None = None
     arrival_soc_p90: float | None = None
     """The members' SoC at the finish: 10th, 50th and 90th percentiles, within [0, 1]."""
+    fan_km: list[float] = field(default_factory=list)
+    """The plan's nodes from its start, km: where the fan's SoC are (the dashboard's fan chart)."""
+    fan_soc_min: list[float] = field(default_factory=list)
+    fan_soc_p10: list[float] = field(default_factory=list)
+    fan_soc_p50: list[float] = field(default_factory=list)
+    fan_soc_p90: list[float] = field(default_factory=list)
+    fan_soc_max: list[float] = field(default_factory=list)
+    """The members' SoC on reaching each of those nodes: lowest, 10th, 50th, 90th
+    percentile, highest; within [0, 1] (an empty pack is 0: the shortfall is
+    ``worst_shortfall_kwh``)."""
 
 
 @dataclass

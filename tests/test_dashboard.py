@@ -236,6 +236,46 @@ def test_a_failed_stale_plan_and_its_risk_are_plain_to_see(server, new_page):
     assert not page.errors
 
 
+def test_an_ensemble_plan_shows_its_members(server, new_page):
+    """A plan judged against an ensemble: its risk in members' words on the SoC tile, and
+    the SoC under the members as a fan (whole spread and P10-P90) behind the plan's line."""
+    from playwright.sync_api import expect
+
+    now = dt.datetime(2025, 8, 24, 3, 0, tzinfo=dt.timezone.utc)
+    km = [0.0, 100.0, 200.0, 300.0]
+    members = {"members": 30, "holding": 27, "probability_below_floor": 0.1, "failing": ["m03", "m11", "m19"],
+               "breach_days": [4], "breach_km_min": 2380.0, "breach_km_max": 2460.0, "worst_shortfall_kwh": 1.2,
+               "fan_km": km, "fan_soc_min": [0.9, 0.5, 0.3, 0.1], "fan_soc_p10": [0.9, 0.55, 0.4, 0.2],
+               "fan_soc_p50": [0.9, 0.6, 0.45, 0.3], "fan_soc_p90": [0.9, 0.65, 0.5, 0.35],
+               "fan_soc_max": [0.9, 0.7, 0.6, 0.5]}
+    risk = {"method": "forecast P10", "p10_min_soc": 0.2, "p10_margin_soc": 0.05, "p10_margin_km": 300.0,
+            "probability_below_floor": 0.1, "confidence": 0.0, "max_backoff_soc": 0.0, "members": members}
+    plan = {"plan_id": "p2", "status": "optimal", "message": "", "created_at": (now - dt.timedelta(minutes=5)).isoformat(),
+            "timezone": "Australia/Darwin",
+            "nodes": {"distance_km": km, "soc": [0.9, 0.6, 0.45, 0.3], "speed_kmh": [60, 70, 80, 75]},
+            "segments": {"start_km": km[:-1], "end_km": km[1:], "mean_speed_kmh": [70, 80, 75],
+                         "speed_limit_kmh": [100, 100, 100]},
+            "control_stops": [], "camps": [], "totals": {"min_soc": 0.3, "min_soc_km": 300},
+            "risk": risk, "soc_min": 0.15, "soc_max": 0.95, "soc_deviation": 0.04}
+    state = {"server_time": now.isoformat(),
+             "state": {"time": (now - dt.timedelta(seconds=20)).isoformat(), "distance_km": 50.0, "soc": 0.75,
+                       "speed_kmh": 68.0, "parked": False, "parked_reason": None, "telemetry_count": 10},
+             "plan": {"plan_id": "p2", "status": "optimal", "message": "", "created_at": plan["created_at"],
+                      "stale_after_s": 6 * 3600.0},
+             "risk": risk, "last_failure": None,
+             "advice": {"target_speed_kmh": 70.0, "speed_limit_kmh": 100.0, "next_stop": None, "camp_today": None}}
+    page = new_page()
+    page.route("**/v1/stream", lambda r: r.fulfill(status=200, headers={"content-type": "text/event-stream"},
+                                                  body="retry: 2000\n\n" + _sse("plan", plan) + _sse("state", state)))
+    page.goto(server.url + f"/#token={READ}")
+    expect(page.locator("#soc-risk")).to_contain_text(
+        "floor holds in 27 of 30 members; the first fails on day 4 at km 2380", timeout=10_000)
+    for band in ("fan-outer", "fan-inner"):
+        expect(page.locator(f"#soc-chart path.{band}")).to_have_attribute("d", _has_a_segment, timeout=5_000)
+    expect(page.locator("#fan-legend")).to_be_visible()
+    assert not page.errors
+
+
 def test_route_and_trace_endpoints(server):
     assert httpx.get(server.url + "/v1/route").status_code == 401
     assert httpx.get(server.url + "/v1/stream").status_code == 401

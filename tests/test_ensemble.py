@@ -311,6 +311,13 @@ def test_the_risk_said_in_members_terms(known):
     assert all(0.0 <= x <= 1.0 for x in _soc_numbers(s))
     again = Plan.from_dict(_plan_with(summary).to_dict()).risk
     assert again.members == summary.members and again.statement == s
+    # The fan (the dashboard's): the members' SoC at the plan's nodes, ordered, never outside [0, 1].
+    m = summary.members
+    fan = np.array([m.fan_soc_min, m.fan_soc_p10, m.fan_soc_p50, m.fan_soc_p90, m.fan_soc_max])
+    assert fan.shape == (5, len(known.fwd.node_soc)) == (5, len(m.fan_km))
+    assert np.all(np.diff(fan, axis=0) >= 0.0) and fan.min() >= 0.0 and fan.max() <= 1.0
+    np.testing.assert_allclose(fan[0], np.clip(risk.runs.node_soc.min(axis=0), 0.0, 1.0), atol=1e-4)
+    np.testing.assert_allclose(m.fan_km, p.grid.node_m / 1000.0, atol=1e-3)
 
 
 def _plan_with(risk: RiskSummary) -> Plan:

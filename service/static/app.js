@@ -392,6 +392,15 @@
   function describeRisk(risk) {
     if (risk == null) return "";
     if (typeof risk !== "object") return String(risk);
+    const mem = risk.members;
+    if (mem && num(mem.members) && num(mem.holding)) { // an ensemble: said in members
+      let t = "floor holds in " + mem.holding + " of " + mem.members + " members";
+      if (mem.holding < mem.members && num(mem.breach_km_min)) {
+        const days = Array.isArray(mem.breach_days) && mem.breach_days.length ? " on day " + mem.breach_days[0] : "";
+        t += "; the first fails" + days + " at km " + Math.round(mem.breach_km_min);
+      }
+      return t;
+    }
     if (num(risk.p10_margin_soc)) { // the planner's RiskSummary
       const m = 100 * risk.p10_margin_soc;
       let t = "P10 sun: floor " + (m >= 0 ? "+" : "\u2212") + Math.abs(m).toFixed(1) + " pts"
@@ -592,6 +601,17 @@
     return out;
   }
 
+  function band(km, lo, hi, win) {
+    // A closed outline (in %) between two SoC series over the chart's window: up along hi, back along lo.
+    const up = [], down = [];
+    for (let i = 0; i < km.length; i++) {
+      if (km[i] < win[0] - 10 || km[i] > win[1] + 10 || !num(lo[i]) || !num(hi[i])) continue;
+      up.push([km[i], 100 * hi[i]]);
+      down.push([km[i], 100 * lo[i]]);
+    }
+    return up.length > 1 ? up.concat(down.reverse()) : [];
+  }
+
   function measured(key, scale, win) {
     const out = [];
     let prev = null;
@@ -619,6 +639,13 @@
       sSeries.push({ pts: lim, cls: "limit-line" });
       sSeries.push({ pts: stepSeries(sg.start_km, sg.end_km, sg.mean_speed_kmh, win[0], win[1]), cls: "plan-line" });
       for (const q of lim) if (q) vmax = Math.max(vmax, q[1]);
+      const fan = p.risk && p.risk.members;
+      if (fan && Array.isArray(fan.fan_km) && fan.fan_km.length > 1) {
+        // The plan under every member of the ensemble: the whole spread, and P10 to P90 darker.
+        cSeries.push({ pts: band(fan.fan_km, fan.fan_soc_min, fan.fan_soc_max, win), cls: "fan-outer" });
+        cSeries.push({ pts: band(fan.fan_km, fan.fan_soc_p10, fan.fan_soc_p90, win), cls: "fan-inner" });
+      }
+      $("fan-legend").hidden = !(fan && Array.isArray(fan.fan_km) && fan.fan_km.length > 1);
       const nk = p.nodes.distance_km, ns = p.nodes.soc;
       const ps = [];
       for (let i = 0; i < nk.length; i++) if (nk[i] >= win[0] - 10 && nk[i] <= win[1] + 10 && num(ns[i])) ps.push([nk[i], 100 * ns[i]]);

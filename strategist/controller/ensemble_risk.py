@@ -138,6 +138,7 @@ def _members_summary(risk: MemberRisk) -> MemberRiskSummary:
     holding = np.flatnonzero(risk.breach_state < 0)
     arrival = np.clip(runs.final_soc, 0.0, 1.0)
     p10, p50, p90 = (float(np.percentile(arrival, q)) for q in (10.0, 50.0, 90.0))
+    fan = np.clip(np.percentile(runs.node_soc, [0.0, 10.0, 50.0, 90.0, 100.0], axis=0), 0.0, 1.0).round(4)
     return MemberRiskSummary(
         members=runs.n_members, holding=len(holding), probability_below_floor=risk.probability_below_floor,
         failing=[runs.names[i] for i in bad], breach_days=sorted({int(d) for d in risk.breach_day[bad]}),
@@ -145,7 +146,10 @@ def _members_summary(risk: MemberRisk) -> MemberRiskSummary:
         breach_km_max=float(np.max(risk.breach_km[bad])) if len(bad) else None,
         worst_shortfall_kwh=float(np.max(risk.shortfall_kwh)), running_empty=int(np.isfinite(risk.empty_km).sum()),
         lowest_soc=float(np.clip(np.min(runs.min_soc[holding]), 0.0, 1.0)) if len(holding) else None,
-        arrival_soc_p10=p10, arrival_soc_p50=p50, arrival_soc_p90=p90)
+        arrival_soc_p10=p10, arrival_soc_p50=p50, arrival_soc_p90=p90,
+        fan_km=(runs.distance_m[runs.node_point] / 1000.0).round(3).tolist(), fan_soc_min=fan[0].tolist(),
+        fan_soc_p10=fan[1].tolist(), fan_soc_p50=fan[2].tolist(), fan_soc_p90=fan[3].tolist(),
+        fan_soc_max=fan[4].tolist())
 
 
 def _members_statement(s: MemberRiskSummary, risk: MemberRisk) -> str:
