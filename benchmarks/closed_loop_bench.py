@@ -65,7 +65,7 @@ def race(seed: int, month: str, schedule: str, bias: float, car_errors: bool, *,
     event = event.model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
                                      "last_day": (begin + pd.Timedelta(days=7)).date()})
     if members:
-        truth, forecast = ensemble_truth_and_forecast(seed, first, members=members, bias=bias, site_spacing_km=300.0)
+        truth, forecast = ensemble_truth_and_forecast(seed, first, members=members, bias=bias)
     else:
         truth, forecast = truth_and_forecast(seed, first, bias=bias)
     toml = load_vehicle()

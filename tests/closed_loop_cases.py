@@ -87,46 +87,62 @@ def truth_and_forecast(seed: int, first_day: str, *, bias: float = 0.03, skill: 
     return truth, forecast
 
 
-def ensemble_truth_and_forecast(seed: int, first_day: str, *, members: int = 20, skill: float = 0.6,
-                                day_spread: float = 0.08, bias: float = 0.0, lag_h: float = 1.0, days: int = 9,
-                                site_spacing_km: float = 150.0):
-    """(truth weather, ensemble forecast): ``members`` + 1 weeks drawn alike, the first the
-    truth (held out of the ensemble), the others its members. Each shares ``skill`` of its
-    clouds with the one field the forecast knows (an hour early for the truth) and has the
-    rest from a field of its own, times a day-to-day brightness of its own (an AR(1) over
-    the days, ``day_spread`` 1-sigma: a regime lasts days, which the error model's hours
-    do not say); the truth times ``1 - bias`` besides. The members are Solcast-shaped
-    multi-site forecasts in a table of members (their P10 the members' own)."""
-    from strategist.model.forecast import read_forecast
-    from strategist.model.route import load_route
-
+def ensemble_weeks(seed: int, first_day: str, n: int, *, skill: float = 0.6, day_spread: float = 0.08,
+                   days: int = 9) -> list:
+    """``n`` weeks drawn alike (clear-sky index fields K(lat, lon, t)): each shares ``skill``
+    of its clouds with the one field a forecast knows and has the rest from a field of its
+    own, times a day-to-day brightness of its own (an AR(1) over the days, ``day_spread``
+    1-sigma: a regime lasts days, which the error model's hours do not say). Week ``m``
+    takes an ``lag_s`` and a ``dim`` factor: ``weeks[m](lag_s=0.0, dim=1.0)``."""
     known = cloud_field(seed, first_day, days)
     rng = np.random.default_rng([seed, 27])
-    z = rng.standard_normal((members + 1, days + 1))
+    z = rng.standard_normal((n, days + 1))
     for d in range(1, days + 1):
         z[:, d] = 0.7 * z[:, d - 1] + np.sqrt(1 - 0.7**2) * z[:, d]
     regime = np.clip(1.0 + day_spread * z, 0.5, 1.3)
     t0 = pd.Timestamp(first_day, tz="Australia/Darwin").timestamp()
 
-    def week(m: int, lag_s: float, dim: float):
+    def week(m: int):
         own = cloud_field(seed * 1000 + 50_000 + m, first_day, days)
 
-        def k(lat, lon, t):
-            t = np.asarray(t, dtype=float)
-            day = np.clip(((t - t0) // 86400.0).astype(int), 0, days)
-            mix = skill * known(lat, lon, t + lag_s) + (1.0 - skill) * own(lat, lon, t)
-            return np.clip(dim * regime[m, day] * mix, 0.0, 1.0)
+        def make(lag_s: float = 0.0, dim: float = 1.0):
+            def k(lat, lon, t):
+                t = np.asarray(t, dtype=float)
+                day = np.clip(((t - t0) // 86400.0).astype(int), 0, days)
+                mix = skill * known(lat, lon, t + lag_s) + (1.0 - skill) * own(lat, lon, t)
+                return np.clip(dim * regime[m, day] * mix, 0.0, 1.0)
 
-        return k
+            return k
 
-    truth = SyntheticWeather(k=week(0, lag_h * 3600.0, 1.0 - bias), wind_uv=wind_field(seed, first_day),
-                             name=f"a week like the ensemble's members (seed {seed}, held out, {bias:+.0%} darker)")
+        return make
+
+    return [week(m) for m in range(n)]
+
+
+def member_table(weeks, first_day: str, *, days: int = 9, site_spacing_km: float = 300.0) -> dict:
+    """A table of members (JSON: ``{"members": [...]}``) of ``weeks`` as Solcast-shaped
+    multi-site forecasts, their P10 the members' own (none per member)."""
+    from strategist.model.route import load_route
+
     start, end = event_window(first_day, str((pd.Timestamp(first_day) + pd.Timedelta(days=days - 1)).date()))
     sites = route_sites(load_route(), site_spacing_km)
-    table = {"members": [{"member": f"m{m:02d}",
-                          "sites": solcast_multisite(SyntheticWeather(k=week(m, 0.0, 1.0)), sites, start, end,
-                                                     percentiles=False)["sites"]}
-                         for m in range(1, members + 1)]}
+    return {"members": [{"member": f"m{m:02d}",
+                         "sites": solcast_multisite(SyntheticWeather(k=w()), sites, start, end,
+                                                    percentiles=False)["sites"]}
+                        for m, w in enumerate(weeks)]}
+
+
+def ensemble_truth_and_forecast(seed: int, first_day: str, *, members: int = 20, bias: float = 0.0,
+                                lag_h: float = 1.0, days: int = 9, site_spacing_km: float = 300.0, **kw):
+    """(truth weather, ensemble forecast): ``members`` + 1 weeks of :func:`ensemble_weeks`,
+    the first the truth (held out of the ensemble, its known clouds an hour late, times
+    ``1 - bias``, with a wind the forecast lacks), the others the ensemble's members."""
+    from strategist.model.forecast import read_forecast
+
+    weeks = ensemble_weeks(seed, first_day, members + 1, days=days, **kw)
+    truth = SyntheticWeather(k=weeks[0](lag_s=lag_h * 3600.0, dim=1.0 - bias), wind_uv=wind_field(seed, first_day),
+                             name=f"a week like the ensemble's members (seed {seed}, held out, {bias:+.0%} darker)")
+    table = member_table(weeks[1:], first_day, days=days, site_spacing_km=site_spacing_km)
     return truth, read_forecast(table)
 
 

@@ -391,3 +391,34 @@ def test_the_telemetry_of_a_night_camped_at_a_control_stop_charges_in_time_order
     assert last_night < camp.soc_morning - 0.5 * (1.0 - (cal.clock_at(cal.closes[0]) - stop.arrival_clock_s)
                                                   / (stop.departure_clock_s - stop.arrival_clock_s)) \
         * (stop.soc_departure - stop.soc_arrival)
+
+
+def test_the_plan_knowing_the_truth_can_be_driven_in_it():
+    """The regret's reference: on a sharp seeded cloud field the nominal plan knowing the
+    truth runs below the floor when driven under it (the NLP's tables of such a truth are
+    a few hundredths of SoC off, and the optimiser finds their optimistic errors); the
+    plan held to the truth, driven here by a forward simulation of its own, keeps the
+    floor, and is slower for it."""
+    import numpy as np
+    import pandas as pd
+
+    from closed_loop_cases import FIRST_DAYS, truth_and_forecast
+    from strategist.config import PlannerSettings, load_event
+    from strategist.controller.clairvoyant import HELD_TOL_SOC, plan_knowing
+    from strategist.model.problem import prepare
+    from strategist.simulator.forward import simulate_profile
+
+    first = FIRST_DAYS["aug"]
+    begin = pd.Timestamp(first)
+    event = load_event().model_copy(update={"start": begin.replace(hour=8, minute=30).to_pydatetime(),
+                                            "last_day": (begin + pd.Timedelta(days=7)).date()})
+    truth, _ = truth_and_forecast(2, first, bias=0.0)
+    p = prepare(event, load_vehicle(), load_route(), truth, PlannerSettings(step_km=10.0))
+    floor = p.vehicle.battery.soc_min
+    nominal, held = plan_knowing(p, truth, rounds=0), plan_knowing(p, truth)
+    assert nominal is not None and held is not None
+    assert nominal.lowest_soc < floor - 0.02  # the case exercises the hold
+    assert held.rounds >= 1 and held.driving_time_h > nominal.driving_time_h
+    fwd = simulate_profile(p.route, p.grid, p.calendar, truth, p.vehicle, held.speed_ms, start_soc=p.start_soc,
+                           from_rest=True, step_m=50.0)  # finer than the hold's own drive
+    assert min([fwd.min_soc] + [c.soc_evening for c in fwd.camps]) >= floor - HELD_TOL_SOC - 0.002

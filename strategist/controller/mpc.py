@@ -133,6 +133,11 @@ class Strategist:
                             stop_close_clock_s=p.stop_close_clock_s)
         return True
 
+    @property
+    def nlp(self) -> RaceOCP | None:
+        """The NLP of the current forecast (None before the first re-plan built it)."""
+        return self._ocp
+
     def _built(self) -> tuple[EnvironmentTables, RaceOCP]:
         """The tables and the NLP (after :meth:`_ensure_ocp`)."""
         assert self._tables is not None and self._ocp is not None
