@@ -56,7 +56,7 @@ def held_out(table: dict, i: int, kind: str, share: float) -> dict:
     from strategist.simulator.forward import simulate_profile
 
     others = {"members": [m for j, m in enumerate(table["members"]) if j != i]}
-    truth = read_forecast({"members": [table["members"][i]]}).member(0)
+    truth = read_forecast(copy.deepcopy(table)).member(i)  # the member as a weather of its own
     forecast = read_forecast(copy.deepcopy(others))
     event, vehicle, route = ss.load_event(), ss.load_vehicle(), ss.load_route()
     begin = pd.Timestamp(FIRST_DAY)

@@ -170,3 +170,58 @@ def test_a_race_without_the_energy_to_finish_is_refused_before_ipopt(defaults):
     left_km = float(re.search(r"the (\d+) km left", plan.message).group(1))
     assert left_km > 2900.0 and need >= left_km / windows_h - 0.5
     assert "kWh short" in plan.message and "below the floor" in plan.message
+
+
+def test_a_replan_on_arrival_at_a_control_stop_keeps_the_plan(defaults):
+    """Bellman at a control stop: re-planned from the plan's own arrival there (a standing
+    start, the stop still to serve), the plan finishes when the plan through the stop does;
+    the stop's stop-and-go loss is the restart (before, a standing start on top charged
+    it twice: 17-24 s later at each stop). The forward run agrees: from rest or rolling,
+    a stop at the start is charged once."""
+    from strategist.controller.mpc import Strategist
+    from strategist.nlp.ocp import InitialState
+    from strategist.simulator.forward import simulate_profile
+
+    event, vehicle, route = defaults
+    st = Strategist(event, vehicle, route, None, PlannerSettings(step_km=10.0), check=False)
+    res = st.replan(None)
+    ocp, sol, p = st.nlp, res.solution, st.problem
+    r = sol.rollout
+    for k in p.grid.stop_nodes[:2]:
+        k = int(k)
+        for from_rest in (True, False):
+            at = InitialState(clock_s=float(r.clock_s[k]), soc=float(r.soc[k]), node=k, speed_ms=float(r.speed_ms[k]),
+                              from_rest=from_rest)
+            again = ocp.replan_warm(at, sol)
+            assert again.status == "optimal"
+            assert again.rollout.clock_s[-1] == pytest.approx(r.clock_s[-1], abs=1.0)
+            assert again.rollout.soc[k + 1] == pytest.approx(r.soc[k + 1], abs=1e-3)  # a restart is ~0.005
+        runs = [simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, r.speed_ms, start_node=k,
+                                 start_clock_s=float(r.clock_s[k]), start_soc=float(r.soc[k]), from_rest=fr)
+                for fr in (True, False)]
+        np.testing.assert_allclose(runs[0].soc, runs[1].soc, atol=1e-12)
+
+
+def test_the_simulated_car_at_a_control_stop_shows_its_braking_and_restart(defaults):
+    """The simulated car's telemetry at a stop: the braking's regeneration in its SoC on
+    arrival, the restart drawn after the departure (the forward run lumps both into the
+    stop): a loop that re-plans at the stop measures the one and plans the other."""
+    from strategist.model.problem import prepare
+    from strategist.model.vehicle import usable_energy_j
+    from strategist.simulator.car import truth_samples
+    from strategist.simulator.forward import simulate_profile
+
+    event, vehicle, route = defaults
+    p = prepare(event, vehicle, route, None, PlannerSettings(step_km=10.0))
+    v = np.minimum(p.grid.node_limit_ms, 70.0 / 3.6)
+    fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, v, start_soc=p.start_soc)
+    samples = list(truth_samples(fwd, p.route, p.calendar, p.weather, vehicle, period_s=10.0, night_period_s=600.0,
+                                 start_clock_s=0.0))
+    st = fwd.stops[0]
+    at = [s for s in samples if s.phase == "stop" and s.ref == 0]
+    kinetic = 0.5 * vehicle.body.mass_kg * float(fwd.speed_ms[st.point]) ** 2 / usable_energy_j(vehicle)
+    assert kinetic > 0.003
+    charge_per_s = (st.soc_departure - st.soc_arrival + kinetic * (1 / vehicle.motor.efficiency
+                                                                    - vehicle.motor.regen_efficiency)) / 1800.0
+    assert at[0].soc == pytest.approx(st.soc_arrival + kinetic * vehicle.motor.regen_efficiency, abs=12 * charge_per_s)
+    assert at[-1].soc == pytest.approx(st.soc_departure + kinetic / vehicle.motor.efficiency, abs=12 * charge_per_s)

@@ -304,7 +304,10 @@ class RaceOCP:
         if initial.stop_done:
             dur[k0] = 0.0
         start = np.zeros(n)
-        start[k0] = 1.0 if initial.from_rest else 0.0
+        # A control stop still to serve at the start charges its stop-and-go kinetic loss
+        # (the restart included, _node_jumps): a standing start on top would count the
+        # restart twice (a re-plan on arrival lost 17-24 s against the plan through it).
+        start[k0] = 1.0 if initial.from_rest and dur[k0] <= 0.0 else 0.0
         active = np.array([1.0 if (k > k0 or (k == k0 and not initial.stop_done)) else 0.0 for _, k in self._stops])
         cap = np.full(n, self.vehicle.battery.soc_max)
         # The start is what it is (a pack at or above soc_max spills nothing there).

@@ -22,6 +22,7 @@ from strategist.errors import StrategistError
 from strategist.estimator.state import Measurement
 from strategist.model.problem import PlanningProblem
 from strategist.model.solar import array_power_sun_facing, sky_at, stored_charge_energy
+from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import Weather
 from strategist.nlp.ocp import InitialState
 from strategist.plan import Plan
@@ -150,12 +151,21 @@ def truth_samples(fwd: ForwardResult, route, calendar, truth: Weather, vehicle, 
     for c in fwd.camps:
         jumps[c.point + (1 if c.in_stop else 0):] += c.soc_morning - c.soc_evening
     base = soc - jumps
-    # A control stop holds the car at its point for the stop's time.
+    # A control stop holds the car at its point for the stop's time. The forward run
+    # lumps its stop-and-go kinetic loss into the stop; the pack sees it as the car does:
+    # the braking's regeneration on arrival, the restart's draw after the departure (a
+    # re-plan made at the stop measures the first and plans the second).
+    e_pack = usable_energy_j(vehicle)
     tl_c, tl_s, tl_q, tl_v = list(clock), list(s), list(base), list(v)
     for st in fwd.stops:
+        kinetic = 0.5 * vehicle.body.mass_kg * float(v[st.point]) ** 2 / e_pack
+        tl_c.append(st.arrival_clock_s + 1e-3)
+        tl_s.append(st.distance_m)
+        tl_q.append(st.soc_arrival + kinetic * vehicle.motor.regen_efficiency - jumps[st.point])
+        tl_v.append(0.0)
         tl_c.append(st.departure_clock_s)
         tl_s.append(st.distance_m)
-        tl_q.append(st.soc_departure - jumps[st.point])
+        tl_q.append(st.soc_departure + kinetic / vehicle.motor.efficiency - jumps[st.point])
         tl_v.append(0.0)
         tl_v[st.point] = 0.0
     order = np.argsort(np.asarray(tl_c), kind="stable")

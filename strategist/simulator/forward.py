@@ -293,7 +293,9 @@ def _parked_events(route: Route, grid: PlanningGrid, calendar: RaceCalendar, wea
     parked array stores at each camp and stop comes from one evaluation of the sky: a span
     (place, start, end) per camp, then one per stop and day it covers."""
     events: dict[int, list] = {}
-    if from_rest:
+    # A control stop still to serve at the start charges its own stop-and-go (the
+    # restart included, below): a standing start on top would count the restart twice.
+    if from_rest and not any(i == 0 for _, i in d.stops):
         events.setdefault(0, []).append(_Start(-veh.body.mass_kg * d.e_start / veh.motor.efficiency))
     kin_loss = 1.0 / veh.motor.efficiency - veh.motor.regen_efficiency
     clock, pause, s = d.clock, d.pause, d.s
