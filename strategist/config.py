@@ -448,6 +448,10 @@ class PlannerSettings(StrictModel):
     along the plan (their quantile, not a Gaussian's), the wind's and the car's error still
     the model's (strategist.controller.ensemble_risk.MemberSpread). A forecast without
     members keeps the error model."""
+    risk_advice: bool = True
+    """With an ensemble forecast whose members the plan fails in: find the least slowing
+    on one driving day that holds the floor in them all (a dozen forward runs at most;
+    strategist.controller.ensemble_risk.holding_change), said in the plan's risk."""
     risk_max_backoff_soc: Annotated[float, Field(ge=0, le=0.8)] = 0.5
     """The back-off of the floor is at most this, SoC."""
     risk_horizon_h: Annotated[float, Field(gt=0, le=240)] = 9.0

@@ -186,6 +186,13 @@ class MemberRiskSummary:
     arrival_soc_p50: float | None = None
     arrival_soc_p90: float | None = None
     """The members' SoC at the finish: 10th, 50th and 90th percentiles, within [0, 1]."""
+    advice_day: int | None = None
+    advice_slower_kmh: float | None = None
+    advice_holding: int | None = None
+    advice_later_min: float | None = None
+    """Where members fail: the least slowing on one driving day (up to the first that
+    fails) that holds the floor in all of them, or in the most (how many), and how much
+    later the plan then finishes, minutes (strategist.controller.ensemble_risk.holding_change)."""
     fan_km: list[float] = field(default_factory=list)
     """The plan's nodes from its start, km: where the fan's SoC are (the dashboard's fan chart)."""
     fan_soc_min: list[float] = field(default_factory=list)

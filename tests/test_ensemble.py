@@ -285,6 +285,29 @@ def test_the_members_shortfall_holds_the_share(known):
     np.testing.assert_allclose(dim.shortfall(k * 0, k, 6 / 7), 0.8 * spread.shortfall(k * 0, k, 6 / 7))
 
 
+def test_a_slower_day_that_holds_the_members(known):
+    """For the members a plan fails in: the least slowing on one day up to the first that
+    fails which holds the floor in every member, checked here by a full forward run under
+    each member of the slower speeds (not the members' fast drive)."""
+    from strategist.controller.ensemble_risk import holding_change
+
+    p, w = known.problem, known.weather
+    rollout = SimpleNamespace(speed_ms=np.minimum(p.grid.node_limit_ms, 66.0 / 3.6), clock_s=known.fwd.node_clock_s)
+    change = holding_change(p, rollout, InitialState(soc=p.start_soc), w, known.risk)
+    assert change is not None and change.members == w.n_members
+    assert change.day <= int(np.min(known.risk.breach_day[known.risk.failing]))
+    v = np.asarray(rollout.speed_ms, dtype=float).copy()
+    day = p.calendar.day_index(np.asarray(rollout.clock_s), arrival=True) + 1
+    v[day == change.day] = np.maximum(v[day == change.day] - change.slower_kmh / 3.6, 10.0 / 3.6)
+    floor = p.vehicle.battery.soc_min
+    held = 0
+    for i in range(w.n_members):
+        f = simulate_profile(p.route, p.grid, p.calendar, w.member(i), p.vehicle, v, start_soc=p.start_soc, step_m=250.0)
+        held += min([f.min_soc] + [c.soc_evening for c in f.camps]) >= floor - 1e-9
+    assert held == change.holding > w.n_members - len(known.risk.failing)
+    assert change.later_min > 0.0
+
+
 def _soc_numbers(text: str) -> list[float]:
     """The numbers a text states as SoC ("SoC 0.15", "SoC 0.16 to 0.31", "the lowest SoC 0.171")."""
     out = []
@@ -297,13 +320,16 @@ def test_the_risk_said_in_members_terms(known):
     p, risk = known.problem, known.risk
     summary = RiskSummary(method="forecast P10", p10_min_soc=0.1, p10_margin_soc=-0.05, p10_margin_km=3000.0,
                           probability_below_floor=0.4)
-    rollout = SimpleNamespace(soc=known.fwd.node_soc, clock_s=known.fwd.node_clock_s)
+    rollout = SimpleNamespace(soc=known.fwd.node_soc, clock_s=known.fwd.node_clock_s,
+                              speed_ms=np.minimum(p.grid.node_limit_ms, 66.0 / 3.6))
     sigma = PlanRisk("forecast P10", 0.1, -0.05, 3000.0, 0.4, sigma_soc=np.zeros(len(rollout.soc)))
     got = explain_risk(summary, p, rollout, InitialState(soc=p.start_soc), known.fwd, sigma, known.weather)
     n, bad = known.weather.n_members, len(risk.failing)
     assert got is not None and summary.members.holding == n - bad
     s = summary.statement
     assert s.startswith(f"the floor holds in {n - bad} of {n} members; the {bad} that fail reach it on ")
+    m = summary.members
+    assert f"{m.advice_slower_kmh:g} km/h less on day {m.advice_day} holds it in {m.advice_holding} of {n}" in s
     lo, hi = np.nanmin(risk.breach_km), np.nanmax(risk.breach_km)
     assert f"km {lo:.0f} and {hi:.0f}" in s and f"{summary.shortfall_kwh:.1f} kWh short" in s
     assert summary.first_breach_km == pytest.approx(lo)

@@ -28,9 +28,10 @@ from strategist.controller.risk import Z10, PlanRisk
 from strategist.model.vehicle import usable_energy_j
 from strategist.plan import MemberRiskSummary, RiskSummary
 from strategist.simulator.ensemble import MemberRuns, simulate_members
-from strategist.simulator.forward import ForwardResult
+from strategist.simulator.forward import ForwardResult, simulate_profile
 
-__all__ = ["MemberRisk", "MemberSpread", "member_risk", "explain_risk", "AT_FLOOR_SOC"]
+__all__ = ["MemberRisk", "MemberSpread", "HoldingChange", "holding_change", "member_risk", "explain_risk",
+           "AT_FLOOR_SOC"]
 
 J_PER_KWH = 3.6e6
 AT_FLOOR_SOC = 0.005
@@ -124,6 +125,74 @@ class MemberSpread:
         return np.maximum(-np.partition(loss, may_fail, axis=0)[may_fail], 0.0)
 
 
+ADVICE_CHANGES_KMH = (1.0, 2.0, 3.0, 5.0, 8.0)
+"""The speed changes (less, km/h, on one driving day) the risk tries for members that fail."""
+
+
+@dataclass(frozen=True)
+class HoldingChange:
+    """A speed change on one driving day and the members the floor then holds in."""
+
+    day: int
+    """Driving day, 1-based (as the breach days)."""
+    slower_kmh: float
+    """How much slower on that day, km/h (every node of the day that is ahead)."""
+    holding: int
+    members: int
+    later_min: float
+    """How much later the plan finishes for it, minutes."""
+
+
+def holding_change(problem, rollout, initial, ensemble, risk: MemberRisk, *, step_m: float = 250.0,
+                   changes_kmh=ADVICE_CHANGES_KMH) -> HoldingChange | None:
+    """The least slowing on one driving day, up to the first day a member fails, that
+    holds the floor in every member (each candidate driven forward, ``step_m`` steps,
+    and under every member); where none of ``changes_kmh`` does, the change that holds it
+    in the most. None: no member fails."""
+    if not len(risk.failing):
+        return None
+    g, cal, floor, n = problem.grid, problem.calendar, problem.vehicle.battery.soc_min, risk.runs.n_members
+    k0 = initial.node
+    speeds = np.asarray(rollout.speed_ms, dtype=float)
+    node_day = cal.day_index(np.asarray(rollout.clock_s, dtype=float)[k0:], arrival=True) + 1
+    lowest = problem.settings.min_speed_kmh / 3.6
+
+    def drive(v) -> tuple[int, float]:
+        fwd = simulate_profile(problem.route, g, cal, problem.weather, problem.vehicle, v, start_node=k0,
+                               start_clock_s=initial.clock_s, start_soc=initial.soc, from_rest=initial.from_rest,
+                               step_m=step_m, start_distance_m=initial.distance_m, stop_done=initial.stop_done)
+        runs = simulate_members(problem.route, g, cal, ensemble, problem.vehicle, fwd, start_soc=initial.soc,
+                                start_node=k0, start_distance_m=initial.distance_m, from_rest=initial.from_rest)
+        return int((runs.first_below(floor) < 0).sum()), fwd.finish_clock_s
+
+    base_finish = drive(speeds)[1]
+
+    def slower(day: int, nodes: np.ndarray, dv: float) -> HoldingChange:
+        v = speeds.copy()
+        v[nodes] = np.maximum(v[nodes] - dv / 3.6, np.minimum(lowest, v[nodes]))
+        held, finish = drive(v)
+        return HoldingChange(day, dv, held, n, (finish - base_finish) / 60.0)
+
+    best: HoldingChange | None = None
+    for day in range(int(np.min(risk.breach_day[risk.failing])), int(node_day[0]) - 1, -1):
+        nodes = k0 + np.flatnonzero(node_day == day)
+        if not len(nodes):
+            continue
+        most = slower(day, nodes, changes_kmh[-1])  # slower holds more: the largest first
+        if most.holding < n:
+            if best is None or most.holding > best.holding:
+                best = most
+            continue
+        for dv in changes_kmh[:-1]:
+            found = slower(day, nodes, dv)
+            if found.holding == n:
+                most = found
+                break
+        if best is None or best.holding < n or most.slower_kmh < best.slower_kmh:
+            best = most
+    return best
+
+
 def _days(days) -> str:
     days = sorted({int(d) for d in days})
     return f"day {days[0]}" if len(days) == 1 else f"days {days[0]}-{days[-1]}"
@@ -164,6 +233,9 @@ def _members_statement(s: MemberRiskSummary, risk: MemberRisk) -> str:
         if s.running_empty:
             first = float(np.nanmin(risk.empty_km))
             said += f"; {s.running_empty} would empty the pack before the finish (the first at km {first:.0f})"
+    if s.advice_day is not None and s.advice_slower_kmh is not None and s.advice_later_min is not None:
+        said += (f"; {s.advice_slower_kmh:g} km/h less on day {s.advice_day} holds it in {s.advice_holding} of {n} "
+                 f"(finishing {s.advice_later_min:.0f} min later)")
     return said + f"; arrival SoC {s.arrival_soc_p10:.2f} to {s.arrival_soc_p90:.2f} (P10 to P90 of the members)"
 
 
@@ -193,11 +265,12 @@ def _p10_terms(problem, rollout, initial, found: PlanRisk) -> tuple[str, int | N
 
 
 def explain_risk(summary: RiskSummary, problem, rollout, initial, fwd: ForwardResult, found: PlanRisk,
-                 forecast) -> MemberRisk | None:
+                 forecast, advise: bool = True) -> MemberRisk | None:
     """Fill ``summary``'s readable fields (statement, first breach, shortfall; with an
-    ensemble ``forecast``, its members') for the plan ``rollout`` from ``initial``,
-    checked by ``fwd``, whose P10 risk is ``found``. Returns the members' risk (None:
-    the forecast has no members)."""
+    ensemble ``forecast``, its members', and with ``advise`` where members fail the
+    speed change that holds them, :func:`holding_change`) for the plan ``rollout`` from
+    ``initial``, checked by ``fwd``, whose P10 risk is ``found``. Returns the members'
+    risk (None: the forecast has no members)."""
     said, day, km, short = _p10_terms(problem, rollout, initial, found)
     summary.statement, summary.first_breach_day, summary.first_breach_km, summary.shortfall_kwh = said, day, km, short
     if not getattr(forecast, "n_members", 0):
@@ -205,6 +278,10 @@ def explain_risk(summary: RiskSummary, problem, rollout, initial, fwd: ForwardRe
     risk = member_risk(problem, fwd, initial, forecast)
     members = _members_summary(risk)
     bad = risk.failing
+    change = holding_change(problem, rollout, initial, forecast, risk) if advise else None
+    if change is not None:
+        members.advice_day, members.advice_slower_kmh = change.day, change.slower_kmh
+        members.advice_holding, members.advice_later_min = change.holding, change.later_min
     summary.members = members
     summary.statement = _members_statement(members, risk)
     summary.first_breach_day = int(np.min(risk.breach_day[bad])) if len(bad) else None

@@ -317,9 +317,11 @@ class Strategist:
             sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
         return sol, False
 
-    def _drive(self, p: PlanningProblem, sol: OCPSolution, initial: InitialState, weather: Weather):
-        """The solution's speeds driven forward under ``weather`` (the plan's check)."""
-        return simulate_profile(p.route, p.grid, p.calendar, weather, p.vehicle, sol.rollout.speed_ms,
+    @staticmethod
+    def _drive(p: PlanningProblem, speeds_ms, initial: InitialState, weather: Weather):
+        """The speeds at the grid's nodes driven forward from ``initial`` under ``weather``
+        (a plan's check)."""
+        return simulate_profile(p.route, p.grid, p.calendar, weather, p.vehicle, speeds_ms,
                                 start_node=initial.node, start_clock_s=initial.clock_s, start_soc=initial.soc,
                                 from_rest=initial.from_rest, step_m=p.settings.forward_step_m,
                                 start_distance_m=initial.distance_m, stop_done=initial.stop_done)
@@ -348,9 +350,10 @@ class Strategist:
                     summary = dict(confidence=held_with(scale, s.risk_confidence),
                                    max_backoff_soc=float(scale * b.max()), nominal_driving_time_h=nominal_h)
                     break
-        fwd = self._drive(p, sol, initial, p.weather)
+        fwd = self._drive(p, sol.rollout.speed_ms, initial, p.weather)
         risk = RiskSummary.of(found, error_scale=self._error_scale(), **summary)
-        self.member_risk = explain_risk(risk, p, sol.rollout, initial, fwd, found, self.problem.weather)
+        self.member_risk = explain_risk(risk, p, sol.rollout, initial, fwd, found, self.problem.weather,
+                                        advise=s.risk_advice)
         self._spread = None
         if self._members() and self.member_risk is not None:
             self._spread = MemberSpread.of(self.member_risk, initial.node, self._sun_bias(learned))
@@ -371,10 +374,7 @@ class Strategist:
         ``initial`` (None: the back-off's sun is the error model's)."""
         if not self._members():
             return None
-        fwd = simulate_profile(p.route, p.grid, p.calendar, p.weather, p.vehicle, speeds_ms, start_node=initial.node,
-                               start_clock_s=initial.clock_s, start_soc=initial.soc, from_rest=initial.from_rest,
-                               step_m=p.settings.forward_step_m, start_distance_m=initial.distance_m,
-                               stop_done=initial.stop_done)
+        fwd = self._drive(p, speeds_ms, initial, p.weather)
         return MemberSpread.of(member_risk(p, fwd, initial, self.problem.weather), initial.node,
                                self._sun_bias(learned))
 
