@@ -195,6 +195,23 @@ def _sse(event: str, data) -> str:
     return f"event: {event}\ndata: {json.dumps(data)}\n\n"
 
 
+def _streamed_page(new_page, server, now, plan, risk, soc, last_failure):
+    """A page whose /v1/stream the test writes: ``plan``, then a state 20 s before ``now``
+    at km 50 with ``soc``, carrying ``risk``."""
+    state = {"server_time": now.isoformat(),
+             "state": {"time": (now - dt.timedelta(seconds=20)).isoformat(), "distance_km": 50.0, "soc": soc,
+                       "speed_kmh": 68.0, "parked": False, "parked_reason": None, "telemetry_count": 10},
+             "plan": {"plan_id": plan["plan_id"], "status": plan["status"], "message": plan["message"],
+                      "created_at": plan["created_at"], "stale_after_s": 6 * 3600.0},
+             "risk": risk, "last_failure": last_failure,
+             "advice": {"target_speed_kmh": 70.0, "speed_limit_kmh": 100.0, "next_stop": None, "camp_today": None}}
+    page = new_page()
+    page.route("**/v1/stream", lambda r: r.fulfill(status=200, headers={"content-type": "text/event-stream"},
+                                                  body="retry: 2000\n\n" + _sse("plan", plan) + _sse("state", state)))
+    page.goto(server.url + f"/#token={READ}")
+    return page
+
+
 def test_a_failed_stale_plan_and_its_risk_are_plain_to_see(server, new_page):
     """The page's own rules, on a stream the test writes: a plan that failed its check,
     7 h old, the SoC off it, carrying a risk object."""
@@ -212,17 +229,7 @@ def test_a_failed_stale_plan_and_its_risk_are_plain_to_see(server, new_page):
                          "speed_limit_kmh": [100, 100]},
             "control_stops": [], "camps": [], "totals": {"min_soc": 0.4, "min_soc_km": 200},
             "risk": risk, "soc_min": 0.15, "soc_max": 0.95, "soc_deviation": 0.04}
-    state = {"server_time": now.isoformat(),
-             "state": {"time": (now - dt.timedelta(seconds=20)).isoformat(), "distance_km": 50.0, "soc": 0.70,
-                       "speed_kmh": 68.0, "parked": False, "parked_reason": None, "telemetry_count": 10},
-             "plan": {"plan_id": "p1", "status": "check_failed", "message": plan["message"], "created_at": made,
-                      "stale_after_s": 6 * 3600.0},
-             "risk": risk, "last_failure": failure,
-             "advice": {"target_speed_kmh": 70.0, "speed_limit_kmh": 100.0, "next_stop": None, "camp_today": None}}
-    page = new_page()
-    page.route("**/v1/stream", lambda r: r.fulfill(status=200, headers={"content-type": "text/event-stream"},
-                                                  body="retry: 2000\n\n" + _sse("plan", plan) + _sse("state", state)))
-    page.goto(server.url + f"/#token={READ}")
+    page = _streamed_page(new_page, server, now, plan, risk, 0.70, failure)
     status = page.locator("#plan-status")
     expect(status).to_contain_text("CHECK FAILED", timeout=10_000)
     expect(status).to_have_class(re.compile(r"\bbad\b"))
@@ -257,17 +264,7 @@ def test_an_ensemble_plan_shows_its_members(server, new_page):
                          "speed_limit_kmh": [100, 100, 100]},
             "control_stops": [], "camps": [], "totals": {"min_soc": 0.3, "min_soc_km": 300},
             "risk": risk, "soc_min": 0.15, "soc_max": 0.95, "soc_deviation": 0.04}
-    state = {"server_time": now.isoformat(),
-             "state": {"time": (now - dt.timedelta(seconds=20)).isoformat(), "distance_km": 50.0, "soc": 0.75,
-                       "speed_kmh": 68.0, "parked": False, "parked_reason": None, "telemetry_count": 10},
-             "plan": {"plan_id": "p2", "status": "optimal", "message": "", "created_at": plan["created_at"],
-                      "stale_after_s": 6 * 3600.0},
-             "risk": risk, "last_failure": None,
-             "advice": {"target_speed_kmh": 70.0, "speed_limit_kmh": 100.0, "next_stop": None, "camp_today": None}}
-    page = new_page()
-    page.route("**/v1/stream", lambda r: r.fulfill(status=200, headers={"content-type": "text/event-stream"},
-                                                  body="retry: 2000\n\n" + _sse("plan", plan) + _sse("state", state)))
-    page.goto(server.url + f"/#token={READ}")
+    page = _streamed_page(new_page, server, now, plan, risk, 0.75, None)
     expect(page.locator("#soc-risk")).to_contain_text(
         "floor holds in 27 of 30 members; the first fails on day 4 at km 2380", timeout=10_000)
     for band in ("fan-outer", "fan-inner"):
