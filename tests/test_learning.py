@@ -309,35 +309,6 @@ def test_a_wind_the_forecast_lacks_is_learned_from_the_air_speed(problem, north_
                                                              rel=1e-12)
 
 
-def test_the_risk_takes_the_learned_wind_s_error_by_its_lead(problem):
-    """The wind the plans may be wrong by, once the car has measured it, grows from the
-    filter's spread now to the prior's as the lead grows (its Ornstein-Uhlenbeck time):
-    the risk's drag error at the start is that of the spread now, days ahead nearly the
-    prior's; against a constant spread at half a horizon, the next hours' is smaller."""
-    from forecast_fixtures import SyntheticWeather
-    from strategist.controller.risk import assess
-    from strategist.nlp.ocp import InitialState
-
-    recs = drive_records(problem, problem.vehicle, SyntheticWeather(wind_uv=lambda lat, lon, t: (0.0, 2.0)), hours=5.0)
-    model = learn(problem, recs).learner.estimate()
-    assert model.wind_error_now_ms is not None and model.wind_error_prior_ms == problem.settings.wind_error_ms
-    assert model.wind_error_now_ms < model.wind_error_ms < model.wind_error_prior_ms
-    from strategist.controller.mpc import Strategist
-
-    st = Strategist(problem.event, problem.vehicle, problem.route, problem.weather, problem.settings, check=False)
-    rollout = st.replan(None).solution.rollout
-    issued = problem.calendar.start
-    by_lead = assess(problem, rollout, InitialState(soc=problem.start_soc), issued, model)
-    flat = assess(problem, rollout, InitialState(soc=problem.start_soc), issued,
-                  dataclasses.replace(model, wind_error_now_ms=None))
-    seg = np.diff(by_lead.recent_wind_soc) / np.maximum(np.diff(flat.recent_wind_soc), 1e-15)  # the sigmas' ratio
-    assert seg[0] == pytest.approx(model.wind_error_now_ms / model.wind_error_ms, rel=0.05)
-    assert np.all(np.diff(seg) >= -1e-9)  # growing with the lead, never back
-    assert seg[-1] > 1.0 and seg[-1] == pytest.approx(model.wind_error_prior_ms / model.wind_error_ms, rel=0.1)
-    assert by_lead.recent_wind_soc[np.searchsorted(rollout.clock_s, 3 * 3600.0)] < \
-        flat.recent_wind_soc[np.searchsorted(rollout.clock_s, 3 * 3600.0)]
-
-
 def test_a_new_forecast_keeps_the_learned_wind_as_far_as_it_keeps_the_sun_s_bias(problem):
     """The wind error learned against one forecast stays measured when a new forecast
     comes: its bias kept by learn_sun_bias_carryover, its uncertainty grown back towards

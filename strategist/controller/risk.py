@@ -134,19 +134,12 @@ def assess(problem, rollout, initial, issued: pd.Timestamp, learned=None) -> Pla
     lat, lon = g.seg_mid_lat[seg], g.seg_mid_lon[seg]
 
     # The drag's 1-sigma error per segment from the wind's (dF/dw = 2 F / v_air), SoC.
-    wind_sigma: float | np.ndarray = (s.wind_error_forecast_ms if getattr(problem.weather, "has_wind", False)
-                                      else s.wind_error_ms)
+    wind_sigma = s.wind_error_forecast_ms if getattr(problem.weather, "has_wind", False) else s.wind_error_ms
     if learned is not None and learned.wind_error_ms is not None:  # the car measured the wind: what is left of it
         wind_sigma = learned.wind_error_ms
-        if learned.wind_error_now_ms is not None and learned.wind_error_prior_ms is not None:
-            # An Ornstein-Uhlenbeck error: the filter's spread now, growing back to the
-            # stationary one as the lead grows (a plan's last hour is not a day ahead).
-            lead_s = np.clip((times - issued).total_seconds().to_numpy(), 0.0, None)
-            phi2 = np.exp(-2.0 * lead_s / (s.wind_error_correlation_h * 3600.0))
-            wind_sigma = np.sqrt(phi2 * learned.wind_error_now_ms**2 + (1.0 - phi2) * learned.wind_error_prior_ms**2)
     v_air = np.maximum(vbar - r.wind_along_ms, 1.0)
-    drag = 2.0 * np.maximum(r.drag_n, 0.0) / v_air * np.diff(g.node_m) / problem.vehicle.motor.efficiency
-    drag = np.concatenate([[0.0], np.cumsum(drag[seg] * wind_sigma / e_pack)])
+    drag = 2.0 * np.maximum(r.drag_n, 0.0) / v_air * wind_sigma * np.diff(g.node_m) / problem.vehicle.motor.efficiency
+    drag = np.concatenate([[0.0], np.cumsum(drag[seg] / e_pack)])
     car = _car_soc(problem, r, seg, dt, e_pack, learned)
 
     # The sun's errors of hours apart partly cancel: correlation exp(-|dt| / tau) in wall time.

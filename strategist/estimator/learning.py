@@ -169,13 +169,6 @@ class LearnedModel:
     wind_error_ms: float | None = None
     """1-sigma of the wind along the road the plans may still be wrong by, m/s, half a
     risk horizon ahead (None: no air speed measured; the settings' prior stands)."""
-    wind_error_now_ms: float | None = None
-    """... and now (the filter's own spread along the road ahead; None: not measured):
-    the error grows from this towards :attr:`wind_error_prior_ms` over
-    ``wind_error_correlation_h`` (an Ornstein-Uhlenbeck state), which the risk takes node
-    by node (strategist.controller.risk.assess)."""
-    wind_error_prior_ms: float | None = None
-    """The wind error's stationary spread (the prior's), m/s."""
     wind_bias_ms: tuple[float, float] | None = None
     """The forecast's wind error as measured, east and north, m/s (None: not measured)."""
     wind_drag_factor: float = 1.0
@@ -202,7 +195,6 @@ class LearnedModel:
                 "sun_gain_log_std": self.sun_gain_log_std, "sun_error_rel": self.sun_error_rel,
                 "sun_error_correlation_h": self.sun_error_correlation_s / 3600.0,
                 "wind_error_ms": self.wind_error_ms, "wind_drag_factor": self.wind_drag_factor,
-                "wind_error_now_ms": self.wind_error_now_ms, "wind_error_prior_ms": self.wind_error_prior_ms,
                 "wind_bias_ms": None if self.wind_bias_ms is None else list(self.wind_bias_ms),
                 "parameters": {k: v.to_json() for k, v in self.parameters.items()}, "rows": dict(self.rows),
                 "forecast": self.forecast}
@@ -842,27 +834,26 @@ class ModelLearner:
         }
         gain_var = self.P[ARRAY, ARRAY] + self.P[BIAS, BIAS] + 2.0 * self.P[ARRAY, BIAS]
         corr, held = _held(corr, base)
-        wind_error, factor, wind_now = self._wind_ahead()
+        wind_error, factor = self._wind_ahead()
         return LearnedModel(correction=corr, sun_bias=float(math.exp(x[BIAS])), held=held,
-                            wind_error_ms=wind_error, wind_drag_factor=factor, wind_error_now_ms=wind_now,
-                            wind_error_prior_ms=self.wind.prior_ms if wind_now is not None else None,
+                            wind_error_ms=wind_error, wind_drag_factor=factor,
                             wind_bias_ms=(float(self.wind.x[0]), float(self.wind.x[1])) if self.wind.rows else None,
                             sun_gain_log_std=float(math.sqrt(max(gain_var, 0.0))),
                             sun_error_rel=self.sun_now_std(), sun_error_correlation_s=self.sun_error_correlation_s(),
                             car_cov=self.P[CAR, CAR].copy(), parameters=params,
                             rows=dict(self.rows), forecast=self.forecast)
 
-    def _wind_ahead(self) -> tuple[float | None, float, float | None]:
-        """(1-sigma of the wind error ahead, m/s; the drag factor it makes; the 1-sigma now) on the next
+    def _wind_ahead(self) -> tuple[float | None, float]:
+        """(1-sigma of the wind error ahead, m/s; the drag factor it makes) on the next
         :data:`WIND_AHEAD_M` of road from the car, half a risk horizon ahead: the drag
         area times the factor makes, at the car's mean speed, the drag of the forecast's
-        wind plus the learned error. (None, 1, None) before the car has sent an air speed."""
+        wind plus the learned error. (None, 1) before the car has sent an air speed."""
         if not self.wind.rows or self._last is None:
-            return None, 1.0, None
+            return None, 1.0
         t, here = self._last
         ahead = np.arange(here, min(here + WIND_AHEAD_M, self.route.length_m - 1.0), 10e3)
         if len(ahead) == 0:
-            return None, 1.0, None
+            return None, 1.0
         heading = self.route.heading_between(ahead, np.minimum(ahead + 10e3, self.route.length_m))
         lat, lon = self.route.position_at(ahead + 5e3)
         w = self.weather.wind(lat, lon, pd.DatetimeIndex(pd.to_datetime(np.full(len(ahead), t), unit="s", utc=True)))
@@ -870,8 +861,7 @@ class ModelLearner:
         error, sigma = self.wind.ahead(heading, 0.5 * self.settings.risk_horizon_h * 3600.0)
         alpha, v = self.vehicle.body.wind_altitude_coefficient, max(self.wind.speed_ms, 5.0)
         air0, air1 = np.maximum(v - alpha * forecast, 1.0), np.maximum(v - alpha * (forecast + error), 1.0)
-        now = self.wind.ahead(heading, 0.0)[1]
-        return sigma, float(np.sum(air1**2) / np.sum(air0**2)), now
+        return sigma, float(np.sum(air1**2) / np.sum(air0**2))
 
     @staticmethod
     def _scalar_estimate(est: _Scalar, nominal: float, unit: str, invert: bool = False) -> ParameterEstimate:
