@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from strategist.controller.mpc import Strategist
-from strategist.controller.pipeline import remaining_driving_s
+from strategist.controller.pipeline import drive_from, remaining_driving_s
 from strategist.plan import CLEAN_STATUSES
 
 __all__ = ["KnowingPlan", "plan_knowing", "clairvoyant_driving_time_h", "start_clairvoyant"]
@@ -48,8 +48,6 @@ def plan_knowing(problem, truth, *, rounds: int = HOLD_ROUNDS) -> KnowingPlan | 
     their optimistic errors: on seeded cloud fields the nominal plan knowing the truth
     ran down to SoC 0.12 when driven (floor 0.15), a reference no car can drive, which
     overstated the regret of the races compared with it."""
-    from strategist.simulator.forward import simulate_profile
-
     p = problem
     settings = p.settings.model_copy(update={"risk_confidence": 0.0})
     st = Strategist(p.event, p.vehicle, p.route, truth, settings, check=False)
@@ -61,8 +59,7 @@ def plan_knowing(problem, truth, *, rounds: int = HOLD_ROUNDS) -> KnowingPlan | 
     raise_soc = np.zeros(len(sol.rollout.soc))
 
     def drive(sol):
-        fwd = simulate_profile(p.route, p.grid, p.calendar, truth, p.vehicle, sol.rollout.speed_ms,
-                               start_soc=initial.soc, from_rest=initial.from_rest, step_m=settings.forward_step_m)
+        fwd = drive_from(p, sol.rollout.speed_ms, initial, truth)
         return fwd, min([fwd.min_soc] + [c.soc_evening for c in fwd.camps])
 
     fwd, lowest = drive(sol)

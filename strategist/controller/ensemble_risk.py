@@ -24,11 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from strategist.controller.pipeline import drive_from
 from strategist.controller.risk import Z10, PlanRisk
 from strategist.model.vehicle import usable_energy_j
 from strategist.plan import MemberRiskSummary, RiskSummary
 from strategist.simulator.ensemble import MemberRuns, simulate_members
-from strategist.simulator.forward import ForwardResult, simulate_profile
+from strategist.simulator.forward import ForwardResult
 
 __all__ = ["MemberRisk", "MemberSpread", "HoldingChange", "holding_change", "member_risk", "explain_risk",
            "AT_FLOOR_SOC"]
@@ -151,19 +152,15 @@ def holding_change(problem, rollout, initial, ensemble, risk: MemberRisk, *, ste
     in the most. None: no member fails."""
     if not len(risk.failing):
         return None
-    g, cal, floor, n = problem.grid, problem.calendar, problem.vehicle.battery.soc_min, risk.runs.n_members
+    cal, n = problem.calendar, risk.runs.n_members
     k0 = initial.node
     speeds = np.asarray(rollout.speed_ms, dtype=float)
     node_day = cal.day_index(np.asarray(rollout.clock_s, dtype=float)[k0:], arrival=True) + 1
     lowest = problem.settings.min_speed_kmh / 3.6
 
     def drive(v) -> tuple[int, float]:
-        fwd = simulate_profile(problem.route, g, cal, problem.weather, problem.vehicle, v, start_node=k0,
-                               start_clock_s=initial.clock_s, start_soc=initial.soc, from_rest=initial.from_rest,
-                               step_m=step_m, start_distance_m=initial.distance_m, stop_done=initial.stop_done)
-        runs = simulate_members(problem.route, g, cal, ensemble, problem.vehicle, fwd, start_soc=initial.soc,
-                                start_node=k0, start_distance_m=initial.distance_m, from_rest=initial.from_rest)
-        return int((runs.first_below(floor) < 0).sum()), fwd.finish_clock_s
+        fwd = drive_from(problem, v, initial, problem.weather, step_m=step_m)
+        return int((member_risk(problem, fwd, initial, ensemble).breach_state < 0).sum()), fwd.finish_clock_s
 
     base_finish = drive(speeds)[1]
 

@@ -23,6 +23,7 @@ from strategist.controller.ensemble_risk import MemberRisk, MemberSpread, explai
 from strategist.controller.pipeline import (
     Progress,
     build_plan,
+    drive_from,
     energy_infeasibility,
     plan_without_solution,
     remaining_driving_s,
@@ -42,7 +43,7 @@ from strategist.model.vehicle import usable_energy_j
 from strategist.model.weather import ScaledWeather, Weather
 from strategist.nlp.ocp import InitialState, OCPSolution, RaceOCP
 from strategist.plan import Plan, RiskSummary
-from strategist.simulator.forward import BaselineResult, constant_speed_baseline, highest_speed_kmh, simulate_profile
+from strategist.simulator.forward import BaselineResult, constant_speed_baseline, highest_speed_kmh
 
 __all__ = ["ReplanResult", "Strategist", "SNAP_M", "plan_race"]
 
@@ -317,15 +318,6 @@ class Strategist:
             sol = ocp.solve_race(initial, guess, max_wall_time_s=max_wall_time_s)
         return sol, False
 
-    @staticmethod
-    def _drive(p: PlanningProblem, speeds_ms, initial: InitialState, weather: Weather):
-        """The speeds at the grid's nodes driven forward from ``initial`` under ``weather``
-        (a plan's check)."""
-        return simulate_profile(p.route, p.grid, p.calendar, weather, p.vehicle, speeds_ms,
-                                start_node=initial.node, start_clock_s=initial.clock_s, start_soc=initial.soc,
-                                from_rest=initial.from_rest, step_m=p.settings.forward_step_m,
-                                start_distance_m=initial.distance_m, stop_done=initial.stop_done)
-
     def _checked(self, p: PlanningProblem, ocp: RaceOCP, sol: OCPSolution, initial: InitialState,
                  issued: pd.Timestamp, max_wall_time_s, say, learned: LearnedModel | None = None):
         """The solution's forward check and risk; with ``risk_confidence`` set, the
@@ -350,7 +342,7 @@ class Strategist:
                     summary = dict(confidence=held_with(scale, s.risk_confidence),
                                    max_backoff_soc=float(scale * b.max()), nominal_driving_time_h=nominal_h)
                     break
-        fwd = self._drive(p, sol.rollout.speed_ms, initial, p.weather)
+        fwd = drive_from(p, sol.rollout.speed_ms, initial, p.weather)
         risk = RiskSummary.of(found, error_scale=self._error_scale(), **summary)
         self.member_risk = explain_risk(risk, p, sol.rollout, initial, fwd, found, self.problem.weather,
                                         advise=s.risk_advice)
@@ -374,7 +366,7 @@ class Strategist:
         ``initial`` (None: the back-off's sun is the error model's)."""
         if not self._members():
             return None
-        fwd = self._drive(p, speeds_ms, initial, p.weather)
+        fwd = drive_from(p, speeds_ms, initial, p.weather)
         return MemberSpread.of(member_risk(p, fwd, initial, self.problem.weather), initial.node,
                                self._sun_bias(learned))
 

@@ -29,9 +29,9 @@ from strategist.plan import (
     PlanTotals,
     SolverStats,
 )
-from strategist.simulator.forward import BaselineResult, ForwardResult, highest_speed_kmh
+from strategist.simulator.forward import BaselineResult, ForwardResult, highest_speed_kmh, simulate_profile
 
-__all__ = ["build_plan", "plan_without_solution", "time_infeasibility", "energy_infeasibility",
+__all__ = ["build_plan", "drive_from", "plan_without_solution", "time_infeasibility", "energy_infeasibility",
            "remaining_driving_s", "FORWARD_CLOCK_TOL_PCT",
            "FORWARD_SOC_TOL", "FORWARD_MIN_SOC_TOL"]
 
@@ -241,6 +241,17 @@ def _totals(problem: PlanningProblem, ocp: RaceOCP, r, initial: InitialState, km
         energy_battery_in_j=float(np.sum(np.maximum(-r.battery_power_w[sl], 0.0) * dt[sl])),
         energy_curtailed_j=float(np.sum(r.spill[k0:]) * usable_energy_j(veh)),
         curtailed_by_day_j=_spill_by_day(problem, r, k0))
+
+
+def drive_from(problem: PlanningProblem, speeds_ms, initial: InitialState, weather,
+               step_m: float | None = None) -> ForwardResult:
+    """The speeds at the grid's nodes driven forward from ``initial`` under ``weather``, in
+    ``step_m`` steps (default: the plan's check's, ``forward_step_m``)."""
+    p = problem
+    return simulate_profile(p.route, p.grid, p.calendar, weather, p.vehicle, speeds_ms, start_node=initial.node,
+                            start_clock_s=initial.clock_s, start_soc=initial.soc, from_rest=initial.from_rest,
+                            step_m=p.settings.forward_step_m if step_m is None else step_m,
+                            start_distance_m=initial.distance_m, stop_done=initial.stop_done)
 
 
 def forward_check(problem: PlanningProblem, r, initial: InitialState, km, totals: PlanTotals,
