@@ -443,6 +443,8 @@ class Plan:
             "min_soc_km": t and t.min_soc_km,
             "final_soc": t and t.final_soc,
             "solve_time_s": s.solve_time_s,
+            "build_time_s": s.build_time_s,
+            "planning_time_s": s.planning_time_s,
             "iterations": s.iterations,
             "step_km": self.step_km,
             "segments": len(self.segments),

@@ -28,8 +28,12 @@ def tables(problem):
 
 
 def _ocp(problem, tables):
-    return RaceOCP(problem.grid, tables, problem.vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
-                   stop_close_clock_s=problem.stop_close_clock_s)
+    """The NLP built now (its CasADi side is otherwise built on the first solve), so the
+    compiler setting of the moment is the one it is built with."""
+    ocp = RaceOCP(problem.grid, tables, problem.vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
+                  stop_close_clock_s=problem.stop_close_clock_s)
+    ocp._ensure_built()
+    return ocp
 
 
 def _point(ocp, problem, initial):

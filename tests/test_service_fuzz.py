@@ -44,6 +44,10 @@ CONFIG = """
 # on the route): a size in bytes is no JSON Schema bound.
 include-path = "/v1/forecast"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "413", "422"]
+# A schema-violating body beyond max_body_bytes is refused by its size (413) before its
+# content is read: a rejection, which schemathesis's default list (no 413) calls acceptance.
+checks.negative_data_rejection.expected-statuses = ["400", "401", "403", "404", "405", "406", "409", "413", "415",
+                                                    "422", "428", "429", "5xx"]
 """
 def _schemathesis() -> list[str]:
     exe = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")

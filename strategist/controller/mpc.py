@@ -109,12 +109,11 @@ class Strategist:
         return self.problem.weather
 
     def set_weather(self, weather: Weather) -> None:
-        """Use a new forecast from the next re-plan on (the NLP is rebuilt then; the
-        last solution, on the same grid, still warm-starts it)."""
+        """Use a new forecast from the next re-plan on (its tables are built then and
+        handed to the same NLP; the last solution still warm-starts it)."""
         with self._lock:
             self.problem.weather = weather
             self._tables = None
-            self._ocp = None
 
     def warm_from(self, solution: OCPSolution | None) -> None:
         """Warm-start the next re-plan from ``solution`` (None: the next solve is cold, as
@@ -125,13 +124,15 @@ class Strategist:
                 self._risk = None
 
     def _ensure_ocp(self) -> bool:
-        """Build the forecast's tables and NLP if there are none (True: built now)."""
-        if self._ocp is not None:
+        """Build the forecast's tables if there are none, and the NLP if there is none or
+        they do not fit it (True: tables built now)."""
+        if self._tables is not None and self._ocp is not None:
             return False
         p = self.problem
         self._tables = build_tables(p.grid, p.calendar, p.weather, p.vehicle, p.settings)
-        self._ocp = RaceOCP(p.grid, self._tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
-                            stop_close_clock_s=p.stop_close_clock_s)
+        if self._ocp is None or not self._ocp.set_tables(self._tables):
+            self._ocp = RaceOCP(p.grid, self._tables, p.vehicle, p.settings, end_clock_s=p.calendar.total_s,
+                                stop_close_clock_s=p.stop_close_clock_s)
         return True
 
     @property
@@ -241,8 +242,8 @@ class Strategist:
             if self.last_infeasibility is not None:
                 return None
             issued = pd.Timestamp(state.time) if state is not None else p.calendar.start  # the plan's time
-            if self._ocp is None:
-                say(f"building the sun tables ({p.weather.name}) and the NLP")
+            if self._tables is None:
+                say(f"building the sun tables ({p.weather.name})" + (" and the NLP" if self._ocp is None else ""))
             rebuilt = self._ensure_ocp()
             tables, ocp = self._built()
             if state is None:

@@ -4,19 +4,29 @@ The planner asks for the same sun again and again: every re-plan's nowcast rebui
 tables on the same grid and clock samples, every forward simulation of a speed search
 walks the same route points. The sun's position there (pvlib's SPA) and a base
 forecast's irradiance do not change; computing them once per set of points saves most
-of a rebuild.
+of a rebuild. Values that do not change between runs either (the sun's position at a
+route's places on the event's days) are also kept on disk (:class:`DiskMemo`), so the
+next command on the same route and dates reads them instead of computing them.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
+import tempfile
 import threading
 import weakref
 from collections import OrderedDict
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PointMemo", "points_key"]
+__all__ = ["DiskMemo", "PointMemo", "cache_dir", "points_key"]
+
+
+def cache_dir() -> Path:
+    """The folder of the on-disk caches: ``STRATEGIST_CACHE``, default ``~/.cache/solar-strategist``."""
+    return Path(os.environ.get("STRATEGIST_CACHE", Path.home() / ".cache" / "solar-strategist"))
 
 
 def points_key(*arrays) -> bytes:
@@ -68,3 +78,54 @@ class PointMemo:
                 _, (_, n, _) = self._items.popitem(last=False)
                 self._points -= n
         return value
+
+
+class DiskMemo:
+    """Float arrays by key in files under ``cache_dir() / folder``, at most ``max_bytes``
+    in all (the oldest written go first). Only arrays of at least ``min_points`` are
+    kept: small ones cost less to compute than a file. A file that cannot be read (torn,
+    from another version) is computed again and rewritten; a cache that cannot be written
+    (read-only disk) is no cache, never an error.
+    """
+
+    def __init__(self, folder: str, version: str, min_points: int = 2000, max_bytes: int = 256 * 2**20):
+        self.folder, self.version = folder, version
+        self.min_points, self.max_bytes = int(min_points), int(max_bytes)
+
+    def _path(self, key: bytes) -> Path:
+        tag = hashlib.blake2b(key + self.version.encode(), digest_size=16).hexdigest()
+        return cache_dir() / self.folder / f"{tag}.npy"
+
+    def get(self, key: bytes, n_points: int, compute) -> np.ndarray:
+        if n_points < self.min_points:
+            return compute()
+        path = self._path(key)
+        try:
+            value = np.load(path, allow_pickle=False)
+            if value.ndim >= 1 and value.shape[-1] == n_points:
+                return value
+        except (OSError, ValueError, EOFError):
+            pass
+        value = np.asarray(compute(), dtype=float)
+        self._put(path, value)
+        return value
+
+    def _put(self, path: Path, value: np.ndarray) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                np.save(f, value, allow_pickle=False)
+            os.replace(tmp, path)  # whole or absent: a reader never sees half a file
+            self._prune(path.parent)
+        except OSError:
+            pass
+
+    def _prune(self, folder: Path) -> None:
+        files = sorted(folder.glob("*.npy"), key=lambda f: f.stat().st_mtime)
+        total = sum(f.stat().st_size for f in files)
+        for f in files:
+            if total <= self.max_bytes:
+                break
+            total -= f.stat().st_size
+            f.unlink(missing_ok=True)

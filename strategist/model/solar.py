@@ -25,8 +25,8 @@ import pandas as pd
 import pvlib
 
 from strategist.config import VehicleConfig
-from strategist.model.memo import PointMemo, points_key
-from strategist.model.solarposition import spa_position
+from strategist.model.memo import DiskMemo, PointMemo, points_key
+from strategist.model.solarposition import SPA_VERSION, spa_position
 from strategist.model.vehicle import battery_internal_power
 from strategist.model.vehicle_tables import array_factor
 from strategist.model.weather import Weather
@@ -47,15 +47,24 @@ class Sky:
 
 
 _POSITIONS = PointMemo()
+_POSITIONS_ON_DISK = DiskMemo("sun", SPA_VERSION)
+_POSITION_COLUMNS = ("apparent_zenith", "zenith", "azimuth")
 
 
 def solar_position(latitude, longitude, times: pd.DatetimeIndex) -> pd.DataFrame:
     """The SPA solar position at each place and time (degrees,
     :func:`strategist.model.solarposition.spa_position`), memoised: the same grid and
-    clock samples come back with every table build and speed search."""
+    clock samples come back with every table build and speed search, and with the next
+    command on the same route and dates (kept on disk)."""
     key = points_key(np.asarray(latitude, dtype=float), np.asarray(longitude, dtype=float), times.as_unit("ns").asi8)
+
+    def compute():
+        def spa():
+            return spa_position(latitude, longitude, times)[list(_POSITION_COLUMNS)].to_numpy().T
+        return pd.DataFrame(dict(zip(_POSITION_COLUMNS, _POSITIONS_ON_DISK.get(key, len(times), spa))), index=times)
+
     # A copy: a caller may write into its frame, the memo's stays as SPA gave it.
-    return _POSITIONS.get(key, len(times), lambda: spa_position(latitude, longitude, times)).copy()
+    return _POSITIONS.get(key, len(times), compute).copy()
 
 
 def sky_at(weather: Weather, latitude, longitude, times: pd.DatetimeIndex) -> Sky:

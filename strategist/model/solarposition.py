@@ -19,7 +19,7 @@ import pandas as pd
 import pvlib
 from pvlib import spa
 
-__all__ = ["spa_position", "GRID_S", "MAX_SPAN_DAYS"]
+__all__ = ["spa_position", "GRID_S", "MAX_SPAN_DAYS", "SPA_VERSION"]
 
 GRID_S = 3600.0
 """Spacing of the times where the sun's geocentric place is evaluated, s."""
@@ -28,6 +28,8 @@ MAX_SPAN_DAYS = 400.0
 PRESSURE_MBAR = 1013.25  # pvlib's default (sea level), as get_solarposition
 TEMPERATURE_C = 12.0
 ATMOS_REFRACT_DEG = 0.5667
+SPA_VERSION = f"spa-1 pvlib {pvlib.__version__}"
+"""Names what :func:`spa_position` computes, for caches of it: change it with the method."""
 
 
 def _geocentric(unixtime: np.ndarray, delta_t: float) -> dict:

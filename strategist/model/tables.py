@@ -440,11 +440,14 @@ def _concatenated_spline(knots: np.ndarray, values: np.ndarray, pad_s: float, in
     pos = np.interp(np.clip(local, lo, hi), knots, np.arange(n_k, dtype=float))
     i0 = np.clip(np.floor(pos).astype(int), 0, n_k - 2)
     w = pos - i0
-    coeffs = (1 - w)[:, None] * values[row, i0] + w[:, None] * values[row, i0 + 1]
+    flat = values.reshape(-1, m)  # (gathered by one index: values[row, i0] costs twice as much)
+    at = row * n_k + i0
+    coeffs = (1 - w)[:, None] * np.take(flat, at, axis=0) + w[:, None] * np.take(flat, at + 1, axis=0)
     slope_lo = (values[:, 1] - values[:, 0]) / (knots[1] - knots[0])
     slope_hi = (values[:, -1] - values[:, -2]) / (knots[-1] - knots[-2])
-    coeffs += np.where((local < lo)[:, None], (local - lo)[:, None] * slope_lo[row], 0.0)
-    coeffs += np.where((local > hi)[:, None], (local - hi)[:, None] * slope_hi[row], 0.0)
+    for beyond, end, slope in ((local < lo, lo, slope_lo), (local > hi, hi, slope_hi)):
+        i = np.flatnonzero(beyond)  # a few points a row
+        coeffs[i] += (local[i] - end)[:, None] * slope[row[i]]
     if interpolate is not None and any(interpolate):
         cols = np.flatnonzero(interpolate)
         # Every row has the same local knots: one collocation matrix (banded, at the knots

@@ -23,13 +23,11 @@ from pathlib import Path
 
 import casadi as ca
 
+from strategist.model.memo import cache_dir
+
 __all__ = ["compiled"]
 
 FLAGS = ("-O2", "-fPIC", "-shared")
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("STRATEGIST_CACHE", Path.home() / ".cache" / "solar-strategist"))
 
 
 def compiled(functions: list[ca.Function], name: str) -> list[ca.Function]:

@@ -70,13 +70,12 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from scipy.interpolate import BSpline
 
 from strategist.config import CorrectionConfig, PlannerSettings, VehicleConfig
 from strategist.model.route import PlanningGrid
 from strategist.model.smooth import softplus
 from strategist.model.sun_scale import NEUTRAL, NIGHT_FAMILY, SunScale, either, night_window, sun_weight
-from strategist.model.tables import DEGREE, EnvironmentTables
+from strategist.model.tables import EnvironmentTables
 from strategist.model.vehicle import aero_drag_coefficient, grade_and_rolling_accel, max_drag_area_m2, usable_energy_j
 from strategist.nlp.compiled import compiled
 from strategist.nlp.segment import (
@@ -95,6 +94,7 @@ from strategist.nlp.segment import (
     segment_bounds,
     segment_equations,
 )
+from strategist.nlp.table_lookup import TableLookup, TableSplines
 
 __all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
 
@@ -216,27 +216,6 @@ class OCPSolution:
         return float(max(self.slack_lo.max(initial=0.0), self.slack_hi.max(initial=0.0)))
 
 
-def _derivative_spline(knots: np.ndarray, coeffs: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """Knots and coefficients (along axis 1) of a B-spline's derivative (degree one less)."""
-    span = (knots[degree + 1:-1] - knots[1:-degree - 1])[None, :, None]
-    return knots[1:-1], degree * np.diff(coeffs, axis=1) / span
-
-
-def _table_functions(tables: EnvironmentTables) -> list[ca.Function]:
-    """The tables' splines and their first two derivatives in the clock, each a function
-    of (clock, row + 0.5) giving one entry per output. The row is a piecewise-constant
-    second dimension: the knot search then runs over one row's knots, not over all rows
-    end to end, which halves the cost of reading the tables at 1 km."""
-    knots, coeffs = tables.row_splines()
-    rows = np.arange(tables.n_rows + 1, dtype=float)
-    out = []
-    for order in range(3):
-        out.append(ca.Function.bspline(f"env_table_d{order}", [knots, rows], coeffs.ravel(order="C"),
-                                       [DEGREE - order, 0], coeffs.shape[2], {}))
-        knots, coeffs = _derivative_spline(knots, coeffs, DEGREE - order)
-    return out
-
-
 class RaceOCP:
     """The race NLP for one grid and one set of tables (rebuild when either changes).
 
@@ -280,12 +259,47 @@ class RaceOCP:
         self._ix = {name: stage + i for i, name in enumerate(("t", "E", "soc", "eps_lo", "eps_hi"))}
         for i, name in enumerate(("ap", "am", "fd")):
             self._ix[name] = stage[:n] + NX + i
-        self._spline_np = BSpline(tables.spline_knots, tables.spline_coeffs, DEGREE, extrapolate=False)
+        self._splines = TableSplines(tables)
         # Control stops the NLP charges at (a stop at the finish node has no segment).
         self._stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k < n]
-        self._build()
+        lo, hi = segment_bounds(vehicle)
+        self._lbg = np.concatenate([np.tile(lo, n), [-np.inf]])
+        self._ubg = np.concatenate([np.tile(hi, n), [vehicle.battery.soc_max]])
+        self.n_g = len(self._lbg)
+        # The CasADi NLP (the tables' B-spline functions, the mapped graph, IPOPT) is
+        # built on the first solve: the NumPy side (rollouts, the pre-checks that may
+        # refuse the race, evaluations) needs none of it.
+        self._nlp: dict[str, Any] = {}
         self._coarse = self._coarse_ocp()
         self.build_time_s = time.perf_counter() - t_build
+        """Seconds spent building (the NumPy side at construction, the CasADi NLP at the first solve)."""
+
+    def set_tables(self, tables: EnvironmentTables) -> bool:
+        """Read another forecast's tables from the next solve on, with no rebuild (the
+        tables are data the NLP's lookups hold, :mod:`strategist.nlp.table_lookup`).
+        True if done; False if these tables do not fit this NLP (other outputs, rows,
+        clock span or nights: a new NLP is needed)."""
+        old = self.tables
+        fits = (tables.outputs == old.outputs and tables.n_rows == old.n_rows
+                and tables.n_segment_rows == old.n_segment_rows
+                and tables.clock_knots_s[0] == old.clock_knots_s[0]
+                and tables.clock_knots_s[-1] == old.clock_knots_s[-1]
+                and np.array_equal(tables.night_clock_s, old.night_clock_s) and tables.night_ramp_s == old.night_ramp_s)
+        if not fits:
+            return False
+        if self._coarse is not None:
+            coarse, _ = self._coarse
+            if not coarse.set_tables(tables.with_segment_rows(coarse._rows)):
+                return False
+        self.tables = tables
+        self._splines.set(tables)
+        return True
+
+    def _ensure_built(self) -> None:
+        if not self._nlp:
+            t_build = time.perf_counter()
+            self._build()
+            self.build_time_s += time.perf_counter() - t_build
 
     # ------------------------------------------------------------------ per-solve numbers
     def setup(self, initial: InitialState, camp_step: float = 1.0, soc_reward: float = 0.0,
@@ -471,10 +485,8 @@ class RaceOCP:
         # Table points: every segment's row at departure and arrival, each stop's row at
         # its node's arrival and departure; then per segment its four (zero where no stop).
         k_idx = [k for _, k in self._stops]
-        stop_rows = [tab.stop_row(j) for j, _ in self._stops]
-        rows = ca.DM(np.concatenate([np.arange(n), np.arange(n), stop_rows * 2]) + 0.5).T
-        u = ca.vertcat(ca.horzcat(C[0, :], C[1, :], C[2, k_idx], C[3, k_idx]), rows)
-        values = [f.map(u.shape[1])(u) for f in self._table[:order + 1]]
+        clocks = ca.horzcat(C[0, :], C[1, :], C[2, k_idx], C[3, k_idx])
+        values = [self._lookups[d](clocks) for d in range(order + 1)]
         zero = 2 * n + 2 * n_stop
         stop_col = np.full(n, zero)
         stop_col[k_idx] = np.arange(n_stop)
@@ -510,13 +522,13 @@ class RaceOCP:
         return sp, ca.DM(total, 1.0)
 
     def _build(self):
-        n, veh, s = self.n, self.vehicle, self.settings
-        self._table = _table_functions(self.tables)
+        n, s = self.n, self.settings
+        # The tables' rows at the points the segments read (every segment's at departure
+        # and arrival, each stop's at its arrival and departure): the lookups' own.
+        stop_rows = [self.tables.stop_row(j) for j, _ in self._stops]
+        rows = np.concatenate([np.arange(n), np.arange(n), np.tile(np.asarray(stop_rows, dtype=int), 2)])
+        self._lookups = [TableLookup(f"env_table_d{order}", self._splines, rows, order) for order in range(3)]
         residual, jacobian, hessian = compiled(list(self._segment_functions()), "race_segment")
-        lo, hi = segment_bounds(veh)
-        self._lbg = np.concatenate([np.tile(lo, n), [-np.inf]])
-        self._ubg = np.concatenate([np.tile(hi, n), [veh.battery.soc_max]])
-        self.n_g = len(self._lbg)
 
         X = ca.MX.sym("x", self.n_x)
         P = ca.MX.sym("p", self._parameter_slices()["correction"].stop)
@@ -580,6 +592,7 @@ class RaceOCP:
         self._solver_warm = None
 
     def _warm_solver(self):
+        self._ensure_built()
         if self._solver_warm is None:
             self._solver_warm = ca.nlpsol("race_warm", "ipopt", self._nlp, self._opts_warm)
         return self._solver_warm
@@ -592,7 +605,7 @@ class RaceOCP:
         setup = self.setup(initial)
         t_dep = np.array([initial.clock_s + setup.dur[k0]])
         row = np.array([k0])
-        ramp = self._spline_np(k0 * self.tables.span_s
+        ramp = self._splines.derivative(0)(k0 * self.tables.span_s
                                + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
         nu = self._night_factor(setup, row, t_dep)
         return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self._e_pack(setup)
@@ -677,13 +690,13 @@ class RaceOCP:
         t_arr = T_SCALE * x[ix["t"]]
         dep, arr, stop_arr, stop_dep = self._clocks(t_arr[:-1], t_arr[1:], setup.dur, np)
         rows = np.arange(n) * self.tables.span_s
-        y0, y1 = self._spline_np(rows + dep).T, self._spline_np(rows + arr).T
+        y0, y1 = self._splines.derivative(0)(rows + dep).T, self._splines.derivative(0)(rows + arr).T
         # Stop rows at stop nodes only; zeros elsewhere (no charge there).
         k_idx = [k for _, k in self._stops]
         stop_rows = np.array([self.tables.stop_row(j) for j, _ in self._stops], dtype=float) * self.tables.span_s
         z0, z1 = np.zeros_like(y0), np.zeros_like(y1)
-        z0[:, k_idx] = self._spline_np(stop_rows + stop_arr[k_idx]).T
-        z1[:, k_idx] = self._spline_np(stop_rows + stop_dep[k_idx]).T
+        z0[:, k_idx] = self._splines.derivative(0)(stop_rows + stop_arr[k_idx]).T
+        z1[:, k_idx] = self._splines.derivative(0)(stop_rows + stop_dep[k_idx]).T
         (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
                                                          setup.night_ratio, setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
@@ -748,7 +761,7 @@ class RaceOCP:
         rows = np.arange(n)
         if setup.camp_step > 0.5:  # with the next-row correction the lag on arrival is row k+1's
             nxt = np.minimum(rows + 1, n - 1)
-            night_next = self._spline_np(nxt * self.tables.span_s + self.tables.clamp_clock(t[1:]))
+            night_next = self._splines.derivative(0)(nxt * self.tables.span_s + self.tables.clamp_clock(t[1:]))
             nu = self._night_factor(setup, nxt, t[1:])
             lag_arr = self._exact_lag(nxt, t[1:], nu * night_next[:, self.tables.output_index("night")], nu) / e_pack
         else:
@@ -978,6 +991,7 @@ class RaceOCP:
             solver = self._warm_solver()
             args.update(lam_x0=warm.lam_x, lam_g0=warm.lam_g)
         else:
+            self._ensure_built()
             solver = self._solver
         if max_wall_time_s is not None or max_iter is not None:
             solver = self._limited_solver(warm is not None, max_wall_time_s, max_iter)
@@ -1048,6 +1062,7 @@ class RaceOCP:
 
     def _limited_solver(self, warm: bool, max_wall_time_s: float | None, max_iter: int | None):
         """A solver with IPOPT's wall-time and/or iteration limit (cached per limits)."""
+        self._ensure_built()
         cache = self.__dict__.setdefault("_limited", {})
         key = (warm, None if max_wall_time_s is None else round(float(max_wall_time_s), 3), max_iter)
         if key not in cache:
