@@ -1,21 +1,21 @@
 """Benchmark of ``strategist sweep`` on Dask: prints one JSON object.
 
-The same 6-case plan study (three pack sizes x two start dates on the default event,
-``--step-km`` grid) is run:
+A plan study (``--cases``: 6, three pack sizes x two start dates on the default event;
+or more, pack sizes x up to 10 car masses, e.g. 200; ``--step-km`` grid) is run:
 
 - in one process, the cases one after another (``run_case``, inputs built once), in a
   fresh Python process so that its wall time includes the imports a worker also pays;
 - by ``run_study`` on a LocalCluster of 1 worker and of 2 workers (cluster start-up,
   workers' imports and all included: what a user waits for).
 
-Reports each wall time, the ratio 2 workers / 1 worker (goal <= 0.75 on 2 cores), the
+Reports each wall time, the ratio 2 workers / 1 worker (goal <= 0.6 on 2 cores), the
 Dask overhead per case against the one-process run ((1-worker wall - one-process wall) /
 cases), the LocalCluster's start-up alone, and whether the three runs agree (statuses,
 driving times within 1e-6 relative). ``other_processes_cores``: the CPU the rest of the
 machine took during each run (cores of 2): a shared machine's figures are only fair where
 it is near 0.
 
-    python benchmarks/sweep_bench.py [--step-km 6] [--repeats 1]
+    python benchmarks/sweep_bench.py [--step-km 6] [--repeats 1] [--cases 200] [--skip-one-process]
 """
 
 from __future__ import annotations
@@ -32,6 +32,8 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 warnings.filterwarnings("ignore", category=RuntimeWarning)
 
 STUDY = """\
@@ -39,21 +41,24 @@ mode = "plan"
 [base]
 step_km = {step_km}
 [vary]
-"vehicle.battery.energy_j" = [9.0e6, 1.08e7, 1.44e7]
-"event.start" = [2025-08-24T08:30:00, 2025-08-26T08:30:00]
+"vehicle.battery.energy_j" = [{packs}]
+"{second}" = [{values}]
 """
 
-SERIAL = """\
-import json, sys, time, warnings
-t0 = time.perf_counter()
-warnings.filterwarnings("ignore", category=RuntimeWarning)
-from strategist.studies import load_study
-from strategist.studies.cases import run_case
-study = load_study(sys.argv[1])
-rows = [run_case(c) for c in study.cases]
-print(json.dumps({"wall_s": time.perf_counter() - t0,
-                  "rows": [[c.case_id, r["status"], r["driving_time_h"]] for c, r in zip(study.cases, rows)]}))
-"""
+
+def _study(step_km: float, cases: int) -> str:
+    """A plan study of ``cases`` cases: 6, the three pack sizes x two start dates the
+    benchmark always had; more: pack sizes 9-14.4 MJ x car masses 260-350 kg (the same
+    race calendar in every case, so every case costs about the same)."""
+    if cases == 6:
+        return STUDY.format(step_km=step_km, packs="9.0e6, 1.08e7, 1.44e7", second="event.start",
+                            values="2025-08-24T08:30:00, 2025-08-26T08:30:00")
+    n_mass = max(1, min(10, cases // 2))
+    if cases % n_mass:
+        raise SystemExit(f"--cases {cases}: not a multiple of {n_mass} masses")
+    packs, masses = np.linspace(9.0e6, 1.44e7, cases // n_mass), np.linspace(260.0, 350.0, n_mass)
+    return STUDY.format(step_km=step_km, packs=", ".join(f"{x:.6g}" for x in packs), second="vehicle.body.mass_kg",
+                        values=", ".join(f"{x:.1f}" for x in masses))
 
 
 class _OtherLoad:
@@ -122,22 +127,28 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--step-km", type=float, default=6.0)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--cases", type=int, default=6, help="plan cases (6, or a multiple of 10 from 20)")
+    ap.add_argument("--skip-one-process", action="store_true", help="no one-process run (no overhead figure)")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as d:
         study = Path(d) / "study.toml"
-        study.write_text(STUDY.format(step_km=args.step_km))
-        serial, one, two = [], [], []
-        others = {"one_process": [], "one_worker": [], "two_workers": []}
+        study.write_text(_study(args.step_km, args.cases))
+        serial: list[dict] = []
+        one: list[dict] = []
+        two: list[dict] = []
+        others: dict[str, list[float]] = {"one_process": [], "one_worker": [], "two_workers": []}
+        phases = [("one_worker", one, lambda: _dask(study, 1)), ("two_workers", two, lambda: _dask(study, 2))]
+        if not args.skip_one_process:
+            phases.insert(0, ("one_process", serial, lambda: _serial(study)))
         for _ in range(args.repeats):
-            for name, runs, fn in (("one_process", serial, lambda: _serial(study)),
-                                   ("one_worker", one, lambda: _dask(study, 1)),
-                                   ("two_workers", two, lambda: _dask(study, 2))):
+            for name, runs, fn in phases:
                 with _OtherLoad() as load:
                     runs.append(fn())
                 others[name].append(load.cores)
         start = _cluster_start_s(2)
-    cases = len(serial[0]["rows"])
-    s, w1, w2 = (statistics.median(r["wall_s"] for r in runs) for runs in (serial, one, two))
+    cases = len(one[0]["rows"])
+    w1, w2 = (statistics.median(r["wall_s"] for r in runs) for runs in (one, two))
+    s = statistics.median(r["wall_s"] for r in serial) if serial else None
     out = {
         "benchmark": "sweep_bench",
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform(),
@@ -149,14 +160,17 @@ def main(argv=None) -> int:
         "one_worker_wall_s": w1,
         "two_workers_wall_s": w2,
         "two_over_one": w2 / w1,
-        "goal_two_over_one": 0.75,
-        "overhead_per_case_s": (w1 - s) / cases,
+        "goal_two_over_one": 0.6,
+        "overhead_per_case_s": None if s is None else (w1 - s) / cases,
         "local_cluster_start_s": start,
-        "per_case_s_one_process": s / cases,
-        "other_processes_cores": {k: round(statistics.median(v), 2) for k, v in others.items()},
+        "per_case_s_one_process": None if s is None else s / cases,
+        "per_case_s_one_worker": w1 / cases,
+        "per_case_s_two_workers": w2 / cases,
+        "other_processes_cores": {k: round(statistics.median(v), 2) for k, v in others.items() if v},
         "failed": sum(r["failed"] for r in one + two),
-        "results_agree": all(_agree(serial[0]["rows"], r["rows"]) for r in one + two),
-        "driving_time_h": [r[2] for r in serial[0]["rows"]],
+        "statuses": {st: sum(r[1] == st for r in one[0]["rows"]) for st in sorted({r[1] for r in one[0]["rows"]})},
+        "results_agree": all(_agree((serial or one)[0]["rows"], r["rows"]) for r in one + two),
+        "driving_time_h": [r[2] for r in (serial or one)[0]["rows"]] if cases <= 20 else None,
     }
     json.dump(out, sys.stdout, indent=1)
     print()

@@ -605,8 +605,7 @@ class RaceOCP:
         setup = self.setup(initial)
         t_dep = np.array([initial.clock_s + setup.dur[k0]])
         row = np.array([k0])
-        ramp = self._splines.derivative(0)(k0 * self.tables.span_s
-                               + self.tables.clamp_clock(t_dep))[:, self.tables.output_index("night")]
+        ramp = self._splines.at(row, t_dep)[:, self.tables.output_index("night")]
         nu = self._night_factor(setup, row, t_dep)
         return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self._e_pack(setup)
 
@@ -689,14 +688,14 @@ class RaceOCP:
         U = np.stack([x[ix[k]] for k in ("ap", "am", "fd")])
         t_arr = T_SCALE * x[ix["t"]]
         dep, arr, stop_arr, stop_dep = self._clocks(t_arr[:-1], t_arr[1:], setup.dur, np)
-        rows = np.arange(n) * self.tables.span_s
-        y0, y1 = self._splines.derivative(0)(rows + dep).T, self._splines.derivative(0)(rows + arr).T
+        rows = np.arange(n)
+        y0, y1 = self._splines.at(rows, dep).T, self._splines.at(rows, arr).T
         # Stop rows at stop nodes only; zeros elsewhere (no charge there).
         k_idx = [k for _, k in self._stops]
-        stop_rows = np.array([self.tables.stop_row(j) for j, _ in self._stops], dtype=float) * self.tables.span_s
+        stop_rows = np.array([self.tables.stop_row(j) for j, _ in self._stops], dtype=int)
         z0, z1 = np.zeros_like(y0), np.zeros_like(y1)
-        z0[:, k_idx] = self._splines.derivative(0)(stop_rows + stop_arr[k_idx]).T
-        z1[:, k_idx] = self._splines.derivative(0)(stop_rows + stop_dep[k_idx]).T
+        z0[:, k_idx] = self._splines.at(stop_rows, stop_arr[k_idx]).T
+        z1[:, k_idx] = self._splines.at(stop_rows, stop_dep[k_idx]).T
         (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
                                                          setup.night_ratio, setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
@@ -761,7 +760,7 @@ class RaceOCP:
         rows = np.arange(n)
         if setup.camp_step > 0.5:  # with the next-row correction the lag on arrival is row k+1's
             nxt = np.minimum(rows + 1, n - 1)
-            night_next = self._splines.derivative(0)(nxt * self.tables.span_s + self.tables.clamp_clock(t[1:]))
+            night_next = self._splines.at(nxt, t[1:])
             nu = self._night_factor(setup, nxt, t[1:])
             lag_arr = self._exact_lag(nxt, t[1:], nu * night_next[:, self.tables.output_index("night")], nu) / e_pack
         else:

@@ -27,23 +27,54 @@ __all__ = ["TableLookup", "TableSplines"]
 
 
 class TableSplines:
-    """A tables' concatenated spline and its first two derivatives (SciPy), shared by
-    the lookups of one NLP; :meth:`set` swaps in another forecast's."""
+    """A tables' concatenated spline and its derivatives in the clock, shared by the
+    lookups of one NLP (and its NumPy side); :meth:`set` swaps in another forecast's."""
 
     def __init__(self, tables: EnvironmentTables):
         self.set(tables)
 
     def set(self, tables: EnvironmentTables) -> None:
-        spline = BSpline(tables.spline_knots, tables.spline_coeffs, DEGREE, extrapolate=False)
         self.tables = tables
-        self.splines = [spline, spline.derivative(1), spline.derivative(2)]
+        self._splines = [BSpline(tables.spline_knots, tables.spline_coeffs, DEGREE, extrapolate=False)]
 
     def derivative(self, order: int) -> BSpline:
         """The spline's derivative ``order`` in the clock (the NLP's solves need 0-2;
         AD through a lookup, as a test does, the next ones)."""
-        while len(self.splines) <= order:
-            self.splines.append(self.splines[-1].derivative(1))
-        return self.splines[order]
+        while len(self._splines) <= order:
+            self._splines.append(self._splines[-1].derivative(1))
+        return self._splines[order]
+
+    def at(self, rows, clock_s, order: int = 0) -> np.ndarray:
+        """Derivative ``order`` in the clock at table ``rows`` and clocks (s, held to the
+        tables' span), shape (points, outputs): :meth:`EnvironmentTables.evaluate`'s
+        numbers, by de Boor's recursion over all points at once. Each point's knot
+        interval is found among its own row's knots (every row has the same ones, less
+        its offset): SciPy's evaluation walks from the last point's interval, and a
+        binary search over the million knots of all rows end to end took as long as the
+        rest (their points are in no order a walk likes, departures then arrivals)."""
+        spline, tables = self.derivative(order), self.tables
+        t, c, k = spline.t, spline.c, spline.k
+        rows = np.asarray(rows, dtype=int)
+        clock = tables.clamp_clock(np.asarray(clock_s, dtype=float))
+        per_row = len(tables.spline_knots) // tables.n_rows
+        local = t[:per_row]  # row 0's knots of this derivative: row r's less r x span
+        i = rows * per_row + np.searchsorted(local, clock, side="right") - 1
+        i = np.clip(i, k, len(t) - k - 2)
+        x = rows * tables.span_s + clock
+        # The k + 1 basis functions not zero at x (Cox-de Boor; Piegl and Tiller's A2.2),
+        # then their coefficients' weighted sum.
+        left = [x - t[i + 1 - j] for j in range(k + 1)]
+        right = [t[i + j] - x for j in range(k + 1)]
+        basis = [np.ones_like(x)]
+        for j in range(1, k + 1):
+            saved = np.zeros_like(x)
+            for r in range(j):
+                temp = basis[r] / (right[r + 1] + left[j - r])
+                basis[r] = saved + right[r + 1] * temp
+                saved = left[j - r] * temp
+            basis.append(saved)
+        coeffs = np.take(c, i[:, None] + np.arange(-k, 1)[None, :], axis=0)  # (points, k + 1, outputs)
+        return np.einsum("pj,pjo->po", np.stack(basis, axis=1), coeffs)
 
 
 class TableLookup(ca.Callback):
@@ -53,7 +84,8 @@ class TableLookup(ca.Callback):
     def __init__(self, name: str, splines: TableSplines, rows: np.ndarray, order: int):
         ca.Callback.__init__(self)
         self._splines, self._order = splines, int(order)
-        self._rows = np.asarray(rows, dtype=float)
+        self._rows = np.asarray(rows, dtype=int)
+        self._last: tuple | None = None
         self._n_out = len(splines.tables.outputs)
         self.construct(name, {})
 
@@ -74,10 +106,14 @@ class TableLookup(ca.Callback):
 
     def eval_buffer(self, arg, res) -> int:
         # Column-major (outputs x points) is the (points x outputs) array in C order.
-        tables = self._splines.tables
-        clock = tables.clamp_clock(np.frombuffer(arg[0], dtype=np.float64))
-        out = np.frombuffer(res[0], dtype=np.float64)
-        out[:] = self._splines.derivative(self._order)(self._rows * tables.span_s + clock).ravel()
+        clock = np.frombuffer(arg[0], dtype=np.float64)
+        # IPOPT asks for the constraints, their Jacobian and the Hessian at the same point:
+        # the values at the last clocks are kept (for the same tables).
+        last = self._last
+        if last is None or last[0] is not self._splines.tables or not np.array_equal(last[1], clock):
+            last = self._last = (self._splines.tables, clock.copy(),
+                                 self._splines.at(self._rows, clock, self._order).ravel())
+        np.frombuffer(res[0], dtype=np.float64)[:] = last[2]
         return 0
 
     # The NLP's solvers take their derivatives from the segments' own functions, never
