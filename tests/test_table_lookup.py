@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+from scipy.interpolate import BSpline
 
 from strategist.config import PlannerSettings, load_event, load_vehicle
 from strategist.controller.mpc import Strategist
@@ -69,15 +70,23 @@ def test_lookups_read_the_tables_own_spline(problem):
     ocp = _ocp(p, tables)
     ocp._ensure_built()
     rng = np.random.default_rng(3)
-    clocks = rng.uniform(tables.clock_knots_s[0], tables.clock_knots_s[-1], len(ocp._lookups[0]._rows))
-    rows = ocp._lookups[0]._rows.astype(int)
-    got = np.asarray(ocp._lookups[0](clocks[None, :])).T
-    np.testing.assert_array_equal(got, tables.evaluate(rows, clocks))
+    rows = ocp._lookups[0]._rows
+    clocks = rng.uniform(tables.clock_knots_s[0], tables.clock_knots_s[-1], len(rows))
+    clocks[:3], clocks[3:6] = tables.clock_knots_s[0], tables.clock_knots_s[-1]  # the span's ends
+    clocks[6:9] = tables.clock_knots_s[[10, 200, 400]]  # on knots
+    u = rows * tables.span_s + clocks
+    for order in range(3):
+        got = np.asarray(ocp._lookups[order](clocks[None, :])).T
+        # SciPy's own evaluation of the same spline (and its derivative): another algorithm.
+        want = BSpline(tables.spline_knots, tables.spline_coeffs, 3, extrapolate=False).derivative(order)(u) \
+            if order else BSpline(tables.spline_knots, tables.spline_coeffs, 3, extrapolate=False)(u)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
     # The first derivative against a central difference of the values.
     h = 0.01  # s: the night columns ramp over two minutes
     slope = np.asarray(ocp._lookups[1](clocks[None, :])).T
+    inner = slice(9, None)
     diff = (tables.evaluate(rows, clocks + h) - tables.evaluate(rows, clocks - h)) / (2 * h)
-    np.testing.assert_allclose(slope, diff, rtol=1e-5, atol=1e-6 * np.abs(diff).max())
+    np.testing.assert_allclose(slope[inner], diff[inner], rtol=1e-5, atol=1e-6 * np.abs(diff).max())
 
 
 def test_tables_of_another_shape_are_refused_and_the_strategist_builds_anew(problem):

@@ -43,6 +43,7 @@ on one axis (row ``r`` at ``r * span + t``) so the NLP needs one spline function
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
@@ -113,20 +114,50 @@ class EnvironmentTables:
     def clamp_clock(self, clock_s):
         return np.clip(clock_s, self.clock_knots_s[0], self.clock_knots_s[-1])
 
-    def evaluate(self, rows, clock_s) -> np.ndarray:
-        """The splines (exactly what the NLP sees) at rows and clocks, shape (..., n_outputs)."""
-        rows = np.asarray(rows)
-        u = rows * self.span_s + self.clamp_clock(np.asarray(clock_s, dtype=float))
-        return BSpline(self.spline_knots, self.spline_coeffs, DEGREE, extrapolate=False)(u)
+    @cached_property
+    def _splines(self) -> list[BSpline]:
+        """The concatenated spline, then its derivatives in the clock as asked for."""
+        return [BSpline(self.spline_knots, self.spline_coeffs, DEGREE, extrapolate=False)]
 
-    def row_splines(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each row's B-spline on its own knots: (the knots of row 0, which every row has
-        less its offset ``r span``; coefficients, shape (n_rows, n_coeffs, n_outputs)).
-        The concatenated spline's coefficients row by row, less the four basis
-        functions that straddle two rows (zero inside both)."""
-        k = len(self.spline_knots) // self.n_rows
-        coeffs = np.concatenate([self.spline_coeffs, np.zeros((DEGREE + 1, len(self.outputs)))])
-        return self.spline_knots[:k], coeffs.reshape(self.n_rows, k, -1)[:, :k - DEGREE - 1]
+    def spline(self, order: int = 0) -> BSpline:
+        """The concatenated spline's derivative ``order`` in the clock (SciPy)."""
+        while len(self._splines) <= order:
+            self._splines.append(self._splines[-1].derivative(1))
+        return self._splines[order]
+
+    def evaluate(self, rows, clock_s, order: int = 0) -> np.ndarray:
+        """The splines (exactly what the NLP sees) at table rows and clocks (s, held to
+        the tables' span), their derivative ``order`` in the clock; shape (...,
+        n_outputs).
+
+        De Boor's recursion over all points at once (Cox-de Boor basis, Piegl and
+        Tiller's A2.2), each point's knot interval found among its own row's knots
+        (every row has the same, less its offset): SciPy's evaluation walks from the
+        last point's interval to the next one's, and the NLP's points, departures then
+        arrivals, had it walk back over a million knots at every call (most of a solve).
+        """
+        spline = self.spline(order)
+        t, c, k = spline.t, spline.c, spline.k
+        shape = np.broadcast_shapes(np.shape(rows), np.shape(clock_s))
+        rows, clock = (a.ravel() for a in np.broadcast_arrays(np.asarray(rows, dtype=int),
+                                                               self.clamp_clock(np.asarray(clock_s, dtype=float))))
+        per_row = len(self.spline_knots) // self.n_rows
+        local = t[:per_row]  # row 0's knots of this derivative: row r's less r x span
+        i = np.clip(rows * per_row + np.searchsorted(local, clock, side="right") - 1, k, len(t) - k - 2)
+        x = rows * self.span_s + clock
+        left = [x - t[i + 1 - j] for j in range(k + 1)]
+        right = [t[i + j] - x for j in range(k + 1)]
+        basis = [np.ones_like(x)]
+        for j in range(1, k + 1):
+            saved = np.zeros_like(x)
+            for r in range(j):
+                temp = basis[r] / (right[r + 1] + left[j - r])
+                basis[r] = saved + right[r + 1] * temp
+                saved = left[j - r] * temp
+            basis.append(saved)
+        coeffs = np.take(c, i[:, None] + np.arange(-k, 1)[None, :], axis=0)  # (points, k + 1, outputs)
+        out = np.einsum("pj,pjo->po", np.stack(basis, axis=1), coeffs)
+        return out.reshape(*shape, len(self.outputs))
 
     def with_segment_rows(self, rows) -> EnvironmentTables:
         """The tables of a grid whose segments read these segment rows (a coarsened grid,

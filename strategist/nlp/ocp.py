@@ -94,7 +94,7 @@ from strategist.nlp.segment import (
     segment_bounds,
     segment_equations,
 )
-from strategist.nlp.table_lookup import TableLookup, TableSplines
+from strategist.nlp.table_lookup import TableLookup
 
 __all__ = ["RaceOCP", "InitialState", "OCPSolution", "Rollout"]
 
@@ -259,7 +259,6 @@ class RaceOCP:
         self._ix = {name: stage + i for i, name in enumerate(("t", "E", "soc", "eps_lo", "eps_hi"))}
         for i, name in enumerate(("ap", "am", "fd")):
             self._ix[name] = stage[:n] + NX + i
-        self._splines = TableSplines(tables)
         # Control stops the NLP charges at (a stop at the finish node has no segment).
         self._stops = [(j, k) for j, k in enumerate(grid.stop_nodes) if k < n]
         lo, hi = segment_bounds(vehicle)
@@ -292,7 +291,6 @@ class RaceOCP:
             if not coarse.set_tables(tables.with_segment_rows(coarse._rows)):
                 return False
         self.tables = tables
-        self._splines.set(tables)
         return True
 
     def _ensure_built(self) -> None:
@@ -527,7 +525,8 @@ class RaceOCP:
         # and arrival, each stop's at its arrival and departure): the lookups' own.
         stop_rows = [self.tables.stop_row(j) for j, _ in self._stops]
         rows = np.concatenate([np.arange(n), np.arange(n), np.tile(np.asarray(stop_rows, dtype=int), 2)])
-        self._lookups = [TableLookup(f"env_table_d{order}", self._splines, rows, order) for order in range(3)]
+        self._lookups = [TableLookup(f"env_table_d{order}", lambda: self.tables, rows, order, len(self.tables.outputs))
+                         for order in range(3)]
         residual, jacobian, hessian = compiled(list(self._segment_functions()), "race_segment")
 
         X = ca.MX.sym("x", self.n_x)
@@ -605,7 +604,7 @@ class RaceOCP:
         setup = self.setup(initial)
         t_dep = np.array([initial.clock_s + setup.dur[k0]])
         row = np.array([k0])
-        ramp = self._splines.at(row, t_dep)[:, self.tables.output_index("night")]
+        ramp = self.tables.evaluate(row, t_dep)[:, self.tables.output_index("night")]
         nu = self._night_factor(setup, row, t_dep)
         return initial.soc - float(self._exact_lag(row, t_dep, nu * ramp, nu)[0]) / self._e_pack(setup)
 
@@ -689,13 +688,13 @@ class RaceOCP:
         t_arr = T_SCALE * x[ix["t"]]
         dep, arr, stop_arr, stop_dep = self._clocks(t_arr[:-1], t_arr[1:], setup.dur, np)
         rows = np.arange(n)
-        y0, y1 = self._splines.at(rows, dep).T, self._splines.at(rows, arr).T
+        y0, y1 = self.tables.evaluate(rows, dep).T, self.tables.evaluate(rows, arr).T
         # Stop rows at stop nodes only; zeros elsewhere (no charge there).
         k_idx = [k for _, k in self._stops]
         stop_rows = np.array([self.tables.stop_row(j) for j, _ in self._stops], dtype=int)
         z0, z1 = np.zeros_like(y0), np.zeros_like(y1)
-        z0[:, k_idx] = self._splines.at(stop_rows, stop_arr[k_idx]).T
-        z1[:, k_idx] = self._splines.at(stop_rows, stop_dep[k_idx]).T
+        z0[:, k_idx] = self.tables.evaluate(stop_rows, stop_arr[k_idx]).T
+        z1[:, k_idx] = self.tables.evaluate(stop_rows, stop_dep[k_idx]).T
         (y0, y1, z0, z1), night_scale = self._sun_scaled([y0, y1, z0, z1], [dep, arr, stop_arr, stop_dep],
                                                          setup.night_ratio, setup.sun, np)
         stop_on = np.asarray(setup.stop_active, dtype=float) @ self._stop_select()
@@ -760,7 +759,7 @@ class RaceOCP:
         rows = np.arange(n)
         if setup.camp_step > 0.5:  # with the next-row correction the lag on arrival is row k+1's
             nxt = np.minimum(rows + 1, n - 1)
-            night_next = self._splines.at(nxt, t[1:])
+            night_next = self.tables.evaluate(nxt, t[1:])
             nu = self._night_factor(setup, nxt, t[1:])
             lag_arr = self._exact_lag(nxt, t[1:], nu * night_next[:, self.tables.output_index("night")], nu) / e_pack
         else:
