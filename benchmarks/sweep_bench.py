@@ -61,6 +61,19 @@ def _study(step_km: float, cases: int) -> str:
                         values=", ".join(f"{x:.1f}" for x in masses))
 
 
+SERIAL = """\
+import json, sys, time, warnings
+t0 = time.perf_counter()
+warnings.filterwarnings("ignore", category=RuntimeWarning)
+from strategist.studies import load_study
+from strategist.studies.cases import run_case
+study = load_study(sys.argv[1])
+rows = [run_case(c) for c in study.cases]
+print(json.dumps({"wall_s": time.perf_counter() - t0,
+                  "rows": [[c.case_id, r["status"], r["driving_time_h"]] for c, r in zip(study.cases, rows)]}))
+"""
+
+
 class _OtherLoad:
     """The CPU the rest of the machine used while a phase ran, in cores (Linux): the busy
     time in /proc/stat less this process's and its children's (the workers')."""

@@ -1,7 +1,8 @@
 """The minimum-time NLP: space-domain direct multiple shooting (MODEL.md sections 2-7).
 
-Built once for a planning grid and a set of environment tables; solved many times for
-different initial states and warm starts. Equation numbers refer to the seed paper.
+Built once for a planning grid; solved many times for different initial states, warm
+starts and forecasts (the environment tables are data the NLP reads through callbacks,
+:mod:`strategist.nlp.table_lookup`). Equation numbers refer to the seed paper.
 
 Decision variables, stage-ordered so the KKT matrix is banded:
 ``[x_0, u_0, x_1, u_1, ..., x_N]`` with node states ``x_k = (t_k, E_k, SoC_k, eps_lo_k,
@@ -57,8 +58,8 @@ The NLP is an MX graph over one SX function per segment, mapped over all segment
 gets its derivatives from that segment function's own Jacobian and Hessian (generated once,
 compiled to machine code where a C compiler is found: :mod:`strategist.nlp.compiled`), with
 the tables entering through their value, slope and curvature at the point: no AD through
-the mapped graph or the spline, so building takes about a second and an iteration's
-derivatives a few milliseconds.
+the mapped graph or the tables, so building takes a fraction of a second (on the first
+solve) and an iteration's derivatives a few milliseconds.
 """
 
 from __future__ import annotations
@@ -217,7 +218,8 @@ class OCPSolution:
 
 
 class RaceOCP:
-    """The race NLP for one grid and one set of tables (rebuild when either changes).
+    """The race NLP for one grid (a new grid is a new NLP; new tables of the same shape,
+    another forecast's, are not: :meth:`set_tables`).
 
     The grid always spans the whole race; a re-plan from the car's current state fixes
     the nodes behind it and frees their constraints (IPOPT removes fixed variables), so
@@ -265,7 +267,7 @@ class RaceOCP:
         self._lbg = np.concatenate([np.tile(lo, n), [-np.inf]])
         self._ubg = np.concatenate([np.tile(hi, n), [vehicle.battery.soc_max]])
         self.n_g = len(self._lbg)
-        # The CasADi NLP (the tables' B-spline functions, the mapped graph, IPOPT) is
+        # The CasADi NLP (the tables' lookups, the mapped graph, IPOPT) is
         # built on the first solve: the NumPy side (rollouts, the pre-checks that may
         # refuse the race, evaluations) needs none of it.
         self._nlp: dict[str, Any] = {}
