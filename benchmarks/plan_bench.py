@@ -73,7 +73,7 @@ def bench_step(step_km: float, repeats: int, case: str = "default") -> dict:
     t0 = time.perf_counter()
     ocp = RaceOCP(problem.grid, tables, vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
                   stop_close_clock_s=problem.stop_close_clock_s)
-    ocp._ensure_built()  # (else built by the first solve, outside its IPOPT time)
+    ocp.build_nlp()  # (else the first solve builds it, outside its IPOPT time)
     t_build = time.perf_counter() - t0
     init = InitialState(0.0, problem.start_soc)
     guess = np.minimum(problem.grid.node_limit_ms, base.cruise_speed_ms)

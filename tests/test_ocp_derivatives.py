@@ -32,7 +32,7 @@ def _ocp(problem, tables):
     compiler setting of the moment is the one it is built with."""
     ocp = RaceOCP(problem.grid, tables, problem.vehicle, problem.settings, end_clock_s=problem.calendar.total_s,
                   stop_close_clock_s=problem.stop_close_clock_s)
-    ocp._ensure_built()
+    ocp.build_nlp()
     return ocp
 
 

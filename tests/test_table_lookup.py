@@ -68,7 +68,7 @@ def test_lookups_read_the_tables_own_spline(problem):
     p = problem
     tables = build_tables(p.grid, p.calendar, ScaledWeather(p.weather, 0.9), p.vehicle, p.settings)
     ocp = _ocp(p, tables)
-    ocp._ensure_built()
+    ocp.build_nlp()
     rng = np.random.default_rng(3)
     rows = ocp._lookups[0]._rows
     clocks = rng.uniform(tables.clock_knots_s[0], tables.clock_knots_s[-1], len(rows))

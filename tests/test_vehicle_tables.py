@@ -238,7 +238,7 @@ def test_nlp_derivatives_with_every_table_match_finite_differences(tables_proble
     # Braking on some segments too, so regen (its efficiency by speed and its cap) is seen.
     x[ocp._ix["am"][::3]] = -0.3
     prm = ocp.parameters(ocp.setup(init, camp_step=1.0))
-    ocp._ensure_built()
+    ocp.build_nlp()
     jac = ocp._opts_cold["jac_g"]
     hess = ocp._opts_cold["hess_lag"]
     g_of = lambda z: np.asarray(jac(z, prm)[0]).ravel()  # noqa: E731

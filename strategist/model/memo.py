@@ -11,6 +11,7 @@ next command on the same route and dates reads them instead of computing them.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
@@ -111,15 +112,19 @@ class DiskMemo:
         return value
 
     def _put(self, path: Path, value: np.ndarray) -> None:
+        tmp = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
             with os.fdopen(fd, "wb") as f:
                 np.save(f, value, allow_pickle=False)
             os.replace(tmp, path)  # whole or absent: a reader never sees half a file
+            tmp = None
             self._prune(path.parent)
         except OSError:
-            pass
+            if tmp is not None:  # a full disk: no half-written file left behind
+                with contextlib.suppress(OSError):
+                    Path(tmp).unlink(missing_ok=True)
 
     def _prune(self, folder: Path) -> None:
         files = sorted(folder.glob("*.npy"), key=lambda f: f.stat().st_mtime)

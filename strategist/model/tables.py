@@ -37,7 +37,8 @@ the night ramp telescopes, so each night delivers its full energy.
 Each row is a cubic B-spline in ``t`` whose coefficients are the function's values at the
 Greville abscissae (Schoenberg's variation-diminishing spline): shape-preserving, so flat
 stretches stay flat and cumulative energy never decreases. All rows are laid end to end
-on one axis (row ``r`` at ``r * span + t``) so the NLP needs one spline function.
+on one axis (row ``r`` at ``r * span + t``): one spline, every row on the same knots less
+its offset, which :meth:`EnvironmentTables.evaluate` uses to find a point's knots.
 """
 
 from __future__ import annotations

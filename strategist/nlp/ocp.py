@@ -295,7 +295,9 @@ class RaceOCP:
         self.tables = tables
         return True
 
-    def _ensure_built(self) -> None:
+    def build_nlp(self) -> None:
+        """Build the CasADi NLP and its IPOPT instance now (the first solve does it
+        otherwise), adding the time to :attr:`build_time_s`."""
         if not self._nlp:
             t_build = time.perf_counter()
             self._build()
@@ -593,7 +595,7 @@ class RaceOCP:
         self._solver_warm = None
 
     def _warm_solver(self):
-        self._ensure_built()
+        self.build_nlp()
         if self._solver_warm is None:
             self._solver_warm = ca.nlpsol("race_warm", "ipopt", self._nlp, self._opts_warm)
         return self._solver_warm
@@ -991,7 +993,7 @@ class RaceOCP:
             solver = self._warm_solver()
             args.update(lam_x0=warm.lam_x, lam_g0=warm.lam_g)
         else:
-            self._ensure_built()
+            self.build_nlp()
             solver = self._solver
         if max_wall_time_s is not None or max_iter is not None:
             solver = self._limited_solver(warm is not None, max_wall_time_s, max_iter)
@@ -1062,7 +1064,7 @@ class RaceOCP:
 
     def _limited_solver(self, warm: bool, max_wall_time_s: float | None, max_iter: int | None):
         """A solver with IPOPT's wall-time and/or iteration limit (cached per limits)."""
-        self._ensure_built()
+        self.build_nlp()
         cache = self.__dict__.setdefault("_limited", {})
         key = (warm, None if max_wall_time_s is None else round(float(max_wall_time_s), 3), max_iter)
         if key not in cache:
